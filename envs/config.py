@@ -1,0 +1,281 @@
+"""Every physical number of the juggling simulation, as a config field with its source.
+
+Sources, cited in the field comments:
+  [thesis]  Ploeger 2020, "High Acceleration Reinforcement Learning for Real-World Juggling
+            with Binary Rewards" (../shared/thesis), section given where it applies.
+  [facts]   ../shared/facts/wam-juggling-facts.md, the row given.
+  [mr]      kploeger/mujoco_robots (the thesis simulator), as quoted in [facts].
+  [ours]    chosen here; the comment says why and which test or measurement backs it.
+
+The dataclasses are plain and frozen so that they hash (the compiled MjModel is cached on them)
+and Hydra can build them from YAML (configs/env/*.yaml mirror these defaults).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+Vec3 = tuple[float, float, float]
+Vec4 = tuple[float, float, float, float]
+Inertia = tuple[float, float, float, float, float, float]  # Ixx Iyy Izz Ixy Ixz Iyz
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """One rigid link of the arm: its frame relative to its parent and its inertia."""
+
+    pos: Vec3
+    quat: Vec4  # (w, x, y, z)
+    mass: float
+    com: Vec3
+    inertia: Inertia
+
+
+_SQ = math.sqrt(0.5)
+
+
+def _yaw(angle: float) -> Vec4:
+    return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
+
+
+def _roll(angle: float) -> Vec4:
+    return (math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The 4-DoF Barrett WAM: kinematic chain, inertias, joints ([facts] 'Robot' table, from [mr])."""
+
+    # [facts] base: (0, 0, 0.84) in world, yaw +pi/2
+    base_pos: Vec3 = (0.0, 0.0, 0.84)
+    base_quat: Vec4 = _yaw(math.pi / 2)
+    # [facts] inertial table and chain table; [mr] juggling_wam_4dof_2balls.xml at 65b8596
+    shoulder_yaw: LinkConfig = LinkConfig(
+        pos=(0.0, 0.0, 0.160), quat=_yaw(-math.pi / 2), mass=10.76768767,
+        com=(-0.00443422, -0.00066489, 0.03810961),
+        inertia=(0.13488033, 0.11328369, 0.11328369, 0.00012485, -0.00213041, 0.00068555))
+    # [facts] 0.184 in the two-ball file, 0.186 in the newer one-ball file; the two-ball file is the thesis set-up
+    shoulder_pitch: LinkConfig = LinkConfig(
+        pos=(0.0, 0.0, 0.184), quat=(_SQ, -_SQ, 0.0, 0.0), mass=3.87493756,
+        com=(-0.00236983, -0.01542114, 0.03105614),
+        inertia=(0.02140958, 0.01558906, 0.01377875, 0.00002461, -0.00027172, -0.00181920))
+    upper_arm: LinkConfig = LinkConfig(
+        pos=(0.0, -0.505, 0.0), quat=(_SQ, _SQ, 0.0, 0.0), mass=1.80228141,
+        com=(0.03825858, 0.00003309, -0.20750770),
+        inertia=(0.06276039, 0.06656967, 0.00689512, -0.00000738, -0.00614574, -0.00001767))
+    forearm: LinkConfig = LinkConfig(
+        pos=(0.045, 0.0, 0.045), quat=(_SQ, -_SQ, 0.0, 0.0), mass=1.06513649,
+        com=(-0.03404529, -0.14053900, -0.00022942),
+        inertia=(0.01848577, 0.0045, 0.01968956, -0.00150604, -0.00001741, -0.00002109))
+    # [facts] tool base (-0.045, -0.35, 0), +90 deg about x; tool plate (0, 0, 0.008), yaw +pi/2;
+    # funnel (0, 0.002, 0.108), -2.092 rad about x
+    tool_base_pos: Vec3 = (-0.045, -0.35, 0.0)
+    tool_base_quat: Vec4 = (_SQ, _SQ, 0.0, 0.0)
+    tool_plate_pos: Vec3 = (0.0, 0.0, 0.008)
+    tool_plate_quat: Vec4 = _yaw(math.pi / 2)
+    funnel_pos: Vec3 = (0.0, 0.002, 0.108)
+    funnel_quat: Vec4 = _roll(-2.092)
+    # [facts] funnel tool 0.315 kg, centre of mass (0, 0.01, 0.07) in the funnel frame; its
+    # inertia is not given: [ours] a thin cone shell of that mass, rim 84 mm, height 118 mm
+    tool_mass: float = 0.315
+    tool_com: Vec3 = (0.0, 0.01, 0.07)
+    tool_inertia: Inertia = (1.1e-3, 1.1e-3, 1.1e-3, 0.0, 0.0, 0.0)
+    # [facts] joint ranges (rad) J0..J3 from [mr]; the manual's are J1 +-2.0, J3 -0.9..3.1
+    joint_range: tuple[tuple[float, float], ...] = (
+        (-2.6, 2.6), (-1.985, 1.985), (-2.8, 2.8), (-0.9, 3.14159))
+    # [facts] frictionloss 0.1 N m on every joint, no damping or armature in [mr]
+    frictionloss: float = 0.1
+    damping: float = 0.0
+    armature: float = 0.0
+    # [facts] home position (0, -1.986, 0, 3.146) of [mr] MjWam4 (resting pose; not used by the task)
+    home: Vec4 = (0.0, -1.986, 0.0, 3.146)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """PD + gravity compensation at 500 Hz ([thesis] 4.1; gains and limits [facts] from [mr] MjWam4)."""
+
+    kp: Vec4 = (200.0, 300.0, 100.0, 100.0)
+    kd: Vec4 = (7.0, 15.0, 5.0, 2.5)
+    torque_limit: Vec4 = (150.0, 125.0, 40.0, 60.0)
+    # [facts] gravity compensation includes the 0.315 kg tool; [ours] switchable for ablations
+    gravity_compensation: bool = True
+
+
+@dataclass(frozen=True)
+class FunnelConfig:
+    """Funnel end effector ([thesis] 5.2, geometry [facts] 'End effector and balls')."""
+
+    # [facts] wall 30 deg from the axis; inner radius 16.9 mm at 2 mm height; rim 83.8 mm at 117.9 mm
+    half_angle_deg: float = 30.0
+    bottom_radius: float = 0.0169
+    bottom_height: float = 0.002
+    rim_height: float = 0.1179
+    # [facts] the source builds the cone from 36 convex pieces at 10 deg steps; [ours] 36 box
+    # panels, each wider than its share of the rim circumference (overlap factor), so no gap
+    # exists anywhere between neighbours (tests/test_model.py checks the ring closes)
+    n_panels: int = 36
+    panel_overlap: float = 1.25
+    # [ours] collision panels are thick and grow outwards from the cone surface, so a ball
+    # arriving at 8 m/s (about 16 mm per 2 ms step) cannot tunnel through a wall
+    panel_thickness: float = 0.03
+    # [facts] source funnel contact solref (-16000, -300) (direct stiffness, damping)
+    solref: tuple[float, float] = (-16000.0, -300.0)
+    # [mr] sets no friction on the funnel, so MuJoCo's default (1, 0.005, 0.0001) applies; a
+    # contact takes the larger of its two geoms' coefficients, so against the funnel the ball
+    # slides with friction 1 and rolls with 0.05. With the ball's 1e-4 instead, a ball dropped
+    # into the tilted funnel slides up the far wall and out (measured, tests/test_model.py)
+    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    # [facts] a ball resting in the funnel has its centre 0.048035 m along the axis
+    ball_site_height: float = 0.048035
+
+
+@dataclass(frozen=True)
+class BallConfig:
+    """Russian-style juggling balls ([thesis] 5.2; contact [facts] from [mr])."""
+
+    radius: float = 0.0375  # [thesis] 5.2: 75 mm
+    mass: float = 0.05  # [thesis] 5.2: 50 g (37 g of sand); [facts] later models 0.057 / 0.067 kg
+    # [facts] source ball solref (-160000, -200), condim 6, friction (1e-4, 1e-4, 0.05)
+    solref: tuple[float, float] = (-160000.0, -200.0)
+    condim: int = 6
+    friction: tuple[float, float, float] = (1e-4, 1e-4, 0.05)
+
+
+@dataclass(frozen=True)
+class FloorConfig:
+    solref: tuple[float, float] = (-16000.0, -200.0)  # [facts] floor solref
+
+
+@dataclass(frozen=True)
+class ReleaseConfig:
+    """The second ball's launcher ([thesis] 5.4: mounted 3 m above the floor).
+
+    The rollout starts (t = 0) when the robot starts its stroke movement. On the real robot the
+    detected release starts the episode ([thesis] 5.4), so the release happens at or before
+    t = 0: `time` is the release time relative to the start, <= 0, and the ball's state at t = 0
+    is the ballistic state after -time seconds of free fall.
+    """
+
+    # [thesis] 5.4: 3 m above the floor. [ours] lateral position: above the funnel's ball at
+    # the stroke movement's catch of ball 2 (stroke via-point 2); found by the search in
+    # envs/policies.py's docstring together with `time`
+    height: float = 3.0
+    x: float = 0.90
+    y: float = 0.07
+    # [ours] release 0.17 s before the robot starts so that the ball, falling from 3 m, meets
+    # the funnel at stroke via-point 2 (t2 = 0.475 s) — detection latency of the launcher
+    time: float = -0.17
+    velocity: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Per-rollout randomness of the set-up ([thesis] 5.4: the release is the main source).
+
+    All standard deviations; zero everywhere is the noise-free simulation. Defaults are small,
+    of the size the thesis's launcher and the WAM's homing repeatability suggest ([ours]).
+    """
+
+    release_pos_std: float = 0.002  # m, per axis x, y, z
+    release_vel_std: float = 0.01  # m/s, per axis
+    release_time_std: float = 0.002  # s (detection jitter; the release stays at t <= 0)
+    init_qpos_std: float = 0.002  # rad, per arm joint
+
+    @property
+    def is_zero(self) -> bool:
+        return all(v == 0.0 for v in dataclasses.astuple(self))
+
+
+NOISE_PRESETS: dict[str, NoiseConfig] = {
+    "none": NoiseConfig(0.0, 0.0, 0.0, 0.0),
+    "default": NoiseConfig(),
+}
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    timestep: float = 0.002  # [facts] 500 Hz, one physics step per control step
+    integrator: str = "Euler"  # [facts] source model uses Euler
+    gravity: float = -9.81  # [facts]
+    # [ours] the constraint solver's warm start is off, so that a rollout split into chunks
+    # (early stopping, envs/simulate.py) is bit-identical to one stepped without a break
+    warmstart: bool = False
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """All that goes into the MJCF model."""
+
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    funnel: FunnelConfig = field(default_factory=FunnelConfig)
+    ball: BallConfig = field(default_factory=BallConfig)
+    floor: FloorConfig = field(default_factory=FloorConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """The decision problem ([thesis] 5.3, 6.2)."""
+
+    reward_threshold: float = 0.6  # [thesis] 5.3: both balls at least 0.6 m above the floor
+    time_limit: float = 10.0  # [thesis] 6.2: a rollout stops after 10 s of juggling
+    release: ReleaseConfig = field(default_factory=ReleaseConfig)
+    noise: NoiseConfig = field(default_factory=lambda: NOISE_PRESETS["none"])
+    # [ours] a ball counts as caught when its centre comes within this distance of the funnel's
+    # resting spot after it had been farther than `catch_leave_distance` (hysteresis)
+    catch_distance: float = 0.05
+    catch_leave_distance: float = 0.12
+
+
+def _replace_nested(obj: Any, overrides: dict[str, Any]) -> Any:
+    """dataclasses.replace for nested frozen dataclasses from a nested dict (YAML, Hydra)."""
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in fields:
+            raise ValueError(
+                f"unknown field '{key}' in {type(obj).__name__}; allowed: {sorted(fields)}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = _replace_nested(current, value)
+        elif dataclasses.is_dataclass(current) and dataclasses.is_dataclass(value):
+            changes[key] = value
+        elif isinstance(current, tuple):
+            changes[key] = _to_tuple(value)
+        elif isinstance(current, bool):
+            changes[key] = bool(value)
+        elif isinstance(current, (int, float)) and not isinstance(value, (int, float)):
+            raise ValueError(f"field '{key}' of {type(obj).__name__} must be a number, got {value!r}")
+        else:
+            changes[key] = type(current)(value) if isinstance(current, (int, float, str)) else value
+    return dataclasses.replace(obj, **changes)
+
+
+def _to_tuple(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return tuple(_to_tuple(v) for v in value)
+    return float(value) if isinstance(value, int) else value
+
+
+def model_config(**overrides: Any) -> ModelConfig:
+    """ModelConfig() with nested overrides, e.g. model_config(ball={'mass': 0.057})."""
+    return _replace_nested(ModelConfig(), overrides)
+
+
+def task_config(noise: str | dict | NoiseConfig | None = None, **overrides: Any) -> TaskConfig:
+    """TaskConfig with a noise preset name ('none', 'default') or explicit noise fields."""
+    cfg = _replace_nested(TaskConfig(), overrides)
+    if noise is None:
+        return cfg
+    if isinstance(noise, str):
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"noise must be one of {sorted(NOISE_PRESETS)}, got '{noise}'")
+        noise = NOISE_PRESETS[noise]
+    elif isinstance(noise, dict):
+        noise = _replace_nested(NOISE_PRESETS["default"], noise)
+    return dataclasses.replace(cfg, noise=noise)

@@ -1,0 +1,200 @@
+"""The MJCF model of the juggling WAM, generated from `envs.config.ModelConfig`.
+
+Built from MuJoCo primitives only: capsules for the links (visual), a ring of box panels for the
+funnel, spheres for the balls. The controller lives inside the model ([facts] 'Controller'):
+per joint a position actuator (kp) and a velocity actuator (kd), gravity compensation routed
+through the actuators (`actuatorgravcomp`) and the joint's `actuatorfrcrange` clipping the sum,
+which is exactly tau = clip(Kp (q_ref - q) + Kd (qd_ref - qd) + g(q), -limit, limit) computed
+in MuJoCo's own C step. Controls: ctrl[0:4] = q_ref, ctrl[4:8] = qd_ref.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import mujoco
+import numpy as np
+
+from envs.config import LinkConfig, ModelConfig
+
+N_JOINTS = 4
+JOINT_NAMES = ("J0", "J1", "J2", "J3")
+BALL_NAMES = ("ball1", "ball2")
+FUNNEL_SITE = "funnel_ball"
+
+
+def _f(values) -> str:
+    return " ".join(f"{float(v):.10g}" for v in np.atleast_1d(values))
+
+
+def _link(name: str, link: LinkConfig, joint: int, cfg: ModelConfig, inner: str, visual: str) -> str:
+    arm = cfg.arm
+    lo, hi = arm.joint_range[joint]
+    lim = cfg.controller.torque_limit[joint]
+    return f"""
+<body name="{name}" pos="{_f(link.pos)}" quat="{_f(link.quat)}" gravcomp="{int(cfg.controller.gravity_compensation)}">
+  <inertial pos="{_f(link.com)}" mass="{link.mass:.10g}" fullinertia="{_f(link.inertia)}"/>
+  <joint name="{JOINT_NAMES[joint]}" axis="0 0 1" range="{lo:.10g} {hi:.10g}" frictionloss="{arm.frictionloss:.10g}"
+         damping="{arm.damping:.10g}" armature="{arm.armature:.10g}" actuatorgravcomp="true"
+         actuatorfrclimited="true" actuatorfrcrange="{-lim:.10g} {lim:.10g}"/>
+  {visual}
+  {inner}
+</body>"""
+
+
+def funnel_panels(cfg: ModelConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(pos, quat, half-size) of each collision panel, in the funnel frame (cone axis = local z).
+
+    Each panel is a box whose inner face is tangent to the cone along one generatrix; the panels
+    grow outwards by `panel_thickness`, so the inner surface is a 36-sided pyramid inscribed
+    in no gap: neighbouring panels overlap by `panel_overlap` of their share of the rim.
+    """
+    fc = cfg.funnel
+    alpha = math.radians(fc.half_angle_deg)
+    length = (fc.rim_height - fc.bottom_height) / math.cos(alpha)  # along the generatrix
+    r_mid = fc.bottom_radius + 0.5 * (fc.rim_height - fc.bottom_height) * math.tan(alpha)
+    z_mid = 0.5 * (fc.rim_height + fc.bottom_height)
+    half_width = fc.panel_overlap * math.pi * (fc.bottom_radius + length * math.sin(alpha)) / fc.n_panels
+    half_thick = 0.5 * fc.panel_thickness
+    panels = []
+    for k in range(fc.n_panels):
+        phi = 2 * math.pi * k / fc.n_panels
+        radial = np.array([math.cos(phi), math.sin(phi), 0.0])
+        tangent = np.array([-math.sin(phi), math.cos(phi), 0.0])
+        # generatrix direction (up the wall) and the wall's outward normal
+        along = math.sin(alpha) * radial + math.cos(alpha) * np.array([0.0, 0.0, 1.0])
+        normal = math.cos(alpha) * radial - math.sin(alpha) * np.array([0.0, 0.0, 1.0])
+        centre = r_mid * radial + np.array([0.0, 0.0, z_mid]) + half_thick * normal
+        rot = np.stack([tangent, along, normal], axis=1)  # box axes x, y, z in the funnel frame
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, rot.flatten())
+        panels.append((centre, quat, np.array([half_width, 0.5 * length, half_thick])))
+    return panels
+
+
+def _funnel(cfg: ModelConfig) -> str:
+    fc, arm = cfg.funnel, cfg.arm
+    geoms = []
+    for k, (pos, quat, size) in enumerate(funnel_panels(cfg)):
+        geoms.append(f'<geom name="funnel_panel{k}" class="funnel" type="box" pos="{_f(pos)}" '
+                     f'quat="{_f(quat)}" size="{_f(size)}"/>')
+    # a plate closing the bottom (the ball cannot reach it, but nothing may pass through)
+    geoms.append(f'<geom name="funnel_bottom" class="funnel" type="cylinder" '
+                 f'pos="0 0 {fc.bottom_height - 0.004:.10g}" size="{fc.bottom_radius + 0.01:.10g} 0.004"/>')
+    # a visual cone: thin panels in the visual class
+    alpha = math.radians(fc.half_angle_deg)
+    vis = []
+    for k, (pos, quat, size) in enumerate(funnel_panels(cfg)):
+        normal = np.zeros(3)
+        mat = np.zeros(9)
+        mujoco.mju_quat2Mat(mat, quat)
+        normal = mat.reshape(3, 3)[:, 2]
+        vpos = pos - (size[2] - 0.001) * normal
+        vis.append(f'<geom class="visual_funnel" type="box" pos="{_f(vpos)}" quat="{_f(quat)}" '
+                   f'size="{size[0]:.6g} {size[1]:.6g} 0.001"/>')
+    del alpha
+    return f"""
+<body name="funnel" pos="{_f(arm.funnel_pos)}" quat="{_f(arm.funnel_quat)}" gravcomp="{int(cfg.controller.gravity_compensation)}">
+  <inertial pos="{_f(arm.tool_com)}" mass="{arm.tool_mass:.10g}" fullinertia="{_f(arm.tool_inertia)}"/>
+  {''.join(geoms)}
+  {''.join(vis)}
+  <site name="{FUNNEL_SITE}" pos="0 0 {fc.ball_site_height:.10g}" size="0.005"/>
+  <site name="funnel_rim" pos="0 0 {fc.rim_height:.10g}" size="0.004"/>
+</body>"""
+
+
+def build_mjcf(cfg: ModelConfig) -> str:
+    """The MJCF text of the whole scene for `cfg`."""
+    arm, ctl, ball, ph = cfg.arm, cfg.controller, cfg.ball, cfg.physics
+    tool = f"""
+<body name="tool_base" pos="{_f(arm.tool_base_pos)}" quat="{_f(arm.tool_base_quat)}">
+  <geom class="visual" type="cylinder" size="0.045 0.004"/>
+  <body name="tool_plate" pos="{_f(arm.tool_plate_pos)}" quat="{_f(arm.tool_plate_quat)}">
+    <geom class="visual" type="cylinder" pos="0 0 0.04" size="0.012 0.04"/>
+    {_funnel(cfg)}
+  </body>
+</body>"""
+    forearm = _link("forearm", arm.forearm, 3, cfg, tool,
+                    '<geom class="visual" type="capsule" fromto="-0.045 0 0 -0.045 -0.35 0" size="0.03"/>')
+    upper = _link("upper_arm", arm.upper_arm, 2, cfg, forearm,
+                  '<geom class="visual" type="capsule" fromto="0 0 0 0.045 0 -0.55" size="0.045"/>')
+    pitch = _link("shoulder_pitch", arm.shoulder_pitch, 1, cfg, upper,
+                  '<geom class="visual" type="capsule" fromto="0 0 0 0 -0.45 0" size="0.06"/>')
+    yaw = _link("shoulder_yaw", arm.shoulder_yaw, 0, cfg, pitch,
+                '<geom class="visual" type="cylinder" pos="0 0 0.09" size="0.08 0.09"/>')
+    balls = "".join(f"""
+<body name="{name}" pos="{1.0 + i:.3f} 1 0.2">
+  <freejoint name="{name}"/>
+  <geom name="{name}" class="ball" rgba="{'0.9 0.2 0.1 1' if i == 0 else '0.1 0.4 0.9 1'}"/>
+</body>""" for i, name in enumerate(BALL_NAMES))
+    acts = []
+    for j, name in enumerate(JOINT_NAMES):
+        acts.append(f'<position name="p{j}" joint="{name}" kp="{ctl.kp[j]:.10g}"/>')
+    for j, name in enumerate(JOINT_NAMES):
+        acts.append(f'<velocity name="v{j}" joint="{name}" kv="{ctl.kd[j]:.10g}"/>')
+    sensors = []
+    for name in BALL_NAMES:
+        sensors.append(f'<framepos name="{name}_pos" objtype="body" objname="{name}"/>')
+        sensors.append(f'<framepos name="{name}_rel" objtype="body" objname="{name}" '
+                       f'reftype="site" refname="{FUNNEL_SITE}"/>')
+    sensors.append(f'<framelinacc name="funnel_acc" objtype="site" objname="{FUNNEL_SITE}"/>')
+    for name in JOINT_NAMES:
+        sensors.append(f'<jointactuatorfrc name="tau_{name}" joint="{name}"/>')
+    flags = '<flag warmstart="disable"/>' if not ph.warmstart else ""
+    return f"""<mujoco model="wam4_juggling">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{ph.timestep:.10g}" integrator="{ph.integrator}" gravity="0 0 {ph.gravity:.10g}">{flags}</option>
+<visual><global offwidth="1280" offheight="720"/><quality shadowsize="2048"/></visual>
+<default>
+  <default class="visual"><geom contype="0" conaffinity="0" group="1" rgba="0.75 0.75 0.78 1" mass="0"/></default>
+  <default class="visual_funnel"><geom contype="0" conaffinity="0" group="1" rgba="0.95 0.75 0.2 0.55" mass="0"/></default>
+  <default class="funnel"><geom contype="1" conaffinity="1" group="3" rgba="0.9 0.7 0.1 0.3" mass="0"
+      solref="{_f(cfg.funnel.solref)}" friction="{_f(cfg.funnel.friction)}" condim="{ball.condim}"/></default>
+  <default class="ball"><geom type="sphere" size="{ball.radius:.10g}" mass="{ball.mass:.10g}" contype="1" conaffinity="1"
+      solref="{_f(ball.solref)}" friction="{_f(ball.friction)}" condim="{ball.condim}"/></default>
+</default>
+<asset>
+  <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.25 0.27 0.3" rgb2="0.3 0.32 0.35"/>
+  <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>
+</asset>
+<worldbody>
+  <light pos="1 -1 4" dir="-0.2 0.2 -1" directional="true"/>
+  <geom name="floor" type="plane" size="4 4 0.1" material="grid" solref="{_f(cfg.floor.solref)}" contype="1" conaffinity="1"/>
+  <site name="launcher" pos="0 0 -1" size="0.01"/>
+  <body name="base" pos="{_f(arm.base_pos)}" quat="{_f(arm.base_quat)}">
+    <geom class="visual" type="box" pos="0 0 -0.42" size="0.12 0.12 0.42" rgba="0.3 0.3 0.32 1"/>
+    {yaw}
+  </body>
+  {balls}
+</worldbody>
+<actuator>{''.join(acts)}</actuator>
+<sensor>{''.join(sensors)}</sensor>
+</mujoco>"""
+
+
+@functools.lru_cache(maxsize=16)
+def build_model(cfg: ModelConfig | None = None) -> mujoco.MjModel:
+    """The compiled model for `cfg` (cached: the same config gives the same MjModel object)."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(cfg or ModelConfig()))
+
+
+class Indices:
+    """Addresses into qpos, qvel, ctrl and sensordata of a model built by `build_model`."""
+
+    def __init__(self, model: mujoco.MjModel):
+        self.arm_qpos = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
+        self.arm_qvel = np.array([model.jnt_dofadr[model.joint(n).id] for n in JOINT_NAMES])
+        self.ball_qpos = [int(model.jnt_qposadr[model.joint(n).id]) for n in BALL_NAMES]
+        self.ball_qvel = [int(model.jnt_dofadr[model.joint(n).id]) for n in BALL_NAMES]
+        self.ball_body = [model.body(n).id for n in BALL_NAMES]
+        self.funnel_site = model.site(FUNNEL_SITE).id
+
+        def sens(name: str) -> slice:
+            s = model.sensor(name)
+            return slice(int(s.adr[0]), int(s.adr[0] + s.dim[0]))
+
+        self.s_ball_pos = [sens(f"{n}_pos") for n in BALL_NAMES]
+        self.s_ball_rel = [sens(f"{n}_rel") for n in BALL_NAMES]
+        self.s_funnel_acc = sens("funnel_acc")
+        self.s_tau = slice(sens("tau_J0").start, sens("tau_J3").stop)

@@ -1,0 +1,282 @@
+"""Batched juggling rollouts in MuJoCo's C threads, with early stopping and per-rollout metrics.
+
+One rollout: the robot starts at stroke via-point 0 holding ball 1 in the funnel, ball 2 falls
+from the launcher, the PD + gravity-compensation controller inside the model tracks the spline
+of theta, and the rollout ends when a ball falls below the reward threshold or at the time
+limit. A batch is simulated by `mujoco.rollout` in chunks of `chunk_seconds`; after each chunk
+the rollouts that have ended are dropped, so a batch of early drops costs little.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from envs.config import ModelConfig, TaskConfig
+from envs.model import Indices, build_model
+from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+G = 9.81
+
+METRIC_KEYS = ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "clips")
+
+
+@dataclass
+class RolloutResult:
+    """Per-rollout metrics, each an array of length N (and optional full trajectories)."""
+
+    duration: np.ndarray  # s of juggling: steps while both balls >= threshold, times dt
+    catches: np.ndarray  # number of catches (either ball) before the end
+    peak_acc_g: np.ndarray  # peak end-effector (funnel) acceleration, in g
+    torque_limit_fraction: np.ndarray  # fraction of steps with a joint at its torque limit
+    clips: np.ndarray  # via-point values clipped to the joint limits minus the margin
+    steps: np.ndarray  # simulated control steps
+    state: np.ndarray | None = None  # [N, n_steps, nstate] when record=True (after each step)
+    sensordata: np.ndarray | None = None
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k) for k in METRIC_KEYS}
+
+
+def default_num_threads() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+@functools.lru_cache(maxsize=16)
+def _ball_rest_offset(model_cfg: ModelConfig, stroke_q0: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Where ball 1 settles in the still funnel at the start pose, in the funnel site frame
+    (position, orientation quaternion); computed once per model by a 1.5 s settling simulation."""
+    model = build_model(model_cfg)
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+    data.qpos[ix.arm_qpos] = stroke_q0
+    data.ctrl[:4] = stroke_q0
+    mujoco.mj_forward(model, data)
+    b = ix.ball_qpos[0]
+    site_pos = data.site_xpos[ix.funnel_site].copy()
+    axis = data.site_xmat[ix.funnel_site].reshape(3, 3)[:, 2]
+    data.qpos[b:b + 3] = site_pos + 0.005 * axis
+    data.qpos[b + 3:b + 7] = (1, 0, 0, 0)
+    b2 = ix.ball_qpos[1]
+    data.qpos[b2:b2 + 3] = (0.0, 2.0, 0.2)  # out of the way
+    for _ in range(int(1.5 / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    mat = data.site_xmat[ix.funnel_site].reshape(3, 3)
+    rel = mat.T @ (data.qpos[b:b + 3] - data.site_xpos[ix.funnel_site])
+    site_quat = np.empty(4)
+    mujoco.mju_mat2Quat(site_quat, data.site_xmat[ix.funnel_site])
+    neg = np.empty(4)
+    mujoco.mju_negQuat(neg, site_quat)
+    rel_quat = np.empty(4)
+    mujoco.mju_mulQuat(rel_quat, neg, data.qpos[b + 3:b + 7])
+    return rel, rel_quat
+
+
+class Simulator:
+    """Rollouts of the juggling task for batches of parameter vectors.
+
+    Thread-safe for one caller at a time. `num_threads` C threads share a batch.
+    """
+
+    def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
+                 policy_cfg: PolicyConfig | None = None, num_threads: int | None = None,
+                 chunk_seconds: float = 0.5):
+        self.model_cfg = model_cfg or ModelConfig()
+        self.task_cfg = task_cfg or TaskConfig()
+        self.policy_cfg = policy_cfg or PolicyConfig()
+        if num_threads is None:
+            num_threads = default_num_threads()
+        if not isinstance(num_threads, int) or num_threads < 1:
+            raise ValueError(f"num_threads must be an integer >= 1, got {num_threads!r}")
+        if not chunk_seconds > 0:
+            raise ValueError(f"chunk_seconds must be > 0, got {chunk_seconds}")
+        if self.task_cfg.release.time > 0:
+            raise ValueError(f"release.time must be <= 0 (released at or before the start), "
+                             f"got {self.task_cfg.release.time}")
+        self.num_threads = num_threads
+        self.model = build_model(self.model_cfg)
+        self.ix = Indices(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.chunk_steps = max(1, int(round(chunk_seconds / self.dt)))
+        self.nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        self._datas = [mujoco.MjData(self.model) for _ in range(num_threads)]
+        self._runner = mj_rollout.Rollout(nthread=num_threads) if num_threads > 1 else None
+        self._scratch = mujoco.MjData(self.model)
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def initial_state(self, seed: int | None) -> np.ndarray:
+        """The state at t = 0 for one rollout; `seed` draws the set-up noise (None: noise-free)."""
+        return initial_state(self.model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg, seed)
+
+    # ----------------------------------------------------------------- rollouts
+    def _controls(self, vps, start: int, n: int) -> np.ndarray:
+        t = (start + np.arange(n)) * self.dt
+        out = np.empty((len(vps), n, 8))
+        for i, vp in enumerate(vps):
+            q, qd = reference(vp, t)
+            out[i, :, :4] = q
+            out[i, :, 4:] = qd
+        return out
+
+    def _step_chunk(self, states: np.ndarray, ctrl: np.ndarray):
+        n, nstep = ctrl.shape[:2]
+        if self._runner is None:
+            return mj_rollout.rollout(self.model, self._datas[0], states, ctrl, nstep=nstep)
+        return self._runner.rollout([self.model] * n, self._datas, states, ctrl, nstep=nstep)
+
+    def rollout(self, thetas, seeds=None, duration: float | None = None, record: bool = False,
+                initial_states: np.ndarray | None = None, early_stop: bool = True) -> RolloutResult:
+        """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
+
+        seeds: one int per rollout (noise draws), or None for the noise-free set-up.
+        record: keep the full state and sensor trajectories (for rendering and tests).
+        """
+        thetas = validate_batch(thetas, self.policy_cfg)
+        n = thetas.shape[0]
+        duration = self.task_cfg.time_limit if duration is None else float(duration)
+        if not duration > 0:
+            raise ValueError(f"duration must be > 0 s, got {duration}")
+        n_steps = int(round(duration / self.dt))
+        if seeds is None:
+            seeds = [None] * n
+        elif len(seeds) != n:
+            raise ValueError(f"seeds must have one entry per rollout ({n}), got {len(seeds)}")
+        vps = [to_viapoints(th, self.policy_cfg, warn=False) for th in thetas]
+        if initial_states is None:
+            states = np.stack([self.initial_state(None if s is None else int(s)) for s in seeds])
+        else:
+            states = np.array(initial_states, dtype=np.float64, copy=True)
+        thr = self.task_cfg.reward_threshold
+        qz = [1 + adr + 2 for adr in self.ix.ball_qpos]  # z of each ball in the state vector
+        end = np.full(n, -1, dtype=np.int64)  # index of the first failing step, -1: none yet
+        metrics = MetricAccumulator(n, self.ix, self.model_cfg, self.task_cfg)
+        rec_state = np.zeros((n, n_steps, self.nstate)) if record else None
+        rec_sens = np.zeros((n, n_steps, self.model.nsensordata)) if record else None
+        alive = np.arange(n)
+        start = 0
+        while start < n_steps and alive.size:
+            m = min(self.chunk_steps, n_steps - start)
+            ctrl = self._controls([vps[i] for i in alive], start, m)
+            st, sd = self._step_chunk(states[alive], ctrl)
+            if record:
+                rec_state[alive, start:start + m] = st
+                rec_sens[alive, start:start + m] = sd
+            low = (st[:, :, qz[0]] < thr) | (st[:, :, qz[1]] < thr)
+            failed = low.any(axis=1)
+            first = np.where(failed, low.argmax(axis=1), m)
+            valid = np.arange(m)[None, :] < np.minimum(first + 1, m)[:, None]  # steps that count
+            metrics.update(alive, sd, valid)
+            end[alive[failed]] = start + first[failed]
+            states[alive] = st[:, -1]
+            if early_stop:
+                alive = alive[~failed]
+            start += m
+        k_end = np.where(end >= 0, end, n_steps)
+        clips = np.array([len(vp.clipped) for vp in vps])
+        return RolloutResult(duration=k_end * self.dt, clips=clips, state=rec_state, sensordata=rec_sens,
+                             **metrics.result())
+
+
+def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,
+                  policy_cfg: PolicyConfig, seed: int | None) -> np.ndarray:
+    """The full physics state at t = 0 (mjSTATE_FULLPHYSICS); `seed` draws the set-up noise.
+
+    The arm stands at stroke via-point 0 (plus joint noise) holding ball 1 where it settles in
+    the funnel; ball 2 was released from the launcher at `release.time` <= 0 (plus noise) and is
+    in free fall. `data` is scratch space. The same seed gives the same state, bit for bit.
+    """
+    noise = task_cfg.noise
+    rng = np.random.default_rng(seed)
+    # draw all noise in a fixed order so that one field's std does not shift another's draws
+    dq = rng.standard_normal(4) * noise.init_qpos_std
+    dpos = rng.standard_normal(3) * noise.release_pos_std
+    dvel = rng.standard_normal(3) * noise.release_vel_std
+    dtime = rng.standard_normal() * noise.release_time_std
+    if seed is None:
+        dq[:], dpos[:], dvel[:], dtime = 0.0, 0.0, 0.0, 0.0
+    ix = Indices(model)
+    mujoco.mj_resetData(model, data)
+    data.qpos[ix.arm_qpos] = np.asarray(policy_cfg.stroke_q0) + dq
+    mujoco.mj_kinematics(model, data)
+    rel, rel_quat = _ball_rest_offset(model_cfg, tuple(policy_cfg.stroke_q0))
+    site_mat = data.site_xmat[ix.funnel_site].reshape(3, 3)
+    b1 = ix.ball_qpos[0]
+    data.qpos[b1:b1 + 3] = data.site_xpos[ix.funnel_site] + site_mat @ rel
+    site_quat = np.empty(4)
+    mujoco.mju_mat2Quat(site_quat, data.site_xmat[ix.funnel_site])
+    mujoco.mju_mulQuat(data.qpos[b1 + 3:b1 + 7], site_quat, rel_quat)
+    release = task_cfg.release
+    t_fall = -min(release.time + dtime, 0.0)
+    p = np.array([release.x, release.y, release.height]) + dpos
+    v = np.asarray(release.velocity) + dvel
+    g = np.array([0.0, 0.0, model_cfg.physics.gravity])
+    b2, v2 = ix.ball_qpos[1], ix.ball_qvel[1]
+    data.qpos[b2:b2 + 3] = p + v * t_fall + 0.5 * g * t_fall**2
+    data.qpos[b2 + 3:b2 + 7] = (1, 0, 0, 0)
+    data.qvel[v2:v2 + 3] = v + g * t_fall
+    state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+    mujoco.mj_getState(model, data, state, STATE_SPEC)
+    return state
+
+
+class MetricAccumulator:
+    """Per-rollout metrics over chunks of steps, shared by every way of running the task.
+
+    update(rows, sensordata [len(rows), m, nsensordata], valid [len(rows), m]) adds the steps that
+    count (those up to and including the failing one) for the rollouts `rows` of the batch.
+    """
+
+    def __init__(self, n: int, ix: Indices, model_cfg: ModelConfig, task_cfg: TaskConfig):
+        self.ix, self.task_cfg = ix, task_cfg
+        self.gravity = model_cfg.physics.gravity
+        self.torque_limit = np.asarray(model_cfg.controller.torque_limit)
+        self.catches = np.zeros(n, dtype=np.int64)
+        self.in_funnel = np.zeros((n, 2), dtype=np.int8)
+        self.in_funnel[:, 0] = 1  # ball 1 starts in the funnel
+        self.in_funnel[:, 1] = -1  # ball 2 starts in the air
+        self.peak = np.zeros(n)
+        self.at_limit = np.zeros(n, dtype=np.int64)
+        self.steps = np.zeros(n, dtype=np.int64)
+
+    def update(self, rows: np.ndarray, sd: np.ndarray, valid: np.ndarray) -> None:
+        ix, tc = self.ix, self.task_cfg
+        acc = sd[:, :, ix.s_funnel_acc].copy()
+        acc[:, :, 2] += self.gravity  # framelinacc carries the -gravity offset of MuJoCo's cacc: remove it
+        acc_g = np.sqrt((acc * acc).sum(axis=2)) / G
+        self.peak[rows] = np.maximum(self.peak[rows], np.where(valid, acc_g, 0.0).max(axis=1))
+        tau = np.abs(sd[:, :, ix.s_tau])
+        at_lim = (tau >= self.torque_limit * (1 - 1e-9)).any(axis=2)
+        self.at_limit[rows] += (at_lim & valid).sum(axis=1)
+        self.steps[rows] += valid.sum(axis=1)
+        steps_idx = np.arange(sd.shape[1] + 1)[None, :]
+        for b in range(2):
+            rel = sd[:, :, ix.s_ball_rel[b]]
+            dist = np.sqrt((rel * rel).sum(axis=2))
+            event = np.where(dist < tc.catch_distance, 1, np.where(dist > tc.catch_leave_distance, -1, 0))
+            event = np.concatenate([self.in_funnel[rows, b][:, None], np.where(valid, event, 0)], axis=1)
+            # forward-fill the last nonzero event: hysteresis without a Python loop over time
+            last = np.maximum.accumulate(np.where(event != 0, steps_idx, 0), axis=1)
+            filled = np.take_along_axis(event, last, axis=1)
+            self.catches[rows] += ((filled[:, 1:] == 1) & (filled[:, :-1] == -1)).sum(axis=1)
+            self.in_funnel[rows, b] = filled[:, -1]
+
+    def result(self) -> dict[str, np.ndarray]:
+        return {"catches": self.catches.copy(), "peak_acc_g": self.peak.copy(),
+                "torque_limit_fraction": self.at_limit / np.maximum(self.steps, 1), "steps": self.steps.copy()}
