@@ -52,8 +52,10 @@ def _build_params() -> tuple[Param, ...]:
         for j in LEARNED_JOINTS:
             lo, hi = _joint_bounds(j)
             rows.append(Param(f"stroke_q{vp}_j{j}", "rad", lo, hi, f"stroke via-point {vp}, joint {j}"))
-    for k in (1, 2, 3):
-        rows.append(Param(f"stroke_t{k}", "s", 0.0, 0.95, f"stroke time of via-point {k} (0 < t1 < t2 < t3 < t4)"))
+    # time bounds are disjoint and 10 ms apart, split halfway between the thesis values, so that
+    # every vector inside the box is a valid policy (random search and Box samplers stay valid)
+    for k, (lo, hi) in zip((1, 2, 3), ((0.01, 0.28), (0.29, 0.52), (0.53, 0.94))):
+        rows.append(Param(f"stroke_t{k}", "s", lo, hi, f"stroke time of via-point {k} (0 < t1 < t2 < t3 < t4)"))
     for vp in (0, 1):
         for j in LEARNED_JOINTS:
             lo, hi = _joint_bounds(j)
@@ -61,7 +63,7 @@ def _build_params() -> tuple[Param, ...]:
     for vp in (2, 3):
         lo, hi = _joint_bounds(0)
         rows.append(Param(f"cyclic_q{vp}_j0", "rad", lo, hi, f"cyclic via-point {vp}, joint 0"))
-    rows.append(Param("cyclic_t1", "s", 0.0, 0.475, "cyclic time of via-point 1 (0 < t1 < T/2)"))
+    rows.append(Param("cyclic_t1", "s", 0.01, 0.465, "cyclic time of via-point 1 (0 < t1 < T/2)"))
     return tuple(rows)
 
 
@@ -126,6 +128,11 @@ def validate(theta, cfg: PolicyConfig = PolicyConfig(), index: int | None = None
             raise PolicyParameterError(
                 f"{where}parameter {i} '{p.name}' = {arr[i]:.6g} rad is outside the joint range "
                 f"[{lo}, {hi}] rad (values within {cfg.safety_margin} rad of a limit are clipped)")
+    for i in TIME_IDX:
+        p = PARAMS[i]
+        if not p.lower <= arr[i] <= p.upper:
+            raise PolicyParameterError(
+                f"{where}parameter {i} '{p.name}' = {arr[i]:.6g} s is outside its range [{p.lower}, {p.upper}] s")
     g = cfg.min_segment
     ts = [0.0, arr[9], arr[10], arr[11], cfg.stroke_t4]
     for k in (1, 2, 3):

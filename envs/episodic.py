@@ -1,0 +1,132 @@
+"""The episodic (parameter-space) juggling environment for TorchRL.
+
+One decision per episode ([thesis] 4.3): the action is a batch of parameter vectors theta
+[N, 21] (float64, radians and seconds, layout and bounds in `envs.policy.PARAMS`), one `step`
+runs one whole rollout per batch element in MuJoCo's C threads, and the reward is the juggling
+duration in seconds [N, 1]. `done` and `terminated` are true after that step.
+
+Keys of the step's output ("next"), each [N, 1] float64 unless said otherwise:
+    reward                   juggling duration (s): steps with both balls above the threshold
+    duration                 the same as an observation (for loggers that read observations)
+    catches                  catches of either ball during the rollout
+    peak_acc_g               peak funnel acceleration (g)
+    torque_limit_fraction    fraction of control steps with a joint at its torque limit
+    clips                    via-point values clipped to the joint limits minus the margin
+    seed                     the seed of the rollout's set-up noise (int64)
+    done, terminated         bool, true
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from envs.config import ModelConfig, TaskConfig, task_config
+from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
+from envs.simulate import METRIC_KEYS, Simulator
+
+OBS_KEYS = METRIC_KEYS  # duration, catches, peak_acc_g, torque_limit_fraction, clips
+
+
+class JugglingEpisodicEnv(EnvBase):
+    """TorchRL env: action theta [N, 21] -> reward = juggling duration (s) [N, 1], one step.
+
+    Args:
+        population: the batch size N (rollouts per step).
+        noise: 'none', 'default', a dict of NoiseConfig fields, or None (= task_cfg's noise).
+        time_limit: seconds a rollout may juggle (thesis: 10 for learning, 120 for evaluation).
+        reward_threshold: ball height (m) below which a ball has dropped (thesis: 0.6).
+        num_threads: C threads that share a batch (default: the CPUs this process may use).
+        model_cfg, task_cfg, policy_cfg: the full configs, for everything else.
+        seed: the first rollout seed; rollout k of the env's life gets seed + k.
+    """
+
+    def __init__(self, population: int = 25, *, noise: str | dict | None = "default",
+                 time_limit: float | None = None, reward_threshold: float | None = None,
+                 num_threads: int | None = None, model_cfg: ModelConfig | None = None,
+                 task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
+                 seed: int = 0, chunk_seconds: float = 0.5, device: str = "cpu"):
+        if not isinstance(population, int) or population < 1:
+            raise ValueError(f"population must be an integer >= 1, got {population!r}")
+        super().__init__(device=device, batch_size=torch.Size([population]))
+        overrides = {}
+        if time_limit is not None:
+            if not time_limit > 0:
+                raise ValueError(f"time_limit must be > 0 s, got {time_limit}")
+            overrides["time_limit"] = float(time_limit)
+        if reward_threshold is not None:
+            overrides["reward_threshold"] = float(reward_threshold)
+        base = dataclasses.replace(task_cfg or TaskConfig(), **overrides)
+        if noise is not None:
+            base = dataclasses.replace(base, noise=task_config(noise=noise).noise)
+        self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=num_threads, chunk_seconds=chunk_seconds)
+        self.population = population
+        self._next_seed = int(seed)
+        n = population
+        f64 = torch.float64
+        self.action_spec = Bounded(low=torch.as_tensor(LOWER).expand(n, N_PARAMS).clone(),
+                                   high=torch.as_tensor(UPPER).expand(n, N_PARAMS).clone(),
+                                   shape=(n, N_PARAMS), dtype=f64)
+        obs = {k: Unbounded(shape=(n, 1), dtype=f64) for k in OBS_KEYS}
+        obs["seed"] = Unbounded(shape=(n, 1), dtype=torch.int64)
+        self.observation_spec = Composite(obs, shape=(n,))
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=f64)
+
+    # the simulator's configs, for users and loggers
+    @property
+    def task_cfg(self) -> TaskConfig:
+        return self.sim.task_cfg
+
+    @property
+    def num_threads(self) -> int:
+        return self.sim.num_threads
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self.population
+        out = {k: torch.zeros(n, 1, dtype=torch.float64) for k in OBS_KEYS}
+        out["seed"] = torch.full((n, 1), -1, dtype=torch.int64)
+        out["done"] = torch.zeros(n, 1, dtype=torch.bool)
+        out["terminated"] = torch.zeros(n, 1, dtype=torch.bool)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        theta = tensordict.get("action")
+        arr = theta.detach().cpu().numpy().astype(np.float64)
+        # every vector is checked before any simulation; the error names the batch index
+        validate_batch(arr, self.sim.policy_cfg)
+        n = arr.shape[0]
+        seeds = np.arange(self._next_seed, self._next_seed + n, dtype=np.int64)
+        self._next_seed += n
+        noisy = not self.sim.task_cfg.noise.is_zero
+        res = self.sim.rollout(arr, seeds=seeds.tolist() if noisy else None)
+        out = {k: torch.as_tensor(np.asarray(getattr(res, k), dtype=np.float64)).reshape(n, 1) for k in OBS_KEYS}
+        out["seed"] = torch.as_tensor(seeds).reshape(n, 1)
+        out["reward"] = out["duration"].clone()
+        out["done"] = torch.ones(n, 1, dtype=torch.bool)
+        out["terminated"] = torch.ones(n, 1, dtype=torch.bool)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._next_seed = 0 if seed is None else int(seed)
+
+    def evaluate(self, theta, rollouts: int, seed: int = 0, duration: float | None = None) -> dict:
+        """Rollouts of one theta (the thesis evaluation: 30 rollouts of up to 120 s), any number.
+
+        Returns numpy arrays of the per-rollout metrics. Does not advance the env's seed.
+        """
+        th = np.asarray(theta.detach().cpu() if torch.is_tensor(theta) else theta, dtype=np.float64)
+        thetas = validate_batch(np.tile(th.reshape(1, -1), (rollouts, 1)), self.sim.policy_cfg)
+        noisy = not self.sim.task_cfg.noise.is_zero
+        seeds = list(range(seed, seed + rollouts)) if noisy else None
+        res = self.sim.rollout(thetas, seeds=seeds, duration=duration)
+        return {**res.metrics(), "seeds": np.asarray(seeds if seeds is not None else [-1] * rollouts)}
+
+    def close(self, *, raise_if_closed: bool = True):
+        self.sim.close()
+        return super().close(raise_if_closed=raise_if_closed)
+
