@@ -1,9 +1,46 @@
 """The juggling world: MuJoCo model, dm_control task, via-point policy, TorchRL/Gymnasium envs.
 
 Nothing here imports the learners (`algos`) or the runner (`benchmark`).
+
+    from envs import JugglingEpisodicEnv          # TorchRL, one rollout per batch element and step
+    gymnasium.make("JugglingEpisodic-v0")         # Gymnasium, one step per episode
+    gymnasium.make("Juggling-v0")                 # Gymnasium, step-based (envs.stepwise)
+
+The TorchRL classes are imported lazily, so `import envs.config` stays light.
 """
 
 import os as _os
 
 # headless rendering by default (dm_control and mujoco.Renderer read this at import)
 _os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as _gym  # noqa: E402
+
+_LAZY = {
+    "JugglingEpisodicEnv": ("envs.episodic", "JugglingEpisodicEnv"),
+    "JugglingStepEnv": ("envs.stepwise", "JugglingStepEnv"),
+    "expert_init": ("envs.policies", "expert_init"),
+    "hand_tuned": ("envs.policies", "hand_tuned"),
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
+
+
+def _register(env_id: str, entry_point: str, **kwargs) -> None:
+    if env_id not in _gym.registry:
+        _gym.register(id=env_id, entry_point=entry_point, **kwargs)
+
+
+# one step per episode: the action is theta, the reward the juggling duration (s)
+_register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", max_episode_steps=1)
+# step-based: joint targets or residuals at a control rate, the binary step reward
+_register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv")
+
+__all__ = sorted(_LAZY)
