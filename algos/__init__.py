@@ -1,0 +1,36 @@
+"""Episodic learners behind one ask/tell interface.
+
+    learner = algos.make("ereps", x0, sigma0, epsilon=2.0, popsize=25, seed=0)
+    for update in range(20):
+        params = learner.ask()                 # float64 [popsize, d], theta ~ search distribution
+        returns = evaluate(params)             # float64 [popsize], higher is better
+        learner.tell(params, returns)
+        log(learner.diagnostics())             # dict[str, float] of the last tell
+    learner.mean, learner.covariance           # [d] best guess; [d, d] or None
+    state = learner.state_dict()               # restore with make(...) + load_state_dict(state)
+
+- x0 is the initial mean [d]; sigma0 the initial std, a scalar or [d]. Parameters are float64
+  torch tensors throughout; each learner draws from its own generator seeded by `seed`.
+- Learners see vectors and returns only; they import nothing from envs or benchmark.
+- Registered learners: "ereps" (thesis 4.3), "cmaes" and "sepcmaes" (pycma), "random".
+- Every learner has a config dataclass that validates itself in __post_init__ (so Hydra
+  structured configs are checked too): `algos.config_class(name)`; `algos.make` also rejects
+  unknown keys with a ConfigError (a TypeError and a ValueError) that lists the allowed ones.
+- Step-based learners (PPO) register with `algos.register_stepwise(name, Config, runner="m:f")`
+  and are run by benchmark.train through that runner.
+- Your own learner: subclass EpisodicLearner in any module, implement `_ask`, `_tell` and
+  `mean`, list the state attributes, and decorate it with `@algos.register("name", Config)`.
+"""
+
+from algos.base import DTYPE, CovarianceCollapseError, EpisodicLearner
+from algos.registry import (REGISTRY, REGISTRY_STEPWISE, config_class, is_stepwise, make, make_config,
+                            register, register_stepwise, registered_names)
+from algos.validation import ConfigError
+
+# importing the learner modules registers them
+from algos import cmaes, ereps, random_search  # noqa: E402,F401  isort: skip
+
+__all__ = [
+    "DTYPE", "REGISTRY", "REGISTRY_STEPWISE", "ConfigError", "CovarianceCollapseError", "EpisodicLearner",
+    "config_class", "is_stepwise", "make", "make_config", "register", "register_stepwise", "registered_names",
+]
