@@ -92,7 +92,7 @@ def _lookup(name: str) -> tuple[type[EpisodicLearner], type]:
     except KeyError:
         extra = (f" ({name!r} is a step-based learner: it has no ask/tell)"
                  if name in REGISTRY_STEPWISE else "")
-        raise ValueError(f"unknown episodic learner {name!r}{extra}; registered: {sorted(REGISTRY)}") from None
+        raise ValueError(f"unknown learner {name!r}{extra}; registered: {sorted(REGISTRY)}") from None
 
 
 def config_class(name: str) -> type:
