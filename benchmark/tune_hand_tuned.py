@@ -1,10 +1,12 @@
 """The offline search that produced `envs.policies.hand_tuned()`; rerun it to reproduce the vector.
 
 CMA-ES (pycma) from the facts-sheet via-points (`expert_init()`), maximising the mean juggling
-duration over `seeds_per_eval` noisy set-ups (noise=default) with a `time_limit` s cut. Writes the
-best vector and the search's budget to results/hand_tuned_search.json.
+duration over `seeds_per_eval` noisy set-ups (noise=default) with a `time_limit` s cut, averaged
+with the noise-free set-up's duration (`--noise-free-weight`, so the vector juggles there too). Writes the
+chosen vector, the search's budget and its history to envs/hand_tuned.json, which
+`envs.policies.hand_tuned()` reads.
 
-    python -m benchmark.tune_hand_tuned --iterations 120 --time-limit 10
+    python -m benchmark.tune_hand_tuned --iterations 150 --time-limit 10
 
 This is a tool of the benchmark's authors, not a learner of the benchmark: the learners start
 from `expert_init()`, never from this vector.
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -29,14 +32,18 @@ from envs.simulate import Simulator
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--iterations", type=int, default=120)
+    ap.add_argument("--iterations", type=int, default=150)
     ap.add_argument("--popsize", type=int, default=25)
     ap.add_argument("--sigma", type=float, default=0.005, help="initial step, rad and s ([facts]: 0.02 is too wide)")
     ap.add_argument("--seeds-per-eval", type=int, default=4)
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--x0", type=str, default=None, help="JSON file with a start vector (default: expert_init)")
-    ap.add_argument("--out", type=str, default="results/hand_tuned_search.json")
+    ap.add_argument("--select-rollouts", type=int, default=30,
+                    help="noisy rollouts that pick the final vector among the best sample and the mean")
+    ap.add_argument("--noise-free-weight", type=float, default=0.5,
+                    help="weight of the noise-free rollout in a candidate's score (the rest: noisy mean)")
+    ap.add_argument("--out", type=str, default="envs/hand_tuned.json")
     args = ap.parse_args(argv)
 
     sim = Simulator(task_cfg=task_config(noise="default", time_limit=args.time_limit))
@@ -58,27 +65,54 @@ def main(argv=None) -> None:
             except PolicyParameterError:
                 scores[i] = -1.0  # an invalid vector (e.g. timings out of order) scores below any rollout
         if ok:
-            thetas = np.repeat(np.stack([xs[i] for i in ok]), args.seeds_per_eval, axis=0)
-            seeds = list(range(eval_seed, eval_seed + len(thetas)))
-            eval_seed += len(thetas)
+            k = args.seeds_per_eval + 1  # column 0: the noise-free set-up
+            thetas = np.repeat(np.stack([xs[i] for i in ok]), k, axis=0)
+            seeds = []
+            for _ in ok:
+                seeds += [None] + list(range(eval_seed, eval_seed + args.seeds_per_eval))
+                eval_seed += args.seeds_per_eval
             res = sim.rollout(thetas, seeds=seeds)
             rollouts += len(thetas)
-            scores[ok] = res.duration.reshape(len(ok), args.seeds_per_eval).mean(axis=1)
+            d = res.duration.reshape(len(ok), k)
+            w = args.noise_free_weight
+            scores[ok] = w * d[:, 0] + (1 - w) * d[:, 1:].mean(axis=1)
         es.tell(xs, (-scores).tolist())
         i_best = int(np.argmax(scores))
         if scores[i_best] > best[0]:
             best = (float(scores[i_best]), np.asarray(xs[i_best]))
         history.append({"iteration": it, "rollouts": rollouts, "max": float(scores.max()),
-                        "mean": float(scores.mean()), "best_so_far": best[0]})
+                        "mean": float(scores.mean()), "best_so_far": best[0], "sigma": float(es.sigma)})
         print(f"it {it:4d} rollouts {rollouts:6d} mean {scores.mean():6.2f} max {scores.max():6.2f} "
               f"best {best[0]:6.2f} sigma {es.sigma:.4f} {time.time() - t0:7.1f}s", flush=True)
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({
-            "theta": best[1].tolist(), "best_mean_duration": best[0], "rollouts_used": rollouts,
-            "iterations": it + 1, "wall_seconds": time.time() - t0, "args": vars(args),
-            "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, 2 cores",
-            "history": history}, indent=1))
-
+    # selection: the best sample and the search distribution's mean, each on fresh noisy seeds
+    candidates = {"best_sample": best[1], "search_mean": np.asarray(es.mean)}
+    selection = {}
+    for name, x in candidates.items():
+        try:
+            validate(x)
+        except PolicyParameterError:
+            continue
+        res = sim.rollout(np.tile(x, (args.select_rollouts + 1, 1)),
+                          seeds=[None] + list(range(10**6, 10**6 + args.select_rollouts)))
+        rollouts += args.select_rollouts + 1
+        selection[name] = {"theta": x.tolist(), "noise_free_duration": float(res.duration[0]),
+                           "noise_free_catches": int(res.catches[0]),
+                           "mean_duration": float(res.duration[1:].mean()),
+                           "full": int((res.duration[1:] >= args.time_limit).sum())}
+    # a vector that juggles the whole time limit noise-free first, then the best noisy mean
+    chosen = max(selection, key=lambda k: (selection[k]["noise_free_duration"] >= args.time_limit,
+                                           selection[k]["mean_duration"]))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({
+        "theta": selection[chosen]["theta"], "chosen": chosen, "selection": selection,
+        "rollouts_used": rollouts, "iterations": args.iterations, "wall_seconds": time.time() - t0,
+        "command": "python -m benchmark.tune_hand_tuned " + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
+        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores",
+        "history": history}, indent=1))
+    print(f"chosen {chosen}: noise-free {selection[chosen]['noise_free_duration']:.2f} s, "
+          f"{selection[chosen]['mean_duration']:.2f} s mean over "
+          f"{args.select_rollouts} noisy rollouts; wrote {args.out}")
 
 if __name__ == "__main__":
     main()

@@ -39,7 +39,7 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 
 
 # one step per episode: the action is theta, the reward the juggling duration (s)
-_register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", max_episode_steps=1)
+_register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv")
 # step-based: joint targets or residuals at a control rate, the binary step reward
 _register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv")
 

@@ -25,6 +25,8 @@ from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 G = 9.81
 
+_CONTROL_BLOCK_STEPS = 5000  # 10 s at 500 Hz: 25 rollouts x 5000 steps x 8 doubles = 8 MB
+
 METRIC_KEYS = ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "clips")
 
 
@@ -127,12 +129,11 @@ class Simulator:
 
     # ----------------------------------------------------------------- rollouts
     def _controls(self, vps, start: int, n: int) -> np.ndarray:
+        """The control sequences [len(vps), n, 8] of steps start .. start + n - 1."""
         t = (start + np.arange(n)) * self.dt
         out = np.empty((len(vps), n, 8))
         for i, vp in enumerate(vps):
-            q, qd = reference(vp, t)
-            out[i, :, :4] = q
-            out[i, :, 4:] = qd
+            out[i, :, :4], out[i, :, 4:] = reference(vp, t)
         return out
 
     def _step_chunk(self, states: np.ndarray, ctrl: np.ndarray):
@@ -171,9 +172,16 @@ class Simulator:
         rec_sens = np.zeros((n, n_steps, self.model.nsensordata)) if record else None
         alive = np.arange(n)
         start = 0
+        # controls are evaluated in blocks of many chunks (one spline call per rollout and block)
+        block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
+        block, block_start, block_rows = None, 0, np.zeros(n, dtype=np.int64)
         while start < n_steps and alive.size:
             m = min(self.chunk_steps, n_steps - start)
-            ctrl = self._controls([vps[i] for i in alive], start, m)
+            if block is None or start + m > block_start + block.shape[1]:
+                block_start = start
+                block = self._controls([vps[i] for i in alive], start, min(block_steps, n_steps - start))
+                block_rows[alive] = np.arange(alive.size)
+            ctrl = block[block_rows[alive], start - block_start:start - block_start + m]
             st, sd = self._step_chunk(states[alive], ctrl)
             if record:
                 rec_state[alive, start:start + m] = st
@@ -181,9 +189,12 @@ class Simulator:
             low = (st[:, :, qz[0]] < thr) | (st[:, :, qz[1]] < thr)
             failed = low.any(axis=1)
             first = np.where(failed, low.argmax(axis=1), m)
+            over = end[alive] >= 0  # ended in an earlier chunk (only when early_stop is off)
+            first[over] = -1
             valid = np.arange(m)[None, :] < np.minimum(first + 1, m)[:, None]  # steps that count
             metrics.update(alive, sd, valid)
-            end[alive[failed]] = start + first[failed]
+            new_end = failed & ~over
+            end[alive[new_end]] = start + first[new_end]
             states[alive] = st[:, -1]
             if early_stop:
                 alive = alive[~failed]

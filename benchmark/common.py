@@ -1,0 +1,63 @@
+"""Helpers shared by the benchmark commands: loading a parameter vector, describing the machine."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.policies import POLICIES, named
+
+
+def machine() -> dict:
+    """What a figure was measured on."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import mujoco
+
+    return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
+            "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
+
+
+def load_params(path: str | os.PathLike) -> np.ndarray:
+    """A saved 21-vector: .json (a list, or a dict with 'theta', 'mean' or 'final_mean'), .npy, .pt."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"params: no such file '{p}'")
+    if p.suffix == ".json":
+        data = json.loads(p.read_text())
+        if isinstance(data, dict):
+            for key in ("theta", "mean", "final_mean"):
+                if key in data:
+                    data = data[key]
+                    break
+            else:
+                raise ValueError(f"params: {p} holds a dict without a 'theta', 'mean' or 'final_mean' key")
+        arr = np.asarray(data, dtype=np.float64)
+    elif p.suffix == ".npy":
+        arr = np.load(p)
+    elif p.suffix in (".pt", ".pth"):
+        arr = torch.load(p, map_location="cpu", weights_only=True)
+        arr = arr.numpy() if torch.is_tensor(arr) else np.asarray(arr)
+    else:
+        raise ValueError(f"params: unknown file type '{p.suffix}' (allowed: .json, .npy, .pt)")
+    return np.asarray(arr, dtype=np.float64).reshape(-1)
+
+
+def resolve_theta(policy: str | None, params: str | None) -> tuple[np.ndarray, str]:
+    """The vector to run and its name: a saved vector if `params` is set, else a named policy."""
+    if params:
+        return load_params(params), str(params)
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {sorted(POLICIES)} (or set params=path), got '{policy}'")
+    return named(policy).numpy(), policy

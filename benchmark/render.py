@@ -1,0 +1,95 @@
+"""Render one rollout of a named policy or a saved vector to MP4 or GIF, headless.
+
+    MUJOCO_GL=egl python -m benchmark.render policy=hand_tuned duration=4 out=results/render/hand_tuned.mp4
+    python -m benchmark.render policy=expert_init noise=default seed=3 out=/tmp/expert.gif frame_at=0.6
+
+Rendering needs an OpenGL back end without a screen: EGL (default, Debian libegl1 and
+libgl1-mesa-dri) or OSMesa (`MUJOCO_GL=osmesa`, Debian libosmesa6), both installed by .ci/setup.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path  # noqa: E402
+
+import hydra  # noqa: E402
+import imageio.v2 as imageio  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+from benchmark.common import resolve_theta  # noqa: E402
+from envs.config import task_config  # noqa: E402
+from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
+
+
+def render_rollout(theta: np.ndarray, duration: float, noise: str, seed: int, fps: int, width: int,
+                   height: int, camera: dict) -> tuple[list[np.ndarray], np.ndarray, dict]:
+    """Frames (RGB uint8) at `fps` of one rollout, their times, and the rollout's metrics."""
+    if not duration > 0:
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    if not (isinstance(fps, int) and 1 <= fps <= 500):
+        raise ValueError(f"fps must be an integer in [1, 500], got {fps!r}")
+    sim = Simulator(task_cfg=task_config(noise=noise, time_limit=duration), num_threads=1)
+    res = sim.rollout(theta[None], seeds=None if noise == "none" else [seed], record=True, early_stop=False)
+    model = sim.model
+    data = mujoco.MjData(model)
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = camera["lookat"]
+    cam.distance, cam.azimuth, cam.elevation = camera["distance"], camera["azimuth"], camera["elevation"]
+    opt = mujoco.MjvOption()
+    opt.geomgroup[:] = 0
+    opt.geomgroup[0] = opt.geomgroup[1] = 1  # visual geoms; collision panels (group 3) hidden
+    stride = max(1, int(round(1.0 / (fps * sim.dt))))
+    steps = np.arange(stride - 1, res.state.shape[1], stride)
+    frames = []
+    with mujoco.Renderer(model, height=height, width=width) as renderer:
+        for k in steps:
+            mujoco.mj_setState(model, data, res.state[0, k], STATE_SPEC)
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam, scene_option=opt)
+            frames.append(renderer.render().copy())
+    sim.close()
+    metrics = {k: float(v[0]) for k, v in res.metrics().items()}
+    return frames, (steps + 1) * sim.dt, metrics
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".gif":
+        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
+    elif path.suffix == ".mp4":
+        with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8) as w:
+            for f in frames:
+                w.append_data(f)
+    else:
+        raise ValueError(f"out must end in .mp4 or .gif, got '{path.name}'")
+
+
+@hydra.main(config_path="../configs", config_name="render", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    theta, name = resolve_theta(cfg.policy, cfg.params)
+    if cfg.noise not in ("none", "default"):
+        raise ValueError(f"noise must be 'none' or 'default', got {cfg.noise!r}")
+    out = Path(hydra.utils.to_absolute_path(cfg.out)) if cfg.out else \
+        Path(HydraConfig.get().runtime.output_dir) / "rollout.mp4"
+    if out.suffix not in (".mp4", ".gif"):
+        raise ValueError(f"out must end in .mp4 or .gif, got '{out.name}'")
+    frames, times, metrics = render_rollout(theta, float(cfg.duration), cfg.noise, int(cfg.seed), int(cfg.fps),
+                                            int(cfg.width), int(cfg.height), dict(cfg.camera))
+    write_video(frames, out, int(cfg.fps))
+    print(f"{name}: juggled {metrics['duration']:.2f} s with {int(metrics['catches'])} catches; "
+          f"{len(frames)} frames -> {out}")
+    if cfg.frame_at is not None:
+        k = int(np.argmin(np.abs(times - float(cfg.frame_at))))
+        png = out.with_name(out.stem + f"_t{times[k]:.2f}s.png")
+        imageio.imwrite(png, frames[k])
+        print(f"frame at t = {times[k]:.2f} s -> {png}")
+
+
+if __name__ == "__main__":
+    main()

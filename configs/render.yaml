@@ -1,0 +1,15 @@
+# python -m benchmark.render policy=hand_tuned duration=4 out=results/render/hand_tuned.mp4
+policy: hand_tuned      # hand_tuned | expert_init (ignored when params is set)
+params: null            # or a saved vector (.json, .npy, .pt)
+duration: 4.0           # s simulated (the rollout continues after a drop, to show it)
+noise: none             # none | default
+seed: 0                 # the set-up seed when noise=default
+fps: 30                 # video frames per simulated second (real-time playback)
+width: 640
+height: 480
+camera: {lookat: [0.45, 0.0, 1.05], distance: 2.4, azimuth: 120.0, elevation: -8.0}
+out: null               # .mp4 or .gif (null: rollout.mp4 in the run directory)
+frame_at: null          # also save one PNG frame at this time (s), next to the video
+hydra:
+  run:
+    dir: outputs/render/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,0 +1,18 @@
+# python -m benchmark.speed [threads=[1,2]] [population=25] ...
+# Throughput of the episodic env against raw mujoco.rollout and against stepping the dm_control
+# task through TorchRL's DMControlWrapper, all in one run (ratios are what to compare: the
+# machine is shared and noisy).
+population: 25          # vectors near hand_tuned() in the batch
+perturbation: 0.002     # std (rad, s) of the Gaussian perturbation of hand_tuned() per vector
+duration: 10.0          # s per rollout (the learning time limit)
+noise: default          # set-up noise of the rollouts
+seed: 0
+threads: [1, 2]
+repeats: 3              # each measurement repeated, interleaved; the best (fastest) is kept
+stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~1 s of wall per sim s)
+stepwise_module: benchmark.speed_stepwise   # issue 5's step env benchmark (null to skip)
+out: results/speed.json
+hydra:
+  run:
+    dir: outputs/speed/${now:%Y-%m-%d_%H-%M-%S}
+  output_subdir: null
