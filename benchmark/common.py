@@ -61,3 +61,16 @@ def resolve_theta(policy: str | None, params: str | None) -> tuple[np.ndarray, s
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {sorted(POLICIES)} (or set params=path), got '{policy}'")
     return named(policy).numpy(), policy
+
+
+def noise_choice(cfg) -> tuple[dict, str]:
+    """The noise group of a Hydra config: (NoiseConfig fields as a plain dict, the group's name)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    fields = OmegaConf.to_container(cfg.noise, resolve=True)
+    try:
+        name = HydraConfig.get().runtime.choices.get("noise", "custom")
+    except ValueError:
+        name = "custom"
+    return fields, name

@@ -14,7 +14,7 @@ import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.common import machine, resolve_theta
+from benchmark.common import machine, noise_choice, resolve_theta
 from envs.episodic import JugglingEpisodicEnv
 from envs.policy import validate
 
@@ -24,8 +24,6 @@ def check(cfg: DictConfig) -> None:
         raise ValueError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
     if not (isinstance(cfg.duration, (int, float)) and cfg.duration > 0):
         raise ValueError(f"duration must be a number of seconds > 0, got {cfg.duration!r}")
-    if cfg.noise not in ("none", "default"):
-        raise ValueError(f"noise must be 'none' or 'default', got {cfg.noise!r}")
     if not isinstance(cfg.seed, int):
         raise ValueError(f"seed must be an integer, got {cfg.seed!r}")
 
@@ -34,7 +32,8 @@ def evaluate(cfg: DictConfig) -> dict:
     check(cfg)
     theta, name = resolve_theta(cfg.policy, cfg.params)
     theta = validate(theta)
-    env = JugglingEpisodicEnv(population=1, noise=cfg.noise, time_limit=float(cfg.duration),
+    noise, noise_name = noise_choice(cfg)
+    env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
                               num_threads=cfg.num_threads)
     try:
         m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
@@ -43,7 +42,7 @@ def evaluate(cfg: DictConfig) -> dict:
     d = m["duration"]
     return {
         "policy": name, "theta": theta.tolist(), "rollouts": cfg.rollouts, "duration_limit": float(cfg.duration),
-        "noise": cfg.noise, "seed": cfg.seed, "seeds": m["seeds"].tolist(),
+        "noise": noise_name, "noise_config": noise, "seed": cfg.seed, "seeds": m["seeds"].tolist(),
         "durations": d.tolist(), "catches": m["catches"].astype(int).tolist(),
         "peak_acc_g": m["peak_acc_g"].tolist(), "torque_limit_fraction": m["torque_limit_fraction"].tolist(),
         "clips": m["clips"].astype(int).tolist(),

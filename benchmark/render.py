@@ -22,12 +22,12 @@ import numpy as np  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from benchmark.common import resolve_theta  # noqa: E402
+from benchmark.common import noise_choice, resolve_theta  # noqa: E402
 from envs.config import task_config  # noqa: E402
 from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 
 
-def render_rollout(theta: np.ndarray, duration: float, noise: str, seed: int, fps: int, width: int,
+def render_rollout(theta: np.ndarray, duration: float, noise: str | dict, seed: int, fps: int, width: int,
                    height: int, camera: dict) -> tuple[list[np.ndarray], np.ndarray, dict]:
     """Frames (RGB uint8) at `fps` of one rollout, their times, and the rollout's metrics."""
     if not duration > 0:
@@ -35,7 +35,8 @@ def render_rollout(theta: np.ndarray, duration: float, noise: str, seed: int, fp
     if not (isinstance(fps, int) and 1 <= fps <= 500):
         raise ValueError(f"fps must be an integer in [1, 500], got {fps!r}")
     sim = Simulator(task_cfg=task_config(noise=noise, time_limit=duration), num_threads=1)
-    res = sim.rollout(theta[None], seeds=None if noise == "none" else [seed], record=True, early_stop=False)
+    noisy = not sim.task_cfg.noise.is_zero
+    res = sim.rollout(theta[None], seeds=[seed] if noisy else None, record=True, early_stop=False)
     model = sim.model
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
@@ -73,13 +74,12 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
 @hydra.main(config_path="../configs", config_name="render", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     theta, name = resolve_theta(cfg.policy, cfg.params)
-    if cfg.noise not in ("none", "default"):
-        raise ValueError(f"noise must be 'none' or 'default', got {cfg.noise!r}")
+    noise, _ = noise_choice(cfg)
     out = Path(hydra.utils.to_absolute_path(cfg.out)) if cfg.out else \
         Path(HydraConfig.get().runtime.output_dir) / "rollout.mp4"
     if out.suffix not in (".mp4", ".gif"):
         raise ValueError(f"out must end in .mp4 or .gif, got '{out.name}'")
-    frames, times, metrics = render_rollout(theta, float(cfg.duration), cfg.noise, int(cfg.seed), int(cfg.fps),
+    frames, times, metrics = render_rollout(theta, float(cfg.duration), noise, int(cfg.seed), int(cfg.fps),
                                             int(cfg.width), int(cfg.height), dict(cfg.camera))
     write_video(frames, out, int(cfg.fps))
     print(f"{name}: juggled {metrics['duration']:.2f} s with {int(metrics['catches'])} catches; "

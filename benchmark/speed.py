@@ -32,7 +32,7 @@ from mujoco import rollout as mj_rollout
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from benchmark.common import machine
+from benchmark.common import machine, noise_choice
 from envs.config import task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
@@ -142,15 +142,16 @@ def measure_stepwise_dmcontrol(thetas, seeds, duration, noise, rollouts) -> dict
 
 
 def run(cfg: DictConfig) -> dict:
+    noise, noise_name = noise_choice(cfg)
     thetas = batch(cfg.population, cfg.perturbation, cfg.seed)
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
     result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
-              "machine": machine(), "episodic": {}}
-    stepwise = measure_stepwise_dmcontrol(thetas, seeds, cfg.duration, cfg.noise, cfg.stepwise_rollouts) \
+              "machine": machine(), "noise": noise_name, "episodic": {}}
+    stepwise = measure_stepwise_dmcontrol(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts) \
         if cfg.stepwise_rollouts > 0 else None
     result["dmcontrol_stepwise"] = stepwise
     for threads in cfg.threads:
-        r = measure_episodic(thetas, seeds, cfg.duration, cfg.noise, int(threads), cfg.repeats)
+        r = measure_episodic(thetas, seeds, cfg.duration, noise, int(threads), cfg.repeats)
         if stepwise is not None:
             r["ratio_vs_stepwise"] = r["env"]["sim_s_per_s"] / stepwise["sim_s_per_s"]
             r["ratio_vs_stepwise_rollouts"] = r["env"]["rollouts_per_s"] / stepwise["rollouts_per_s"]

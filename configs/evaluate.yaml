@@ -1,10 +1,12 @@
 # python -m benchmark.evaluate policy=hand_tuned rollouts=30 duration=10 noise=default seed=0
 # The thesis evaluation (Fig. 6.3) is rollouts=30 duration=120.
+defaults:
+  - noise: default   # the set-up noise group: none | default (configs/noise/)
+  - _self_
 policy: hand_tuned      # a named policy: hand_tuned | expert_init (ignored when params is set)
 params: null            # or a saved vector: .json (a list, or a dict with theta/mean), .npy, .pt
 rollouts: 30            # >= 1
 duration: 10.0          # s per rollout (> 0)
-noise: default          # none | default
 seed: 0                 # rollout k uses seed + k
 num_threads: null       # C threads (null: every CPU this process may use)
 out: null               # JSON path (null: evaluate.json in the run directory)

@@ -1,8 +1,10 @@
 # python -m benchmark.render policy=hand_tuned duration=4 out=results/render/hand_tuned.mp4
+defaults:
+  - noise: none   # the set-up noise group: none | default (configs/noise/)
+  - _self_
 policy: hand_tuned      # hand_tuned | expert_init (ignored when params is set)
 params: null            # or a saved vector (.json, .npy, .pt)
 duration: 4.0           # s simulated (the rollout continues after a drop, to show it)
-noise: none             # none | default
 seed: 0                 # the set-up seed when noise=default
 fps: 30                 # video frames per simulated second (real-time playback)
 width: 640

@@ -2,10 +2,12 @@
 # Throughput of the episodic env against raw mujoco.rollout and against stepping the dm_control
 # task through TorchRL's DMControlWrapper, all in one run (ratios are what to compare: the
 # machine is shared and noisy).
+defaults:
+  - noise: default   # the set-up noise group: none | default (configs/noise/)
+  - _self_
 population: 25          # vectors near hand_tuned() in the batch
 perturbation: 0.002     # std (rad, s) of the Gaussian perturbation of hand_tuned() per vector
 duration: 10.0          # s per rollout (the learning time limit)
-noise: default          # set-up noise of the rollouts
 seed: 0
 threads: [1, 2]
 repeats: 3              # each measurement repeated, interleaved; the best (fastest) is kept
