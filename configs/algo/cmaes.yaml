@@ -1,0 +1,5 @@
+# CMA-ES via pycma: algos.cmaes.CmaesConfig (popsize = rollouts_per_update, seed = run seed)
+name: cmaes
+lower: null           # optional bounds (a list of 21, or of 1 for all)
+upper: null
+options: null         # further cma.CMAOptions

@@ -1,0 +1,9 @@
+# eREPS ([thesis] 4.3): algos.ereps.ErepsConfig (popsize and seed come from the run config)
+name: ereps
+epsilon: 2.0          # KL bound ([thesis]: 2)
+variant: robust       # robust (default remedies) | thesis (the plain formulas)
+eta_min: 1.0e-8
+tie_policy: keep      # robust: all returns equal -> keep the distribution | uniform
+shrinkage: 0.8        # robust: Sigma' = (1 - b) Sigma_fit + b Sigma_old
+eig_floor: 1.0e-4     # robust: eigenvalue floor in units of sigma0^2
+min_ess: 0.0          # robust: raise eta until ESS >= min_ess (0: off)

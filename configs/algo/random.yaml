@@ -1,0 +1,4 @@
+# Random search around the initial mean with the fixed initial covariance, keeping the best:
+# algos.random_search.RandomSearchConfig (popsize and seed come from the run config)
+name: random
+recenter: false       # true: sample around the best sample so far ((1 + lambda)-ES)

@@ -1,0 +1,6 @@
+# The simulated episodic env (envs.episodic.JugglingEpisodicEnv). The runner adds population,
+# noise (the noise group) and seed.
+_target_: envs.JugglingEpisodicEnv
+time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
+reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])
+num_threads: null         # C threads per batch (null: every CPU this process may use)

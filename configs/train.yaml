@@ -1,0 +1,39 @@
+# python -m benchmark.train algo=ereps|cmaes|sepcmaes|random env=sim noise=default seed=0
+# The thesis protocol ([thesis] 6.1/6.2): 25 rollouts per update, 20 updates, rollouts cut at
+# 10 s (env.time_limit), from the expert initialisation. Sweeps: add -m, e.g.
+#   python -m benchmark.train -m algo=ereps,cmaes seed=0,1,2          (joblib, this machine)
+#   python -m benchmark.train -m hydra/launcher=slurm algo=ereps seed='range(10)'   (Slurm)
+defaults:
+  - algo: ereps
+  - env: sim
+  - noise: default
+  - override hydra/launcher: joblib
+  - _self_
+
+seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, update, index)
+rollouts_per_update: 25   # N per update ([thesis] 25); every learner's popsize is set to this
+updates: 20               # updates ([thesis] 20 episodes)
+eval_rollouts: 10         # evaluations of the mean policy after every update ([issue 4]: 10)
+init:
+  policy: expert_init     # expert_init | hand_tuned: the initial mean (envs.policies)
+  # initial std per parameter: joint angles (rad) and via-point times (s). 0.005 is what the
+  # facts sheet found to work for CMA-ES from expert_init; 0.02 was too wide (almost every
+  # sample dropped a ball at once).
+  std_rad: 0.005
+  std_s: 0.005
+  std: null               # or a list of 21 stds (overrides std_rad/std_s)
+out_of_bounds: clip       # clip | error: samples outside envs.policy's parameter box
+resume: false             # continue the run in hydra.run.dir from its last checkpoint
+keep_checkpoints: null    # null: keep one checkpoint per update; k: only the last k
+progress: true            # tqdm progress bar
+
+hydra:
+  run:
+    dir: outputs/train/${algo.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${algo.name}/seed${seed}
+  job:
+    chdir: false
+  launcher:
+    n_jobs: 2             # parallel runs on this machine (each uses env.num_threads C threads)
