@@ -39,7 +39,8 @@ class RolloutResult:
     peak_acc_g: np.ndarray  # peak end-effector (funnel) acceleration, in g
     torque_limit_fraction: np.ndarray  # fraction of steps with a joint at its torque limit
     clips: np.ndarray  # via-point values clipped to the joint limits minus the margin
-    steps: np.ndarray  # simulated control steps
+    steps: np.ndarray  # control steps that count (up to and including the failing one)
+    simulated_steps: np.ndarray | None = None  # steps MuJoCo simulated (early stop: up to a chunk more)
     state: np.ndarray | None = None  # [N, n_steps, nstate] when record=True (after each step)
     sensordata: np.ndarray | None = None
 
@@ -171,6 +172,7 @@ class Simulator:
         rec_state = np.zeros((n, n_steps, self.nstate)) if record else None
         rec_sens = np.zeros((n, n_steps, self.model.nsensordata)) if record else None
         alive = np.arange(n)
+        simulated = np.zeros(n, dtype=np.int64)
         start = 0
         # controls are evaluated in blocks of many chunks (one spline call per rollout and block)
         block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
@@ -183,6 +185,7 @@ class Simulator:
                 block_rows[alive] = np.arange(alive.size)
             ctrl = block[block_rows[alive], start - block_start:start - block_start + m]
             st, sd = self._step_chunk(states[alive], ctrl)
+            simulated[alive] += m
             if record:
                 rec_state[alive, start:start + m] = st
                 rec_sens[alive, start:start + m] = sd
@@ -202,7 +205,7 @@ class Simulator:
         k_end = np.where(end >= 0, end, n_steps)
         clips = np.array([len(vp.clipped) for vp in vps])
         return RolloutResult(duration=k_end * self.dt, clips=clips, state=rec_state, sensordata=rec_sens,
-                             **metrics.result())
+                             simulated_steps=simulated, **metrics.result())
 
 
 def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,

@@ -1,0 +1,84 @@
+"""The funnel's passive centring ([thesis] 6.3): balls dropped into the still, upright funnel.
+
+    python -m envs.centring          # prints the resting positions and their spread
+
+The arm holds a pose where the funnel axis is vertical; a ball is dropped from `height` above
+the funnel's ball site at several horizontal offsets from the axis, and settles; the spread of
+the resting positions (max distance between any two) measures how well the cone centres a ball.
+"""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+from scipy.optimize import brentq
+
+from envs.config import ModelConfig
+from envs.model import Indices, build_model
+
+
+def upright_pose(model: mujoco.MjModel, q0: float = 0.0, q1: float = 1.1) -> np.ndarray:
+    """Joint positions (q0, q1, 0, q3) at which the funnel axis points straight up."""
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+
+    def tilt(q3: float) -> float:
+        data.qpos[ix.arm_qpos] = (q0, q1, 0.0, q3)
+        mujoco.mj_kinematics(model, data)
+        axis = data.site_xmat[ix.funnel_site].reshape(3, 3)[:, 2]
+        horizontal = np.array([np.cos(q0 + np.pi / 2), np.sin(q0 + np.pi / 2), 0.0])  # arm plane
+        return float(axis @ horizontal)
+
+    grid = np.linspace(-0.9, 3.1, 81)
+    vals = [tilt(q) for q in grid]
+    for a, b, fa, fb in zip(grid[:-1], grid[1:], vals[:-1], vals[1:]):
+        if fa * fb < 0:
+            q3 = brentq(tilt, a, b, xtol=1e-12)
+            data.qpos[ix.arm_qpos] = (q0, q1, 0.0, q3)
+            mujoco.mj_kinematics(model, data)
+            if data.site_xmat[ix.funnel_site].reshape(3, 3)[2, 2] > 0.99:
+                return np.array([q0, q1, 0.0, q3])
+    raise RuntimeError("no upright funnel pose found")
+
+
+def drop_test(offsets_mm=(0.0, 10.0, 20.0, 30.0, 40.0), directions=4, height: float = 0.3,
+              settle_s: float = 2.0, model_cfg: ModelConfig | None = None) -> dict:
+    """Rest positions (funnel frame, mm) of a ball dropped at each offset and direction."""
+    cfg = model_cfg or ModelConfig()
+    model = build_model(cfg)
+    ix = Indices(model)
+    q = upright_pose(model)
+    data = mujoco.MjData(model)
+    rests, starts = [], []
+    for r in offsets_mm:
+        for k in range(directions if r > 0 else 1):
+            a = 2 * np.pi * k / directions
+            mujoco.mj_resetData(model, data)
+            data.qpos[ix.arm_qpos] = q
+            data.ctrl[:4] = q
+            mujoco.mj_forward(model, data)
+            site = data.site_xpos[ix.funnel_site].copy()
+            mat = data.site_xmat[ix.funnel_site].reshape(3, 3).copy()
+            b1, b2 = ix.ball_qpos
+            start = site + mat @ np.array([r * 1e-3 * np.cos(a), r * 1e-3 * np.sin(a), height])
+            data.qpos[b1:b1 + 3] = start
+            data.qpos[b1 + 3:b1 + 7] = (1, 0, 0, 0)
+            data.qpos[b2:b2 + 3] = (0.0, 2.0, 0.2)  # the other ball out of the way
+            for _ in range(int(settle_s / model.opt.timestep)):
+                mujoco.mj_step(model, data)
+            rel = data.site_xmat[ix.funnel_site].reshape(3, 3).T @ (data.qpos[b1:b1 + 3] - data.site_xpos[ix.funnel_site])
+            speed = float(np.linalg.norm(data.qvel[ix.ball_qvel[0]:ix.ball_qvel[0] + 3]))
+            rests.append((rel * 1e3).tolist() + [speed])
+            starts.append([r, float(np.degrees(a))])
+    R = np.array(rests)[:, :3]
+    spread = max(float(np.linalg.norm(a - b)) for a in R for b in R)
+    return {"pose": q.tolist(), "height_m": height, "settle_s": settle_s, "starts_mm_deg": starts,
+            "rest_mm_funnel_frame": R.tolist(), "rest_speed_m_s": [x[3] for x in rests],
+            "spread_mm": spread, "mean_rest_mm": R.mean(axis=0).tolist(),
+            "ball_site_height_mm": cfg.funnel.ball_site_height * 1e3}
+
+
+if __name__ == "__main__":
+    print(json.dumps(drop_test(), indent=1))
