@@ -29,6 +29,7 @@ from algos.validation import ConfigError
 
 # importing the learner modules registers them
 from algos import cmaes, ereps, random_search  # noqa: E402,F401  isort: skip
+from algos import ppo  # noqa: E402,F401  isort: skip  (step-based: registers with register_stepwise)
 
 __all__ = [
     "DTYPE", "REGISTRY", "REGISTRY_STEPWISE", "ConfigError", "CovarianceCollapseError", "EpisodicLearner",

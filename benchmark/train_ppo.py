@@ -1,0 +1,345 @@
+"""The PPO loop: JugglingStepEnv + algos.ppo + RunLog, on the episodic learners' axes.
+
+Through the runner (it dispatches here for algo=ppo):
+    python -m benchmark.train algo=ppo noise=default seed=0 updates=100 [algo.mode=absolute]
+Standalone (the same run; key=value overrides of the run config and of algo.*):
+    python -m benchmark.train_ppo run_dir=outputs/ppo/seed0 seed=0 updates=2 algo.mode=residual
+
+One iteration ("update") = one batch of num_envs x steps_per_env frames (whole episodes: every
+batch starts fresh episodes, `reset_at_each_iter`, and the cut at its end is a truncation that GAE
+bootstraps), then PPO epochs. Before each batch the env's seed is set to
+`rollout_seed(seed, update, 0)`, so episode k of update u gets the set-up seed of rollout k of
+update u and a resumed update repeats exactly the same seeds.
+
+Logged:
+  rollouts.jsonl  one line per episode: update, episode (index in the run), index (in the update),
+                  env, seed, duration (s juggled), steps, complete (ended by a drop or the time
+                  limit, not by the end of the batch), terminated, experience_seconds (simulated
+                  seconds of all envs up to the episode's end, cumulative over the run)
+  TensorBoard     losses/*, charts/mean_duration (complete episodes), charts/experience_seconds ...
+  checkpoints     one per update (networks, optimiser, counters, torch RNG state)
+  summary.json    algo, seed, rollouts_used, first_success_update, final_mean_duration,
+                  experience_seconds, + PPO details (eval of the deterministic policy etc.)
+Experience time is simulated robot motion: frames / control_hz over all envs, the axis shared
+with the episodic learners (whose experience is the sum of their rollouts' durations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from algos.ppo import PPOAgent, PPOConfig
+from algos.validation import ConfigError
+from benchmark.runlog import RunLog
+from envs.stepwise import OBS_LAYOUT, JugglingStepEnv
+
+CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"  # as benchmark.train
+
+# learning episodes' seeds: past every seed the episodic runner uses ((seed * 1e4 + u) * 1e3 + i)
+SEED_OFFSET = 10**12
+SEED_STRIDE_RUN = 10**9
+SEED_STRIDE_UPDATE = 10**5  # seeds per update, more than any batch can use
+
+
+def rollout_seed(seed: int, update: int, index: int) -> int:
+    """Seed of learning episode `index` (in start order) of update `update` (1-based) in run `seed`."""
+    return SEED_OFFSET + int(seed) * SEED_STRIDE_RUN + int(update) * SEED_STRIDE_UPDATE + int(index)
+
+
+def eval_seed(seed: int, update: int) -> int:
+    """First seed of the evaluations after update `update` (0: the initial policy), as benchmark.train."""
+    from benchmark.train import eval_seed as runner_eval_seed
+
+    return runner_eval_seed(int(seed), int(update))
+
+
+def _plain(cfg: Any) -> Any:
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(cfg, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return cfg
+
+
+def ppo_config(cfg: dict) -> PPOConfig:
+    algo = dict(_plain(cfg.get("algo", {})) or {})
+    algo.pop("name", None)
+    algo["seed"] = int(cfg.get("seed", 0))
+    allowed = [f.name for f in dataclasses.fields(PPOConfig)]
+    unknown = sorted(k for k in algo if k not in allowed)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {unknown} for learner 'ppo'; allowed keys: {allowed}")
+    return PPOConfig(**algo)
+
+
+def _env_settings(cfg: dict) -> dict:
+    """time_limit / reward_threshold / num_threads from the env group; PPO runs in simulation only."""
+    env = dict(_plain(cfg.get("env", {})) or {})
+    target = env.get("_target_", "envs.JugglingEpisodicEnv")
+    if target not in ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv"):
+        raise ValueError(f"algo=ppo runs on the simulation only (env=sim), got env._target_ = {target}")
+    return {k: env[k] for k in ("time_limit", "reward_threshold", "num_threads") if env.get(k) is not None}
+
+
+def _noise(cfg: dict):
+    noise = _plain(cfg.get("noise", "default"))
+    if isinstance(noise, dict):
+        noise = {k: v for k, v in noise.items() if k != "name"}
+    return noise
+
+
+def make_env(pcfg: PPOConfig, cfg: dict, batch: int | None = None) -> JugglingStepEnv:
+    settings = _env_settings(cfg)
+    num_threads = pcfg.num_threads if pcfg.num_threads is not None else settings.get("num_threads")
+    return JugglingStepEnv(batch or pcfg.num_envs, control_hz=pcfg.control_hz, mode=pcfg.mode,
+                           reference=pcfg.reference, residual_scale=pcfg.residual_scale, noise=_noise(cfg),
+                           time_limit=settings.get("time_limit"), reward_threshold=settings.get("reward_threshold"),
+                           num_threads=num_threads, seed=rollout_seed(pcfg.seed, 0, 0))
+
+
+def evaluate_policy(agent: PPOAgent, env: JugglingStepEnv, episodes: int, seed: int) -> np.ndarray:
+    """Durations of the deterministic (mean-action) policy's first episode in each of the env's
+    sub-envs (batch >= episodes), with seeds seed, seed + 1, ..."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    durations = []
+    core = env.core
+    b = env.batch_size[0]
+    core.next_seed = seed
+    if b < episodes:
+        raise ValueError(f"evaluate_policy needs an env of batch >= episodes ({episodes}), got {b}")
+    while len(durations) < episodes:
+        td = env.reset()
+        done = np.zeros(b, dtype=bool)
+        final = np.zeros(b)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(env.max_steps):
+                td = agent.policy(td)
+                # finished sub-envs step on with their last action ignored: hold them at zero
+                out = env.step(td)
+                nxt = out["next"]
+                d = nxt["done"].numpy()[:, 0]
+                newly = d & ~done
+                final[newly] = nxt["duration"].numpy()[newly, 0]
+                done |= d
+                if done.all():
+                    break
+                # restart finished sub-envs (their new episodes are not counted)
+                if d.any():
+                    nxt = nxt.clone()
+                    nxt["_reset"] = nxt["done"]
+                    td = env.reset(nxt)
+                else:
+                    td = nxt
+        durations.extend(final[: episodes - len(durations)].tolist())
+    return np.asarray(durations)
+
+
+def _episode_records(batch, update: int, first_episode: int, exp0: float, period: float, max_steps: int) -> list[dict]:
+    """One record per episode that ended in the [B, T] batch, ordered by end time, then env."""
+    nxt = batch["next"]
+    done = nxt["done"][..., 0].numpy()
+    terminated = nxt["terminated"][..., 0].numpy()
+    steps = np.rint(nxt["observation"][..., OBS_LAYOUT["time"].start].double().numpy() * max_steps).astype(np.int64)
+    durations = nxt["duration"][..., 0].numpy()
+    seeds = nxt["seed"][..., 0].numpy()
+    b_idx, j_idx = np.nonzero(done)
+    order = np.lexsort((b_idx, j_idx))
+    n_envs = done.shape[0]
+    records = []
+    for i, o in enumerate(order):
+        b, j = int(b_idx[o]), int(j_idx[o])
+        # complete: ended by a drop or the time limit; otherwise cut by the end of the batch
+        complete = bool(terminated[b, j]) or int(steps[b, j]) >= max_steps
+        records.append({"update": update, "episode": first_episode + i, "index": i, "env": b,
+                        "seed": int(seeds[b, j]), "duration": float(durations[b, j]), "steps": int(steps[b, j]),
+                        "complete": complete, "terminated": bool(terminated[b, j]),
+                        "experience_seconds": exp0 + (j + 1) * n_envs * period})
+    return records
+
+
+def run(cfg, run_dir, log: RunLog) -> dict:
+    """Train PPO for cfg.updates iterations; returns the summary (also written to summary.json)."""
+    t_start = time.time()
+    cfg = _plain(cfg)
+    pcfg = ppo_config(cfg)
+    updates = int(cfg.get("updates", 20))
+    if updates < 1:
+        raise ValueError(f"updates must be an integer >= 1, got {updates}")
+    eval_rollouts = int(cfg.get("eval_rollouts", 10))
+    seed = pcfg.seed
+    torch.manual_seed(seed)
+    env = make_env(pcfg, cfg)
+    eval_env = make_env(pcfg, cfg, batch=eval_rollouts) if eval_rollouts > 0 else None
+    agent = PPOAgent(env.observation_spec, env.action_spec_unbatched, pcfg)
+    period = 1.0 / pcfg.control_hz
+    max_steps = env.max_steps
+    time_limit = env.task_cfg.time_limit
+    state = {"episodes": 0, "frames": 0, "experience_seconds": 0.0, "juggling_seconds": 0.0,
+             "wall_seconds": 0.0, "history": [], "evals": []}
+    start = 1
+    ckpt = log.load_checkpoint()
+    if ckpt is not None:
+        last, saved = ckpt
+        agent.load_state_dict(saved["agent"])
+        state = saved["counters"]
+        torch.set_rng_state(saved["torch_rng"])
+        start = last + 1
+
+    def evaluate(update: int) -> dict:
+        d = evaluate_policy(agent, eval_env, eval_rollouts, eval_seed(seed, update))
+        ev = {"update": update, "experience_seconds": state["experience_seconds"],
+              "mean_duration": float(d.mean()), "success_fraction": float((d >= time_limit - 1e-9).mean()),
+              "success": bool((d >= time_limit - 1e-9).all()), "durations": d.tolist()}
+        state["evals"].append(ev)
+        log.scalars(update, {"eval/mean_policy_duration": ev["mean_duration"],
+                             "eval/mean_policy_success_fraction": ev["success_fraction"]})
+        return ev
+
+    if start == 1 and eval_env is not None:
+        evaluate(0)  # the initial policy (mean action 0: the reference in residual mode)
+
+    from torchrl.collectors import Collector
+
+    next_update = [start]
+
+    def before_batch():  # this update's episode seeds: a resumed update repeats them exactly
+        env.set_seed(rollout_seed(seed, next_update[0], 0))
+
+    collector = None
+    if updates >= start:
+        collector = Collector(env, agent.policy, frames_per_batch=pcfg.frames_per_batch,
+                              total_frames=pcfg.frames_per_batch * (updates - start + 1), reset_at_each_iter=True,
+                              set_truncated=True, split_trajs=False, pre_collect_hook=before_batch,
+                              auto_register_policy_transforms=False)
+    t_wall = time.time()
+    for batch in (collector if collector is not None else []):
+        update = next_update[0]
+        agent.fit_normalizer(batch)
+        exp0 = state["experience_seconds"]
+        records = _episode_records(batch, update, state["episodes"], exp0, period, max_steps)
+        frames = batch.numel()
+        state["episodes"] += len(records)
+        state["frames"] += frames
+        state["experience_seconds"] = exp0 + frames * period
+        state["juggling_seconds"] += float(batch["next", "reward"].double().sum())
+        log.rollouts(records)
+        comp = np.array([r["duration"] for r in records if r["complete"]])
+        losses = agent.update(batch)
+        collector.update_policy_weights_()
+        row = {"update": update, "experience_seconds": state["experience_seconds"], "episodes": state["episodes"],
+               "complete_episodes": int(comp.size),
+               "mean_duration": float(comp.mean()) if comp.size else float("nan"),
+               "median_duration": float(np.median(comp)) if comp.size else float("nan"),
+               "at_limit_fraction": float((comp >= time_limit - 1e-9).mean()) if comp.size else 0.0, **losses}
+        state["history"].append(row)
+        log.scalars(update, {"charts/mean_duration": row["mean_duration"],
+                             "charts/at_limit_fraction": row["at_limit_fraction"],
+                             "charts/experience_seconds": state["experience_seconds"],
+                             "charts/episodes": state["episodes"],
+                             **{f"losses/{k}": v for k, v in losses.items()}})
+        ev = None
+        if eval_env is not None and (update % pcfg.eval_every == 0 or update == updates):
+            ev = evaluate(update)
+        state["wall_seconds"] += time.time() - t_wall
+        t_wall = time.time()
+        log.save_checkpoint(update, {"agent": agent.state_dict(), "counters": state,
+                                     "torch_rng": torch.get_rng_state()})
+        if cfg.get("progress", False):
+            msg = f" | policy {ev['mean_duration']:.2f} s" if ev else ""
+            print(f"[ppo] update {update}/{updates}  exp {state['experience_seconds']:.0f} s  episodes "
+                  f"{row['mean_duration']:.3f} s (at limit {row['at_limit_fraction']:.2f}){msg}  "
+                  f"kl {losses['kl_approx']:.2g}", flush=True)
+        next_update[0] = update + 1
+        if os.environ.get(CRASH_ENV) == str(update):
+            os._exit(75)  # tests: a simulated kill right after this update's checkpoint
+    if collector is not None:
+        collector.shutdown()
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    evals, history = state["evals"], state["history"]
+    first = next((e["update"] for e in evals if e["success"]), None)
+    final = evals[-1] if evals else None
+    summary = {
+        "algo": "ppo", "seed": seed, "mode": pcfg.mode,
+        "reference": pcfg.reference if pcfg.mode == "residual" else None,
+        "rollouts_used": state["episodes"], "updates": updates,
+        "first_success_update": first,
+        "final_mean_duration": final["mean_duration"] if final else (history[-1]["mean_duration"] if history else None),
+        "final_success_fraction": final["success_fraction"] if final else None,
+        "final_eval_durations": final["durations"] if final else [],
+        "final_train_mean_duration": history[-1]["mean_duration"] if history else None,
+        "experience_seconds": state["experience_seconds"], "juggling_seconds": state["juggling_seconds"],
+        "frames": state["frames"], "eval_rollouts": eval_rollouts, "time_limit": time_limit,
+        "config": dataclasses.asdict(pcfg), "noise": _noise(cfg),
+        "train_curve": [{k: r[k] for k in ("update", "experience_seconds", "mean_duration", "median_duration",
+                                           "at_limit_fraction", "complete_episodes")} for r in history],
+        "eval_curve": [{k: e[k] for k in ("update", "experience_seconds", "mean_duration", "success_fraction")}
+                       for e in evals],
+    }
+    log.write_summary(summary)
+    log.write_json("timing.json", {"wall_seconds_updates": state["wall_seconds"],
+                                   "wall_seconds_this_process": time.time() - t_start,
+                                   "resumed_from_update": log.resumed_from, "num_threads": env.core.num_threads})
+    return summary
+
+
+def _parse_overrides(argv: list[str]) -> dict:
+    """key=value pairs (values parsed as YAML) into a nested dict; dotted keys nest."""
+    import yaml
+
+    out: dict = {}
+    for arg in argv:
+        if "=" not in arg:
+            raise ValueError(f"arguments must be key=value, got '{arg}'")
+        key, value = arg.split("=", 1)
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Standalone: python -m benchmark.train_ppo run_dir=DIR seed=0 updates=2 noise=default algo.mode=absolute"""
+    args = _parse_overrides(sys.argv[1:] if argv is None else argv)
+    run_dir = args.pop("run_dir", None)
+    if run_dir is None:
+        raise ValueError("run_dir=DIR is required")
+    noise = args.pop("noise", "default")
+    if isinstance(noise, str):
+        from envs.config import NOISE_PRESETS
+
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"noise must be one of {sorted(NOISE_PRESETS)} or a dict, got '{noise}'")
+        noise = dataclasses.asdict(NOISE_PRESETS[noise])
+    cfg = {"seed": 0, "updates": 20, "eval_rollouts": 10, "resume": False, "progress": True,
+           "env": {"_target_": "envs.JugglingEpisodicEnv"}, "algo": {"name": "ppo"}, "noise": noise}
+    for k, v in args.items():
+        if isinstance(v, dict) and isinstance(cfg.get(k), dict):
+            cfg[k].update(v)
+        else:
+            cfg[k] = v
+    with RunLog(Path(run_dir), resume=bool(cfg["resume"])) as log:
+        summary = run(cfg, run_dir, log)
+    print({k: summary[k] for k in ("algo", "seed", "mode", "rollouts_used", "final_mean_duration",
+                                   "experience_seconds")})
+    return summary
+
+
+if __name__ == "__main__":
+    main()
