@@ -54,7 +54,10 @@ import algos
 from benchmark.runlog import RunLog
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
-CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"  # tests: os._exit right after this update's checkpoint
+# tests: a simulated kill (os._exit) right after this update's checkpoint, or in the middle of the
+# update (its rollouts logged, no checkpoint yet)
+CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"
+CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
 SUMMARY_KEYS = ("algo", "seed", "rollouts_used", "first_success_update", "final_mean_duration",
                 "experience_seconds")
 _MAX_UPDATES = 9999
@@ -214,7 +217,8 @@ def check_env_config(cfg: DictConfig) -> None:
         cls = getattr(importlib.import_module(module), attr)
     except (ImportError, AttributeError) as exc:
         raise TrainConfigError(f"env._target_ {target!r} cannot be imported: {exc}") from exc
-    params = inspect.signature(cls).parameters
+    # the __init__ signature: TorchRL's EnvBase metaclass hides the class signature behind **kwargs
+    params = {k: v for k, v in inspect.signature(cls.__init__).parameters.items() if k != "self"}
     if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
         unknown = sorted(k for k in cfg.env if not k.startswith("_") and k not in params)
         if unknown:
@@ -355,6 +359,8 @@ def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str
                            "duration": float(durations[i]), "catches": int(catches[i]),
                            "seed": int(seeds[i]), "clipped": bool(clipped[i]),
                            "wall_time": round(wall, 3)} for i in range(n)])
+            if os.environ.get(CRASH_MID_ENV) == str(update):
+                os._exit(75)
             learner.tell(asked, durations)
             state["experience_seconds"] += float(durations.sum())
             state["clipped_samples"] += int(clipped.sum())
