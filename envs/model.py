@@ -164,6 +164,7 @@ def build_mjcf(cfg: ModelConfig) -> str:
   <site name="launcher" pos="0 0 -1" size="0.01"/>
   <body name="base" pos="{_f(arm.base_pos)}" quat="{_f(arm.base_quat)}">
     <geom class="visual" type="box" pos="0 0 -0.42" size="0.12 0.12 0.42" rgba="0.3 0.3 0.32 1"/>
+    <geom class="visual" type="cylinder" pos="0 0 0.16" size="0.09 0.16"/>
     {yaw}
   </body>
   {balls}

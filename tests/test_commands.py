@@ -1,0 +1,70 @@
+"""The evaluate and render commands, run as a user runs them."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from envs.policies import expert_init
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(module, *overrides, tmp_path, check=True):
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HYDRA_FULL_ERROR": "1"}
+    p = subprocess.run([sys.executable, "-m", module, f"hydra.run.dir={tmp_path}/run", *overrides],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    if check:
+        assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def test_evaluate_named_policy_writes_json(tmp_path):
+    out = tmp_path / "ev.json"
+    p = run("benchmark.evaluate", "policy=expert_init", "rollouts=4", "duration=2", "noise=default",
+            "seed=3", f"out={out}", tmp_path=tmp_path)
+    r = json.loads(out.read_text())
+    assert len(r["durations"]) == len(r["catches"]) == 4
+    assert r["seeds"] == [3, 4, 5, 6] and r["noise"] == "default"
+    assert r["mean_duration"] == pytest.approx(np.mean(r["durations"]))
+    assert r["mean_catches"] == pytest.approx(np.mean(r["catches"]))
+    for k in ("peak_acc_g", "torque_limit_fraction", "clips", "machine", "command"):
+        assert k in r
+    assert "mean duration" in p.stdout
+
+
+def test_evaluate_saved_vector_and_default_output(tmp_path):
+    vec = tmp_path / "theta.json"
+    vec.write_text(json.dumps({"theta": expert_init().tolist()}))
+    run("benchmark.evaluate", f"params={vec}", "rollouts=2", "duration=1", "noise=none", tmp_path=tmp_path)
+    r = json.loads((tmp_path / "run" / "evaluate.json").read_text())
+    assert r["durations"] == [1.0, 1.0] and r["policy"] == str(vec)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("rollouts=0", "rollouts must be an integer >= 1"),
+    ("duration=-1", "duration must be a number of seconds > 0"),
+    ("policy=nope", "policy must be one of"),
+    ("noise=loud", "noise"),
+])
+def test_evaluate_bad_input_clear_error(tmp_path, override, words):
+    p = run("benchmark.evaluate", override, "rollouts=1" if "rollouts" not in override else override,
+            tmp_path=tmp_path, check=False)
+    assert p.returncode != 0 and words in p.stderr, p.stderr[-2000:]
+
+
+def test_render_writes_a_gif_with_moving_frames(tmp_path):
+    out = tmp_path / "r.gif"
+    run("benchmark.render", "policy=hand_tuned", "duration=0.5", "fps=10", "width=160", "height=120",
+        f"out={out}", "frame_at=0.3", tmp_path=tmp_path)
+    frames = imageio.mimread(out)
+    assert len(frames) == 5 and frames[0].shape[:2] == (120, 160)
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.1  # the arm moved
+    png = next(tmp_path.glob("r_t*.png"))
+    img = imageio.imread(png)
+    assert img.std() > 5  # a scene, not a blank frame
