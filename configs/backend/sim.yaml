@@ -1,0 +1,8 @@
+# The MuJoCo twin behind the protocol (envs.hardware.backends.SimBackend).
+name: sim
+noise: default          # none | default | a dict of NoiseConfig fields; must equal the client env's
+time_limit: 10.0        # s: the longest rollout a client may ask for
+realtime_factor: 0.0    # 0: as fast as possible; 1: paced to wall-clock like the robot
+mocap_rate: null        # Hz: also report a duration from frames at this rate (e.g. 120); null: off
+initial_q: null         # the twin's joints at start-up (rad); null: the policy's start pose
+inject: []              # test faults: [{seed: S, reason: mocap_lost|release_not_detected|ball_count, times: k}]

@@ -1,0 +1,13 @@
+# The real WAM (envs.hardware.backends.WamBackend): the seam where a lab's real-time controller
+# receives the whole checked, sampled trajectory. Refuses to run until `controller` is set.
+name: wam
+controller: null        # "<module>:<Class>", a subclass of envs.hardware.backends.WamController
+controller_args: {}     # keyword arguments of that class
+time_limit: 130.0       # s: the longest rollout a client may ask for (thesis evaluation: 120 s)
+noise: none             # not used on the robot (its noise is reality); kept for the status reply
+tracking:
+  source: natnet        # natnet (OptiTrack Motive) | replay (recorded frames) | none
+  server_ip: 127.0.0.1  # Motive's address
+  local_ip: 127.0.0.1
+  use_multicast: true
+  ball_ids: [1, 2]      # Motive rigid-body ids of ball 1 (in the funnel) and ball 2 (launcher)

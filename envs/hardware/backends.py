@@ -1,0 +1,384 @@
+"""Robot-side backends behind the server: the MuJoCo twin and the seam to the real WAM.
+
+A backend executes only `CheckedTrajectory` objects (envs.hardware.safety) and verifies their
+digest first, so what moves is exactly what was checked. Interface (what the server calls):
+
+    measured_joints() -> [4]                    current joint positions (rad)
+    move(traj, abort)                           a checked slow move (e.g. to the start)
+    execute(traj, seed, time_limit, abort)      one rollout -> dict(logs, mocap, metrics)
+    info() -> dict                              for the status reply and the heartbeat
+    close()
+
+`SimBackend` (backend=sim) runs envs.simulate's physics and initial state for the checked
+control sequence; `WamBackend` (backend=wam) hands the whole sampled trajectory to a
+`WamController` that a lab implements for its real-time loop (libbarrett, ROS, robcom), and
+refuses to run until one is configured.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from envs.config import ModelConfig, TaskConfig
+from envs.hardware.safety import CheckedTrajectory
+from envs.hardware.tracking import N_BALLS, FrameSource, Track
+from envs.model import Indices, build_model
+from envs.policy import PolicyConfig
+from envs.simulate import STATE_SPEC, MetricAccumulator, initial_state
+
+G = 9.81
+INJECTABLE = ("mocap_lost", "release_not_detected", "ball_count")
+
+
+class Aborted(Exception):
+    """The rollout was stopped by an abort request (or the robot's own stop)."""
+
+
+class OperatorStopped(Aborted):
+    """The operator at the robot stopped the rollout (a lab's controller raises it on its stop button)."""
+
+
+class NotConfigured(RuntimeError):
+    """The backend cannot run (fails closed): the message says what to configure."""
+
+
+class Backend:
+    name = "base"
+
+    def measured_joints(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def move(self, traj: CheckedTrajectory, abort: threading.Event) -> None:
+        raise NotImplementedError
+
+    def execute(self, traj: CheckedTrajectory, seed: int | None, time_limit: float,
+                abort: threading.Event) -> dict:
+        raise NotImplementedError
+
+    def info(self) -> dict:
+        return {"backend": self.name}
+
+    def close(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- the twin
+class SimBackend(Backend):
+    """The MuJoCo twin: the same physics, initial state and metrics as envs.simulate.Simulator.
+
+    For a checked trajectory of theta and a rollout seed it gives bit for bit the simulator's
+    duration (tests/test_hardware.py): the physics starts from `envs.simulate.initial_state`
+    (seed, the server's noise config) and steps the checked control array in MuJoCo's C rollout
+    in chunks, stopping after the chunk in which a ball dropped, exactly as Simulator.rollout.
+
+    mocap: the ball positions after every physics step, timestamps t_k = (k + 1) dt (a 500 Hz
+    "mocap"), so the reward over mocap timestamps equals the simulator's duration. The real
+    system's 120 Hz is available for dry runs with `mocap_rate` (its duration is reported as
+    `duration_mocap`; it differs from the 500 Hz one by less than a frame).
+
+    realtime_factor: 0 runs as fast as possible; 1 paces rollouts and moves to wall-clock time
+    (as a robot takes), used by the fault tests. `inject`: test faults, a list of
+    {"seed": S, "reason": one of INJECTABLE, "times": k}: the first k executions of that seed
+    get mocap frames that the server's automatic checks flag.
+    """
+
+    name = "sim"
+
+    def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
+                 policy_cfg: PolicyConfig | None = None, realtime_factor: float = 0.0,
+                 mocap_rate: float | None = None, initial_q=None, inject=None,
+                 chunk_seconds: float = 0.5):
+        self.model_cfg = model_cfg or ModelConfig()
+        self.task_cfg = task_cfg or TaskConfig()
+        self.policy_cfg = policy_cfg or PolicyConfig()
+        if not realtime_factor >= 0:
+            raise ValueError(f"backend.realtime_factor must be >= 0, got {realtime_factor}")
+        if mocap_rate is not None and not mocap_rate > 0:
+            raise ValueError(f"backend.mocap_rate must be > 0 Hz or null, got {mocap_rate}")
+        self.realtime_factor = float(realtime_factor)
+        self.mocap_rate = mocap_rate
+        self.model = build_model(self.model_cfg)
+        self.ix = Indices(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.chunk_steps = max(1, int(round(chunk_seconds / self.dt)))
+        self._data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        q0 = self.policy_cfg.stroke_q0 if initial_q is None else initial_q
+        self.q = np.asarray(q0, dtype=np.float64).copy()
+        self.executions = 0  # rollouts run (the twin's arm moved)
+        self.moves = 0
+        self.inject = []
+        for item in inject or []:
+            item = dict(item)
+            if item.get("reason") not in INJECTABLE:
+                raise ValueError(f"backend.inject reason must be one of {INJECTABLE}, got {item.get('reason')!r}")
+            self.inject.append({"seed": int(item["seed"]), "reason": item["reason"], "times": int(item.get("times", 1))})
+        self._lock = threading.Lock()
+
+    def info(self) -> dict:
+        with self._lock:
+            return {"backend": self.name, "executions": self.executions, "moves": self.moves,
+                    "noise": {k: float(v) for k, v in vars(self.task_cfg.noise).items()},
+                    "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
+
+    def measured_joints(self) -> np.ndarray:
+        with self._lock:
+            return self.q.copy()
+
+    def set_measured(self, q) -> None:
+        with self._lock:
+            self.q = np.asarray(q, dtype=np.float64).copy()
+
+    def _pace(self, t_wall0: float, sim_seconds: float, abort: threading.Event | None) -> None:
+        if self.realtime_factor > 0:
+            wait = t_wall0 + sim_seconds * self.realtime_factor - time.monotonic()
+            if wait > 0:
+                (abort.wait(wait) if abort is not None else time.sleep(wait))
+        if abort is not None and abort.is_set():
+            raise Aborted("aborted")
+
+    def move(self, traj: CheckedTrajectory, abort: threading.Event | None = None) -> None:
+        traj.verify()
+        if traj.kind != "move":
+            raise ValueError("move() takes a checked move trajectory")
+        t0 = time.monotonic()
+        n = traj.n_steps
+        for start in range(0, n, self.chunk_steps):
+            stop = min(n, start + self.chunk_steps)
+            self._pace(t0, stop * self.dt, abort)
+            with self._lock:
+                self.q = np.array(traj.q[stop - 1])
+        with self._lock:
+            self.moves += 1
+
+    def execute(self, traj: CheckedTrajectory, seed: int | None, time_limit: float,
+                abort: threading.Event | None = None, early_stop: bool = True) -> dict:
+        traj.verify()
+        if traj.kind != "rollout":
+            raise ValueError("execute() takes a checked rollout trajectory")
+        model, ix, dt = self.model, self.ix, self.dt
+        noisy = not self.task_cfg.noise.is_zero
+        state = initial_state(model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg,
+                              None if (seed is None or not noisy) else int(seed))
+        n_steps = traj.n_steps
+        thr = self.task_cfg.reward_threshold
+        qz = [1 + adr + 2 for adr in ix.ball_qpos]
+        nq = model.nq
+        acc = MetricAccumulator(1, ix, self.model_cfg, self.task_cfg)
+        q_log, qd_log, tau_log, ball_log = [], [], [], []
+        end = -1
+        start = 0
+        t_wall0 = time.monotonic()
+        with self._lock:
+            self.executions += 1
+        while start < n_steps:
+            m = min(self.chunk_steps, n_steps - start)
+            ctrl = np.asarray(traj.ctrl[start:start + m])[None]
+            st, sd = mj_rollout.rollout(model, self._data, state[None], ctrl, nstep=m)
+            s0, d0 = st[0], sd[0]
+            q_log.append(s0[:, 1 + ix.arm_qpos])
+            qd_log.append(s0[:, 1 + nq + ix.arm_qvel])
+            tau_log.append(d0[:, ix.s_tau])
+            # ball positions from the state after each step (sensors are evaluated before it)
+            ball_log.append(np.stack([s0[:, 1 + adr:1 + adr + 3] for adr in ix.ball_qpos], axis=1))
+            low = (st[0, :, qz[0]] < thr) | (st[0, :, qz[1]] < thr)
+            failed = bool(low.any())
+            first = int(low.argmax()) if failed else m
+            valid = (np.arange(m) < min(first + 1, m))[None]
+            acc.update(np.array([0]), sd, valid)
+            state = st[0, -1].copy()
+            with self._lock:
+                self.q = np.array(st[0, -1][1 + ix.arm_qpos])
+            start += m
+            self._pace(t_wall0, start * dt, abort)
+            if failed and end < 0:
+                end = start - m + first
+                if early_stop:
+                    break
+        steps = sum(len(x) for x in q_log)
+        k_end = end if end >= 0 else n_steps
+        t = (np.arange(steps) + 1) * dt  # the time after each step: the mocap timestamps
+        balls = np.concatenate(ball_log)
+        mocap = Track(t, balls, np.ones((steps, N_BALLS), bool), np.arange(steps))
+        self._inject_faults(seed, mocap)
+        res = acc.result()
+        metrics = {"sim_duration": float(k_end * dt), "catches": int(res["catches"][0]),
+                   "peak_acc_g": float(res["peak_acc_g"][0]),
+                   "torque_limit_fraction": float(res["torque_limit_fraction"][0])}
+        out = {"logs": {"t": t, "q": np.concatenate(q_log), "qd": np.concatenate(qd_log),
+                        "tau": np.concatenate(tau_log)},
+               "mocap": mocap.to_dict(), "metrics": metrics}
+        if self.mocap_rate:
+            from envs.hardware.tracking import subsample
+            out["mocap_subsampled"] = subsample(mocap, self.mocap_rate).to_dict()
+        return out
+
+    def _inject_faults(self, seed, mocap: Track) -> None:
+        for item in self.inject:
+            if seed is not None and item["seed"] == int(seed) and item["times"] > 0:
+                item["times"] -= 1
+                t = mocap.t
+                if item["reason"] == "mocap_lost":
+                    mocap.valid[(t > 0.2) & (t < 0.4)] = False
+                elif item["reason"] == "release_not_detected":
+                    mocap.valid[t <= 0.35, 1] = False
+                elif item["reason"] == "ball_count":
+                    mocap.valid[t <= 0.1, 0] = False
+
+
+# ----------------------------------------------------------------------------- the real WAM
+class WamController:
+    """The seam a lab implements: its real-time controller for the 4-DoF WAM.
+
+    The server calls these from one thread, one at a time. Implement them on top of libbarrett
+    (systems::Ramp + a trajectory input at 500 Hz), a ROS controller (a JointTrajectory with a
+    point per 2 ms) or robcom; then set `backend.controller=your_module:YourController`.
+    """
+
+    def joint_positions(self) -> np.ndarray:
+        """The measured joint positions [4] (rad), now."""
+        raise NotImplementedError
+
+    def run(self, ctrl: np.ndarray, dt: float, abort: threading.Event, on_start) -> dict:
+        """Execute the whole sampled trajectory: ctrl [n, 8] = (q_ref, qd_ref) per 2 ms tick,
+        with the lab's PD + gravity compensation (envs.config.ControllerConfig). Call
+        `on_start()` at the first tick (the server reads the mocap clock there). Stop at once
+        (hold position) when `abort` is set and return what was measured. Returns
+        {"t": [m] s since the first tick, "q": [m, 4], "qd": [m, 4], "tau": [m, 4]}."""
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        """Hold the current position (called on abort and on errors)."""
+        raise NotImplementedError
+
+
+def load_controller(spec: str | None, **kwargs) -> WamController:
+    if not spec:
+        raise NotConfigured(
+            "backend=wam has no real-time controller: implement envs.hardware.backends.WamController "
+            "for your robot and set backend.controller=<module>:<Class> (see envs/hardware/PROTOCOL.md). "
+            "Refusing to run.")
+    if ":" not in spec:
+        raise NotConfigured(f"backend.controller must be '<module>:<Class>', got '{spec}'")
+    mod, cls = spec.split(":", 1)
+    ctrl = getattr(importlib.import_module(mod), cls)(**kwargs)
+    if not isinstance(ctrl, WamController):
+        raise NotConfigured(f"{spec} is not a subclass of envs.hardware.backends.WamController")
+    return ctrl
+
+
+class WamBackend(Backend):
+    """The real robot: the lab's WamController for the arm, a FrameSource for the balls."""
+
+    name = "wam"
+
+    def __init__(self, controller: WamController | None, tracking: FrameSource | None,
+                 model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None):
+        if controller is None:
+            load_controller(None)
+        if tracking is None:
+            raise NotConfigured("backend=wam needs ball tracking: set backend.tracking.source to natnet "
+                                "(OptiTrack) or replay. Refusing to run.")
+        self.controller, self.tracking = controller, tracking
+        self.model_cfg = model_cfg or ModelConfig()
+        self.task_cfg = task_cfg or TaskConfig()
+        self.model = build_model(self.model_cfg)
+        self.ix = Indices(self.model)
+        self._data = mujoco.MjData(self.model)
+        self.executions = 0
+        self.moves = 0
+
+    def info(self) -> dict:
+        return {"backend": self.name, "executions": self.executions, "moves": self.moves,
+                "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
+
+    def measured_joints(self) -> np.ndarray:
+        q = np.asarray(self.controller.joint_positions(), dtype=np.float64)
+        if q.shape != (4,) or not np.all(np.isfinite(q)):
+            raise RuntimeError(f"controller.joint_positions() returned {q!r}, not 4 finite numbers")
+        return q
+
+    def _run(self, traj: CheckedTrajectory, abort: threading.Event, on_start=lambda: None) -> dict:
+        traj.verify()
+        try:
+            logs = self.controller.run(np.asarray(traj.ctrl), traj.dt, abort, on_start)
+        except BaseException:
+            self.controller.stop()
+            raise
+        if abort.is_set():
+            self.controller.stop()
+            raise Aborted("aborted")
+        return {k: np.asarray(logs[k], dtype=np.float64) for k in ("t", "q", "qd", "tau")}
+
+    def move(self, traj: CheckedTrajectory, abort: threading.Event) -> None:
+        self._run(traj, abort)
+        self.moves += 1
+
+    def execute(self, traj: CheckedTrajectory, seed, time_limit: float, abort: threading.Event) -> dict:
+        t0 = []
+        self.tracking.start()
+        try:
+            logs = self._run(traj, abort, on_start=lambda: t0.append(self.tracking.now()))
+        finally:
+            track = self.tracking.stop()
+        self.executions += 1
+        if not t0:
+            raise RuntimeError("controller.run() never called on_start(): cannot align the mocap clock")
+        track = track.shifted(t0[0])
+        return {"logs": logs, "mocap": track.to_dict(),
+                "metrics": metrics_from_logs(logs, track, self.model, self.ix, self._data,
+                                             self.model_cfg, self.task_cfg)}
+
+
+def metrics_from_logs(logs: dict, track: Track, model, ix: Indices, data, model_cfg: ModelConfig,
+                      task_cfg: TaskConfig) -> dict:
+    """The env's metrics from measurements: funnel acceleration from the forward kinematics of
+    the measured q (second differences), torque-limit fraction from tau, catches from the ball
+    tracks relative to the funnel (the simulator's hysteresis, envs.config.TaskConfig)."""
+    q, tau, t = logs["q"], logs["tau"], logs["t"]
+    n = q.shape[0]
+    funnel = np.zeros((n, 3))
+    for k in range(n):
+        data.qpos[ix.arm_qpos] = q[k]
+        mujoco.mj_kinematics(model, data)
+        funnel[k] = data.site_xpos[ix.funnel_site]
+    dt = float(np.median(np.diff(t))) if n > 1 else float(model.opt.timestep)
+    acc = np.zeros(1) if n < 3 else np.linalg.norm(np.diff(funnel, 2, axis=0), axis=1) / dt**2 / G
+    lim = np.asarray(model_cfg.controller.torque_limit)
+    at_lim = (np.abs(tau) >= lim * (1 - 1e-9)).any(axis=1) if n else np.zeros(0, bool)
+    catches = 0
+    if n and track.t.size:
+        idx = np.clip(np.searchsorted(t, track.t), 0, n - 1)
+        for b in range(N_BALLS):
+            state = 1 if b == 0 else -1
+            for k in range(track.t.size):
+                if not track.valid[k, b]:
+                    continue
+                d = np.linalg.norm(track.pos[k, b] - funnel[idx[k]])
+                if d < task_cfg.catch_distance and state == -1:
+                    catches += 1
+                    state = 1
+                elif d > task_cfg.catch_leave_distance:
+                    state = -1
+    return {"catches": int(catches), "peak_acc_g": float(acc.max()),
+            "torque_limit_fraction": float(at_lim.mean()) if n else 0.0}
+
+
+def make_tracking(cfg: dict | None) -> FrameSource | None:
+    cfg = dict(cfg or {})
+    source = cfg.pop("source", None)
+    if source in (None, "none"):
+        return None
+    if source == "natnet":
+        from envs.hardware.tracking import NatNetSource
+        return NatNetSource(**cfg)
+    if source == "replay":
+        from envs.hardware.tracking import ReplaySource
+        return ReplaySource(cfg.pop("replay_file"), **cfg)
+    raise ValueError(f"backend.tracking.source must be natnet, replay or none, got {source!r}")

@@ -1,0 +1,135 @@
+"""Durable records on both sides of the protocol: everything is on disk (fsync) before it counts.
+
+Server (`RolloutStore`, under server.store_dir):
+    rollouts/<id>.msgpack   the full reply of each executed rollout (logs included), written to a
+                            temporary file, fsynced, renamed and the directory fsynced, before
+                            the reply is sent; an execute with a stored id returns it unexecuted
+    events.jsonl            one line per event: started, completed, aborted, corrupted, rejected,
+                            interrupted (a started id with no result after a restart)
+
+Client (`ClientJournal`, under the env's journal_dir):
+    rollouts.jsonl          one line per rollout result received (id, digest, status, metrics,
+                            reasons); a rollout id found here is not sent again
+    logs/<id>.msgpack       the logs of that rollout as received
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+from envs.hardware.protocol import pack, unpack_reply
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_durable(path: Path, data: bytes) -> None:
+    """Atomically replace `path` with `data`: tmp file, fsync, rename, fsync the directory."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def append_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_lines(path: Path) -> list[dict]:
+    """The records of a JSON-lines file; a torn last line (crash while writing) is skipped."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def _fname(rollout_id: str) -> str:
+    return rollout_id.replace(":", "__").replace("/", "_") + ".msgpack"
+
+
+class RolloutStore:
+    """The server's store. Thread-safe."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        (self.root / "rollouts").mkdir(parents=True, exist_ok=True)
+        self.events = self.root / "events.jsonl"
+        self._lock = threading.Lock()
+        # ids started by an earlier server process that never completed: it died mid-rollout
+        started, finished = set(), set()
+        for e in read_lines(self.events):
+            if e.get("event") == "started":
+                started.add(e["rollout_id"])
+            elif e.get("event") in ("completed", "aborted", "interrupted", "failed", "rejected"):
+                finished.add(e["rollout_id"])
+        for rid in sorted(started - finished):
+            if not self.path(rid).exists():
+                self.event("interrupted", rid, note="started by an earlier server process, no result stored "
+                           "(the server stopped mid-rollout); a repeated request executes it again")
+
+    def path(self, rollout_id: str) -> Path:
+        return self.root / "rollouts" / _fname(rollout_id)
+
+    def get(self, rollout_id: str) -> dict | None:
+        p = self.path(rollout_id)
+        if not p.exists():
+            return None
+        return unpack_reply(p.read_bytes())
+
+    def put(self, rollout_id: str, result: dict) -> None:
+        with self._lock:
+            write_durable(self.path(rollout_id), pack(result))
+
+    def event(self, event: str, rollout_id: str | None, **info) -> None:
+        with self._lock:
+            append_line(self.events, {"event": event, "rollout_id": rollout_id, "wall_time": time.time(), **info})
+
+    def completed_ids(self) -> list[str]:
+        return [e["rollout_id"] for e in read_lines(self.events) if e.get("event") == "completed"]
+
+
+class ClientJournal:
+    """The client's journal: results received, so a restarted client does not ask again."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        (self.root / "logs").mkdir(parents=True, exist_ok=True)
+        self.file = self.root / "rollouts.jsonl"
+        self._records = {r["rollout_id"]: r for r in read_lines(self.file) if "rollout_id" in r}
+
+    def get(self, rollout_id: str) -> dict | None:
+        return self._records.get(rollout_id)
+
+    def put(self, record: dict, logs: dict | None = None) -> None:
+        rid = record["rollout_id"]
+        if logs is not None:
+            write_durable(self.root / "logs" / _fname(rid), pack(logs))
+        append_line(self.file, record)
+        self._records[rid] = record
+
+    def note(self, **info) -> None:
+        """A line that is not a result (operator answers, corrupted repeats, reasons)."""
+        append_line(self.root / "events.jsonl", {"wall_time": time.time(), **info})
+
+    def __len__(self) -> int:
+        return len(self._records)
