@@ -83,3 +83,12 @@ def test_funnel_centres_dropped_balls():
     # on the axis (x, y ~ 0), at the cone's ball site
     assert np.abs(np.array(r["mean_rest_mm"])[:2]).max() < 0.5
     assert abs(r["mean_rest_mm"][2]) < 2.0
+
+
+def test_funnel_has_no_gap_a_ball_passes_through():
+    """Drops at 60 and 75 mm from the axis (the rim is at 118 mm), every 10 degrees, between and on
+    the 36 panels' seams: every ball ends at the funnel's ball site."""
+    r = drop_test(offsets_mm=(60.0, 75.0), directions=36, height=0.3, settle_s=1.5)
+    rest = np.array(r["rest_mm_funnel_frame"])
+    assert len(rest) == 72
+    assert np.abs(rest).max() < 2.0, rest[np.abs(rest).max(axis=1).argmax()]
