@@ -53,7 +53,7 @@ class PPOConfig:
 
     # --- the env (read by benchmark.train_ppo; the learner itself sees specs only)
     mode: str = "residual"  # 'residual' around `reference`, or 'absolute' joint targets
-    reference: str = "hand_tuned"  # residual mode's reference: 'hand_tuned' or 'expert_init'
+    reference: str = "expert_init"  # residual mode's reference: 'expert_init' (the episodic learners' start) or 'hand_tuned'
     residual_scale: float = 0.05  # rad of joint target per unit action (residual mode)
     control_hz: int = 50  # control rate (Hz), divides 500
     num_envs: int = 32  # B sub-envs stepped together in C

@@ -181,6 +181,9 @@ def run(cfg, run_dir, log: RunLog) -> dict:
     eval_rollouts = int(cfg.get("eval_rollouts", 10))
     seed = pcfg.seed
     torch.manual_seed(seed)
+    # one torch thread: the networks are tiny and MuJoCo's C threads do the parallel work; two
+    # intra-op threads competing with them made a PPO update 8x slower on this 2-core machine
+    torch.set_num_threads(1)
     env = make_env(pcfg, cfg)
     eval_env = make_env(pcfg, cfg, batch=eval_rollouts) if eval_rollouts > 0 else None
     agent = PPOAgent(env.observation_spec, env.action_spec_unbatched, pcfg)

@@ -6,7 +6,7 @@
 name: ppo
 # --- the step env (envs.stepwise.JugglingStepEnv); time_limit, reward_threshold from env=sim
 mode: residual            # residual: q_ref = reference spline + residual_scale * a | absolute: joint targets
-reference: hand_tuned     # residual mode's reference: hand_tuned | expert_init
+reference: expert_init    # residual mode's reference: expert_init (where the episodic learners start) | hand_tuned
 residual_scale: 0.05      # rad per unit action (actions are in [-1, 1])
 control_hz: 50            # action rate; the 500 Hz PD + gravity compensation runs underneath
 num_envs: 32              # B envs stepped together in MuJoCo's C threads
