@@ -17,7 +17,21 @@ curve:
   server_secret_file: null        # this server's .key_secret (python -m envs.hardware.keys DIR server)
   clients_dir: null               # directory of admitted client public keys (*.key): the allow-list
   required: false                 # true: CURVE even on loopback
-safety: {}                        # envs.hardware.safety.SafetyConfig overrides (limits, boxes, margins)
+safety:                           # envs.hardware.safety.SafetyConfig (how the defaults were chosen: its docstring)
+  joint_margin: 0.05              # rad inside every joint limit
+  velocity_limit: [10.0, 10.0, 10.0, 10.0]          # rad/s
+  acceleration_limit: [600.0, 600.0, 600.0, 600.0]  # rad/s^2
+  torque_limit: null              # N m; null: the controller's clip limits (150, 125, 40, 60)
+  torque_fraction: 3.0            # inverse-dynamics torque of the reference <= fraction x torque_limit
+  workspace_low: [0.55, -0.45, 0.85]   # m, funnel box during a rollout
+  workspace_high: [1.25, 0.45, 1.75]
+  cell_low: [-1.2, -1.2, 0.25]    # m, funnel box during any motion (moves to the start, go_home)
+  cell_high: [1.4, 1.2, 2.2]
+  start_tolerance: 0.02           # rad, measured joints vs the trajectory's first sample
+  move_velocity: 0.3              # rad/s, peak speed of a move to the start
+  move_min_duration: 1.0          # s
+  auto_move_to_start: true        # false: a start mismatch is rejected instead
+  max_duration: 130.0             # s, longest trajectory
 model: {}                         # envs.config.ModelConfig overrides (must match the robot)
 tracking_checks: {}               # envs.hardware.tracking.TrackingConfig overrides (corruption checks)
 log_level: INFO

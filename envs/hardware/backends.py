@@ -227,7 +227,7 @@ class SimBackend(Backend):
                 if item["reason"] == "mocap_lost":
                     mocap.valid[(t > 0.2) & (t < 0.4)] = False
                 elif item["reason"] == "release_not_detected":
-                    mocap.valid[t <= 0.35, 1] = False
+                    mocap.pos[t <= 0.35, 1] = mocap.pos[0, 1]  # the ball still hangs in the launcher
                 elif item["reason"] == "ball_count":
                     mocap.valid[t <= 0.1, 0] = False
 

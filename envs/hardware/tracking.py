@@ -61,7 +61,8 @@ class TrackingConfig:
 
     max_gap: float = 0.05  # s without a frame, or with a ball untracked, before juggling ended
     release_min_height: float = 1.5  # m: the launcher ball must first be seen above this
-    release_window: float = 0.3  # s after the start in which the launcher ball must be seen
+    release_window: float = 0.3  # s after the start in which the launcher ball must be seen falling
+    release_min_drop: float = 0.05  # m it must fall within that window (3 m free fall: 0.44 m in 0.3 s)
     start_window: float = 0.05  # s at the start in which both balls must be tracked
 
 
@@ -96,8 +97,9 @@ def corruption_reasons(track: Track, duration: float, time_limit: float,
         reasons.append(f"ball_count: {int(seen.sum())} of {N_BALLS} balls tracked in the first "
                        f"{cfg.start_window} s")
     early = (t <= cfg.release_window) & valid[:, 1]
-    if not early.any() or z[np.argmax(early), 1] < cfg.release_min_height:
-        reasons.append(f"release_not_detected: the launcher ball was not seen above "
+    z2 = z[early, 1]
+    if not z2.size or z2[0] < cfg.release_min_height or z2[0] - z2.min() < cfg.release_min_drop:
+        reasons.append(f"release_not_detected: the launcher ball was not seen falling from above "
                        f"{cfg.release_min_height} m within {cfg.release_window} s of the start")
     # frames must cover the juggling without gaps; a ball may not stay untracked longer than max_gap
     end = min(duration, time_limit)
@@ -106,8 +108,6 @@ def corruption_reasons(track: Track, duration: float, time_limit: float,
     if tt.size > 1 and np.diff(tt).max() > cfg.max_gap + 1e-9:
         k = int(np.argmax(np.diff(tt)))
         reasons.append(f"mocap_lost: no frame between {tt[k]:.3f} s and {tt[k + 1]:.3f} s")
-    if end > 0 and (t.size == 0 or t[during].size == 0 or end - t[during][-1] > cfg.max_gap):
-        pass  # the duration is itself the last good frame, so this cannot happen
     for b in range(N_BALLS):
         ok_t = t[during & valid[:, b]]
         ok_t = np.concatenate([[0.0], ok_t, [end]])
@@ -292,7 +292,7 @@ def _main(argv=None) -> None:
         tr.valid[(tr.t - 12.5 >= a.occlude[0]) & (tr.t - 12.5 <= a.occlude[1])] = False
     write_replay(a.out, tr)
     print(f"wrote {tr.t.size} frames to {a.out} (simulated {a.policy}, seed {a.seed}, {a.rate} Hz, "
-          f"clock offset 12.5 s; sim duration {meas['metrics']['duration']:.3f} s)")
+          f"clock offset 12.5 s; sim duration {meas['metrics']['sim_duration']:.3f} s)")
 
 
 if __name__ == "__main__":
