@@ -400,7 +400,7 @@ def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str
             "eval_rollouts_used": len(history) * tc.eval_rollouts,
             "clipped_samples": state["clipped_samples"],
             "updates": tc.updates, "rollouts_per_update": n, "eval_rollouts": tc.eval_rollouts,
-            "time_limit": time_limit, "init_policy": tc.init.policy,
+            "time_limit": time_limit, "init_policy": tc.init.policy, "init": dataclasses.asdict(tc.init),
             "mean_policy_duration_per_update": [h["mean_duration"] for h in history],
             "mean_policy_success_per_update": [h["success_fraction"] for h in history],
             "final_mean": learner.mean.tolist(),

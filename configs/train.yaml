@@ -7,7 +7,7 @@ defaults:
   - algo: ereps
   - env: sim
   - noise: default
-  - override hydra/launcher: joblib
+  - override hydra/launcher: local   # configs/hydra/launcher/local.yaml (joblib); or slurm
   - _self_
 
 seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, update, index)
@@ -35,5 +35,3 @@ hydra:
     subdir: ${algo.name}/seed${seed}
   job:
     chdir: false
-  launcher:
-    n_jobs: 2             # parallel runs on this machine (each uses env.num_threads C threads)

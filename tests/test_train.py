@@ -166,3 +166,29 @@ def test_joblib_multirun_runs_every_job(tmp_path):
                    for p in sweep.glob("*/*/summary.json"))
     assert found == [("ereps", "seed0", 0), ("ereps", "seed1", 1), ("random", "seed0", 0), ("random", "seed1", 1)]
     assert "joblib" in (sweep / "multirun.yaml").read_text()
+
+
+def test_slurm_launcher_config_composes():
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=["hydra/launcher=slurm"], return_hydra_config=True)
+        local = compose("train", return_hydra_config=True)
+    assert cfg.hydra.launcher._target_.endswith("submitit_launcher.SlurmLauncher")
+    assert cfg.hydra.launcher.timeout_min == 30 and cfg.hydra.launcher.cpus_per_task == 4
+    assert local.hydra.launcher._target_.endswith("joblib_launcher.JoblibLauncher") and local.hydra.launcher.n_jobs == 2
+
+
+def test_study_aggregates_runs(tmp_path):
+    from benchmark import study
+
+    out = tmp_path / "study.json"
+    result = study.main(["--algos", "random", "--seeds", "0-1", "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
+                         "--", "rollouts_per_update=4", "updates=2", "eval_rollouts=2", "env.time_limit=1.5",
+                         "env.num_threads=1"])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    agg = result["algos"]["random"]
+    assert agg["n_seeds"] == 2 and agg["seeds"] == [0, 1] and agg["rollouts_used"] == 8
+    per_run = [json.loads((tmp_path / "study" / "random" / f"seed{s}.json").read_text()) for s in (0, 1)]
+    assert agg["final_mean_duration_per_seed"] == [r["final_mean_duration"] for r in per_run]
+    assert agg["final_success_fraction"] == sum(r["final_success"] for r in per_run) / 2
+    assert result["machine"]["cpu_count"] >= 1 and "benchmark.study" in result["command"]
+    assert result["protocol"]["updates"] == 2 and result["protocol"]["time_limit"] == 1.5

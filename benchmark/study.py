@@ -1,0 +1,177 @@
+"""The learning study: several learners x several seeds of benchmark.train, one process, one run at a time.
+
+    python -m benchmark.study --algos ereps cmaes random --seeds 0-9 \
+        --out results/train/study.json [-- extra Hydra overrides, e.g. updates=40 env.num_threads=2]
+
+Each run is `benchmark.train` with `algo=<name> seed=<s>` plus the extra overrides, composed from
+configs/train.yaml and run in this process (sequentially, so that wall-clock figures are not
+shared between runs). Run directories go under --runs-dir (default: outputs/study/<out stem>);
+the per-run summaries (plus their wall clock) are copied next to the study JSON, under
+<out dir>/<out stem>/<algo>/seed<s>.json, and the study JSON aggregates them per learner:
+
+- final_success_fraction: seeds whose final mean policy juggles the whole time limit in all of
+  its eval_rollouts evaluations;
+- ever_success_fraction and median_rollouts_to_first_success: seeds with an update whose mean
+  policy did, and the median over those of updates x rollouts_per_update until the first one
+  (`median_rollouts_to_first_success_all` counts the others as not reached: null if half or more
+  never did);
+- final mean-policy durations, the learning rollouts' mean duration in the last update, and the
+  wall clock per run.
+
+The JSON records the command, the overrides, and the machine (platform, CPU count, versions).
+An existing run with a summary.json is reused, not rerun (so a killed study continues).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from hydra import compose, initialize_config_dir
+
+from benchmark import train
+from benchmark.runlog import to_jsonable
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' or '0,3,5' or '0-4,10' -> a list of ints."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-")
+            seeds.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            seeds.append(int(part))
+    if not seeds or any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must list ints >= 0 like 0-9 or 0,2,5 (got {text!r})")
+    return seeds
+
+
+def machine() -> dict[str, Any]:
+    import mujoco
+    import torch
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
+            "python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
+            "load_average_at_start": list(os.getloadavg())}
+
+
+def _median(values: list[float]) -> float | None:
+    return float(statistics.median(values)) if values else None
+
+
+def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-learner figures over its seeds (see the module docstring)."""
+    n = len(runs)
+    to_first = [r["rollouts_to_first_success"] for r in runs if r["rollouts_to_first_success"] is not None]
+    all_first = sorted(r["rollouts_to_first_success"] if r["rollouts_to_first_success"] is not None
+                       else float("inf") for r in runs)
+    med_all = statistics.median(all_first) if all_first else None
+    walls = [r["wall_seconds"] for r in runs]
+    final = [r["final_mean_duration"] for r in runs]
+    last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs]
+    return {
+        "seeds": [r["seed"] for r in runs],
+        "n_seeds": n,
+        "final_success_fraction": sum(bool(r["final_success"]) for r in runs) / n,
+        "ever_success_fraction": len(to_first) / n,
+        "median_rollouts_to_first_success": _median(to_first),
+        "median_rollouts_to_first_success_all": None if med_all in (None, float("inf")) else float(med_all),
+        "final_mean_duration_median": _median(final),
+        "final_mean_duration_mean": sum(final) / n,
+        "final_mean_duration_per_seed": final,
+        "last_update_mean_rollout_duration_mean": sum(last_rollouts) / n,
+        "rollouts_used": runs[0]["rollouts_used"],
+        "eval_rollouts_used": runs[0]["eval_rollouts_used"],
+        "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
+        "wall_seconds_per_run_mean": sum(walls) / n,
+        "wall_seconds_per_run_max": max(walls),
+    }
+
+
+def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[str, Any]:
+    """One benchmark.train run (or the summary of a finished one in run_dir)."""
+    summary_path = run_dir / "summary.json"
+    marker = run_dir / "study_overrides.json"
+    if summary_path.exists() and (not marker.exists() or json.loads(marker.read_text()) != overrides):
+        summary_path.unlink()  # made with other overrides: run it again
+    if not summary_path.exists():
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # an unfinished run: start it again (its seeds make it identical)
+        with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+            cfg = compose("train", overrides=[f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
+        run_dir.mkdir(parents=True)
+        train.run_training(cfg, run_dir)
+        marker.write_text(json.dumps(overrides))
+    summary = json.loads(summary_path.read_text())
+    timing = json.loads((run_dir / "timing.json").read_text())
+    last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
+    last = [r["duration"] for r in last if r["update"] == summary["updates"]]
+    summary["wall_seconds"] = timing["wall_seconds_this_process"]
+    summary["num_threads"] = timing["num_threads"]
+    summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--" in argv:
+        i = argv.index("--")
+        argv, overrides = argv[:i], argv[i + 1:]
+    else:
+        overrides = []
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algos", nargs="+", default=["ereps", "cmaes", "random"], help="learner names")
+    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-9"), help="e.g. 0-9 or 0,2,5")
+    p.add_argument("--out", type=Path, default=Path("results/train/study.json"), help="the study JSON")
+    p.add_argument("--runs-dir", type=Path, default=None, help="run directories (default outputs/study/<stem>)")
+    p.add_argument("--note", default="", help="free text stored in the JSON")
+    args = p.parse_args(argv)
+    for o in overrides:
+        if o.split("=")[0].lstrip("+~") in ("algo", "seed"):
+            raise SystemExit(f"override {o!r}: set learners with --algos and seeds with --seeds")
+
+    runs_dir = args.runs_dir or Path("outputs/study") / args.out.stem
+    per_run_dir = args.out.parent / args.out.stem
+    t0 = time.time()
+    study: dict[str, Any] = {
+        "command": "python -m benchmark.study " + " ".join(sys.argv[1:] if argv is None else
+                                                             [*argv, *(["--", *overrides] if overrides else [])]),
+        "overrides": overrides, "note": args.note, "machine": machine(),
+        "protocol": None, "algos": {},
+    }
+    for algo in args.algos:
+        runs = []
+        for seed in args.seeds:
+            s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
+            runs.append(s)
+            dest = per_run_dir / algo / f"seed{seed}.json"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+            print(f"{algo} seed {seed}: first_success_update {s['first_success_update']}, final mean "
+                  f"{s['final_mean_duration']:.2f} s (success {s['final_success']}), last-update rollouts "
+                  f"{s['last_update_mean_rollout_duration']:.2f} s, {s['wall_seconds']:.1f} s wall", flush=True)
+        study["algos"][algo] = {"config": runs[0]["algo_config"], **aggregate(runs)}
+        if study["protocol"] is None:
+            r = runs[0]
+            study["protocol"] = {k: r[k] for k in ("updates", "rollouts_per_update", "eval_rollouts", "init",
+                                                   "time_limit", "init_policy", "noise")}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        study["study_wall_seconds"] = time.time() - t0
+        args.out.write_text(json.dumps(to_jsonable(study), indent=2) + "\n")  # after every learner
+    return study
+
+
+if __name__ == "__main__":
+    main()
