@@ -39,7 +39,7 @@ from tensordict import TensorDict
 
 from algos.ppo import PPOAgent, PPOConfig
 from algos.validation import ConfigError
-from benchmark.runlog import RunLog
+from benchmark.runlog import RunLog, to_jsonable
 from envs.stepwise import OBS_LAYOUT, JugglingStepEnv
 
 CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"  # as benchmark.train
@@ -293,6 +293,7 @@ def run(cfg, run_dir, log: RunLog) -> dict:
         "eval_curve": [{k: e[k] for k in ("update", "experience_seconds", "mean_duration", "success_fraction")}
                        for e in evals],
     }
+    summary = to_jsonable(summary)  # nan (no complete episode in an update) -> None, as summary.json
     log.write_summary(summary)
     log.write_json("timing.json", {"wall_seconds_updates": state["wall_seconds"],
                                    "wall_seconds_this_process": time.time() - t_start,
