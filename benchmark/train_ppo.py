@@ -1,32 +1,42 @@
 """The PPO loop: JugglingStepEnv + algos.ppo + RunLog, on the episodic learners' axes.
 
 Through the runner (it dispatches here for algo=ppo):
-    python -m benchmark.train algo=ppo noise=default seed=0 updates=100 [algo.mode=absolute]
+    python -m benchmark.train algo=ppo seed=0 updates=105 [algo.mode=absolute] [algo.reference=hand_tuned]
 Standalone (the same run; key=value overrides of the run config and of algo.*):
     python -m benchmark.train_ppo run_dir=outputs/ppo/seed0 seed=0 updates=2 algo.mode=residual
+The study table from finished run dirs:
+    python -m benchmark.train_ppo aggregate study_dir=outputs/ppo_study out=results/ppo ereps=[dir,...]
 
-One iteration ("update") = one batch of num_envs x steps_per_env frames (whole episodes: every
-batch starts fresh episodes, `reset_at_each_iter`, and the cut at its end is a truncation that GAE
-bootstraps), then PPO epochs. Before each batch the env's seed is set to
-`rollout_seed(seed, update, 0)`, so episode k of update u gets the set-up seed of rollout k of
-update u and a resumed update repeats exactly the same seeds.
+One update = one batch of num_envs x steps_per_env frames (whole episodes: every batch starts
+fresh episodes, `reset_at_each_iter`, and the cut at its end is a truncation that GAE
+bootstraps), then PPO epochs on it. Updates are numbered 1..updates as in benchmark.train.
+Seeds are a function of (run seed, update, index) only: before update u's batch the env's seed is
+set to `rollout_seed(seed, u, 0)`, so the k-th episode started in update u has seed
+rollout_seed(seed, u, k) (sub-env b's first episode: k = b), and a resumed update repeats them
+exactly. The deterministic policy (mean action) is evaluated on `eval_rollouts` episodes with
+benchmark.train's evaluation seeds after update 0 (the initial policy: mean action 0, i.e. the
+reference in residual mode), every `eval_every` updates and after the last.
 
 Logged:
-  rollouts.jsonl  one line per episode: update, episode (index in the run), index (in the update),
-                  env, seed, duration (s juggled), steps, complete (ended by a drop or the time
-                  limit, not by the end of the batch), terminated, experience_seconds (simulated
-                  seconds of all envs up to the episode's end, cumulative over the run)
-  TensorBoard     losses/*, charts/mean_duration (complete episodes), charts/experience_seconds ...
-  checkpoints     one per update (networks, optimiser, counters, torch RNG state)
-  summary.json    algo, seed, rollouts_used, first_success_update, final_mean_duration,
-                  experience_seconds, + PPO details (eval of the deterministic policy etc.)
-Experience time is simulated robot motion: frames / control_hz over all envs, the axis shared
-with the episodic learners (whose experience is the sum of their rollouts' durations).
+  rollouts.jsonl  one line per episode: update, episode (index in the run), index (in the update,
+                  by end time), env, seed, duration (s juggled), steps, complete (ended by a drop
+                  or the time limit, not by the end of the batch), terminated, experience_seconds
+                  (simulated seconds of all envs up to the episode's end, cumulative over the run)
+  TensorBoard     losses/*, charts/mean_duration (complete episodes), charts/experience_seconds,
+                  eval/mean_policy_duration ...
+  checkpoints     one per update (networks, optimiser, counters, history, torch RNG state)
+  summary.json    algo, seed, rollouts_used (episodes), first_success_update (first evaluation in
+                  which every episode reached the time limit), final_mean_duration (last
+                  evaluation), experience_seconds, + eval_curve, train_curve, config
+  timing.json     wall clock (kept out of summary.json so that it is reproducible)
+Experience time is simulated robot motion: frames / control_hz summed over all envs, the axis
+shared with the episodic learners (whose experience is the sum of their rollouts' durations).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -301,6 +311,94 @@ def run(cfg, run_dir, log: RunLog) -> dict:
     return summary
 
 
+def _ereps_curve(run_dir: Path) -> dict:
+    """An episodic run's mean-policy evaluations against its cumulative experience (s)."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    exp = {0: 0.0}
+    for line in (run_dir / "rollouts.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        exp[r["update"]] = exp.get(r["update"], 0.0) + r["duration"]
+    cum, total = [], 0.0
+    for u in range(len(summary["mean_policy_duration_per_update"])):
+        total += exp.get(u, 0.0) if u > 0 else 0.0
+        cum.append(total)
+    return {"algo": summary["algo"], "seed": summary["seed"], "experience_seconds": summary["experience_seconds"],
+            "final_mean_duration": summary["final_mean_duration"],
+            "first_success_update": summary["first_success_update"],
+            "eval_curve": [{"update": u, "experience_seconds": e, "mean_duration": d}
+                           for u, (e, d) in enumerate(zip(cum, summary["mean_policy_duration_per_update"]))]}
+
+
+def _across_seeds(curves: list[list[dict]], key: str = "mean_duration") -> list[dict]:
+    """Mean / min / max over seeds of curves sampled at the same updates."""
+    by_update: dict[int, list[tuple[float, float]]] = {}
+    for c in curves:
+        for p in c:
+            if p.get(key) is not None:
+                by_update.setdefault(p["update"], []).append((p["experience_seconds"], p[key]))
+    out = []
+    for u in sorted(by_update):
+        e = np.array([x[0] for x in by_update[u]])
+        v = np.array([x[1] for x in by_update[u]])
+        out.append({"update": u, "experience_seconds": float(e.mean()), "seeds": int(v.size), key: float(v.mean()),
+                    f"min_{key}": float(v.min()), f"max_{key}": float(v.max())})
+    return out
+
+
+def aggregate(study_dir: str | Path, out_dir: str | Path, ereps_dirs: list[str | Path] = (),
+              command: str = "") -> dict:
+    """results/ppo/study.json (duration against experience time per mode, across seeds, beside
+    eREPS) and results/ppo/runs/<mode>_seed<k>.json (each run's summary) from finished run dirs."""
+    from benchmark.common import machine
+
+    study_dir, out_dir = Path(study_dir), Path(out_dir)
+    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    runs = []
+    for path in sorted(study_dir.glob("*/seed*/summary.json")):
+        s = json.loads(path.read_text())
+        timing = json.loads((path.parent / "timing.json").read_text()) if (path.parent / "timing.json").exists() else {}
+        s["wall_seconds"] = timing.get("wall_seconds_updates")
+        (out_dir / "runs" / f"{s['mode']}_seed{s['seed']}.json").write_text(json.dumps(s, indent=1) + "\n")
+        runs.append(s)
+    modes = {}
+    for mode in sorted({r["mode"] for r in runs}):
+        rs = [r for r in runs if r["mode"] == mode]
+        modes[mode] = {
+            "seeds": [r["seed"] for r in rs], "reference": rs[0]["reference"], "updates": rs[0]["updates"],
+            "experience_seconds_per_run": [r["experience_seconds"] for r in rs],
+            "final_mean_duration_per_seed": [r["final_mean_duration"] for r in rs],
+            "final_mean_duration": float(np.mean([r["final_mean_duration"] for r in rs])),
+            "first_success_update_per_seed": [r["first_success_update"] for r in rs],
+            "best_eval_mean_duration_per_seed": [max(e["mean_duration"] for e in r["eval_curve"]) for r in rs],
+            "initial_eval_mean_duration_per_seed": [r["eval_curve"][0]["mean_duration"] for r in rs],
+            "episodes_per_run": [r["rollouts_used"] for r in rs],
+            "wall_seconds_per_run": [r["wall_seconds"] for r in rs],
+            "eval_curve": _across_seeds([r["eval_curve"] for r in rs]),
+            "train_curve": _across_seeds([r["train_curve"] for r in rs]),
+        }
+    ereps = [_ereps_curve(Path(d)) for d in ereps_dirs]
+    doc = {
+        "command": command, "machine": machine(),
+        "what": ("PPO on the step env (envs.stepwise, 50 Hz, B = 32) in both action modes; eval_curve: the "
+                 "deterministic policy's mean juggling duration over eval_rollouts episodes (the runner's "
+                 "evaluation seeds) against simulated experience; train_curve: mean duration of the "
+                 "complete training episodes of each update. Episodes are cut at 10 s."),
+        "budget": {"experience_seconds_per_run": runs[0]["experience_seconds"] if runs else None,
+                   "thesis_ereps_experience_seconds": 56 * 60,
+                   "note": "10 x the thesis's 56 min of eREPS experience on the robot; the thesis protocol "
+                           "budget taken as 500 rollouts x 10 s would be 5000 s (10 x = 50000 s)"},
+        "modes": modes,
+        "ereps_reference": {
+            "runs": ereps,
+            "eval_curve": _across_seeds([e["eval_curve"] for e in ereps]) if ereps else [],
+            "experience_seconds_mean": float(np.mean([e["experience_seconds"] for e in ereps])) if ereps else None,
+            "final_mean_duration": float(np.mean([e["final_mean_duration"] for e in ereps])) if ereps else None,
+        },
+    }
+    (out_dir / "study.json").write_text(json.dumps(to_jsonable(doc), indent=1) + "\n")
+    return doc
+
+
 def _parse_overrides(argv: list[str]) -> dict:
     """key=value pairs (values parsed as YAML) into a nested dict; dotted keys nest."""
     import yaml
@@ -319,8 +417,19 @@ def _parse_overrides(argv: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """Standalone: python -m benchmark.train_ppo run_dir=DIR seed=0 updates=2 noise=default algo.mode=absolute"""
-    args = _parse_overrides(sys.argv[1:] if argv is None else argv)
+    """Standalone: python -m benchmark.train_ppo run_dir=DIR seed=0 updates=2 noise=default algo.mode=absolute
+    Study table: python -m benchmark.train_ppo aggregate study_dir=outputs/ppo_study out=results/ppo [ereps=[dir,...]]"""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "aggregate":
+        a = _parse_overrides(argv[1:])
+        ereps = a.get("ereps") or []
+        doc = aggregate(a.get("study_dir", "outputs/ppo_study"), a.get("out", "results/ppo"),
+                        ereps if isinstance(ereps, list) else [ereps],
+                        command="python -m benchmark.train_ppo " + " ".join(argv))
+        print(json.dumps({m: {k: v[k] for k in ("seeds", "final_mean_duration_per_seed", "first_success_update_per_seed")}
+                          for m, v in doc["modes"].items()}, indent=1))
+        return doc
+    args = _parse_overrides(argv)
     run_dir = args.pop("run_dir", None)
     if run_dir is None:
         raise ValueError("run_dir=DIR is required")
