@@ -66,6 +66,27 @@ def machine() -> dict[str, Any]:
             "load_average_at_start": list(os.getloadavg())}
 
 
+def code_version() -> dict[str, Any]:
+    """The commit, and whether envs/ algos/ benchmark/ differ from it (results depend on the model)."""
+    import hashlib
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    digest = hashlib.sha256()
+    for path in sorted((repo / "envs").rglob("*.py")) + sorted((repo / "envs").rglob("*.json")):
+        digest.update(path.read_bytes())
+    return {"commit": git("rev-parse", "HEAD"),
+            "uncommitted_changes": git("status", "--porcelain", "--", "envs", "algos", "benchmark").splitlines(),
+            "envs_sha256": digest.hexdigest()}
+
+
 def _median(values: list[float]) -> float | None:
     return float(statistics.median(values)) if values else None
 
@@ -73,13 +94,16 @@ def _median(values: list[float]) -> float | None:
 def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Per-learner figures over its seeds (see the module docstring)."""
     n = len(runs)
+    failed = [r for r in runs if r.get("error")]
+    ok = [r for r in runs if not r.get("error")] or [{"rollouts_used": None, "eval_rollouts_used": None}]
     to_first = [r["rollouts_to_first_success"] for r in runs if r["rollouts_to_first_success"] is not None]
     all_first = sorted(r["rollouts_to_first_success"] if r["rollouts_to_first_success"] is not None
                        else float("inf") for r in runs)
     med_all = statistics.median(all_first) if all_first else None
-    walls = [r["wall_seconds"] for r in runs]
-    final = [r["final_mean_duration"] for r in runs]
-    last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs]
+    walls = [r["wall_seconds"] for r in runs if r["wall_seconds"] is not None]
+    final = [r["final_mean_duration"] for r in runs if r["final_mean_duration"] is not None]
+    last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs
+                     if r["last_update_mean_rollout_duration"] is not None]
     return {
         "seeds": [r["seed"] for r in runs],
         "n_seeds": n,
@@ -88,15 +112,30 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "median_rollouts_to_first_success": _median(to_first),
         "median_rollouts_to_first_success_all": None if med_all in (None, float("inf")) else float(med_all),
         "final_mean_duration_median": _median(final),
-        "final_mean_duration_mean": sum(final) / n,
-        "final_mean_duration_per_seed": final,
-        "last_update_mean_rollout_duration_mean": sum(last_rollouts) / n,
-        "rollouts_used": runs[0]["rollouts_used"],
-        "eval_rollouts_used": runs[0]["eval_rollouts_used"],
+        "final_mean_duration_mean": sum(final) / len(final) if final else None,
+        "final_mean_duration_per_seed": [r["final_mean_duration"] for r in runs],
+        "last_update_mean_rollout_duration_mean": sum(last_rollouts) / len(last_rollouts) if last_rollouts else None,
+        "rollouts_used": ok[0]["rollouts_used"],
+        "eval_rollouts_used": ok[0]["eval_rollouts_used"],
         "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
-        "wall_seconds_per_run_mean": sum(walls) / n,
-        "wall_seconds_per_run_max": max(walls),
+        "wall_seconds_per_run_mean": sum(walls) / len(walls) if walls else None,
+        "wall_seconds_per_run_max": max(walls) if walls else None,
+        "failed_runs": [{"seed": r["seed"], "error": r["error"], "failed_in_update": r["failed_in_update"]}
+                        for r in failed],
     }
+
+
+def _failed_run(algo: str, seed: int, run_dir: Path, exc: Exception) -> dict[str, Any]:
+    """A run that raised: counted as not successful; the error and the update it reached are kept."""
+    records = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()] \
+        if (run_dir / "rollouts.jsonl").exists() else []
+    timing = {"wall_seconds": None, "num_threads": None}
+    return {"algo": algo, "seed": seed, "error": f"{type(exc).__name__}: {exc}",
+            "failed_in_update": max((r["update"] for r in records), default=0),
+            "first_success_update": None, "rollouts_to_first_success": None, "final_success": False,
+            "final_mean_duration": None, "rollouts_used": len(records), "eval_rollouts_used": None,
+            "experience_seconds": sum(r["duration"] for r in records),
+            "last_update_mean_rollout_duration": None, "algo_config": None, **timing}
 
 
 def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[str, Any]:
@@ -111,12 +150,18 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
         with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
             cfg = compose("train", overrides=[f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
         run_dir.mkdir(parents=True)
-        train.run_training(cfg, run_dir)
+        (run_dir / "code.json").write_text(json.dumps(code_version()))
+        try:
+            train.run_training(cfg, run_dir)
+        except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
+            return _failed_run(algo, seed, run_dir, exc)
         marker.write_text(json.dumps(overrides))
     summary = json.loads(summary_path.read_text())
     timing = json.loads((run_dir / "timing.json").read_text())
     last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
     last = [r["duration"] for r in last if r["update"] == summary["updates"]]
+    code = run_dir / "code.json"
+    summary["code"] = json.loads(code.read_text()) if code.exists() else None
     summary["wall_seconds"] = timing["wall_seconds_this_process"]
     summary["num_threads"] = timing["num_threads"]
     summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
@@ -148,7 +193,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     study: dict[str, Any] = {
         "command": "python -m benchmark.study " + " ".join(sys.argv[1:] if argv is None else
                                                              [*argv, *(["--", *overrides] if overrides else [])]),
-        "overrides": overrides, "note": args.note, "machine": machine(),
+        "overrides": overrides, "note": args.note, "machine": machine(), "code": code_version(),
         "protocol": None, "algos": {},
     }
     for algo in args.algos:
@@ -159,12 +204,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             dest = per_run_dir / algo / f"seed{seed}.json"
             dest.parent.mkdir(parents=True, exist_ok=True)
             dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+            if s.get("error"):
+                print(f"{algo} seed {seed}: FAILED in update {s['failed_in_update']}: {s['error']}", flush=True)
+                continue
             print(f"{algo} seed {seed}: first_success_update {s['first_success_update']}, final mean "
                   f"{s['final_mean_duration']:.2f} s (success {s['final_success']}), last-update rollouts "
                   f"{s['last_update_mean_rollout_duration']:.2f} s, {s['wall_seconds']:.1f} s wall", flush=True)
-        study["algos"][algo] = {"config": runs[0]["algo_config"], **aggregate(runs)}
-        if study["protocol"] is None:
-            r = runs[0]
+        good = [r for r in runs if not r.get("error")]
+        study["algos"][algo] = {"config": good[0]["algo_config"] if good else None, **aggregate(runs)}
+        if study["protocol"] is None and good:
+            r = good[0]
             study["protocol"] = {k: r[k] for k in ("updates", "rollouts_per_update", "eval_rollouts", "init",
                                                    "time_limit", "init_policy", "noise")}
         args.out.parent.mkdir(parents=True, exist_ok=True)
