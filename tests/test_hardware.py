@@ -426,3 +426,30 @@ def test_server_command_line_builds_from_hydra_config(tmp_path):
             build_server(compose("server", overrides=[f"store_dir={tmp_path}", "+safety.speed=3"]))
     assert P.PROTOCOL_VERSION == 1 and threading.active_count() >= 1
     assert Path(DATA / "README.md").exists()
+
+
+def test_go_home_is_a_checked_slow_move_and_validate_reports_the_move(tmp_path):
+    srv = make_server(tmp_path, initial_q=[0.2, 1.0, 0.0, 1.1])
+    try:
+        rep = raw_call(address(srv), "validate", params=expert().tolist(), time_limit=1.0)
+        assert rep["status"] == "ok" and rep["result"]["move_to_start"] is True and rep["result"]["n_steps"] == 500
+        assert srv.backend.moves == 0  # validate never moves
+        rep = raw_call(address(srv), "go_home")
+        assert rep["status"] == "ok" and srv.backend.moves == 1 and srv.backend.executions == 0
+        np.testing.assert_allclose(rep["result"]["q"], [-0.10, 1.20, 0.0, 1.25])
+    finally:
+        srv.stop()
+
+
+def test_twin_reports_a_120hz_mocap_duration_beside_the_500hz_one(tmp_path):
+    backend = SimBackend(task_cfg=task_config(noise="default", time_limit=1.5), mocap_rate=120.0)
+    srv = WamServer(backend, SafetyChecker(), tmp_path / "store", bind="tcp://127.0.0.1:*", pub_bind=None,
+                    max_time_limit=1.5).start()
+    try:
+        for seed in (1, 2):
+            res = raw_call(address(srv), "execute", rollout_id=f"m:{seed}", params=expert().tolist(), seed=seed)["result"]
+            m = res["metrics"]
+            assert m["duration"] == m["sim_duration"]  # the reward: 500 Hz frames, exactly the simulator's
+            assert abs(m["duration_mocap"] - m["duration"]) <= 1 / 120 + 1e-9
+    finally:
+        srv.stop()

@@ -263,8 +263,14 @@ def test_abort_stops_the_rollout_and_it_can_run_again(tmp_path):
         t.join(10)
         assert isinstance(out.get("error"), RolloutAborted)
         assert count(events(tmp_path), "aborted") == 1 and count(events(tmp_path), "completed") == 0
+        # a retry of the aborted id gets the same answer, it does not run again
+        rid = next(e["rollout_id"] for e in events(tmp_path) if e["event"] == "aborted")
+        rep = raw_call(address(srv), "execute", rollout_id=rid, params=expert().tolist(), seed=3, time_limit=1.5)
+        assert rep["status"] == "aborted" and srv.backend.executions == 1
+        # the run goes on (e.g. resumed) with the next attempt of the same params and seed
         srv.backend.realtime_factor = 0.0
         assert env.evaluate(expert(), 1, seed=3)["duration"][0] == sim_duration(expert(), 3, 1.5)
+        assert srv.backend.executions == 2
         env.close()
     finally:
         srv.stop()

@@ -214,18 +214,26 @@ class WamEpisodicEnv(EnvBase):
                 raise SafetyRejected(f"batch element {i} (client-side check)", r.to_dict()) from None
 
     def _rollout(self, kind: str, theta: np.ndarray, seed: int, time_limit: float) -> dict:
+        """One rollout's metrics: attempts 0, 1, ... until one is valid. A corrupted attempt is
+        repeated up to max_corrupted_repeats times; an attempt aborted in an earlier run (found
+        in the journal) is skipped, so a resumed run does not replay the abort."""
         digest = P.params_digest(theta, seed, time_limit)
         reasons_seen = []
-        for attempt in range(self.max_corrupted_repeats + 1):
+        attempt = 0
+        while True:
             rid = P.rollout_id(self.run_id, kind, seed, digest, attempt)
             rec = self.journal.get(rid)
             if rec is None:
                 rec = self._execute(rid, digest, theta, seed, time_limit, attempt)
+            attempt += 1
             if rec["status"] == "ok":
                 return rec["metrics"]
-            reasons_seen.append(f"attempt {attempt}: {'; '.join(rec['reasons'])}")
-        raise CorruptedTooOften(f"rollout seed {seed} stayed corrupted after {self.max_corrupted_repeats} repeats "
-                                f"with the same params: {' | '.join(reasons_seen)}")
+            if rec["status"] == "aborted":
+                continue
+            reasons_seen.append(f"attempt {attempt - 1}: {'; '.join(rec['reasons'])}")
+            if len(reasons_seen) > self.max_corrupted_repeats:
+                raise CorruptedTooOften(f"rollout seed {seed} stayed corrupted after {self.max_corrupted_repeats} "
+                                        f"repeats with the same params: {' | '.join(reasons_seen)}")
 
     def _execute(self, rid: str, digest: str, theta, seed: int, time_limit: float, attempt: int) -> dict:
         self.operator.confirm_reset(rid, attempt)
@@ -240,6 +248,8 @@ class WamEpisodicEnv(EnvBase):
             self.journal.note(event="rejected", rollout_id=rid, **(rep.get("error") or {}))
             raise SafetyRejected(f"rollout {rid} (server)", rep.get("error") or {})
         if status in ("aborted", "operator_abort"):
+            self.journal.put({"rollout_id": rid, "digest": digest, "seed": seed, "attempt": attempt,
+                              "status": "aborted", "reasons": [status], "metrics": None})
             self.journal.note(event=status, rollout_id=rid, **{k: v for k, v in res.items() if k == "during"})
             raise RolloutAborted(f"rollout {rid} was {status.replace('_', ' ')}ed on the robot side")
         if status not in ("ok", "corrupted"):

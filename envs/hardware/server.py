@@ -85,6 +85,10 @@ class WamServer:
         self.port = None
         self.pub_port = None
         self.refused_keys: list[str] = []
+        # outcomes that are not stored (aborted, rejected at the start, backend failure): a retry of
+        # the same id within `final_reply_ttl` s gets the same reply instead of running again
+        self._final: dict[str, tuple[float, str | None, dict]] = {}
+        self.final_reply_ttl = 300.0
 
     # ------------------------------------------------------------------ security
     def _check_security(self) -> bool:
@@ -286,6 +290,10 @@ class WamServer:
             log.info("execute %s: stored result returned, not executed again", rid)
             self.store.event("replayed", rid)
             return P.reply(req_id, stored["status"], {**stored["result"], "replayed": True})
+        fin = self._final.get(rid)
+        if fin is not None and time.monotonic() - fin[0] < self.final_reply_ttl and fin[1] == digest:
+            log.info("execute %s: a retry after its %s outcome, not executed again", rid, fin[2]["status"])
+            return {**fin[2], "id": req_id}
         cur = self._current
         if cur is not None:
             if cur["key"] == rid and cur["digest"] == digest:
@@ -338,6 +346,8 @@ class WamServer:
                 rep = P.reply(None, "error", error={"code": "backend", "message": f"{type(e).__name__}: {e}"})
             finally:
                 self._set_state("idle", None)
+            if kind == "execute" and rep["status"] not in ("ok", "corrupted"):
+                self._final[cur["key"]] = (time.monotonic(), cur["digest"], rep)
             self._current = None
             self._done.put((cur["waiters"], rep))
 
