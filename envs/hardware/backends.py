@@ -61,6 +61,10 @@ class Backend:
                 abort: threading.Event) -> dict:
         raise NotImplementedError
 
+    def last_joints(self) -> np.ndarray:
+        """The joints as last measured, for status and heartbeat (must not call the robot while it moves)."""
+        return self.measured_joints()
+
     def info(self) -> dict:
         return {"backend": self.name}
 
@@ -302,7 +306,12 @@ class WamBackend(Backend):
         q = np.asarray(self.controller.joint_positions(), dtype=np.float64)
         if q.shape != (4,) or not np.all(np.isfinite(q)):
             raise RuntimeError(f"controller.joint_positions() returned {q!r}, not 4 finite numbers")
+        self._q_last = q.copy()
         return q
+
+    def last_joints(self) -> np.ndarray:
+        q = getattr(self, "_q_last", None)
+        return np.full(4, np.nan) if q is None else q.copy()
 
     def _run(self, traj: CheckedTrajectory, abort: threading.Event, on_start=lambda: None) -> dict:
         traj.verify()

@@ -71,8 +71,8 @@ class WamEpisodicEnv(EnvBase):
         operator: terminal | scripted | auto; operator_script (list), operator_script_file;
             operator_review: ask after each rollout whether to mark it corrupted.
         journal_dir: where results are journaled (default ./wam_journal); run_id: the prefix of
-            rollout ids (default: derived from the journal's absolute path, so a resumed run in
-            the same directory gets the same ids).
+            rollout ids (default: derived from the journal's path when it is made, then kept in
+            the journal, so a resumed run gets the same ids).
         max_corrupted_repeats: repeats of a corrupted rollout with the same params.
         safety: SafetyConfig overrides for the client-side checks (the server has its own).
     """
@@ -101,7 +101,12 @@ class WamEpisodicEnv(EnvBase):
         self.max_corrupted_repeats = max_corrupted_repeats
         self.operator_review = bool(operator_review)
         self.journal = ClientJournal(journal_dir or "wam_journal")
-        self.run_id = run_id or "r" + hashlib.sha256(str(Path(self.journal.root).resolve()).encode()).hexdigest()[:10]
+        # the journal keeps its run id, so a resumed run gets the same rollout ids even if its
+        # directory moved; an explicit run_id must match the journal's
+        derived = "r" + hashlib.sha256(str(Path(self.journal.root).resolve()).encode()).hexdigest()[:10]
+        self.run_id = self.journal.run_id(run_id or derived)
+        if run_id and self.run_id != run_id:
+            raise ValueError(f"run_id '{run_id}' differs from the journal's '{self.run_id}' in {self.journal.root}")
         self.client = WamClient(address, request_timeout=request_timeout, retries=retries,
                                 server_public_key=server_public_key, client_secret_key=client_secret_key)
         self.executed = 0  # rollouts this env had the server execute (not from the journal or store)

@@ -64,7 +64,8 @@ def read_lines(path: Path) -> list[dict]:
 
 
 def _fname(rollout_id: str) -> str:
-    return rollout_id.replace(":", "__").replace("/", "_") + ".msgpack"
+    # ids match [A-Za-z0-9._:-]: '~' never occurs in one, so this map is one-to-one
+    return rollout_id.replace(":", "~") + ".msgpack"
 
 
 class RolloutStore:
@@ -130,6 +131,14 @@ class ClientJournal:
     def note(self, **info) -> None:
         """A line that is not a result (operator answers, corrupted repeats, reasons)."""
         append_line(self.root / "events.jsonl", {"wall_time": time.time(), **info})
+
+    def run_id(self, default: str) -> str:
+        """The run id kept with this journal: `default` the first time, the stored one after."""
+        f = self.root / "run_id"
+        if f.exists():
+            return f.read_text().strip()
+        write_durable(f, default.encode())
+        return default
 
     def __len__(self) -> int:
         return len(self._records)

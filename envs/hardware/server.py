@@ -152,6 +152,7 @@ class WamServer:
             self._secure(pub)
             pub.bind(self.pub_bind)
             self.pub_port = _port(pub)
+        self.backend.measured_joints()  # a first measurement for status and heartbeat, before the worker runs
         worker = threading.Thread(target=self._worker, name="wam-worker", daemon=True)
         worker.start()
         log.info("WAM server %s (backend %s, protocol v%d) on %s, heartbeat on %s, CURVE %s",
@@ -196,7 +197,7 @@ class WamServer:
         with self._state_lock:
             st = dict(self._state)
         try:
-            q = self.backend.measured_joints().tolist()
+            q = self.backend.last_joints().tolist()
         except Exception:
             q = None
         return {"v": P.PROTOCOL_VERSION, "seq": seq, "time": time.time(), "server_id": self.server_id,
@@ -245,7 +246,7 @@ class WamServer:
         with self._state_lock:
             st = dict(self._state)
         return P.reply(req_id, "ok", {"protocol_version": P.PROTOCOL_VERSION, "server_id": self.server_id,
-                                      "q": self.backend.measured_joints().tolist(), **st, **self.backend.info(),
+                                      "q": self.backend.last_joints().tolist(), **st, **self.backend.info(),
                                       "max_time_limit": self.max_time_limit,
                                       "reward_threshold": self.reward_threshold,
                                       "completed": len(self.store.completed_ids()),
@@ -271,7 +272,7 @@ class WamServer:
             traj = self.checker.check_rollout(args["params"], tl)
         except Rejection as r:
             return P.reply(req_id, "rejected", error=r.to_dict())
-        q = self.backend.measured_joints()
+        q = self.backend.last_joints()
         move = self.checker.start_mismatch(q, traj) is not None
         return P.reply(req_id, "ok", {"report": traj.report, "n_steps": traj.n_steps, "move_to_start": move})
 
@@ -317,13 +318,9 @@ class WamServer:
     def _call_go_home(self, identity, req_id, args) -> dict | None:
         if self._current is not None:
             return P.reply(req_id, "busy", error={"code": "busy", "message": f"executing {self._current['key']}"})
-        try:
-            move = self.checker.check_move(self.backend.measured_joints(), self.home_q)
-        except Rejection as r:
-            return P.reply(req_id, "rejected", error=r.to_dict())
         self._abort.clear()
         self._current = {"key": "go_home", "digest": None, "waiters": [(identity, req_id)]}
-        self._jobs.put(("go_home", self._current, move, None, None))
+        self._jobs.put(("go_home", self._current, None, None, None))  # planned and checked by the worker
         return None
 
     # ------------------------------------------------------------------ the worker
@@ -351,7 +348,12 @@ class WamServer:
             self._current = None
             self._done.put((cur["waiters"], rep))
 
-    def _run_go_home(self, move) -> dict:
+    def _run_go_home(self, _unused) -> dict:
+        # only the worker talks to the robot: measure, plan, check, move
+        try:
+            move = self.checker.check_move(self.backend.measured_joints(), self.home_q)
+        except Rejection as r:
+            return P.reply(None, "rejected", error=r.to_dict())
         self._set_state("moving", "go_home")
         try:
             self.backend.move(move, self._abort)
