@@ -453,3 +453,11 @@ def test_twin_reports_a_120hz_mocap_duration_beside_the_500hz_one(tmp_path):
             assert abs(m["duration_mocap"] - m["duration"]) <= 1 / 120 + 1e-9
     finally:
         srv.stop()
+
+
+def test_twin_study_command_reports_equality():
+    from envs.hardware.twin import measure
+
+    res = measure(3, 0.6, "default", seed=1)
+    assert res["all_equal"] and res["max_abs_duration_difference"] == 0.0
+    assert res["wall_seconds_per_rollout_wam"] > 0 and res["stored_reply_bytes_per_rollout"] > 1000
