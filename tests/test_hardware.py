@@ -392,8 +392,9 @@ def test_wam_backend_fails_closed_until_configured_and_runs_a_lab_controller(tmp
     replay = ReplaySource(DATA / "ok.jsonl")
     replay._clock = 12.5  # the mocap clock reads 12.5 s when the trajectory starts
     ctrl = PerfectTracker()
-    srv = WamServer(WamBackend(ctrl, replay, task_cfg=task_config(time_limit=2.0)), SafetyChecker(),
-                    tmp_path / "store", bind="tcp://127.0.0.1:*", pub_bind=None, max_time_limit=2.0).start()
+    srv = WamServer(WamBackend(ctrl, replay, task_cfg=task_config(time_limit=2.0), release_timeout=None),
+                    SafetyChecker(), tmp_path / "store", bind="tcp://127.0.0.1:*", pub_bind=None,
+                    max_time_limit=2.0).start()
     try:
         rep = raw_call(address(srv), "execute", rollout_id="w:0", params=expert().tolist(), seed=1, time_limit=2.0)
         assert rep["status"] == "ok", rep
@@ -404,6 +405,39 @@ def test_wam_backend_fails_closed_until_configured_and_runs_a_lab_controller(tmp
         np.testing.assert_array_equal(res["logs"]["q"], SafetyChecker().check_rollout(expert(), 2.0).q)
         rep = raw_call(address(srv), "execute", rollout_id="w:1", params=_velocity_theta().tolist(), seed=1)
         assert rep["status"] == "rejected" and ctrl.runs == 1
+    finally:
+        srv.stop()
+
+
+def test_wam_backend_starts_at_the_detected_release_and_never_moves_without_one(tmp_path):
+    ctrl = PerfectTracker()
+    replay = ReplaySource(DATA / "ok.jsonl")
+    replay._clock = 12.0  # streaming from before the recording's start
+    be = WamBackend(ctrl, replay, task_cfg=task_config(time_limit=2.0), release_timeout=1.0)
+    srv = WamServer(be, SafetyChecker(), tmp_path / "a", bind="tcp://127.0.0.1:*", pub_bind=None,
+                    max_time_limit=2.0).start()
+    try:
+        res = raw_call(address(srv), "execute", rollout_id="r:0", params=expert().tolist(), seed=1)["result"]
+        # the first frames already show the ball falling: the episode starts two frames in
+        assert 2.0 - 3 / 120 < res["duration"] < 2.0 and ctrl.runs == 1
+    finally:
+        srv.stop()
+    # a launcher that did not release: ball 2 hangs still, the arm never moves, the attempt is corrupted
+    lines = [json.loads(x) for x in (DATA / "ok.jsonl").read_text().splitlines()]
+    for r in lines:
+        r["pos"][1] = lines[0]["pos"][1]
+    stuck = tmp_path / "stuck.jsonl"
+    stuck.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    replay = ReplaySource(stuck)
+    replay._clock = 12.0
+    ctrl = PerfectTracker()  # at the start pose: no move to the start needed
+    srv = WamServer(WamBackend(ctrl, replay, task_cfg=task_config(time_limit=2.0), release_timeout=0.3),
+                    SafetyChecker(), tmp_path / "b", bind="tcp://127.0.0.1:*", pub_bind=None,
+                    max_time_limit=2.0).start()
+    try:
+        rep = raw_call(address(srv), "execute", rollout_id="r:1", params=expert().tolist(), seed=1)
+        assert rep["status"] == "corrupted" and rep["result"]["reasons"][0].startswith("release_not_detected")
+        assert rep["result"]["duration"] == 0.0 and ctrl.runs == 0
     finally:
         srv.stop()
 

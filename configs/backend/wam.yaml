@@ -4,6 +4,8 @@ name: wam
 controller: null        # "<module>:<Class>", a subclass of envs.hardware.backends.WamController
 controller_args: {}     # keyword arguments of that class
 time_limit: 130.0       # s: the longest rollout a client may ask for (thesis evaluation: 120 s)
+release_timeout: 30.0   # s: wait this long for the mocap to see the launcher ball fall (it starts the rollout)
+release_drop: 0.02      # m it must fall to count as released
 noise: none             # not used on the robot (its noise is reality); kept for the status reply
 tracking:
   source: natnet        # natnet (OptiTrack Motive) | replay (recorded frames) | none

@@ -44,6 +44,10 @@ class OperatorStopped(Aborted):
     """The operator at the robot stopped the rollout (a lab's controller raises it on its stop button)."""
 
 
+class ReleaseNotDetected(RuntimeError):
+    """The launcher ball was not seen falling in time: the rollout did not start, nothing moved."""
+
+
 class NotConfigured(RuntimeError):
     """The backend cannot run (fails closed): the message says what to configure."""
 
@@ -278,12 +282,19 @@ def load_controller(spec: str | None, **kwargs) -> WamController:
 
 
 class WamBackend(Backend):
-    """The real robot: the lab's WamController for the arm, a FrameSource for the balls."""
+    """The real robot: the lab's WamController for the arm, a FrameSource for the balls.
+
+    With `release_timeout` set, a rollout starts when the mocap sees the launcher ball (ball 2)
+    fall by `release_drop` ([thesis] 5.4: the detected release starts the episode); if it is
+    not seen within `release_timeout` s the arm does not move and the attempt is corrupted
+    (release_not_detected).
+    """
 
     name = "wam"
 
     def __init__(self, controller: WamController | None, tracking: FrameSource | None,
-                 model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None):
+                 model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
+                 release_timeout: float | None = 30.0, release_drop: float = 0.02):
         if controller is None:
             load_controller(None)
         if tracking is None:
@@ -297,10 +308,32 @@ class WamBackend(Backend):
         self._data = mujoco.MjData(self.model)
         self.executions = 0
         self.moves = 0
+        if release_timeout is not None and not release_timeout > 0:
+            raise ValueError(f"backend.release_timeout must be > 0 s or null, got {release_timeout}")
+        self.release_timeout, self.release_drop = release_timeout, float(release_drop)
 
     def info(self) -> dict:
         return {"backend": self.name, "executions": self.executions, "moves": self.moves,
                 "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
+
+    def _wait_for_release(self, abort: threading.Event) -> None:
+        if self.release_timeout is None:
+            return
+        deadline = time.monotonic() + self.release_timeout
+        z0 = None
+        while time.monotonic() < deadline:
+            if abort.is_set():
+                raise Aborted("aborted while waiting for the release")
+            frame = self.tracking.latest()
+            if frame is not None and frame[2][1]:
+                z = float(frame[1][1, 2])
+                z0 = z if z0 is None else max(z0, z)
+                if z0 - z >= self.release_drop:
+                    return
+            else:
+                time.sleep(0.001)
+        raise ReleaseNotDetected(f"the launcher ball was not seen falling by {self.release_drop} m within "
+                                 f"{self.release_timeout} s")
 
     def measured_joints(self) -> np.ndarray:
         q = np.asarray(self.controller.joint_positions(), dtype=np.float64)
@@ -333,6 +366,7 @@ class WamBackend(Backend):
         t0 = []
         self.tracking.start()
         try:
+            self._wait_for_release(abort)  # raises before anything moves
             logs = self._run(traj, abort, on_start=lambda: t0.append(self.tracking.now()))
         finally:
             track = self.tracking.stop()

@@ -26,7 +26,7 @@ import numpy as np
 import zmq
 
 from envs.hardware import protocol as P
-from envs.hardware.backends import Aborted, Backend, OperatorStopped
+from envs.hardware.backends import Aborted, Backend, OperatorStopped, ReleaseNotDetected
 from envs.hardware.journal import RolloutStore
 from envs.hardware.keys import is_loopback, load_allow_list, load_secret
 from envs.hardware.safety import Rejection, SafetyChecker
@@ -395,6 +395,13 @@ class WamServer:
         t_wall = time.time()
         try:
             meas = self.backend.execute(traj, seed, tl, self._abort)
+        except ReleaseNotDetected as e:
+            # nothing moved: a corrupted attempt with no measurement, repeated by the client
+            empty = {"t": np.zeros(0), "pos": np.zeros((0, 2, 3)), "valid": np.zeros((0, 2), bool),
+                     "frame": np.zeros(0, np.int64)}
+            meas = {"logs": {k: np.zeros((0, 4)) if k != "t" else np.zeros(0) for k in ("t", "q", "qd", "tau")},
+                    "mocap": empty, "metrics": {"catches": 0, "peak_acc_g": 0.0, "torque_limit_fraction": 0.0},
+                    "reasons": [f"release_not_detected: {e}"]}
         except OperatorStopped:
             store.event("aborted", rid, during="rollout", by="operator")
             return P.reply(None, "operator_abort", {"rollout_id": rid, "during": "rollout"})
@@ -403,7 +410,7 @@ class WamServer:
             return P.reply(None, "aborted", {"rollout_id": rid, "during": "rollout"})
         track = Track.from_dict(meas["mocap"])
         duration = juggling_duration(track, self.reward_threshold, tl)
-        reasons = corruption_reasons(track, duration, tl, self.tracking_cfg)
+        reasons = meas.get("reasons") or corruption_reasons(track, duration, tl, self.tracking_cfg)
         status = "corrupted" if reasons else "ok"
         metrics = {**meas["metrics"], "duration": duration, "clips": 0}
         if "mocap_subsampled" in meas:
@@ -453,7 +460,8 @@ def build_server(cfg) -> WamServer:
                              inject=b.pop("inject", None))
     elif name == "wam":
         controller = load_controller(b.pop("controller", None), **(b.pop("controller_args", None) or {}))
-        backend = WamBackend(controller, make_tracking(b.pop("tracking", None)), model_cfg, task_cfg)
+        backend = WamBackend(controller, make_tracking(b.pop("tracking", None)), model_cfg, task_cfg,
+                             release_timeout=b.pop("release_timeout", 30.0), release_drop=b.pop("release_drop", 0.02))
     else:
         raise ValueError(f"backend.name must be sim or wam, got {name!r}")
     b.pop("tracking", None)

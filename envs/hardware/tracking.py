@@ -133,6 +133,10 @@ class FrameSource:
     def now(self) -> float:
         raise NotImplementedError
 
+    def latest(self):
+        """The newest frame (t, pos [2, 3], valid [2]) or None (used to detect the release)."""
+        raise NotImplementedError
+
     def close(self) -> None:
         pass
 
@@ -182,12 +186,18 @@ class NatNetSource(FrameSource):
         rec = frame_from_natnet(frame, self.ball_ids)
         with self._lock:
             self._last_t = rec[0]
+            self._last = rec
             if self._frames is not None:
                 self._frames.append(rec)
 
     def now(self) -> float:
         with self._lock:
             return self._last_t
+
+    def latest(self):
+        with self._lock:
+            rec = getattr(self, "_last", None)
+        return None if rec is None else (rec[0], rec[2], rec[3])
 
     def start(self) -> None:
         with self._lock:
@@ -233,6 +243,14 @@ class ReplaySource(FrameSource):
 
     def advance(self, seconds: float) -> None:
         self._clock += seconds
+
+    def latest(self):
+        """Plays the file as a stream: each call returns the next frame and moves the clock to it."""
+        i = int(np.searchsorted(self.track.t, self._clock, side="right"))
+        if i >= self.track.t.size:
+            return None
+        self._clock = float(self.track.t[i])
+        return self._clock, self.track.pos[i], self.track.valid[i]
 
     def start(self) -> None:
         self._start = self._clock
