@@ -259,10 +259,12 @@ class EREPS(EpisodicLearner):
         rank = int((evals > tol).sum())
         chol, info = torch.linalg.cholesky_ex(cov)
         if rank < self.dim or int(info) != 0:
+            cause = ("tied or binary returns pushed eta to its bound and zeroed the weights of all but "
+                     "the best samples" if eta <= self.config.eta_min * (1 + 1e-9) else
+                     f"the KL bound epsilon = {self.config.epsilon} leaves too few effective samples")
             raise CovarianceCollapseError(
                 f"eREPS (variant='thesis'): the fitted covariance is singular (numerical rank {rank} "
                 f"of {self.dim}, effective sample size {ess:.2f}, eta {eta:.3g}); a full covariance "
-                f"needs ESS > d = {self.dim}, and tied or binary returns push eta to its bound and "
-                "zero the weights of all but the best samples. Use variant='robust' (shrinkage and "
+                f"needs ESS > d = {self.dim}, and {cause}. Use variant='robust' (shrinkage and "
                 "an eigenvalue floor), a larger popsize or a smaller epsilon.")
         return chol
