@@ -142,8 +142,11 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     """One benchmark.train run (or the summary of a finished one in run_dir)."""
     summary_path = run_dir / "summary.json"
     marker = run_dir / "study_overrides.json"
-    if summary_path.exists() and (not marker.exists() or json.loads(marker.read_text()) != overrides):
-        summary_path.unlink()  # made with other overrides: run it again
+    code = run_dir / "code.json"
+    stale = (not marker.exists() or json.loads(marker.read_text()) != overrides or not code.exists()
+             or json.loads(code.read_text())["envs_sha256"] != code_version()["envs_sha256"])
+    if summary_path.exists() and stale:
+        summary_path.unlink()  # made with other overrides or another model: run it again
     if not summary_path.exists():
         if run_dir.exists():
             shutil.rmtree(run_dir)  # an unfinished run: start it again (its seeds make it identical)
@@ -160,7 +163,6 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     timing = json.loads((run_dir / "timing.json").read_text())
     last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
     last = [r["duration"] for r in last if r["update"] == summary["updates"]]
-    code = run_dir / "code.json"
     summary["code"] = json.loads(code.read_text()) if code.exists() else None
     summary["wall_seconds"] = timing["wall_seconds_this_process"]
     summary["num_threads"] = timing["num_threads"]
