@@ -105,6 +105,18 @@ class ControllerConfig:
     gravity_compensation: bool = True
 
 
+# [thesis] 5.2: the balls are sand-filled and do not bounce. [ours] The source model's direct
+# contact parameters (ball (-160000, -200), funnel (-16000, -300), floor (-16000, -200), mixed
+# by MuJoCo as averages) are underdamped (damping ratio 0.34-0.42): a ball dropped 1 m onto the
+# floor rebounds 0.145 m. Direct damping large enough for critical damping (b > 2 sqrt(k) ~ 600)
+# is beyond what the 2 ms Euler step keeps stable (b dt > 1: measured, b = 1000 made a 1 m drop
+# rebound 2.5 m). So every ball contact uses MuJoCo's (time constant, damping ratio) form with a
+# damping ratio of 1 (critical: no bounce) and the shortest stable time constant, 2 dt = 4 ms
+# (stiffness ~ 1 / (0.95 * 0.004)^2 = 69000 per unit mass, close to the source's mixed 88000).
+# tests/test_simulation.py checks the rebound.
+NON_BOUNCING_SOLREF: tuple[float, float] = (0.004, 1.0)
+
+
 @dataclass(frozen=True)
 class FunnelConfig:
     """Funnel end effector ([thesis] 5.2, geometry [facts] 'End effector and balls')."""
@@ -116,18 +128,20 @@ class FunnelConfig:
     rim_height: float = 0.1179
     # [facts] the source builds the cone from 36 convex pieces at 10 deg steps; [ours] 36 box
     # panels, each wider than its share of the rim circumference (overlap factor), so no gap
-    # exists anywhere between neighbours (tests/test_model.py checks the ring closes)
+    # exists anywhere between neighbours (tests/test_simulation.py drops balls on every seam)
     n_panels: int = 36
     panel_overlap: float = 1.25
     # [ours] collision panels are thick and grow outwards from the cone surface, so a ball
     # arriving at 8 m/s (about 16 mm per 2 ms step) cannot tunnel through a wall
     panel_thickness: float = 0.03
-    # [facts] source funnel contact solref (-16000, -300) (direct stiffness, damping)
-    solref: tuple[float, float] = (-16000.0, -300.0)
+    # contact (time constant s, damping ratio): see NON_BOUNCING_SOLREF. [facts] the source's
+    # direct (stiffness, damping) is (-16000, -300)
+    solref: tuple[float, float] = NON_BOUNCING_SOLREF
     # [mr] sets no friction on the funnel, so MuJoCo's default (1, 0.005, 0.0001) applies; a
     # contact takes the larger of its two geoms' coefficients, so against the funnel the ball
     # slides with friction 1 and rolls with 0.05. With the ball's 1e-4 instead, a ball dropped
-    # into the tilted funnel slides up the far wall and out (measured, tests/test_model.py)
+    # into the tilted funnel slides up the far wall and out (measured while building the model,
+    # with the settling of envs.simulate._ball_rest_offset at the start pose)
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     # [facts] a ball resting in the funnel has its centre 0.048035 m along the axis
     ball_site_height: float = 0.048035
@@ -139,15 +153,17 @@ class BallConfig:
 
     radius: float = 0.0375  # [thesis] 5.2: 75 mm
     mass: float = 0.05  # [thesis] 5.2: 50 g (37 g of sand); [facts] later models 0.057 / 0.067 kg
-    # [facts] source ball solref (-160000, -200), condim 6, friction (1e-4, 1e-4, 0.05)
-    solref: tuple[float, float] = (-160000.0, -200.0)
+    # [facts] source ball condim 6, friction (1e-4, 1e-4, 0.05); its direct solref
+    # (-160000, -200) bounces (see NON_BOUNCING_SOLREF), so [ours] the non-bouncing contact
+    solref: tuple[float, float] = NON_BOUNCING_SOLREF
     condim: int = 6
     friction: tuple[float, float, float] = (1e-4, 1e-4, 0.05)
 
 
 @dataclass(frozen=True)
 class FloorConfig:
-    solref: tuple[float, float] = (-16000.0, -200.0)  # [facts] floor solref
+    # [ours] NON_BOUNCING_SOLREF; [facts] the source's floor solref is (-16000, -200)
+    solref: tuple[float, float] = NON_BOUNCING_SOLREF
 
 
 @dataclass(frozen=True)

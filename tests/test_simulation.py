@@ -86,9 +86,44 @@ def test_funnel_centres_dropped_balls():
 
 
 def test_funnel_has_no_gap_a_ball_passes_through():
-    """Drops at 60 and 75 mm from the axis (the rim is at 118 mm), every 10 degrees, between and on
-    the 36 panels' seams: every ball ends at the funnel's ball site."""
-    r = drop_test(offsets_mm=(60.0, 75.0), directions=36, height=0.3, settle_s=1.5)
+    """Drops at 35 and 45 mm from the axis, every 10 degrees, on and between the 36 panels' seams
+    (the rim's radius is 83.8 mm, a ball's 37.5 mm: at 46 mm a ball lands on the rim): every
+    ball ends at the funnel's ball site."""
+    r = drop_test(offsets_mm=(35.0, 45.0), directions=36, height=0.3, settle_s=1.5)
     rest = np.array(r["rest_mm_funnel_frame"])
     assert len(rest) == 72
     assert np.abs(rest).max() < 2.0, rest[np.abs(rest).max(axis=1).argmax()]
+
+
+def _drop_rebound(target: str, height: float = 1.0) -> float:
+    """Highest rise (m) of a ball after its first impact, dropped from `height` onto the floor or
+    into the upright funnel."""
+    from envs.centring import upright_pose
+    from envs.model import Indices, build_model
+
+    model = build_model()
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+    q = upright_pose(model) if target == "funnel" else np.array([-0.1, 1.2, 0.0, 1.25])
+    data.qpos[ix.arm_qpos] = q
+    data.ctrl[:4] = q
+    mujoco.mj_forward(model, data)
+    b1, b2 = ix.ball_qpos
+    start = data.site_xpos[ix.funnel_site] + (0, 0, height) if target == "funnel" else np.array([0.0, 1.5, height])
+    data.qpos[b1:b1 + 3] = start
+    data.qpos[b2:b2 + 3] = (0.5, 1.5, 0.04)
+    z = []
+    for _ in range(1500):
+        mujoco.mj_step(model, data)
+        z.append(data.qpos[b1 + 2])
+    z = np.array(z)
+    first = int(np.argmax(np.diff(z) > 0))  # the first step the ball moves up: the impact
+    return float(z[first:].max() - z[first:].min())
+
+
+@pytest.mark.parametrize("target, limit", [("floor", 0.002), ("funnel", 0.02)])
+def test_balls_do_not_bounce(target, limit):
+    """Sand-filled balls ([thesis] 5.2): after a 1 m drop a ball rises less than 2 mm off the
+    floor; in the funnel less than 2 cm (a dead impact on the 30 degree wall keeps the velocity
+    along the wall, so the ball slides across the bottom and a little up the far side)."""
+    assert _drop_rebound(target) < limit
