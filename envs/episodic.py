@@ -33,6 +33,19 @@ from envs.simulate import METRIC_KEYS, Simulator
 OBS_KEYS = METRIC_KEYS  # duration, catches, peak_acc_g, torque_limit_fraction, clips
 
 
+def set_episodic_specs(env: EnvBase, n: int) -> None:
+    """The specs of every episodic juggling env (simulated or real): theta [n, 21] float64 in the
+    parameter box; observations OBS_KEYS [n, 1] float64 and seed [n, 1] int64; reward [n, 1]."""
+    f64 = torch.float64
+    env.action_spec = Bounded(low=torch.as_tensor(LOWER).expand(n, N_PARAMS).clone(),
+                              high=torch.as_tensor(UPPER).expand(n, N_PARAMS).clone(),
+                              shape=(n, N_PARAMS), dtype=f64)
+    obs = {k: Unbounded(shape=(n, 1), dtype=f64) for k in OBS_KEYS}
+    obs["seed"] = Unbounded(shape=(n, 1), dtype=torch.int64)
+    env.observation_spec = Composite(obs, shape=(n,))
+    env.reward_spec = Unbounded(shape=(n, 1), dtype=f64)
+
+
 class JugglingEpisodicEnv(EnvBase):
     """TorchRL env: action theta [N, 21] -> reward = juggling duration (s) [N, 1], one step.
 
@@ -67,15 +80,7 @@ class JugglingEpisodicEnv(EnvBase):
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=num_threads, chunk_seconds=chunk_seconds)
         self.population = population
         self._next_seed = int(seed)
-        n = population
-        f64 = torch.float64
-        self.action_spec = Bounded(low=torch.as_tensor(LOWER).expand(n, N_PARAMS).clone(),
-                                   high=torch.as_tensor(UPPER).expand(n, N_PARAMS).clone(),
-                                   shape=(n, N_PARAMS), dtype=f64)
-        obs = {k: Unbounded(shape=(n, 1), dtype=f64) for k in OBS_KEYS}
-        obs["seed"] = Unbounded(shape=(n, 1), dtype=torch.int64)
-        self.observation_spec = Composite(obs, shape=(n,))
-        self.reward_spec = Unbounded(shape=(n, 1), dtype=f64)
+        set_episodic_specs(self, population)
 
     # the simulator's configs, for users and loggers
     @property

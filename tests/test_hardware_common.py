@@ -78,8 +78,10 @@ def twin_state(server: WamServer) -> tuple:
 
 
 def thetas(n: int, std=0.003, seed=0) -> np.ndarray:
+    """Exploration around expert_init, where a learner on the robot starts (hand_tuned is tuned in
+    simulation only: its shorter first stroke segment asks the reference for more torque)."""
     rng = np.random.default_rng(seed)
-    return hand_tuned().numpy()[None] + std * rng.standard_normal((n, 21))
+    return expert_init().numpy()[None] + std * rng.standard_normal((n, 21))
 
 
 def expert() -> np.ndarray:

@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.config import TaskConfig, task_config
@@ -39,7 +38,7 @@ from envs.hardware.safety import Rejection, SafetyChecker, safety_config
 from envs.hardware.tracking import Track, juggling_duration
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig
 
-OBS_KEYS = ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "clips")
+from envs.episodic import OBS_KEYS, set_episodic_specs  # noqa: E402  (the same keys and specs)
 
 
 class SafetyRejected(RuntimeError):
@@ -128,14 +127,7 @@ class WamEpisodicEnv(EnvBase):
         except BaseException:
             self.client.close()
             raise
-        n, f64 = population, torch.float64
-        self.action_spec = Bounded(low=torch.as_tensor(LOWER).expand(n, N_PARAMS).clone(),
-                                   high=torch.as_tensor(UPPER).expand(n, N_PARAMS).clone(),
-                                   shape=(n, N_PARAMS), dtype=f64)
-        obs = {k: Unbounded(shape=(n, 1), dtype=f64) for k in OBS_KEYS}
-        obs["seed"] = Unbounded(shape=(n, 1), dtype=torch.int64)
-        self.observation_spec = Composite(obs, shape=(n,))
-        self.reward_spec = Unbounded(shape=(n, 1), dtype=f64)
+        set_episodic_specs(self, population)  # the same specs as JugglingEpisodicEnv
 
     @property
     def task_cfg(self) -> TaskConfig:

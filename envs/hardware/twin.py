@@ -30,11 +30,12 @@ def measure(rollouts: int, time_limit: float, noise: str, seed: int = 0, std: fl
     from envs.hardware.env import WamEpisodicEnv
     from envs.hardware.safety import SafetyChecker
     from envs.hardware.server import WamServer
-    from envs.policies import hand_tuned
+    from envs.policies import expert_init
     from envs.policy import LOWER, UPPER
 
     rng = np.random.default_rng(seed)
-    th = np.clip(hand_tuned().numpy()[None] + std * rng.standard_normal((rollouts, 21)), LOWER, UPPER)
+    # exploration around expert_init, where learners start (also on the robot)
+    th = np.clip(expert_init().numpy()[None] + std * rng.standard_normal((rollouts, 21)), LOWER, UPPER)
     action = TensorDict({"action": torch.as_tensor(th)}, [rollouts])
     with tempfile.TemporaryDirectory() as d:
         backend = SimBackend(task_cfg=task_config(noise=noise, time_limit=time_limit))
