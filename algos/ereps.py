@@ -22,6 +22,17 @@ variant="robust" (the default) adds the facts sheet's remedies, each switchable 
       Sigma' diag(sigma0)^-1) are kept >= `eig_floor`, so Sigma' stays positive definite;
   (d) optional min_ess guard: if the weights' effective sample size is below `min_ess`, eta is
       raised until it is not (a tighter KL bound for that update).
+
+How the default was chosen (benchmark.study, thesis protocol 25 x 20 from expert_init with init
+std 0.005, noise=default, tuning seeds 100-102 kept apart from the study's seeds 0-9; per-run
+JSON of the study under results/train/): variant="thesis" raised CovarianceCollapseError in
+update 4 or 5 on all three seeds (ESS 2.6 to 3.1, numerical rank 15 to 19 of 21). Of the robust
+settings tried - shrinkage 0.5 / 0.8 / 0.95, epsilon 1 instead of 2, min_ess 5, and init std 0.01
+or 0.0025 instead of 0.005 (a runner setting) - none reached a mean policy that juggles 10 s in
+10 of 10 evaluations within 500 rollouts, and none was better than shrinkage 0.8 with epsilon 2
+beyond the seed-to-seed spread (final mean-policy durations 1 to 9 s for every setting), so the
+default keeps the thesis epsilon 2 and the mildest remedy that never failed. The measured budget
+at which it does succeed is in results/train/.
 """
 
 from __future__ import annotations

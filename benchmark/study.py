@@ -2,6 +2,7 @@
 
     python -m benchmark.study --algos ereps cmaes random --seeds 0-9 \
         --out results/train/study.json [-- extra Hydra overrides, e.g. updates=40 env.num_threads=2]
+    python -m benchmark.study --table results/train/study.json     # markdown, one line per learner
 
 Each run is `benchmark.train` with `algo=<name> seed=<s>` plus the extra overrides, composed from
 configs/train.yaml and run in this process (sequentially, so that wall-clock figures are not
@@ -28,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import shutil
 import statistics
 import sys
@@ -170,8 +172,30 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     return summary
 
 
+def table(study: dict[str, Any]) -> str:
+    """A markdown table, one line per learner (for results/README.md)."""
+    p = study["protocol"]
+    head = (f"| learner | seeds | rollouts (x {p['rollouts_per_update']}/update) | final mean policy 10 s in "
+            f"{p['eval_rollouts']}/{p['eval_rollouts']} evals | ever | median rollouts to first success | "
+            "final mean-policy duration (median, s) | last-update rollouts (mean, s) | wall per run (mean / max, s) |\n"
+            "|---|---|---|---|---|---|---|---|---|\n")
+    rows = []
+    for name, a in study["algos"].items():
+        med = a["median_rollouts_to_first_success"]
+        fmt = lambda v, f="{:.2f}": "n/a" if v is None else f.format(v)  # noqa: E731
+        rows.append(f"| {name} | {a['n_seeds']} | {a['rollouts_used']} | {a['final_success_fraction']:.0%} | "
+                    f"{a['ever_success_fraction']:.0%} | {'not reached' if med is None else int(med)} | "
+                    f"{fmt(a['final_mean_duration_median'])} | {fmt(a['last_update_mean_rollout_duration_mean'])} | "
+                    f"{fmt(a['wall_seconds_per_run_mean'], '{:.0f}')} / {fmt(a['wall_seconds_per_run_max'], '{:.0f}')} |")
+    return head + "\n".join(rows) + "\n"
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--table"]:
+        for path in argv[1:]:
+            print(table(json.loads(Path(path).read_text())))
+        return {}
     if "--" in argv:
         i = argv.index("--")
         argv, overrides = argv[:i], argv[i + 1:]
@@ -193,8 +217,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     per_run_dir = args.out.parent / args.out.stem
     t0 = time.time()
     study: dict[str, Any] = {
-        "command": "python -m benchmark.study " + " ".join(sys.argv[1:] if argv is None else
-                                                             [*argv, *(["--", *overrides] if overrides else [])]),
+        "command": "python -m benchmark.study " + shlex.join([*argv, *(["--", *overrides] if overrides else [])]),
         "overrides": overrides, "note": args.note, "machine": machine(), "code": code_version(),
         "protocol": None, "algos": {},
     }
