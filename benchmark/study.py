@@ -69,7 +69,7 @@ def machine() -> dict[str, Any]:
 
 
 def code_version() -> dict[str, Any]:
-    """The commit, and whether envs/ algos/ benchmark/ differ from it (results depend on the model)."""
+    """The commit, uncommitted changes in envs/ algos/ benchmark/, and a hash of the simulation's files."""
     import hashlib
     import subprocess
 
@@ -82,7 +82,8 @@ def code_version() -> dict[str, Any]:
             return ""
 
     digest = hashlib.sha256()
-    for path in sorted((repo / "envs").rglob("*.py")) + sorted((repo / "envs").rglob("*.json")):
+    # the simulation's code and data (envs/hardware, the real-robot adapter, does not enter a sim run)
+    for path in sorted((repo / "envs").glob("*.py")) + sorted((repo / "envs").glob("*.json")):
         digest.update(path.read_bytes())
     return {"commit": git("rev-parse", "HEAD"),
             "uncommitted_changes": git("status", "--porcelain", "--", "envs", "algos", "benchmark").splitlines(),
