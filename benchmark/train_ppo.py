@@ -110,6 +110,19 @@ def _noise(cfg: dict):
     return noise
 
 
+def envs_fingerprint() -> str:
+    """sha256 of the envs package's code and data (the simulation a result was measured on)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1] / "envs"
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix in (".py", ".json", ".xml") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 def make_env(pcfg: PPOConfig, cfg: dict, batch: int | None = None) -> JugglingStepEnv:
     settings = _env_settings(cfg)
     num_threads = pcfg.num_threads if pcfg.num_threads is not None else settings.get("num_threads")
@@ -202,6 +215,7 @@ def run(cfg, run_dir, log: RunLog) -> dict:
     time_limit = env.task_cfg.time_limit
     state = {"episodes": 0, "frames": 0, "experience_seconds": 0.0, "juggling_seconds": 0.0,
              "wall_seconds": 0.0, "history": [], "evals": []}
+    state["envs_sha256"] = envs_fingerprint()  # at the start of the run (kept across a resume)
     start = 1
     ckpt = log.load_checkpoint()
     if ckpt is not None:
@@ -297,7 +311,7 @@ def run(cfg, run_dir, log: RunLog) -> dict:
         "final_train_mean_duration": history[-1]["mean_duration"] if history else None,
         "experience_seconds": state["experience_seconds"], "juggling_seconds": state["juggling_seconds"],
         "frames": state["frames"], "eval_rollouts": eval_rollouts, "time_limit": time_limit,
-        "config": dataclasses.asdict(pcfg), "noise": _noise(cfg),
+        "config": dataclasses.asdict(pcfg), "noise": _noise(cfg), "envs_sha256": state.get("envs_sha256"),
         "train_curve": [{k: r[k] for k in ("update", "experience_seconds", "mean_duration", "median_duration",
                                            "at_limit_fraction", "complete_episodes")} for r in history],
         "eval_curve": [{k: e[k] for k in ("update", "experience_seconds", "mean_duration", "success_fraction")}
@@ -373,6 +387,7 @@ def aggregate(study_dir: str | Path, out_dir: str | Path, ereps_dirs: list[str |
             "initial_eval_mean_duration_per_seed": [r["eval_curve"][0]["mean_duration"] for r in rs],
             "episodes_per_run": [r["rollouts_used"] for r in rs],
             "wall_seconds_per_run": [r["wall_seconds"] for r in rs],
+            "envs_sha256_per_seed": [r.get("envs_sha256") for r in rs],
             "eval_curve": _across_seeds([r["eval_curve"] for r in rs]),
             "train_curve": _across_seeds([r["train_curve"] for r in rs]),
         }
