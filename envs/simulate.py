@@ -25,7 +25,7 @@ from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 G = 9.81
 
-_CONTROL_BLOCK_STEPS = 5000  # 10 s at 500 Hz: 25 rollouts x 5000 steps x 8 doubles = 8 MB
+_CONTROL_BLOCK_STEPS = 1250  # 2.5 s at 500 Hz: controls are not computed far past a likely drop
 
 METRIC_KEYS = ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "clips")
 
