@@ -1,6 +1,6 @@
 """The funnel's passive centring ([thesis] 6.3): balls dropped into the still, upright funnel.
 
-    python -m envs.centring          # prints the resting positions and their spread
+    python -m envs.centring [results/centring.json]   # the resting positions and their spread
 
 The arm holds a pose where the funnel axis is vertical; a ball is dropped from `height` above
 the funnel's ball site at several horizontal offsets from the axis, and settles; the spread of
@@ -81,4 +81,12 @@ def drop_test(offsets_mm=(0.0, 10.0, 20.0, 30.0, 40.0), directions=4, height: fl
 
 
 if __name__ == "__main__":
-    print(json.dumps(drop_test(), indent=1))
+    import sys
+
+    result = drop_test()
+    result["command"] = "python -m envs.centring " + " ".join(sys.argv[1:])
+    text = json.dumps(result, indent=1)
+    print(text)
+    if len(sys.argv) > 1:  # python -m envs.centring results/centring.json
+        with open(sys.argv[1], "w") as f:
+            f.write(text)
