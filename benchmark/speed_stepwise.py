@@ -98,6 +98,7 @@ def measure(batch: int = 32, control_hz: int = 50, num_threads: int | None = Non
 def machine() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "cpus_available": default_num_threads(),
+            "load_average_at_start": list(os.getloadavg()),  # other processes share the CPUs
             "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
 
 
@@ -111,11 +112,12 @@ def main(argv=None) -> dict:
     p.add_argument("--action", default="zero", choices=["zero", "random"])
     p.add_argument("--out", default="results/speed_stepwise.json")
     args = p.parse_args(argv)
-    res = measure(args.batch, args.control_hz, args.threads, args.seconds, args.mode, args.action)
     import sys
 
+    mach = machine()
+    res = measure(args.batch, args.control_hz, args.threads, args.seconds, args.mode, args.action)
     doc = {"command": "python -m benchmark.speed_stepwise " + " ".join(sys.argv[1:] if argv is None else argv),
-           "machine": machine(), "stepwise": res}
+           "machine": mach, "stepwise": res}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps(res, indent=1))

@@ -343,6 +343,16 @@ def _ereps_curve(run_dir: Path) -> dict:
                            for u, (e, d) in enumerate(zip(cum, summary["mean_policy_duration_per_update"]))]}
 
 
+def _git_head() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def _across_seeds(curves: list[list[dict]], key: str = "mean_duration") -> list[dict]:
     """Mean / min / max over seeds of curves sampled at the same updates."""
     by_update: dict[int, list[tuple[float, float]]] = {}
@@ -360,19 +370,19 @@ def _across_seeds(curves: list[list[dict]], key: str = "mean_duration") -> list[
 
 
 def aggregate(study_dir: str | Path, out_dir: str | Path, ereps_dirs: list[str | Path] = (),
-              command: str = "") -> dict:
+              command: str = "", note: str = "") -> dict:
     """results/ppo/study.json (duration against experience time per mode, across seeds, beside
-    eREPS) and results/ppo/runs/<mode>_seed<k>.json (each run's summary) from finished run dirs."""
+    eREPS) and results/ppo/summaries/<mode>_seed<k>.json (each run's summary) from finished run dirs."""
     from benchmark.common import machine
 
     study_dir, out_dir = Path(study_dir), Path(out_dir)
-    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    (out_dir / "summaries").mkdir(parents=True, exist_ok=True)
     runs = []
     for path in sorted(study_dir.glob("*/seed*/summary.json")):
         s = json.loads(path.read_text())
         timing = json.loads((path.parent / "timing.json").read_text()) if (path.parent / "timing.json").exists() else {}
         s["wall_seconds"] = timing.get("wall_seconds_updates")
-        (out_dir / "runs" / f"{s['mode']}_seed{s['seed']}.json").write_text(json.dumps(s, indent=1) + "\n")
+        (out_dir / "summaries" / f"{s['mode']}_seed{s['seed']}.json").write_text(json.dumps(s, indent=1) + "\n")
         runs.append(s)
     modes = {}
     for mode in sorted({r["mode"] for r in runs}):
@@ -393,7 +403,8 @@ def aggregate(study_dir: str | Path, out_dir: str | Path, ereps_dirs: list[str |
         }
     ereps = [_ereps_curve(Path(d)) for d in ereps_dirs]
     doc = {
-        "command": command, "machine": machine(),
+        "command": command, "machine": machine(), "note": note,
+        "study_script": "results/ppo/run_study.sh", "commit_at_aggregation": _git_head(),
         "what": ("PPO on the step env (envs.stepwise, 50 Hz, B = 32) in both action modes; eval_curve: the "
                  "deterministic policy's mean juggling duration over eval_rollouts episodes (the runner's "
                  "evaluation seeds) against simulated experience; train_curve: mean duration of the "
@@ -440,7 +451,7 @@ def main(argv: list[str] | None = None) -> dict:
         ereps = a.get("ereps") or []
         doc = aggregate(a.get("study_dir", "outputs/ppo_study"), a.get("out", "results/ppo"),
                         ereps if isinstance(ereps, list) else [ereps],
-                        command="python -m benchmark.train_ppo " + " ".join(argv))
+                        command="python -m benchmark.train_ppo " + " ".join(argv), note=str(a.get("note", "")))
         print(json.dumps({m: {k: v[k] for k in ("seeds", "final_mean_duration_per_seed", "first_success_update_per_seed")}
                           for m, v in doc["modes"].items()}, indent=1))
         return doc
