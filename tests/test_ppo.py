@@ -75,12 +75,27 @@ def test_ppo_runs_two_iterations_through_benchmark_train(mode, tmp_path):
     assert [e["update"] for e in summary["eval_curve"]] == [0, 1, 2]
 
 
-def test_residual_episodes_start_like_the_episodic_env(tmp_path):
-    """Zero-action residual PPO at update 0 is the reference policy: its evaluation is the
-    episodic env's evaluation of the same theta with the runner's evaluation seeds."""
+def test_the_initial_policy_is_the_reference_up_to_a_tiny_residual(tmp_path):
+    """At update 0 the deterministic action is near 0 (the actor's last layer starts at 1 % of its
+    default scale): a residual below 0.05 * 0.01 rad = 0.5 mrad around the reference. Its update-0
+    evaluation uses benchmark.train's evaluation seeds: with 1 s episodes (expert_init drops a
+    ball after 1 to 3 s) it equals the episodic env's evaluation of the reference."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from algos.ppo import PPOAgent
     from envs.episodic import JugglingEpisodicEnv
     from envs.policies import expert_init
+    from envs.stepwise import JugglingStepEnv
 
+    env = JugglingStepEnv(4, reference="expert_init", time_limit=1.0, num_threads=1)
+    agent = PPOAgent(env.observation_spec, env.action_spec_unbatched, PPOConfig(num_envs=4))
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(10):
+            td = agent.policy(td)
+            assert td["action"].abs().max() < 0.01
+            td = env.step(td)["next"]
+    env.close()
     summary = train.run_training(config(*TINY, "updates=1", "seed=2"), tmp_path)
     ev0 = summary["eval_curve"][0]
     epi = JugglingEpisodicEnv(2, noise="default", time_limit=1.0)
