@@ -110,7 +110,9 @@ class JugglingTask(base.Task):
     def after_step(self, physics: Physics) -> None:
         row = physics.data.sensordata.copy()  # acceleration-stage sensors of t_k
         ix = physics.ix
-        for s in ix.s_ball_rel:
+        # dm_control's step ends with mj_step1, so position- and velocity-stage sensors now
+        # describe t_(k+1): take those of t_k, as mujoco.rollout records them
+        for s in (*ix.s_ball_rel, ix.s_funnel_vel):
             row[s] = self._pos_row[s]
         self._metrics.update(np.array([0]), row[None, None, :], np.array([[True]]))
         self._failed = bool((physics.ball_heights() < self.task_cfg.reward_threshold).any())

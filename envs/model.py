@@ -138,7 +138,9 @@ def build_mjcf(cfg: ModelConfig) -> str:
         sensors.append(f'<framepos name="{name}_pos" objtype="body" objname="{name}"/>')
         sensors.append(f'<framepos name="{name}_rel" objtype="body" objname="{name}" '
                        f'reftype="site" refname="{FUNNEL_SITE}"/>')
-    sensors.append(f'<framelinacc name="funnel_acc" objtype="site" objname="{FUNNEL_SITE}"/>')
+    # the funnel's velocity; its peak acceleration is the finite difference over one 2 ms step
+    # (a framelinacc sensor would cost an extra RNE pass, 20 % of every step)
+    sensors.append(f'<framelinvel name="funnel_vel" objtype="site" objname="{FUNNEL_SITE}"/>')
     for name in JOINT_NAMES:
         sensors.append(f'<jointactuatorfrc name="tau_{name}" joint="{name}"/>')
     flags = '<flag warmstart="disable"/>' if not ph.warmstart else ""
@@ -197,5 +199,5 @@ class Indices:
 
         self.s_ball_pos = [sens(f"{n}_pos") for n in BALL_NAMES]
         self.s_ball_rel = [sens(f"{n}_rel") for n in BALL_NAMES]
-        self.s_funnel_acc = sens("funnel_acc")
+        self.s_funnel_vel = sens("funnel_vel")
         self.s_tau = slice(sens("tau_J0").start, sens("tau_J3").stop)

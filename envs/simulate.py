@@ -9,6 +9,7 @@ the rollouts that have ended are dropped, so a batch of early drops costs little
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import os
@@ -111,10 +112,16 @@ class Simulator:
         self.nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
         self._datas = [mujoco.MjData(self.model) for _ in range(num_threads)]
         self._runner = mj_rollout.Rollout(nthread=num_threads) if num_threads > 1 else None
+        # one worker that calls MuJoCo, so that Python work overlaps the simulation
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco-rollout")
         self._scratch = mujoco.MjData(self.model)
 
     def close(self) -> None:
-        if self._runner is not None:
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=True)
+            self._pool = None
+        if getattr(self, "_runner", None) is not None:
             self._runner.close()
             self._runner = None
 
@@ -173,35 +180,42 @@ class Simulator:
         rec_sens = np.zeros((n, n_steps, self.model.nsensordata)) if record else None
         alive = np.arange(n)
         simulated = np.zeros(n, dtype=np.int64)
-        start = 0
         # controls are evaluated in blocks of many chunks (one spline call per rollout and block)
         block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
-        block, block_start, block_rows = None, 0, np.zeros(n, dtype=np.int64)
-        while start < n_steps and alive.size:
+        blk = {"ctrl": None, "start": 0, "rows": np.zeros(n, dtype=np.int64)}
+
+        def submit(start: int, rows: np.ndarray):
             m = min(self.chunk_steps, n_steps - start)
-            if block is None or start + m > block_start + block.shape[1]:
-                block_start = start
-                block = self._controls([vps[i] for i in alive], start, min(block_steps, n_steps - start))
-                block_rows[alive] = np.arange(alive.size)
-            ctrl = block[block_rows[alive], start - block_start:start - block_start + m]
-            st, sd = self._step_chunk(states[alive], ctrl)
-            simulated[alive] += m
-            if record:
-                rec_state[alive, start:start + m] = st
-                rec_sens[alive, start:start + m] = sd
+            if blk["ctrl"] is None or start + m > blk["start"] + blk["ctrl"].shape[1]:
+                blk["start"] = start
+                blk["ctrl"] = self._controls([vps[i] for i in rows], start, min(block_steps, n_steps - start))
+                blk["rows"][rows] = np.arange(rows.size)
+            ctrl = blk["ctrl"][blk["rows"][rows], start - blk["start"]:start - blk["start"] + m]
+            return self._pool.submit(self._step_chunk, states[rows], ctrl), start, rows, m
+
+        # a pipeline: while MuJoCo's threads simulate chunk k + 1 (the GIL is released), this
+        # thread records chunk k and adds it to the metrics. Which rollouts continue is decided
+        # from chunk k's ball heights before chunk k + 1 starts, so the results do not change.
+        job = submit(0, alive) if n_steps > 0 else None
+        while job is not None:
+            future, start, rows, m = job
+            st, sd = future.result()
+            simulated[rows] += m
             low = (st[:, :, qz[0]] < thr) | (st[:, :, qz[1]] < thr)
             failed = low.any(axis=1)
             first = np.where(failed, low.argmax(axis=1), m)
-            over = end[alive] >= 0  # ended in an earlier chunk (only when early_stop is off)
+            over = end[rows] >= 0  # ended in an earlier chunk (only when early_stop is off)
             first[over] = -1
-            valid = np.arange(m)[None, :] < np.minimum(first + 1, m)[:, None]  # steps that count
-            metrics.update(alive, sd, valid)
             new_end = failed & ~over
-            end[alive[new_end]] = start + first[new_end]
-            states[alive] = st[:, -1]
-            if early_stop:
-                alive = alive[~failed]
-            start += m
+            end[rows[new_end]] = start + first[new_end]
+            states[rows] = st[:, -1]
+            keep = rows[~failed] if early_stop else rows
+            job = submit(start + m, keep) if start + m < n_steps and keep.size else None
+            if record:
+                rec_state[rows, start:start + m] = st
+                rec_sens[rows, start:start + m] = sd
+            valid = np.arange(m)[None, :] < np.minimum(first + 1, m)[:, None]  # steps that count
+            metrics.update(rows, sd, valid)
         k_end = np.where(end >= 0, end, n_steps)
         clips = np.array([len(vp.clipped) for vp in vps])
         return RolloutResult(duration=k_end * self.dt, clips=clips, state=rec_state, sensordata=rec_sens,
@@ -259,7 +273,8 @@ class MetricAccumulator:
 
     def __init__(self, n: int, ix: Indices, model_cfg: ModelConfig, task_cfg: TaskConfig):
         self.ix, self.task_cfg = ix, task_cfg
-        self.gravity = model_cfg.physics.gravity
+        self.dt = model_cfg.physics.timestep
+        self.prev_vel = np.full((n, 3), np.nan)  # the funnel's velocity at the last step seen
         self.torque_limit = np.asarray(model_cfg.controller.torque_limit)
         self.catches = np.zeros(n, dtype=np.int64)
         self.in_funnel = np.zeros((n, 2), dtype=np.int8)
@@ -271,9 +286,13 @@ class MetricAccumulator:
 
     def update(self, rows: np.ndarray, sd: np.ndarray, valid: np.ndarray) -> None:
         ix, tc = self.ix, self.task_cfg
-        acc = sd[:, :, ix.s_funnel_acc].copy()
-        acc[:, :, 2] += self.gravity  # framelinacc carries the -gravity offset of MuJoCo's cacc: remove it
-        acc_g = np.sqrt((acc * acc).sum(axis=2)) / G
+        vel = sd[:, :, ix.s_funnel_vel]
+        prev = self.prev_vel[rows]
+        first = np.isnan(prev[:, 0])
+        prev[first] = vel[first, 0]  # the first step of a rollout: no difference yet
+        dv = np.diff(np.concatenate([prev[:, None, :], vel], axis=1), axis=1)
+        acc_g = np.sqrt((dv * dv).sum(axis=2)) / (self.dt * G)
+        self.prev_vel[rows] = vel[:, -1]
         self.peak[rows] = np.maximum(self.peak[rows], np.where(valid, acc_g, 0.0).max(axis=1))
         tau = np.abs(sd[:, :, ix.s_tau])
         at_lim = (tau >= self.torque_limit * (1 - 1e-9)).any(axis=2)

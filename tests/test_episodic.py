@@ -104,7 +104,9 @@ def test_duration_equals_dm_control_task_stepped_through_torchrl():
                 break
             t = step_mdp(t)
         assert total * 0.002 == pytest.approx(float(out["duration"]), abs=1e-12)
-        assert dm.task.episode_metrics()["catches"] == float(out["catches"])
+        m = dm.task.episode_metrics()
+        assert m["catches"] == float(out["catches"])
+        assert m["peak_acc_g"] == pytest.approx(float(out["peak_acc_g"]), rel=1e-12)
 
 
 def test_thesis_evaluation_in_one_call_and_config_arguments():
