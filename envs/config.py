@@ -295,3 +295,22 @@ def task_config(noise: str | dict | NoiseConfig | None = None, **overrides: Any)
     elif isinstance(noise, dict):
         noise = _replace_nested(NOISE_PRESETS["default"], noise)
     return dataclasses.replace(cfg, noise=noise)
+
+
+def resolve_task_config(task_cfg: TaskConfig | None = None, noise: str | dict | NoiseConfig | None = None,
+                        time_limit: float | None = None, reward_threshold: float | None = None) -> TaskConfig:
+    """The TaskConfig an env runs: `task_cfg` (default TaskConfig()) with the env's own arguments
+    on top (None keeps the field). Errors name the argument and its allowed range."""
+    overrides: dict[str, Any] = {}
+    if time_limit is not None:
+        if not (isinstance(time_limit, (int, float)) and time_limit > 0):
+            raise ValueError(f"time_limit must be > 0 s, got {time_limit!r}")
+        overrides["time_limit"] = float(time_limit)
+    if reward_threshold is not None:
+        if not (isinstance(reward_threshold, (int, float)) and reward_threshold > 0):
+            raise ValueError(f"reward_threshold must be a height > 0 m, got {reward_threshold!r}")
+        overrides["reward_threshold"] = float(reward_threshold)
+    cfg = dataclasses.replace(task_cfg or TaskConfig(), **overrides)
+    if noise is not None:
+        cfg = dataclasses.replace(cfg, noise=task_config(noise=noise).noise)
+    return cfg

@@ -18,7 +18,6 @@ Keys of the step's output ("next"), each [N, 1] float64 unless said otherwise:
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import torch
@@ -26,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, task_config
+from envs.config import ModelConfig, TaskConfig, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
 from envs.simulate import METRIC_KEYS, Simulator
 
@@ -67,16 +66,7 @@ class JugglingEpisodicEnv(EnvBase):
         if not isinstance(population, int) or population < 1:
             raise ValueError(f"population must be an integer >= 1, got {population!r}")
         super().__init__(device=device, batch_size=torch.Size([population]))
-        overrides = {}
-        if time_limit is not None:
-            if not time_limit > 0:
-                raise ValueError(f"time_limit must be > 0 s, got {time_limit}")
-            overrides["time_limit"] = float(time_limit)
-        if reward_threshold is not None:
-            overrides["reward_threshold"] = float(reward_threshold)
-        base = dataclasses.replace(task_cfg or TaskConfig(), **overrides)
-        if noise is not None:
-            base = dataclasses.replace(base, noise=task_config(noise=noise).noise)
+        base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=num_threads, chunk_seconds=chunk_seconds)
         self.population = population
         self._next_seed = int(seed)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from envs.config import TaskConfig, task_config
+from envs.config import TaskConfig, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate
 from envs.simulate import METRIC_KEYS, Simulator
 
@@ -28,15 +28,7 @@ class JugglingEpisodicGymEnv(gym.Env):
     def __init__(self, noise: str | dict = "default", time_limit: float | None = None,
                  reward_threshold: float | None = None, num_threads: int | None = 1,
                  model_cfg=None, task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None):
-        overrides = {}
-        if time_limit is not None:
-            overrides["time_limit"] = float(time_limit)
-        if reward_threshold is not None:
-            overrides["reward_threshold"] = float(reward_threshold)
-        cfg = task_cfg if task_cfg is not None else task_config(noise=noise, **overrides)
-        if task_cfg is not None and overrides:
-            import dataclasses
-            cfg = dataclasses.replace(cfg, **overrides)
+        cfg = resolve_task_config(task_cfg, noise if task_cfg is None else None, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, cfg, policy_cfg, num_threads=num_threads)
         self.action_space = gym.spaces.Box(low=np.asarray(LOWER), high=np.asarray(UPPER),
                                            shape=(N_PARAMS,), dtype=np.float64)

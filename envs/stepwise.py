@@ -37,7 +37,6 @@ Between Python calls the control step of all B envs runs in MuJoCo's C threads
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import gymnasium as gym
@@ -49,7 +48,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, task_config
+from envs.config import ModelConfig, TaskConfig, resolve_task_config
 from envs.model import Indices, N_JOINTS
 from envs.policy import PolicyConfig, to_viapoints, validate
 from envs.policy import reference as spline_reference
@@ -98,16 +97,7 @@ class StepCore:
             raise ValueError(f"mode must be one of {list(MODES)}, got '{mode}'")
         if not (isinstance(residual_scale, (int, float)) and 0 < residual_scale <= 1.0):
             raise ValueError(f"residual_scale must be in (0, 1] rad, got {residual_scale!r}")
-        overrides = {}
-        if time_limit is not None:
-            if not time_limit > 0:
-                raise ValueError(f"time_limit must be > 0 s, got {time_limit}")
-            overrides["time_limit"] = float(time_limit)
-        if reward_threshold is not None:
-            overrides["reward_threshold"] = float(reward_threshold)
-        base = dataclasses.replace(task_cfg or TaskConfig(), **overrides)
-        if noise is not None:
-            base = dataclasses.replace(base, noise=task_config(noise=noise).noise)
+        base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         # the simulator gives the model, the initial states and the configs; stepping is ours
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=1)
         self.model = self.sim.model
