@@ -68,3 +68,13 @@ def test_render_writes_a_gif_with_moving_frames(tmp_path):
     png = next(tmp_path.glob("r_t*.png"))
     img = imageio.imread(png)
     assert img.std() > 5  # a scene, not a blank frame
+
+
+def test_gymnasium_ids_work_from_a_fresh_interpreter():
+    code = ("import gymnasium as gym; e = gym.make('envs:JugglingEpisodic-v0', time_limit=0.2); "
+            "e.reset(seed=1); print(e.step(e.action_space.sample())[1]); "
+            "s = gym.make('envs:Juggling-v0'); print(s.observation_space.shape)")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    duration, shape = p.stdout.split()[:2]
+    assert 0 < float(duration) <= 0.2
