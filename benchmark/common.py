@@ -74,3 +74,20 @@ def noise_choice(cfg) -> tuple[dict, str]:
     except ValueError:
         name = "custom"
     return fields, name
+
+
+def output_path(out: str | None, default_name: str) -> Path:
+    """Where a command writes: `out` (relative to where it was started), else `default_name`
+    in the Hydra run directory."""
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+
+    if out:
+        return Path(hydra.utils.to_absolute_path(out))
+    return Path(HydraConfig.get().runtime.output_dir) / default_name
+
+
+def write_json(path: Path, data: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1))
+    return path

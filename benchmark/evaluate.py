@@ -6,15 +6,13 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import hydra
 import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.common import machine, noise_choice, resolve_theta
+from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
 from envs.episodic import JugglingEpisodicEnv
 from envs.policy import validate
 
@@ -74,10 +72,7 @@ def print_table(r: dict) -> None:
 @hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     r = evaluate(cfg)
-    out = Path(hydra.utils.to_absolute_path(cfg.out)) if cfg.out else \
-        Path(HydraConfig.get().runtime.output_dir) / "evaluate.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(r, indent=1))
+    out = write_json(output_path(cfg.out, "evaluate.json"), r)
     print_table(r)
     print(f"wrote {out}")
 

@@ -19,10 +19,9 @@ import hydra  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from benchmark.common import noise_choice, resolve_theta  # noqa: E402
+from benchmark.common import noise_choice, output_path, resolve_theta  # noqa: E402
 from envs.config import task_config  # noqa: E402
 from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 
@@ -75,8 +74,7 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
 def main(cfg: DictConfig) -> None:
     theta, name = resolve_theta(cfg.policy, cfg.params)
     noise, _ = noise_choice(cfg)
-    out = Path(hydra.utils.to_absolute_path(cfg.out)) if cfg.out else \
-        Path(HydraConfig.get().runtime.output_dir) / "rollout.mp4"
+    out = output_path(cfg.out, "rollout.mp4")
     if out.suffix not in (".mp4", ".gif"):
         raise ValueError(f"out must end in .mp4 or .gif, got '{out.name}'")
     frames, times, metrics = render_rollout(theta, float(cfg.duration), noise, int(cfg.seed), int(cfg.fps),

@@ -20,9 +20,7 @@ simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds pe
 from __future__ import annotations
 
 import importlib
-import json
 import time
-from pathlib import Path
 
 import hydra
 import mujoco
@@ -32,7 +30,7 @@ from mujoco import rollout as mj_rollout
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from benchmark.common import machine, noise_choice
+from benchmark.common import machine, noise_choice, output_path, write_json
 from envs.config import task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
@@ -194,9 +192,7 @@ def print_table(result: dict) -> None:
 @hydra.main(config_path="../configs", config_name="speed", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     result = run(cfg)
-    out = Path(hydra.utils.to_absolute_path(cfg.out))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    out = write_json(output_path(cfg.out, "speed.json"), result)
     print_table(result)
     print(f"wrote {out}")
 

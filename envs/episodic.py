@@ -45,6 +45,18 @@ def set_episodic_specs(env: EnvBase, n: int) -> None:
     env.reward_spec = Unbounded(shape=(n, 1), dtype=f64)
 
 
+def episodic_step_output(env: EnvBase, metrics: dict, seeds: np.ndarray) -> TensorDict:
+    """The "next" of one episodic step: OBS_KEYS [n, 1] float64 from `metrics` (per-rollout
+    sequences), seed [n, 1], reward = duration, and done = terminated = true."""
+    n = len(seeds)
+    out = {k: torch.as_tensor(np.asarray(metrics[k], dtype=np.float64)).reshape(n, 1) for k in OBS_KEYS}
+    out["seed"] = torch.as_tensor(np.asarray(seeds, dtype=np.int64)).reshape(n, 1)
+    out["reward"] = out["duration"].clone()
+    out["done"] = torch.ones(n, 1, dtype=torch.bool)
+    out["terminated"] = torch.ones(n, 1, dtype=torch.bool)
+    return TensorDict(out, batch_size=env.batch_size, device=env.device)
+
+
 class JugglingEpisodicEnv(EnvBase):
     """TorchRL env: action theta [N, 21] -> reward = juggling duration (s) [N, 1], one step.
 
@@ -99,12 +111,7 @@ class JugglingEpisodicEnv(EnvBase):
         self._next_seed += n
         noisy = not self.sim.task_cfg.noise.is_zero
         res = self.sim.rollout(arr, seeds=seeds.tolist() if noisy else None)
-        out = {k: torch.as_tensor(np.asarray(getattr(res, k), dtype=np.float64)).reshape(n, 1) for k in OBS_KEYS}
-        out["seed"] = torch.as_tensor(seeds).reshape(n, 1)
-        out["reward"] = out["duration"].clone()
-        out["done"] = torch.ones(n, 1, dtype=torch.bool)
-        out["terminated"] = torch.ones(n, 1, dtype=torch.bool)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return episodic_step_output(self, res.metrics(), seeds)
 
     def _set_seed(self, seed: int | None) -> None:
         self._next_seed = 0 if seed is None else int(seed)

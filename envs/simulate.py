@@ -133,7 +133,8 @@ class Simulator:
 
     def initial_state(self, seed: int | None) -> np.ndarray:
         """The state at t = 0 for one rollout; `seed` draws the set-up noise (None: noise-free)."""
-        return initial_state(self.model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg, seed)
+        return initial_state(self.model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg, seed,
+                             self.ix)
 
     # ----------------------------------------------------------------- rollouts
     def _controls(self, vps, start: int, n: int) -> np.ndarray:
@@ -223,7 +224,7 @@ class Simulator:
 
 
 def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,
-                  policy_cfg: PolicyConfig, seed: int | None) -> np.ndarray:
+                  policy_cfg: PolicyConfig, seed: int | None, ix: Indices | None = None) -> np.ndarray:
     """The full physics state at t = 0 (mjSTATE_FULLPHYSICS); `seed` draws the set-up noise.
 
     The arm stands at stroke via-point 0 (plus joint noise) holding ball 1 where it settles in
@@ -239,7 +240,7 @@ def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelCo
     dtime = rng.standard_normal() * noise.release_time_std
     if seed is None:
         dq[:], dpos[:], dvel[:], dtime = 0.0, 0.0, 0.0, 0.0
-    ix = Indices(model)
+    ix = Indices(model) if ix is None else ix
     mujoco.mj_resetData(model, data)
     data.qpos[ix.arm_qpos] = np.asarray(policy_cfg.stroke_q0) + dq
     mujoco.mj_kinematics(model, data)

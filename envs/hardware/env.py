@@ -38,7 +38,7 @@ from envs.hardware.safety import Rejection, SafetyChecker, safety_config
 from envs.hardware.tracking import Track, juggling_duration
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig
 
-from envs.episodic import OBS_KEYS, set_episodic_specs  # noqa: E402  (the same keys and specs)
+from envs.episodic import OBS_KEYS, episodic_step_output, set_episodic_specs  # noqa: E402  (the same keys and specs)
 
 
 class SafetyRejected(RuntimeError):
@@ -166,12 +166,7 @@ class WamEpisodicEnv(EnvBase):
         seeds = np.arange(self._next_seed, self._next_seed + n, dtype=np.int64)
         self._next_seed += n
         rows = [self._rollout("train", arr[i], int(seeds[i]), self._task_cfg.time_limit) for i in range(n)]
-        out = {k: torch.tensor([[r[k]] for r in rows], dtype=torch.float64) for k in OBS_KEYS}
-        out["seed"] = torch.as_tensor(seeds).reshape(n, 1)
-        out["reward"] = out["duration"].clone()
-        out["done"] = torch.ones(n, 1, dtype=torch.bool)
-        out["terminated"] = torch.ones(n, 1, dtype=torch.bool)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return episodic_step_output(self, {k: [r[k] for r in rows] for k in OBS_KEYS}, seeds)
 
     def _set_seed(self, seed: int | None) -> None:
         self._next_seed = 0 if seed is None else int(seed)
