@@ -45,13 +45,11 @@ def batch(population: int, perturbation: float, seed: int) -> np.ndarray:
     return np.clip(x, LOWER, UPPER)
 
 
-def best_time(fn, repeats: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
+def timed(fn) -> tuple[float, object]:
+    """(wall seconds, result) of one call."""
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
 
 
 def measure_episodic(thetas, seeds, duration, noise, threads, repeats) -> dict:
@@ -84,10 +82,10 @@ def measure_episodic(thetas, seeds, duration, noise, threads, repeats) -> dict:
     t_env = t_full = t_raw = float("inf")
     out_env = None
     for _ in range(repeats):  # interleaved, so that a noisy neighbour hits all three alike
-        t, out_env = best_time(run_env, 1)
+        t, out_env = timed(run_env)
         t_env = min(t_env, t)
-        t_full = min(t_full, best_time(run_full, 1)[0])
-        t_raw = min(t_raw, best_time(run_raw, 1)[0])
+        t_full = min(t_full, timed(run_full)[0])
+        t_raw = min(t_raw, timed(run_raw)[0])
     if runner is not None:
         runner.close()
     env.close()
