@@ -9,16 +9,24 @@ For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s
                  a_full / raw is the env's pure overhead (controls, chunking, metrics).
   (b) raw        one mujoco.rollout call on the same model, initial states and control sequences,
                  the same threads: the limit on this machine (always the full `duration`).
+  (b_counted)    raw mujoco.rollout of exactly the steps that count (each rollout up to its drop,
+                 known from (a)), one call per rollout, longest first over the threads: what no
+                 early-stopping env can beat. raw_counted / (c) bounds a/c on this machine.
   (c) stepwise   the dm_control task stepped one control step at a time through TorchRL's
                  DMControlWrapper (what a user would otherwise write), for `stepwise_rollouts` of
                  the batch's set-ups, stopping at the drop like (a).
+Every measurement is taken once per repeat, interleaved across kinds and thread counts (the
+machine is shared), and the fastest is kept; `all_seconds` lists every time.
 Figures: rollouts per second and simulated seconds per wall second. `ratio_vs_raw` is a/b in
 rollouts per second (what a learner waits for); `ratio_vs_raw_full_length` is a_full/b in
-simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds per second.
+simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds per second;
+`ratio_vs_raw_counted` is a/b_counted (the cost of early stopping and of the env's Python work)
+and `stepwise_bound` is b_counted/c.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib
 import time
 
@@ -52,59 +60,83 @@ def timed(fn) -> tuple[float, object]:
     return time.perf_counter() - t, out
 
 
-def measure_episodic(thetas, seeds, duration, noise, threads, repeats) -> dict:
-    n = len(thetas)
-    env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads)
-    sim = env.sim
-    action = TensorDict({"action": torch.as_tensor(thetas)}, batch_size=[n])
+class EpisodicCase:
+    """(a), (a_full), (b) and (b_counted) at one thread count; `measure()` times each once."""
 
-    def run_env():
-        env.set_seed(int(seeds[0]))
-        return env.step(action.clone())
+    KEYS = ("env", "env_full_length", "raw", "raw_counted")
 
-    def run_full():
-        return sim.rollout(thetas, seeds=list(seeds), early_stop=False)
+    def __init__(self, thetas, seeds, duration, noise, threads):
+        n = self.n = len(thetas)
+        self.threads, self.duration = threads, duration
+        self.env = env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads)
+        sim = env.sim
+        action = TensorDict({"action": torch.as_tensor(thetas)}, batch_size=[n])
 
-    # raw: the same initial states and control sequences, precomputed outside the timing
-    n_steps = int(round(duration / sim.dt))
-    states = np.stack([sim.initial_state(int(s)) for s in seeds])
-    ctrl = np.stack([control_sequence(th, n_steps, sim.dt, sim.policy_cfg, warn=False)[0] for th in thetas])
-    model = sim.model
-    datas = [mujoco.MjData(model) for _ in range(threads)]
-    runner = mj_rollout.Rollout(nthread=threads) if threads > 1 else None
+        def run_env():
+            env.set_seed(int(seeds[0]))
+            return env.step(action.clone())
 
-    def run_raw():
-        if runner is None:
-            return mj_rollout.rollout(model, datas[0], states, ctrl)
-        return runner.rollout([model] * n, datas, states, ctrl)
+        def run_full():
+            return sim.rollout(thetas, seeds=list(seeds), early_stop=False)
 
-    run_env()  # warm-up (caches the ball's rest offset, allocates)
-    t_env = t_full = t_raw = float("inf")
-    out_env = None
-    for _ in range(repeats):  # interleaved, so that a noisy neighbour hits all three alike
-        t, out_env = timed(run_env)
-        t_env = min(t_env, t)
-        t_full = min(t_full, timed(run_full)[0])
-        t_raw = min(t_raw, timed(run_raw)[0])
-    if runner is not None:
-        runner.close()
-    env.close()
-    durations = out_env["next", "reward"].squeeze(-1).numpy()
-    sim_env = float(durations.sum())
-    full = n * duration
-    return {
-        "threads": threads, "rollouts": n, "mean_duration": float(durations.mean()),
-        "env": {"seconds": t_env, "rollouts_per_s": n / t_env, "sim_s_per_s": sim_env / t_env},
-        "env_full_length": {"seconds": t_full, "rollouts_per_s": n / t_full, "sim_s_per_s": full / t_full},
-        "raw": {"seconds": t_raw, "rollouts_per_s": n / t_raw, "sim_s_per_s": full / t_raw},
-        "ratio_vs_raw": t_raw / t_env,
-        "ratio_vs_raw_full_length": t_raw / t_full,
-        "durations": durations.tolist(),
-    }
+        # raw: the same initial states and control sequences, precomputed outside the timing
+        n_steps = int(round(duration / sim.dt))
+        states = np.stack([sim.initial_state(int(s)) for s in seeds])
+        ctrl = np.stack([control_sequence(th, n_steps, sim.dt, sim.policy_cfg, warn=False)[0] for th in thetas])
+        model = sim.model
+        datas = [mujoco.MjData(model) for _ in range(threads)]
+        self._runner = runner = mj_rollout.Rollout(nthread=threads) if threads > 1 else None
+
+        def run_raw():
+            if runner is None:
+                return mj_rollout.rollout(model, datas[0], states, ctrl)
+            return runner.rollout([model] * n, datas, states, ctrl)
+
+        out = run_env()  # warm-up (caches the ball's rest offset, allocates)
+        self.durations = out["next", "reward"].squeeze(-1).numpy()
+        # b_counted: each rollout's counted steps (those up to and including the failing one)
+        counted = np.minimum(np.round(self.durations / sim.dt).astype(int) + 1, n_steps)
+        order = np.argsort(-counted, kind="stable")
+        self._singles = singles = [mj_rollout.Rollout(nthread=0) for _ in range(threads)]
+        self._pool = pool = concurrent.futures.ThreadPoolExecutor(max_workers=threads)
+
+        def run_counted_on(w: int):
+            for i in order[w::threads]:  # longest first, dealt round the threads
+                singles[w].rollout(model, datas[w], states[i:i + 1], ctrl[i:i + 1, :counted[i]])
+
+        def run_counted():
+            list(pool.map(run_counted_on, range(threads)))
+
+        self.fns = dict(zip(self.KEYS, (run_env, run_full, run_raw, run_counted)))
+        self.times = {k: [] for k in self.KEYS}
+
+    def measure(self) -> None:
+        for k, fn in self.fns.items():
+            self.times[k].append(timed(fn)[0])
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+        for r in self._singles:
+            r.close()
+        self._pool.shutdown()
+        self.env.close()
+
+    def result(self) -> dict:
+        n, t = self.n, {k: min(v) for k, v in self.times.items()}
+        sim_env = float(self.durations.sum())
+        sim = {"env": sim_env, "env_full_length": n * self.duration, "raw": n * self.duration, "raw_counted": sim_env}
+        out = {"threads": self.threads, "rollouts": n, "mean_duration": float(self.durations.mean())}
+        for k in self.KEYS:
+            out[k] = {"seconds": t[k], "rollouts_per_s": n / t[k], "sim_s_per_s": sim[k] / t[k],
+                      "all_seconds": self.times[k]}
+        out.update(ratio_vs_raw=t["raw"] / t["env"], ratio_vs_raw_counted=t["raw_counted"] / t["env"],
+                   ratio_vs_raw_full_length=t["raw"] / t["env_full_length"], durations=self.durations.tolist())
+        return out
 
 
-def measure_stepwise_dmcontrol(thetas, seeds, duration, noise, rollouts) -> dict:
-    """Each rollout stepped one control step at a time through TorchRL's DMControlWrapper."""
+def _stepwise_pass(thetas, seeds, duration, noise, rollouts) -> dict:
+    """(c): each rollout stepped one control step at a time through TorchRL's DMControlWrapper."""
     from torchrl.envs.libs.dm_control import DMControlWrapper
     from torchrl.envs.utils import step_mdp
 
@@ -143,14 +175,26 @@ def run(cfg: DictConfig) -> dict:
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
     result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "episodic": {}}
-    stepwise = measure_stepwise_dmcontrol(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts) \
-        if cfg.stepwise_rollouts > 0 else None
+    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t)) for t in cfg.threads}
+    passes = []
+    # every measurement once per repeat, interleaved across thread counts and kinds, so that a
+    # busy neighbour slows all of them alike; the fastest of each is kept
+    for rep in range(cfg.repeats):
+        for case in cases.values():
+            case.measure()
+        if cfg.stepwise_rollouts > 0 and rep < cfg.stepwise_repeats:
+            passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts))
+    stepwise = None
+    if passes:
+        stepwise = {**min(passes, key=lambda p: p["seconds"]), "all_seconds": [p["seconds"] for p in passes]}
     result["dmcontrol_stepwise"] = stepwise
-    for threads in cfg.threads:
-        r = measure_episodic(thetas, seeds, cfg.duration, noise, int(threads), cfg.repeats)
+    for threads, case in cases.items():
+        r = case.result()
+        case.close()
         if stepwise is not None:
             r["ratio_vs_stepwise"] = r["env"]["sim_s_per_s"] / stepwise["sim_s_per_s"]
             r["ratio_vs_stepwise_rollouts"] = r["env"]["rollouts_per_s"] / stepwise["rollouts_per_s"]
+            r["stepwise_bound"] = r["raw_counted"]["sim_s_per_s"] / stepwise["sim_s_per_s"]
         result["episodic"][str(threads)] = r
     ep = result["episodic"]
     if "1" in ep and "2" in ep:
@@ -169,19 +213,20 @@ def run(cfg: DictConfig) -> dict:
 
 
 def print_table(result: dict) -> None:
-    print(f"{'':24s}{'threads':>8s}{'wall s':>9s}{'rollouts/s':>12s}{'sim s/s':>10s}")
+    print(f"{'':26s}{'threads':>8s}{'wall s':>9s}{'rollouts/s':>12s}{'sim s/s':>10s}")
     for t, r in result["episodic"].items():
         for key, label in (("env", "(a) env"), ("env_full_length", "(a) env, no early stop"),
-                           ("raw", "(b) raw mujoco.rollout")):
+                           ("raw", "(b) raw mujoco.rollout"), ("raw_counted", "(b) raw, counted steps")):
             x = r[key]
-            print(f"{label:24s}{t:>8s}{x['seconds']:9.3f}{x['rollouts_per_s']:12.2f}{x['sim_s_per_s']:10.1f}")
-        line = f"  a/b {r['ratio_vs_raw']:.3f} (rollouts/s), a_full/b {r['ratio_vs_raw_full_length']:.3f}"
+            print(f"{label:26s}{t:>8s}{x['seconds']:9.3f}{x['rollouts_per_s']:12.2f}{x['sim_s_per_s']:10.1f}")
+        line = (f"  a/b {r['ratio_vs_raw']:.3f} (rollouts/s), a_full/b {r['ratio_vs_raw_full_length']:.3f}, "
+                f"a/b_counted {r['ratio_vs_raw_counted']:.3f}")
         if "ratio_vs_stepwise" in r:
-            line += f", a/c {r['ratio_vs_stepwise']:.1f} (sim s/s)"
+            line += f", a/c {r['ratio_vs_stepwise']:.1f} (sim s/s; b_counted/c {r['stepwise_bound']:.1f})"
         print(line)
     s = result.get("dmcontrol_stepwise")
     if s:
-        print(f"{'(c) DMControlWrapper':24s}{'1':>8s}{s['seconds']:9.3f}{s['rollouts_per_s']:12.2f}{s['sim_s_per_s']:10.1f}")
+        print(f"{'(c) DMControlWrapper':26s}{'1':>8s}{s['seconds']:9.3f}{s['rollouts_per_s']:12.2f}{s['sim_s_per_s']:10.1f}")
     if "thread_speedup_2_vs_1" in result:
         print(f"2 threads vs 1: env {result['thread_speedup_2_vs_1']:.2f}x, env no early stop "
               f"{result['thread_speedup_2_vs_1_full_length']:.2f}x, raw {result['raw_thread_speedup_2_vs_1']:.2f}x")

@@ -10,8 +10,9 @@ perturbation: 0.002     # std (rad, s) of the Gaussian perturbation of hand_tune
 duration: 10.0          # s per rollout (the learning time limit)
 seed: 0
 threads: [1, 2]
-repeats: 3              # each measurement repeated, interleaved; the best (fastest) is kept
-stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~1 s of wall per sim s)
+repeats: 5              # each measurement repeated, interleaved; the best (fastest) is kept
+stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~0.2 s of wall per sim s)
+stepwise_repeats: 3     # passes over them; the fastest is kept, like `repeats`
 stepwise_module: benchmark.speed_stepwise   # issue 5's step env benchmark (null to skip)
 out: results/speed.json
 hydra:

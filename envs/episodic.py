@@ -27,7 +27,7 @@ from torchrl.envs import EnvBase
 
 from envs.config import ModelConfig, TaskConfig, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
-from envs.simulate import METRIC_KEYS, Simulator
+from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
 
 OBS_KEYS = METRIC_KEYS  # duration, catches, peak_acc_g, torque_limit_fraction, clips
 
@@ -74,7 +74,7 @@ class JugglingEpisodicEnv(EnvBase):
                  time_limit: float | None = None, reward_threshold: float | None = None,
                  num_threads: int | None = None, model_cfg: ModelConfig | None = None,
                  task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
-                 seed: int = 0, chunk_seconds: float = 0.5, device: str = "cpu"):
+                 seed: int = 0, chunk_seconds: float = DEFAULT_CHUNK_SECONDS, device: str = "cpu"):
         if not isinstance(population, int) or population < 1:
             raise ValueError(f"population must be an integer >= 1, got {population!r}")
         super().__init__(device=device, batch_size=torch.Size([population]))

@@ -3,8 +3,9 @@
 One rollout: the robot starts at stroke via-point 0 holding ball 1 in the funnel, ball 2 falls
 from the launcher, the PD + gravity-compensation controller inside the model tracks the spline
 of theta, and the rollout ends when a ball falls below the reward threshold or at the time
-limit. A batch is simulated by `mujoco.rollout` in chunks of `chunk_seconds`; after each chunk
-the rollouts that have ended are dropped, so a batch of early drops costs little.
+limit. Each rollout is simulated by `mujoco.rollout` in chunks of `chunk_seconds`, and a rollout
+that has ended is not simulated further, so a batch of early drops costs little; `num_threads`
+worker threads share the chunks of a batch (see `_Batch`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import concurrent.futures
 import dataclasses
 import functools
 import os
+import queue
+import threading
 from dataclasses import dataclass
 
 import mujoco
@@ -26,6 +29,9 @@ from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 G = 9.81
 
+# 0.2 s: early stopping wastes half a chunk per rollout on average, and a chunk's Python work
+# (~50 us) is 1 % of its simulation; 0.1-0.5 s measured alike within the noise (benchmark.speed)
+DEFAULT_CHUNK_SECONDS = 0.2
 _CONTROL_BLOCK_STEPS = 1250  # 2.5 s at 500 Hz: controls are not computed far past a likely drop
 
 METRIC_KEYS = ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "clips")
@@ -91,7 +97,7 @@ class Simulator:
 
     def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
                  policy_cfg: PolicyConfig | None = None, num_threads: int | None = None,
-                 chunk_seconds: float = 0.5):
+                 chunk_seconds: float = DEFAULT_CHUNK_SECONDS):
         self.model_cfg = model_cfg or ModelConfig()
         self.task_cfg = task_cfg or TaskConfig()
         self.policy_cfg = policy_cfg or PolicyConfig()
@@ -111,9 +117,9 @@ class Simulator:
         self.chunk_steps = max(1, int(round(chunk_seconds / self.dt)))
         self.nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
         self._datas = [mujoco.MjData(self.model) for _ in range(num_threads)]
-        self._runner = mj_rollout.Rollout(nthread=num_threads) if num_threads > 1 else None
-        # one worker that calls MuJoCo, so that Python work overlaps the simulation
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco-rollout")
+        self.control_block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
+        # one worker thread per MjData; each runs MuJoCo with the GIL released (see _Batch)
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=num_threads, thread_name_prefix="mujoco-rollout")
         self._scratch = mujoco.MjData(self.model)
 
     def close(self) -> None:
@@ -121,9 +127,6 @@ class Simulator:
         if pool is not None:
             pool.shutdown(wait=True)
             self._pool = None
-        if getattr(self, "_runner", None) is not None:
-            self._runner.close()
-            self._runner = None
 
     def __del__(self):
         try:
@@ -137,20 +140,6 @@ class Simulator:
                              self.ix)
 
     # ----------------------------------------------------------------- rollouts
-    def _controls(self, vps, start: int, n: int) -> np.ndarray:
-        """The control sequences [len(vps), n, 8] of steps start .. start + n - 1."""
-        t = (start + np.arange(n)) * self.dt
-        out = np.empty((len(vps), n, 8))
-        for i, vp in enumerate(vps):
-            out[i, :, :4], out[i, :, 4:] = reference(vp, t)
-        return out
-
-    def _step_chunk(self, states: np.ndarray, ctrl: np.ndarray):
-        n, nstep = ctrl.shape[:2]
-        if self._runner is None:
-            return mj_rollout.rollout(self.model, self._datas[0], states, ctrl, nstep=nstep)
-        return self._runner.rollout([self.model] * n, self._datas, states, ctrl, nstep=nstep)
-
     def rollout(self, thetas, seeds=None, duration: float | None = None, record: bool = False,
                 initial_states: np.ndarray | None = None, early_stop: bool = True) -> RolloutResult:
         """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
@@ -173,54 +162,137 @@ class Simulator:
             states = np.stack([self.initial_state(None if s is None else int(s)) for s in seeds])
         else:
             states = np.array(initial_states, dtype=np.float64, copy=True)
-        thr = self.task_cfg.reward_threshold
-        qz = [1 + adr + 2 for adr in self.ix.ball_qpos]  # z of each ball in the state vector
-        end = np.full(n, -1, dtype=np.int64)  # index of the first failing step, -1: none yet
+        batch = _Batch(self, vps, states, n_steps, early_stop, record)
         metrics = MetricAccumulator(n, self.ix, self.model_cfg, self.task_cfg)
-        rec_state = np.zeros((n, n_steps, self.nstate)) if record else None
-        rec_sens = np.zeros((n, n_steps, self.model.nsensordata)) if record else None
-        alive = np.arange(n)
-        simulated = np.zeros(n, dtype=np.int64)
-        # controls are evaluated in blocks of many chunks (one spline call per rollout and block)
-        block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
-        blk = {"ctrl": None, "start": 0, "rows": np.zeros(n, dtype=np.int64)}
-
-        def submit(start: int, rows: np.ndarray):
-            m = min(self.chunk_steps, n_steps - start)
-            if blk["ctrl"] is None or start + m > blk["start"] + blk["ctrl"].shape[1]:
-                blk["start"] = start
-                blk["ctrl"] = self._controls([vps[i] for i in rows], start, min(block_steps, n_steps - start))
-                blk["rows"][rows] = np.arange(rows.size)
-            ctrl = blk["ctrl"][blk["rows"][rows], start - blk["start"]:start - blk["start"] + m]
-            return self._pool.submit(self._step_chunk, states[rows], ctrl), start, rows, m
-
-        # a pipeline: while MuJoCo's threads simulate chunk k + 1 (the GIL is released), this
-        # thread records chunk k and adds it to the metrics. Which rollouts continue is decided
-        # from chunk k's ball heights before chunk k + 1 starts, so the results do not change.
-        job = submit(0, alive) if n_steps > 0 else None
-        while job is not None:
-            future, start, rows, m = job
-            st, sd = future.result()
-            simulated[rows] += m
-            low = (st[:, :, qz[0]] < thr) | (st[:, :, qz[1]] < thr)
-            failed = low.any(axis=1)
-            first = np.where(failed, low.argmax(axis=1), m)
-            over = end[rows] >= 0  # ended in an earlier chunk (only when early_stop is off)
-            first[over] = -1
-            new_end = failed & ~over
-            end[rows[new_end]] = start + first[new_end]
-            states[rows] = st[:, -1]
-            keep = rows[~failed] if early_stop else rows
-            job = submit(start + m, keep) if start + m < n_steps and keep.size else None
-            if record:
-                rec_state[rows, start:start + m] = st
-                rec_sens[rows, start:start + m] = sd
-            valid = np.arange(m)[None, :] < np.minimum(first + 1, m)[:, None]  # steps that count
-            metrics.update(rows, sd, valid)
-        k_end = np.where(end >= 0, end, n_steps)
+        for i, sd in batch.run(self._pool, self._datas):
+            metrics.update(np.array([i]), sd[None], np.ones((1, len(sd)), dtype=bool))
+        k_end = np.where(batch.end >= 0, batch.end, n_steps)
         clips = np.array([len(vp.clipped) for vp in vps])
-        return RolloutResult(duration=k_end * self.dt, clips=clips, state=rec_state, sensordata=rec_sens,
-                             simulated_steps=simulated, **metrics.result())
+        return RolloutResult(duration=k_end * self.dt, clips=clips, state=batch.rec_state,
+                             sensordata=batch.rec_sens, simulated_steps=batch.simulated, **metrics.result())
+
+
+class _Batch:
+    """One batch of rollouts, simulated chunk by chunk by `num_threads` worker threads.
+
+    Each task is one chunk of one rollout: a `mujoco.rollout` call on the worker's own MjData
+    with the GIL released. A rollout that goes on is queued again behind the others, so the
+    rollouts still alive share the threads evenly (no barrier between chunks: three rollouts
+    left on two threads keep both busy). The solver's warm start is carried from chunk to chunk,
+    so a rollout is bit-identical to one stepped without a break, whichever thread runs a chunk.
+    The workers hand the sensor data of the steps that count to the caller's thread, which adds
+    it to the metrics while the workers simulate.
+    """
+
+    _DONE = object()
+
+    def __init__(self, sim: Simulator, vps, states: np.ndarray, n_steps: int, early_stop: bool, record: bool):
+        self.sim, self.vps, self.n_steps, self.early_stop = sim, vps, n_steps, early_stop
+        n = len(vps)
+        self.n = n
+        self.states = states  # row i: the state of rollout i at the start of its next chunk
+        self.warm = np.zeros((n, sim.model.nv))  # qacc_warmstart at that point (MuJoCo's reset value)
+        self.end = np.full(n, -1, dtype=np.int64)  # the first failing step, -1: none yet
+        self.simulated = np.zeros(n, dtype=np.int64)
+        self.rec_state = np.zeros((n, n_steps, sim.nstate)) if record else None
+        self.rec_sens = np.zeros((n, n_steps, sim.model.nsensordata)) if record else None
+        self.thr = sim.task_cfg.reward_threshold
+        self.qz = [1 + adr + 2 for adr in sim.ix.ball_qpos]  # z of each ball in the state vector
+        self.ctrl = [None] * n  # per rollout: (first step, controls [1, L, 8]) of its current block
+        self.pending = [[] for _ in range(n)]  # sensor data of counted steps not yet handed over
+        self.pending_steps = np.zeros(n, dtype=np.int64)
+        self.tasks: queue.SimpleQueue = queue.SimpleQueue()
+        self.results: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.alive = n
+        self.stop = False
+
+    def run(self, pool: concurrent.futures.ThreadPoolExecutor, datas):
+        """Yields (rollout index, sensordata [k, nsensordata]) of counted steps, in step order per rollout."""
+        if self.n == 0 or self.n_steps == 0:
+            return
+        for i in range(self.n):
+            self.tasks.put((i, 0))
+        workers = [pool.submit(self._work, d) for d in datas]
+        try:
+            while True:
+                item = self.results.get()
+                if item is self._DONE:
+                    break
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            self.stop = True
+            for _ in workers:
+                self.tasks.put(None)
+            for w in workers:
+                w.result()
+
+    def _controls(self, i: int, start: int, m: int) -> np.ndarray:
+        blk = self.ctrl[i]
+        if blk is None or start + m > blk[0] + blk[1].shape[1]:
+            sim = self.sim
+            length = min(sim.control_block_steps, self.n_steps - start)
+            q, qd = reference(self.vps[i], (start + np.arange(length)) * sim.dt)
+            blk = self.ctrl[i] = (start, np.concatenate([q, qd], axis=1)[None])
+        return blk[1][:, start - blk[0]:start - blk[0] + m]
+
+    def _work(self, data: mujoco.MjData) -> None:
+        sim = self.sim
+        model, chunk = sim.model, sim.chunk_steps
+        runner = mj_rollout.Rollout(nthread=0)  # on this thread
+        st_buf = np.empty((1, chunk, sim.nstate))
+        sd_buf = np.empty((1, chunk, model.nsensordata))
+        try:
+            while not self.stop:
+                task = self.tasks.get()
+                if task is None:
+                    return
+                self._chunk(runner, model, data, *task, st_buf, sd_buf)
+        except BaseException as e:  # handed to the caller's thread, which raises it
+            self.stop = True
+            self.results.put(e)
+        finally:
+            runner.close()
+
+    def _chunk(self, runner, model, data, i: int, start: int, st_buf, sd_buf) -> None:
+        m = min(self.sim.chunk_steps, self.n_steps - start)
+        st, sd = st_buf[:, :m], sd_buf[:, :m]
+        runner.rollout([model], [data], self.states[i:i + 1], self._controls(i, start, m), skip_checks=True,
+                       nstep=m, initial_warmstart=self.warm[i:i + 1], state=st, sensordata=sd)
+        self.warm[i] = data.qacc_warmstart
+        st, sd = st[0], sd[0]
+        self.states[i] = st[m - 1]
+        self.simulated[i] += m
+        if self.rec_state is not None:
+            self.rec_state[i, start:start + m] = st
+            self.rec_sens[i, start:start + m] = sd
+        low = (st[:, self.qz[0]] < self.thr) | (st[:, self.qz[1]] < self.thr)
+        counted = 0
+        if self.end[i] < 0:  # not ended in an earlier chunk (that happens only without early stop)
+            if low.any():
+                first = int(low.argmax())
+                self.end[i] = start + first
+                counted = first + 1  # the failing step counts for the metrics
+            else:
+                counted = m
+        if counted:
+            self.pending[i].append(sd[:counted].copy())
+            self.pending_steps[i] += counted
+        nxt = start + m
+        go_on = nxt < self.n_steps and (self.end[i] < 0 or not self.early_stop)
+        if self.pending_steps[i] and (not go_on or self.pending_steps[i] >= self.sim.control_block_steps):
+            self.results.put((i, np.concatenate(self.pending[i]) if len(self.pending[i]) > 1 else self.pending[i][0]))
+            self.pending[i], self.pending_steps[i] = [], 0
+        if go_on:
+            self.tasks.put((i, nxt))
+            return
+        with self.lock:
+            self.alive -= 1
+            last = self.alive == 0
+        if last:
+            self.results.put(self._DONE)
 
 
 def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,

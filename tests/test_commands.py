@@ -78,3 +78,18 @@ def test_gymnasium_ids_work_from_a_fresh_interpreter():
     assert p.returncode == 0, p.stderr[-2000:]
     duration, shape = p.stdout.split()[:2]
     assert 0 < float(duration) <= 0.2
+
+
+def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
+    out = tmp_path / "speed.json"
+    run("benchmark.speed", "population=3", "duration=0.6", "threads=[1,2]", "repeats=1", "stepwise_rollouts=1",
+        "stepwise_repeats=1", "stepwise_module=null", f"out={out}", tmp_path=tmp_path)
+    r = json.loads(out.read_text())
+    for t in ("1", "2"):
+        e = r["episodic"][t]
+        for k in ("ratio_vs_raw", "ratio_vs_stepwise", "ratio_vs_raw_counted", "stepwise_bound"):
+            assert np.isfinite(e[k]) and e[k] > 0, (t, k)
+        assert len(e["durations"]) == 3 and max(e["durations"]) <= 0.6
+        assert e["raw"]["sim_s_per_s"] > 0 and e["env"]["rollouts_per_s"] > 0
+    assert r["dmcontrol_stepwise"]["rollouts"] == 1 and r["thread_speedup_2_vs_1"] > 0
+    assert r["episodic"]["1"]["durations"] == r["episodic"]["2"]["durations"]
