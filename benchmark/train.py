@@ -4,7 +4,10 @@ The thesis protocol ([thesis] 6.1/6.2, configs/train.yaml): from `envs.policies.
 with a per-parameter initial std, `updates` (20) updates of `rollouts_per_update` (25) rollouts
 each, every rollout cut at env.time_limit (10 s); after every update the learner's mean policy is
 evaluated `eval_rollouts` (10) times on fresh seeds. Evaluations are measurements, not learning
-data: they are not told to the learner and not counted in rollouts_used.
+data: they are not told to the learner and not counted in rollouts_used. `eval_every: k`
+evaluates only after update 0, every k-th update and the last (on the robot the evaluations of
+every update cost ~40 % more robot time); first_success_update is then the first evaluated update
+that succeeded, and summary.json lists `evaluated_updates`.
 
 Run directory (`hydra.run.dir`, see benchmark/runlog.py): rollouts.jsonl (one line per learning
 rollout: update, index, theta as executed, duration, catches, seed, clipped, wall_time),
@@ -87,6 +90,7 @@ class TrainConfig:
     rollouts_per_update: int = 25
     updates: int = 20
     eval_rollouts: int = 10
+    eval_every: int = 1
     init: InitConfig = dataclasses.field(default_factory=InitConfig)
     out_of_bounds: str = "clip"
     resume: bool = False
@@ -135,6 +139,7 @@ def check_train_config(cfg: DictConfig) -> TrainConfig:
     tc.rollouts_per_update = _int_in("rollouts_per_update", tc.rollouts_per_update, 2, _MAX_BATCH)
     tc.updates = _int_in("updates", tc.updates, 1, _MAX_UPDATES)
     tc.eval_rollouts = _int_in("eval_rollouts", tc.eval_rollouts, 1, _MAX_BATCH)
+    tc.eval_every = _int_in("eval_every", tc.eval_every, 1, _MAX_UPDATES)
     tc.keep_checkpoints = _int_in("keep_checkpoints", tc.keep_checkpoints, 1, allow_none=True)
     if tc.out_of_bounds not in ("clip", "error"):
         raise TrainConfigError(f"out_of_bounds must be one of ['clip', 'error'] (got {tc.out_of_bounds!r})")
@@ -365,8 +370,9 @@ def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str
             state["experience_seconds"] += float(durations.sum())
             state["clipped_samples"] += int(clipped.sum())
 
-            ev = evaluate(update)
-            state["history"].append(ev)
+            ev = evaluate(update) if update % tc.eval_every == 0 or update == tc.updates else None
+            if ev is not None:
+                state["history"].append(ev)
             d = durations.numpy()
             scalars = {"charts/mean_duration": float(d.mean()), "charts/median_duration": float(np.median(d)),
                        "charts/max_duration": float(d.max()), "charts/fraction_at_limit": float((d >= at_cap).mean()),
@@ -374,13 +380,14 @@ def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str
                        "charts/rollouts_used": update * n, "charts/experience_seconds": state["experience_seconds"]}
             scalars.update({f"learner/{k}": v for k, v in learner.diagnostics().items()})
             log.scalars(update, scalars)
-            log_eval(ev)
+            if ev is not None:
+                log_eval(ev)
             state["wall_seconds"] += time.time() - t0
             log.save_checkpoint(update, {"learner": learner.state_dict(), "counters": state,
                                          "fingerprint": fingerprint(cfg)})
             bar.update(1)
             bar.set_postfix(mean=f"{d.mean():.2f}", at_limit=f"{(d >= at_cap).mean():.2f}",
-                            policy=f"{ev['mean_duration']:.2f}")
+                            policy=f"{state['history'][-1]['mean_duration']:.2f}")
             if os.environ.get(CRASH_ENV) == str(update):
                 os._exit(75)  # a simulated kill, right after this update's checkpoint
         bar.close()
@@ -400,6 +407,7 @@ def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str
             "eval_rollouts_used": len(history) * tc.eval_rollouts,
             "clipped_samples": state["clipped_samples"],
             "updates": tc.updates, "rollouts_per_update": n, "eval_rollouts": tc.eval_rollouts,
+            "eval_every": tc.eval_every, "evaluated_updates": [h["update"] for h in history],
             "time_limit": time_limit, "init_policy": tc.init.policy, "init": dataclasses.asdict(tc.init),
             "mean_policy_duration_per_update": [h["mean_duration"] for h in history],
             "mean_policy_success_per_update": [h["success_fraction"] for h in history],

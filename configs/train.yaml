@@ -14,6 +14,7 @@ seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, 
 rollouts_per_update: 25   # N per update ([thesis] 25); every learner's popsize is set to this
 updates: 20               # updates ([thesis] 20 episodes)
 eval_rollouts: 10         # evaluations of the mean policy after every update ([issue 4]: 10)
+eval_every: 1             # k: evaluate after update 0, every k-th update and the last only
 init:
   policy: expert_init     # expert_init | hand_tuned: the initial mean (envs.policies)
   # initial std per parameter: joint angles (rad) and via-point times (s). 0.005 is what the

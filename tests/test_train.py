@@ -192,3 +192,14 @@ def test_study_aggregates_runs(tmp_path):
     assert agg["final_success_fraction"] == sum(r["final_success"] for r in per_run) / 2
     assert result["machine"]["cpu_count"] >= 1 and "benchmark.study" in result["command"]
     assert result["protocol"]["updates"] == 2 and result["protocol"]["time_limit"] == 1.5
+
+
+def test_eval_every_evaluates_update_0_every_kth_and_the_last(tmp_path):
+    summary = train.run_training(config("algo=random", "seed=2", "rollouts_per_update=4", "updates=5",
+                                        "eval_rollouts=2", "eval_every=2", "env.time_limit=1.0",
+                                        "env.num_threads=1", "progress=false"), tmp_path)
+    assert summary["evaluated_updates"] == [0, 2, 4, 5] and summary["eval_every"] == 2
+    assert summary["eval_rollouts_used"] == 8 and len(summary["mean_policy_duration_per_update"]) == 4
+    assert summary["rollouts_used"] == 20
+    with pytest.raises(train.TrainConfigError, match=r"eval_every must be an int in \[1, "):
+        train.run_training(config("eval_every=0", *TINY), tmp_path / "bad")
