@@ -92,7 +92,8 @@ def _ball_rest_offset(model_cfg: ModelConfig, stroke_q0: tuple) -> tuple[np.ndar
 class Simulator:
     """Rollouts of the juggling task for batches of parameter vectors.
 
-    Thread-safe for one caller at a time. `num_threads` C threads share a batch.
+    One caller at a time. `num_threads` worker threads share a batch, each running MuJoCo's C
+    step on its own MjData with the GIL released; results do not depend on their number.
     """
 
     def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
