@@ -20,7 +20,7 @@ dropped, and TensorBoard events after the checkpoint's last scalar step are purg
 run rewrites exactly what the killed one lost. Without a checkpoint the run starts afresh.
 resume=False on a directory that already holds a run raises instead of mixing two runs.
 
-Checkpoints are written with torch.save (tmp file + fsync + os.replace) and read with
+Checkpoints are written with torch.save (envs.durable.write_durable: tmp file, fsync, rename, fsync of the directory) and read with
 torch.load(weights_only=False): they hold pickled learner and RNG states, so load only your own.
 """
 
@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from envs.durable import write_durable
 
 ROLLOUTS = "rollouts.jsonl"
 SUMMARY = "summary.json"
@@ -64,15 +66,6 @@ def to_jsonable(value: Any) -> Any:
 def dumps(record: Any) -> str:
     """One JSON line; floats keep their full repr so a resumed run writes identical bytes."""
     return json.dumps(to_jsonable(record), allow_nan=False, separators=(", ", ": "))
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class RunLog:
@@ -169,7 +162,7 @@ class RunLog:
         buf = io.BytesIO()
         torch.save(payload, buf)
         path = self.ckpt_dir / f"update_{int(update):06d}.pt"
-        _atomic_write_bytes(path, buf.getvalue())
+        write_durable(path, buf.getvalue())
         if self.keep_checkpoints is not None:
             for old in self._checkpoint_paths()[:-self.keep_checkpoints]:
                 old.unlink(missing_ok=True)
@@ -186,14 +179,14 @@ class RunLog:
         """Atomically write summary.json (sorted keys, strict JSON)."""
         text = json.dumps(to_jsonable(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
         path = self.run_dir / SUMMARY
-        _atomic_write_bytes(path, text.encode("utf-8"))
+        write_durable(path, text.encode("utf-8"))
         return path
 
     def write_json(self, name: str, data: dict[str, Any]) -> Path:
         """Atomically write another JSON file into the run directory (e.g. timing.json)."""
         text = json.dumps(to_jsonable(data), indent=2, sort_keys=True, allow_nan=False) + "\n"
         path = self.run_dir / name
-        _atomic_write_bytes(path, text.encode("utf-8"))
+        write_durable(path, text.encode("utf-8"))
         return path
 
     def close(self) -> None:
@@ -238,7 +231,7 @@ class RunLog:
         if len(complete) < keep:
             raise RuntimeError(f"{self.rollouts_path} has {len(complete)} complete lines, "
                                f"but the last checkpoint was written after {keep}")
-        _atomic_write_bytes(self.rollouts_path, b"".join(complete[:keep]))
+        write_durable(self.rollouts_path, b"".join(complete[:keep]))
 
     def _clear_run(self) -> None:
         for p in (self.rollouts_path, self.run_dir / SUMMARY):

@@ -21,26 +21,8 @@ import threading
 import time
 from pathlib import Path
 
+from envs.durable import write_durable
 from envs.hardware.protocol import pack, unpack_reply
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_durable(path: Path, data: bytes) -> None:
-    """Atomically replace `path` with `data`: tmp file, fsync, rename, fsync the directory."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def append_line(path: Path, record: dict) -> None:
