@@ -57,6 +57,16 @@ def episodic_step_output(env: EnvBase, metrics: dict, seeds: np.ndarray) -> Tens
     return TensorDict(out, batch_size=env.batch_size, device=env.device)
 
 
+def episodic_reset_output(env: EnvBase) -> TensorDict:
+    """The reset of an episodic env: OBS_KEYS zero, seed -1, done = terminated = false."""
+    n = env.batch_size[0]
+    out = {k: torch.zeros(n, 1, dtype=torch.float64) for k in OBS_KEYS}
+    out["seed"] = torch.full((n, 1), -1, dtype=torch.int64)
+    out["done"] = torch.zeros(n, 1, dtype=torch.bool)
+    out["terminated"] = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict(out, batch_size=env.batch_size, device=env.device)
+
+
 class JugglingEpisodicEnv(EnvBase):
     """TorchRL env: action theta [N, 21] -> reward = juggling duration (s) [N, 1], one step.
 
@@ -94,12 +104,7 @@ class JugglingEpisodicEnv(EnvBase):
         return self.sim.num_threads
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        n = self.population
-        out = {k: torch.zeros(n, 1, dtype=torch.float64) for k in OBS_KEYS}
-        out["seed"] = torch.full((n, 1), -1, dtype=torch.int64)
-        out["done"] = torch.zeros(n, 1, dtype=torch.bool)
-        out["terminated"] = torch.zeros(n, 1, dtype=torch.bool)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return episodic_reset_output(self)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         theta = tensordict.get("action")

@@ -38,7 +38,8 @@ from envs.hardware.safety import Rejection, SafetyChecker, safety_config
 from envs.hardware.tracking import Track, juggling_duration
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig
 
-from envs.episodic import OBS_KEYS, episodic_step_output, set_episodic_specs  # noqa: E402  (the same keys and specs)
+from envs.episodic import (  # noqa: E402  (the same keys and specs)
+    OBS_KEYS, episodic_reset_output, episodic_step_output, set_episodic_specs)
 
 
 class SafetyRejected(RuntimeError):
@@ -152,12 +153,7 @@ class WamEpisodicEnv(EnvBase):
 
     # ------------------------------------------------------------------ TorchRL
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        n = self.population
-        out = {k: torch.zeros(n, 1, dtype=torch.float64) for k in OBS_KEYS}
-        out["seed"] = torch.full((n, 1), -1, dtype=torch.int64)
-        out["done"] = torch.zeros(n, 1, dtype=torch.bool)
-        out["terminated"] = torch.zeros(n, 1, dtype=torch.bool)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return episodic_reset_output(self)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         arr = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
