@@ -1,0 +1,60 @@
+"""benchmark.figures draws the thesis figures from real (tiny) runs and says what it plotted."""
+
+import json
+
+import imageio.v2 as imageio
+import pytest
+
+from benchmark import figures, study
+
+TINY = ["updates=2", "eval_rollouts=1", "env.time_limit=0.6", "env.num_threads=1", "progress=false"]
+
+
+def _png(path):
+    img = imageio.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
+    assert img.std() > 5  # not a blank canvas
+
+
+def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
+    outs = []
+    for n in (6, 4):
+        out = tmp_path / f"n{n}.json"
+        study.main(["--algos", "random", "--seeds", "0-1", "--out", str(out), "--runs-dir", str(tmp_path / f"runs{n}"),
+                    "--", f"rollouts_per_update={n}", *TINY])
+        outs.append(out)
+    r = figures.main(["fig6_1", "--studies", *map(str, outs), "--algo", "random", "--out", str(tmp_path / "f1.png")])
+    _png(tmp_path / "f1.png")
+    side = json.loads((tmp_path / "f1.json").read_text())
+    assert [g["rollouts_per_update"] for g in side["groups"]] == [4, 6]  # sorted by N
+    assert all(g["n_seeds"] == 2 and len(g["final_mean_durations"]) == 2 for g in side["groups"])
+    assert all(0 < d <= 0.6 for g in side["groups"] for d in g["final_mean_durations"])
+    assert side["command"].startswith("python -m benchmark.figures fig6_1") and r["figure"] == "fig6_1"
+
+    run = tmp_path / "runs4" / "random" / "seed0"
+    figures.main(["fig6_2", "--run", str(run), "--out", str(tmp_path / "f2.png")])
+    _png(tmp_path / "f2.png")
+    panel = json.loads((tmp_path / "f2.json").read_text())["panels"][0]
+    assert panel["updates"] == [1, 2] and panel["rollouts_per_update"] == 4
+    lines = [json.loads(x) for x in (run / "rollouts.jsonl").read_text().splitlines()]
+    assert panel["mean_duration_per_update"][0] == pytest.approx(
+        sum(x["duration"] for x in lines if x["update"] == 1) / 4)
+
+
+def test_fig6_3_and_clear_errors(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"policy": "hand_tuned", "durations": [10.0, 120.0, 30.0], "duration_limit": 120.0}))
+    b.write_text(json.dumps({"policy": "learned", "durations": [120.0, 120.0, 95.0], "duration_limit": 120.0}))
+    figures.main(["fig6_3", "--evals", str(a), str(b), "--out", str(tmp_path / "f3.png")])
+    _png(tmp_path / "f3.png")
+    items = json.loads((tmp_path / "f3.json").read_text())["items"]
+    assert [i["label"] for i in items] == ["hand_tuned", "learned"]
+    assert items[0]["mean"] == pytest.approx(160 / 3) and items[1]["over_90s"] == 3 and items[0]["over_90s"] == 1
+    with pytest.raises(SystemExit, match="--labels: give one label per --evals file"):
+        figures.main(["fig6_3", "--evals", str(a), str(b), "--labels", "x", "--out", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit, match="--evals: .*nope.json does not exist"):
+        figures.main(["fig6_3", "--evals", str(tmp_path / "nope.json"), "--out", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit, match="--run: .*rollouts.jsonl does not exist"):
+        figures.main(["fig6_2", "--run", str(tmp_path), "--out", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit, match="--out must end in .png"):
+        figures.main(["fig6_3", "--evals", str(a), "--out", str(tmp_path / "x.jpg")])
