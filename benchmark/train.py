@@ -278,6 +278,9 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
     noise = noise_fields(cfg)
     check_env_config(cfg)
 
+    if algos.is_stepwise(name) and tc.eval_every != 1:
+        raise TrainConfigError(f"eval_every={tc.eval_every}: the step-based learner {name!r} evaluates "
+                               f"every algo.eval_every updates; set that instead")
     log = RunLog(run_dir, resume=tc.resume, keep_checkpoints=tc.keep_checkpoints)
     try:
         if algos.is_stepwise(name):

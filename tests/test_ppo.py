@@ -149,3 +149,14 @@ def test_ppo_module_imports_no_env_and_no_mujoco():
             "bad = [m for m in sys.modules if m.split('.')[0] in ('envs', 'benchmark')]; assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_top_level_eval_every_is_refused_for_ppo_naming_its_own_key(tmp_path):
+    from benchmark import train
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=["algo=ppo", "eval_every=3"])
+    with pytest.raises(train.TrainConfigError, match="algo.eval_every"):
+        train.run_training(cfg, tmp_path)
+    assert not (tmp_path / "rollouts.jsonl").exists()
