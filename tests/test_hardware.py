@@ -495,3 +495,17 @@ def test_twin_study_command_reports_equality():
     res = measure(3, 0.6, "default", seed=1)
     assert res["all_equal"] and res["max_abs_duration_difference"] == 0.0
     assert res["wall_seconds_per_rollout_wam"] > 0 and res["stored_reply_bytes_per_rollout"] > 1000
+
+
+def test_sim_backend_carries_the_warm_start_across_chunks_like_the_simulator():
+    from envs.config import ModelConfig, PhysicsConfig
+    from envs.simulate import Simulator
+
+    warm = ModelConfig(physics=PhysicsConfig(warmstart=True))
+    task = task_config(noise="default", time_limit=1.5)
+    traj = SafetyChecker().check_rollout(expert(), 1.5)
+    out = SimBackend(warm, task, chunk_seconds=0.1).execute(traj, 3, 1.5, early_stop=False)
+    sim = Simulator(warm, task, num_threads=1)
+    ref = sim.rollout(expert()[None], seeds=[3], record=True, early_stop=False)
+    np.testing.assert_array_equal(np.asarray(out["logs"]["q"]), ref.state[0][:, 1 + sim.ix.arm_qpos])
+    assert out["metrics"]["sim_duration"] == ref.duration[0]

@@ -185,10 +185,12 @@ class SimBackend(Backend):
         t_wall0 = time.monotonic()
         with self._lock:
             self.executions += 1
+        warm = np.zeros((1, model.nv))  # the solver's warm start, carried from chunk to chunk
         while start < n_steps:
             m = min(self.chunk_steps, n_steps - start)
             ctrl = np.asarray(traj.ctrl[start:start + m])[None]
-            st, sd = mj_rollout.rollout(model, self._data, state[None], ctrl, nstep=m)
+            st, sd = mj_rollout.rollout(model, self._data, state[None], ctrl, nstep=m, initial_warmstart=warm)
+            warm = self._data.qacc_warmstart.copy()[None]
             s0, d0 = st[0], sd[0]
             q_log.append(s0[:, 1 + ix.arm_qpos])
             qd_log.append(s0[:, 1 + nq + ix.arm_qvel])
