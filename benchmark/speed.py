@@ -39,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
-from envs.config import task_config
+from envs.config import ModelConfig, PhysicsConfig, task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
 from envs.policies import hand_tuned
@@ -65,10 +65,11 @@ class EpisodicCase:
 
     KEYS = ("env", "env_full_length", "raw", "raw_counted")
 
-    def __init__(self, thetas, seeds, duration, noise, threads):
+    def __init__(self, thetas, seeds, duration, noise, threads, model_cfg=None):
         n = self.n = len(thetas)
         self.threads, self.duration = threads, duration
-        self.env = env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads)
+        self.env = env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads,
+                                             model_cfg=model_cfg)
         sim = env.sim
         action = TensorDict({"action": torch.as_tensor(thetas)}, batch_size=[n])
 
@@ -135,12 +136,12 @@ class EpisodicCase:
         return out
 
 
-def _stepwise_pass(thetas, seeds, duration, noise, rollouts) -> dict:
+def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None) -> dict:
     """(c): each rollout stepped one control step at a time through TorchRL's DMControlWrapper."""
     from torchrl.envs.libs.dm_control import DMControlWrapper
     from torchrl.envs.utils import step_mdp
 
-    dm = load(task_cfg=task_config(noise=noise, time_limit=duration))
+    dm = load(model_cfg, task_config(noise=noise, time_limit=duration))
     env = DMControlWrapper(dm)
     dt = float(dm.physics.model.opt.timestep)
     n_steps = int(round(duration / dt))
@@ -175,7 +176,10 @@ def run(cfg: DictConfig) -> dict:
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
     result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "episodic": {}}
-    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t)) for t in cfg.threads}
+    if not isinstance(cfg.warmstart, bool):
+        raise ValueError(f"warmstart must be true or false, got {cfg.warmstart!r}")
+    model_cfg = ModelConfig(physics=PhysicsConfig(warmstart=cfg.warmstart))
+    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg) for t in cfg.threads}
     passes = []
     # every measurement once per repeat, interleaved across thread counts and kinds, so that a
     # busy neighbour slows all of them alike; the fastest of each is kept
@@ -183,7 +187,7 @@ def run(cfg: DictConfig) -> dict:
         for case in cases.values():
             case.measure()
         if cfg.stepwise_rollouts > 0 and rep < cfg.stepwise_repeats:
-            passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts))
+            passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts, model_cfg))
     stepwise = None
     if passes:
         stepwise = {**min(passes, key=lambda p: p["seconds"]), "all_seconds": [p["seconds"] for p in passes]}

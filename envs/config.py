@@ -217,8 +217,11 @@ class PhysicsConfig:
     timestep: float = 0.002  # [facts] 500 Hz, one physics step per control step
     integrator: str = "Euler"  # [facts] source model uses Euler
     gravity: float = -9.81  # [facts]
-    # [ours] the constraint solver's warm start is off, so that a rollout split into chunks
-    # (early stopping, envs/simulate.py) is bit-identical to one stepped without a break
+    # [ours] the constraint solver's warm start. Off: every committed result was taken with it
+    # off. On, a juggling step is cheaper (fewer Newton iterations; `python -m benchmark.speed
+    # warmstart=true`) and trajectories differ within the solver's tolerance, which over seconds
+    # of contact changes outcomes. Either way a rollout split into chunks is bit-identical to one
+    # stepped without a break (envs/simulate.py carries the warm start from chunk to chunk).
     warmstart: bool = False
 
 
