@@ -15,6 +15,9 @@ For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s
   (c) stepwise   the dm_control task stepped one control step at a time through TorchRL's
                  DMControlWrapper (what a user would otherwise write), for `stepwise_rollouts` of
                  the batch's set-ups, stopping at the drop like (a).
+  (scaling)      raw mujoco.rollout of 24 identical noise-free hand_tuned() rollouts (juggling all
+                 along), perfectly balanced, on 1 and 2 threads: this machine's own scaling of
+                 juggling steps, the ceiling of every env's thread speedup.
 Every measurement is taken once per repeat, interleaved across kinds and thread counts (the
 machine is shared), and the fastest is kept; `all_seconds` lists every time.
 Figures: rollouts per second and simulated seconds per wall second. `ratio_vs_raw` is a/b in
@@ -136,6 +139,26 @@ class EpisodicCase:
         return out
 
 
+def juggling_scaling(repeats: int, n: int = 24, seconds: float = 5.0) -> dict:
+    """The machine's own thread scaling of juggling steps: raw mujoco.rollout of `n` identical
+    noise-free hand_tuned() rollouts (juggling all along, so every step has funnel contacts),
+    perfectly balanced, on 1 and on 2 threads. No env can scale better than this."""
+    sim = Simulator(task_cfg=task_config(noise="none", time_limit=seconds), num_threads=1)
+    steps = int(round(seconds / sim.dt))
+    states = np.tile(sim.initial_state(None), (n, 1))
+    ctrl = np.tile(control_sequence(hand_tuned().numpy(), steps, sim.dt, warn=False)[0][None], (n, 1, 1))
+    datas = [mujoco.MjData(sim.model) for _ in range(2)]
+    times = {"1": [], "2": []}
+    with mj_rollout.Rollout(nthread=2) as two:
+        for _ in range(repeats):
+            times["1"].append(timed(lambda: mj_rollout.rollout(sim.model, datas[0], states, ctrl))[0])
+            times["2"].append(timed(lambda: two.rollout([sim.model] * n, datas, states, ctrl))[0])
+    sim.close()
+    t1, t2 = min(times["1"]), min(times["2"])
+    return {"rollouts": n, "seconds_each": seconds, "us_per_step_1_thread": 1e6 * t1 / (n * steps),
+            "speedup_2_vs_1": t1 / t2, "all_seconds": times}
+
+
 def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None) -> dict:
     """(c): each rollout stepped one control step at a time through TorchRL's DMControlWrapper."""
     from torchrl.envs.libs.dm_control import DMControlWrapper
@@ -170,7 +193,7 @@ def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None) -> 
             "sim_s_per_s": total_sim / wall, "durations": durations}
 
 
-def run(cfg: DictConfig) -> dict:
+def run_once(cfg: DictConfig) -> dict:
     noise, noise_name = noise_choice(cfg)
     thetas = batch(cfg.population, cfg.perturbation, cfg.seed)
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
@@ -188,6 +211,8 @@ def run(cfg: DictConfig) -> dict:
             case.measure()
         if cfg.stepwise_rollouts > 0 and rep < cfg.stepwise_repeats:
             passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts, model_cfg))
+    if 1 in cases and 2 in cases:
+        result["raw_juggling_scaling"] = juggling_scaling(cfg.repeats)
     stepwise = None
     if passes:
         stepwise = {**min(passes, key=lambda p: p["seconds"]), "all_seconds": [p["seconds"] for p in passes]}
@@ -206,6 +231,35 @@ def run(cfg: DictConfig) -> dict:
         result["thread_speedup_2_vs_1_full_length"] = (ep["1"]["env_full_length"]["seconds"]
                                                        / ep["2"]["env_full_length"]["seconds"])
         result["raw_thread_speedup_2_vs_1"] = ep["1"]["raw"]["seconds"] / ep["2"]["raw"]["seconds"]
+        result["raw_counted_thread_speedup_2_vs_1"] = (ep["1"]["raw_counted"]["seconds"]
+                                                       / ep["2"]["raw_counted"]["seconds"])
+        result["raw_juggling_thread_speedup_2_vs_1"] = result["raw_juggling_scaling"]["speedup_2_vs_1"]
+    return result
+
+
+RATIOS = ("ratio_vs_raw", "ratio_vs_raw_full_length", "ratio_vs_raw_counted", "ratio_vs_stepwise", "stepwise_bound")
+SPEEDUPS = ("thread_speedup_2_vs_1", "thread_speedup_2_vs_1_full_length", "raw_thread_speedup_2_vs_1",
+            "raw_counted_thread_speedup_2_vs_1", "raw_juggling_thread_speedup_2_vs_1")
+
+
+def run(cfg: DictConfig) -> dict:
+    """`runs` whole measurements one after the other (the host's load drifts between them): the
+    last one in full, and every run's ratios with their min / median / max."""
+    if not (isinstance(cfg.runs, int) and cfg.runs >= 1):
+        raise ValueError(f"runs must be an integer >= 1, got {cfg.runs!r}")
+    runs = [run_once(cfg) for _ in range(cfg.runs)]
+    result = runs[-1]
+    per_run = []
+    for r in runs:
+        row = {k: r[k] for k in SPEEDUPS if k in r}
+        for t, e in r["episodic"].items():
+            row.update({f"{t}/{k}": e[k] for k in RATIOS if k in e})
+        row["dmcontrol_sim_s_per_s"] = r["dmcontrol_stepwise"]["sim_s_per_s"] if r["dmcontrol_stepwise"] else None
+        per_run.append(row)
+    result["runs"] = per_run
+    result["runs_summary"] = {k: {"min": min(x[k] for x in per_run), "median": float(np.median([x[k] for x in per_run])),
+                                  "max": max(x[k] for x in per_run)}
+                              for k in per_run[0] if per_run[0][k] is not None}
     if cfg.stepwise_module:
         try:
             mod = importlib.import_module(cfg.stepwise_module)
@@ -233,7 +287,13 @@ def print_table(result: dict) -> None:
         print(f"{'(c) DMControlWrapper':26s}{'1':>8s}{s['seconds']:9.3f}{s['rollouts_per_s']:12.2f}{s['sim_s_per_s']:10.1f}")
     if "thread_speedup_2_vs_1" in result:
         print(f"2 threads vs 1: env {result['thread_speedup_2_vs_1']:.2f}x, env no early stop "
-              f"{result['thread_speedup_2_vs_1_full_length']:.2f}x, raw {result['raw_thread_speedup_2_vs_1']:.2f}x")
+              f"{result['thread_speedup_2_vs_1_full_length']:.2f}x, raw {result['raw_thread_speedup_2_vs_1']:.2f}x, "
+              f"raw counted steps {result['raw_counted_thread_speedup_2_vs_1']:.2f}x, raw balanced juggling "
+              f"{result['raw_juggling_thread_speedup_2_vs_1']:.2f}x")
+    if len(result.get("runs", [])) > 1:
+        print(f"over {len(result['runs'])} runs (min / median / max):")
+        for k, v in result["runs_summary"].items():
+            print(f"  {k:40s}{v['min']:8.2f}{v['median']:8.2f}{v['max']:8.2f}")
 
 
 @hydra.main(config_path="../configs", config_name="speed", version_base="1.3")

@@ -11,6 +11,7 @@ duration: 10.0          # s per rollout (the learning time limit)
 seed: 0
 threads: [1, 2]
 warmstart: false        # the constraint solver's warm start (envs.config.PhysicsConfig; off by default)
+runs: 3                 # whole measurements one after the other; speed.json: the last in full + all ratios
 repeats: 5              # each measurement repeated, interleaved; the best (fastest) is kept
 stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~0.2 s of wall per sim s)
 stepwise_repeats: 3     # passes over them; the fastest is kept, like `repeats`

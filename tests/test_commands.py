@@ -83,7 +83,7 @@ def test_gymnasium_ids_work_from_a_fresh_interpreter():
 def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
     out = tmp_path / "speed.json"
     run("benchmark.speed", "population=3", "duration=0.6", "threads=[1,2]", "repeats=1", "stepwise_rollouts=1",
-        "stepwise_repeats=1", "stepwise_module=null", f"out={out}", tmp_path=tmp_path)
+        "stepwise_repeats=1", "stepwise_module=null", "runs=2", f"out={out}", tmp_path=tmp_path)
     r = json.loads(out.read_text())
     for t in ("1", "2"):
         e = r["episodic"][t]
@@ -92,4 +92,8 @@ def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
         assert len(e["durations"]) == 3 and max(e["durations"]) <= 0.6
         assert e["raw"]["sim_s_per_s"] > 0 and e["env"]["rollouts_per_s"] > 0
     assert r["dmcontrol_stepwise"]["rollouts"] == 1 and r["thread_speedup_2_vs_1"] > 0
+    assert r["raw_juggling_scaling"]["speedup_2_vs_1"] == r["raw_juggling_thread_speedup_2_vs_1"] > 0
     assert r["episodic"]["1"]["durations"] == r["episodic"]["2"]["durations"]
+    assert len(r["runs"]) == 2 and r["runs"][-1]["2/ratio_vs_raw"] == r["episodic"]["2"]["ratio_vs_raw"]
+    s = r["runs_summary"]["thread_speedup_2_vs_1"]
+    assert s["min"] <= s["median"] <= s["max"]
