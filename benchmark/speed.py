@@ -139,11 +139,11 @@ class EpisodicCase:
         return out
 
 
-def juggling_scaling(repeats: int, n: int = 24, seconds: float = 5.0) -> dict:
+def juggling_scaling(repeats: int, model_cfg=None, n: int = 24, seconds: float = 5.0) -> dict:
     """The machine's own thread scaling of juggling steps: raw mujoco.rollout of `n` identical
     noise-free hand_tuned() rollouts (juggling all along, so every step has funnel contacts),
     perfectly balanced, on 1 and on 2 threads. No env can scale better than this."""
-    sim = Simulator(task_cfg=task_config(noise="none", time_limit=seconds), num_threads=1)
+    sim = Simulator(model_cfg, task_config(noise="none", time_limit=seconds), num_threads=1)
     steps = int(round(seconds / sim.dt))
     states = np.tile(sim.initial_state(None), (n, 1))
     ctrl = np.tile(control_sequence(hand_tuned().numpy(), steps, sim.dt, warn=False)[0][None], (n, 1, 1))
@@ -212,7 +212,7 @@ def run_once(cfg: DictConfig) -> dict:
         if cfg.stepwise_rollouts > 0 and rep < cfg.stepwise_repeats:
             passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts, model_cfg))
     if 1 in cases and 2 in cases:
-        result["raw_juggling_scaling"] = juggling_scaling(cfg.repeats)
+        result["raw_juggling_scaling"] = juggling_scaling(cfg.repeats, model_cfg)
     stepwise = None
     if passes:
         stepwise = {**min(passes, key=lambda p: p["seconds"]), "all_seconds": [p["seconds"] for p in passes]}
