@@ -300,7 +300,41 @@ def test_corrupted_rollouts_are_repeated_with_the_same_params_and_every_reason_l
         assert all(r["attempt"] == 1 for r in recs if r["status"] == "ok")
         events = (tmp_path / "store" / "events.jsonl").read_text()
         assert "mocap_lost" in events and "ball_count" in events
+        # the operator's mark is in the server's store too: a replay of that id says corrupted
+        marked = corrupted[3]["rollout_id"]
+        ev = [json.loads(x) for x in events.splitlines()]
+        assert [e["reason"] for e in ev if e["event"] == "corrupted" and e.get("by") == "operator"] == \
+            ["launcher fired twice"]
+        rep = raw_call(address(srv), "execute", rollout_id=marked, params=th.tolist(), seed=8, time_limit=1.5)
+        assert rep["status"] == "corrupted" and rep["result"]["replayed"]
+        assert rep["result"]["reasons"] == ["operator: launcher fired twice"]
+        assert srv.backend.executions == 8
         env.close()
+    finally:
+        srv.stop()
+
+
+def test_mark_corrupted_needs_a_stored_rollout_and_a_reason(tmp_path):
+    srv = make_server(tmp_path)
+    try:
+        addr = address(srv)
+        rep = raw_call(addr, "mark_corrupted", rollout_id="x:train:1:abc:0", reason="ball hit the ceiling")
+        assert rep["status"] == "error" and rep["error"]["code"] == "unknown_rollout"
+        assert rep["error"]["field"] == "args.rollout_id"
+        for bad, field in (({"rollout_id": "x:1", "reason": ""}, "args.reason"),
+                           ({"rollout_id": "x:1", "reason": 3}, "args.reason"),
+                           ({"rollout_id": "bad id!", "reason": "r"}, "args.rollout_id"),
+                           ({"rollout_id": "x:1"}, "args.reason")):
+            rep = raw_call(addr, "mark_corrupted", **bad)
+            assert rep["status"] == "error" and rep["error"]["field"] == field, (bad, rep)
+        ok = raw_call(addr, "execute", rollout_id="r:1", params=expert().tolist(), seed=1, time_limit=1.0)
+        assert ok["status"] == "ok"
+        for _ in range(2):  # marking twice changes nothing more
+            rep = raw_call(addr, "mark_corrupted", rollout_id="r:1", reason="two balls launched")
+            assert rep["status"] == "ok" and rep["result"]["reasons"] == ["operator: two balls launched"]
+        again = raw_call(addr, "execute", rollout_id="r:1", params=expert().tolist(), seed=1, time_limit=1.0)
+        assert again["status"] == "corrupted" and again["result"]["duration"] == ok["result"]["duration"]
+        assert srv.backend.executions == 1
     finally:
         srv.stop()
 

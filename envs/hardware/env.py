@@ -260,6 +260,12 @@ class WamEpisodicEnv(EnvBase):
             why = self.operator.review(rid, f"{duration:.2f} s of juggling, {int(m['catches'])} catches")
             if why:
                 status, reasons = "corrupted", [f"operator: {why}"]
+                # the server's store says so too (before the journal: a crash in between
+                # replays the stored, now corrupted, reply and moves on to the next attempt)
+                try:
+                    self.client.call("mark_corrupted", rollout_id=rid, reason=why[:500])
+                except ServerError as e:
+                    raise RuntimeError(f"rollout {rid}: marking it corrupted on the server failed: {e}") from None
         rec = {"rollout_id": rid, "digest": digest, "kind": rid.split(":")[1], "seed": seed, "attempt": attempt,
                "status": status, "reasons": reasons, "metrics": metrics, "replayed": bool(res.get("replayed")),
                "server_id": res.get("server_id"), "moved_to_start": res.get("moved_to_start")}

@@ -83,6 +83,26 @@ class RolloutStore:
         with self._lock:
             write_durable(self.path(rollout_id), pack(result))
 
+    def mark_corrupted(self, rollout_id: str, reason: str) -> dict | None:
+        """The operator's mark: the stored reply becomes `corrupted` with "operator: <reason>"
+        among its reasons (a replayed execute returns it so), on disk with a `corrupted` event.
+        None if the id has no stored result. Marking twice changes nothing more."""
+        with self._lock:
+            stored = self.get(rollout_id)
+            if stored is None:
+                return None
+            tag = f"operator: {reason}"
+            reasons = list(stored["result"].get("reasons") or [])
+            if stored["status"] == "corrupted" and tag in reasons:
+                return stored
+            if tag not in reasons:
+                reasons.append(tag)
+            stored = {"status": "corrupted", "result": {**stored["result"], "reasons": reasons}}
+            write_durable(self.path(rollout_id), pack(stored))
+            append_line(self.events, {"event": "corrupted", "rollout_id": rollout_id, "wall_time": time.time(),
+                                      "by": "operator", "reason": reason})
+        return stored
+
     def event(self, event: str, rollout_id: str | None, **info) -> None:
         with self._lock:
             append_line(self.events, {"event": event, "rollout_id": rollout_id, "wall_time": time.time(), **info})

@@ -16,7 +16,7 @@ import msgpack
 import numpy as np
 
 PROTOCOL_VERSION = 1  # the major version: client and server must agree exactly
-CALLS = ("status", "validate", "execute", "go_home", "abort")
+CALLS = ("status", "validate", "execute", "go_home", "abort", "mark_corrupted")
 STATUSES = ("ok", "rejected", "aborted", "corrupted", "operator_abort", "busy", "error")
 CORRUPTION_REASONS = ("operator", "mocap_lost", "release_not_detected", "ball_count")
 ROLLOUT_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
@@ -135,7 +135,8 @@ def check_request(msg: dict) -> tuple[str, dict]:
         raise ProtocolError("args", "must be a map")
     allowed = {"status": set(), "abort": set(), "go_home": set(),
                "validate": {"params", "time_limit"},
-               "execute": {"rollout_id", "params", "seed", "time_limit"}}[call]
+               "execute": {"rollout_id", "params", "seed", "time_limit"},
+               "mark_corrupted": {"rollout_id", "reason"}}[call]
     extra = set(args) - allowed
     if extra:
         raise ProtocolError(f"args.{sorted(extra)[0]}", f"unknown for '{call}'; allowed: {sorted(allowed)}")
@@ -146,10 +147,15 @@ def check_request(msg: dict) -> tuple[str, dict]:
             raise ProtocolError("args.params", f"must be a list of numbers, got {type(args['params']).__name__}")
         if "time_limit" in args and args["time_limit"] is not None:
             _number("args.time_limit", args["time_limit"], 1e-3, 1e4)
-    if call == "execute":
+    if call == "mark_corrupted":
+        reason = args.get("reason")
+        if not isinstance(reason, str) or not 1 <= len(reason) <= 500:
+            raise ProtocolError("args.reason", f"must be a string of 1 to 500 characters, got {reason!r}")
+    if call in ("execute", "mark_corrupted"):
         rid = args.get("rollout_id")
         if not isinstance(rid, str) or not ROLLOUT_ID_RE.match(rid):
             raise ProtocolError("args.rollout_id", f"must match {ROLLOUT_ID_RE.pattern}, got {rid!r}")
+    if call == "execute":
         if "seed" not in args:
             raise ProtocolError("args.seed", "missing (an integer >= 0, or nil for the noise-free set-up)")
         if args["seed"] is not None:

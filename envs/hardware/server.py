@@ -315,6 +315,17 @@ class WamServer:
         self._jobs.put(("execute", self._current, traj, seed, tl))
         return None
 
+    def _call_mark_corrupted(self, identity, req_id, args) -> dict:
+        rid = args["rollout_id"]
+        stored = self.store.mark_corrupted(rid, args["reason"])
+        if stored is None:
+            return P.reply(req_id, "error", error={"code": "unknown_rollout", "field": "args.rollout_id",
+                                                   "message": f"no stored result for rollout id {rid}: only an "
+                                                              "executed rollout can be marked corrupted"})
+        log.info("rollout %s marked corrupted by the operator: %s", rid, args["reason"])
+        return P.reply(req_id, "ok", {"rollout_id": rid, "status": stored["status"],
+                                      "reasons": stored["result"]["reasons"]})
+
     def _call_go_home(self, identity, req_id, args) -> dict | None:
         if self._current is not None:
             return P.reply(req_id, "busy", error={"code": "busy", "message": f"executing {self._current['key']}"})
