@@ -165,8 +165,12 @@ class Simulator:
             states = np.array(initial_states, dtype=np.float64, copy=True)
         batch = _Batch(self, vps, states, n_steps, early_stop, record)
         metrics = MetricAccumulator(n, self.ix, self.model_cfg, self.task_cfg)
-        for i, sd in batch.run(self._pool, self._datas):
-            metrics.update(np.array([i]), sd[None], np.ones((1, len(sd)), dtype=bool))
+        chunks = batch.run(self._pool, self._datas)
+        try:
+            for i, sd in chunks:
+                metrics.update(np.array([i]), sd[None], np.ones((1, len(sd)), dtype=bool))
+        finally:
+            chunks.close()  # stops and joins the workers now, also when the loop above raises
         k_end = np.where(batch.end >= 0, batch.end, n_steps)
         clips = np.array([len(vp.clipped) for vp in vps])
         return RolloutResult(duration=k_end * self.dt, clips=clips, state=batch.rec_state,

@@ -76,3 +76,19 @@ def test_more_threads_than_rollouts_and_a_single_step():
     sim = Simulator(task_cfg=task_config(noise="none", time_limit=1.0), num_threads=2)
     r = sim.rollout(hand_tuned().numpy()[None], duration=0.002)
     assert r.steps.tolist() == [1] and r.simulated_steps.tolist() == [1] and r.duration[0] == pytest.approx(0.002)
+
+
+def test_an_error_in_the_callers_thread_stops_the_workers(monkeypatch):
+    sim = Simulator(task_cfg=task_config(noise="default", time_limit=3.0), num_threads=2, chunk_seconds=0.05)
+    th = _thetas(4)
+    good = sim.rollout(th, seeds=[0, 1, 2, 3])
+
+    def broken(self, rows, sd, valid):
+        raise ValueError("injected fault in the metrics")
+
+    monkeypatch.setattr(simulate.MetricAccumulator, "update", broken)
+    with pytest.raises(ValueError, match="injected fault in the metrics"):
+        sim.rollout(th, seeds=[0, 1, 2, 3])
+    monkeypatch.undo()
+    again = sim.rollout(th, seeds=[0, 1, 2, 3])  # the pool's threads are free again
+    np.testing.assert_array_equal(good.duration, again.duration)
