@@ -7,6 +7,7 @@
     python -m benchmark.figures fig6_3 --evals results/evaluate/hand_tuned_120s.json \
         results/evaluate/ereps_5000_seed0_120s.json --labels hand-tuned "eREPS, 5000 rollouts" \
         --out results/figures/fig6_3.png
+    python -m benchmark.figures curves --study results/train/study.json --out results/figures/curves.png
 
 fig6_1: the distribution over seeds of the final mean policy's mean juggling duration, one box per
         batch size N (the thesis: N = 10, 25, 50 over 60 seeds), from `benchmark.study` JSONs.
@@ -14,6 +15,9 @@ fig6_2: every learning rollout's duration against its update (episode), from a r
         `benchmark.train` (its rollouts.jsonl), with the per-update mean.
 fig6_3: the durations of repeated evaluations of policies (the thesis: 30 rollouts of up to
         120 s, hand-tuned against learned), from `benchmark.evaluate` JSONs.
+curves: learners compared: the mean policy's mean duration against learning rollouts, median
+        and quartiles over seeds, one line per learner, from a `benchmark.study` JSON and the
+        per-run summaries it keeps beside it.
 
 Each figure is written as PNG with a JSON next to it (same name, .json) that holds the plotted
 numbers, the inputs, the command and the machine, so that the figure can be checked without
@@ -39,6 +43,7 @@ from benchmark.common import machine, write_json  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
 
 THESIS = {
+    "curves": "eREPS reaches consistent 10 s juggling within 20 updates of 25 rollouts on the robot",
     "fig6_1": "N = 25 converges to consistent 10 s juggling most reliably (60 seeds, simulation)",
     "fig6_2": "20 updates of 25 rollouts on the robot: consistent 10 s from update 10, all 25 at update 20",
     "fig6_3": "30 rollouts of up to 120 s on the robot: hand-tuned 66.51 s mean, learned 106.82 s",
@@ -159,6 +164,45 @@ def fig6_3(evals: list[Path], labels: list[str] | None) -> tuple[plt.Figure, dic
     return fig, {"items": items}
 
 
+def curves(study_path: Path) -> tuple[plt.Figure, dict]:
+    s = _read_json(study_path, "--study")
+    runs_dir = study_path.parent / study_path.stem
+    fig, ax = plt.subplots(figsize=(7, 4))
+    lines = []
+    for k, (algo, agg) in enumerate(s.get("algos", {}).items()):
+        per_seed, x = [], None
+        for seed in agg["seeds"]:
+            path = runs_dir / algo / f"seed{seed}.json"
+            r = _read_json(path, "--study (a per-run summary)")
+            if r.get("error"):
+                continue
+            ups = r.get("evaluated_updates") or list(range(len(r["mean_policy_duration_per_update"])))
+            xs = [u * r["rollouts_per_update"] for u in ups]
+            if x is not None and xs != x:
+                raise SystemExit(f"--study: {path} was evaluated at other rollout counts than seed {agg['seeds'][0]}")
+            x = xs
+            per_seed.append(r["mean_policy_duration_per_update"])
+        if not per_seed:
+            continue
+        d = np.asarray(per_seed, dtype=float)
+        q25, med, q75 = np.percentile(d, [25, 50, 75], axis=0)
+        ax.plot(x, med, color=f"C{k}", label=f"{algo} ({len(per_seed)} seeds)")
+        ax.fill_between(x, q25, q75, color=f"C{k}", alpha=0.2)
+        lines.append({"algo": algo, "rollouts": x, "median": med.tolist(), "q25": q25.tolist(),
+                      "q75": q75.tolist(), "n_seeds": len(per_seed)})
+    if not lines:
+        raise SystemExit(f"--study: {study_path} has no successful runs to draw")
+    limit = float((s.get("protocol") or {}).get("time_limit", 10.0))
+    ax.axhline(limit, color="k", lw=0.8, ls=":")
+    ax.set_xlabel("learning rollouts")
+    ax.set_ylabel("mean policy: mean duration (s)")
+    ax.set_ylim(0, limit * 1.05)
+    ax.set_title("median and quartiles over seeds", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    return fig, {"study": str(study_path), "time_limit": limit, "lines": lines}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -172,7 +216,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     c = sub.add_parser("fig6_3", help="repeated evaluations of policies")
     c.add_argument("--evals", type=Path, nargs="+", required=True)
     c.add_argument("--labels", nargs="+", default=None)
-    for q in (a, b, c):
+    d = sub.add_parser("curves", help="learners compared: mean-policy duration against rollouts")
+    d.add_argument("--study", type=Path, required=True)
+    for q in (a, b, c, d):
         q.add_argument("--out", type=Path, required=True, help="the PNG (its data: the same name, .json)")
     args = p.parse_args(argv)
     if args.out.suffix.lower() != ".png":
@@ -181,6 +227,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         fig, data = fig6_1(args.studies, args.algo)
     elif args.figure == "fig6_2":
         fig, data = fig6_2(args.run)
+    elif args.figure == "curves":
+        fig, data = curves(args.study)
     else:
         fig, data = fig6_3(args.evals, args.labels)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,17 @@ def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
     assert all(0 < d <= 0.6 for g in side["groups"] for d in g["final_mean_durations"])
     assert side["command"].startswith("python -m benchmark.figures fig6_1") and r["figure"] == "fig6_1"
 
+    figures.main(["curves", "--study", str(outs[0]), "--out", str(tmp_path / "c.png")])
+    _png(tmp_path / "c.png")
+    line = json.loads((tmp_path / "c.json").read_text())["lines"][0]
+    assert line["algo"] == "random" and line["n_seeds"] == 2 and line["rollouts"] == [0, 6, 12]
+    per_run = [json.loads((tmp_path / "n6" / "random" / f"seed{k}.json").read_text()) for k in (0, 1)]
+    med = [sorted(r["mean_policy_duration_per_update"][u] for r in per_run) for u in range(3)]
+    assert line["median"] == pytest.approx([(a + b) / 2 for a, b in med])
+    (tmp_path / "n6" / "random" / "seed1.json").unlink()
+    with pytest.raises(SystemExit, match="seed1.json does not exist"):
+        figures.main(["curves", "--study", str(outs[0]), "--out", str(tmp_path / "c2.png")])
+
     run = tmp_path / "runs4" / "random" / "seed0"
     figures.main(["fig6_2", "--run", str(run), "--out", str(tmp_path / "f2.png")])
     _png(tmp_path / "f2.png")
