@@ -75,7 +75,8 @@ class JugglingEpisodicEnv(EnvBase):
         noise: 'none', 'default', a dict of NoiseConfig fields, or None (= task_cfg's noise).
         time_limit: seconds a rollout may juggle (thesis: 10 for learning, 120 for evaluation).
         reward_threshold: ball height (m) below which a ball has dropped (thesis: 0.6).
-        num_threads: threads that run MuJoCo (GIL released) and share a batch (default: the CPUs this process may use).
+        num_threads: threads that run MuJoCo (GIL released) and share a batch (default: the
+            CPUs this process may use).
         model_cfg, task_cfg, policy_cfg: the full configs, for everything else.
         seed: the first rollout seed; rollout k of the env's life gets seed + k.
     """
