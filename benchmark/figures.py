@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from benchmark.common import machine, write_json  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
+from envs.durable import read_lines  # noqa: E402
 
 THESIS = {
     "curves": "eREPS reaches consistent 10 s juggling within 20 updates of 25 rollouts on the robot",
@@ -95,12 +96,7 @@ def _rollouts(run: Path) -> list[dict]:
     path = run / ROLLOUTS
     if not path.is_file():
         raise SystemExit(f"--run: {path} does not exist (a benchmark.train run directory holds {ROLLOUTS})")
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a torn last line of a killed run
+    out = read_lines(path)  # without the torn last line of a killed run
     if not out:
         raise SystemExit(f"--run: {path} holds no rollouts")
     return out

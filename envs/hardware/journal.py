@@ -15,34 +15,13 @@ Client (`ClientJournal`, under the env's journal_dir):
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 import time
 from pathlib import Path
 
-from envs.durable import write_durable
+from envs.durable import append_line, read_lines, write_durable
 from envs.hardware.protocol import pack, unpack_reply
-
-
-def append_line(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def read_lines(path: Path) -> list[dict]:
-    """The records of a JSON-lines file; a torn last line (crash while writing) is skipped."""
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
 
 
 def _fname(rollout_id: str) -> str:
@@ -57,7 +36,7 @@ class RolloutStore:
         self.root = Path(root)
         (self.root / "rollouts").mkdir(parents=True, exist_ok=True)
         self.events = self.root / "events.jsonl"
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # mark_corrupted calls put and event under it
         # ids started by an earlier server process that never completed: it died mid-rollout
         started, finished = set(), set()
         for e in read_lines(self.events):
@@ -93,14 +72,11 @@ class RolloutStore:
                 return None
             tag = f"operator: {reason}"
             reasons = list(stored["result"].get("reasons") or [])
-            if stored["status"] == "corrupted" and tag in reasons:
+            if tag in reasons:  # put and the status change go together: marked already
                 return stored
-            if tag not in reasons:
-                reasons.append(tag)
-            stored = {"status": "corrupted", "result": {**stored["result"], "reasons": reasons}}
-            write_durable(self.path(rollout_id), pack(stored))
-            append_line(self.events, {"event": "corrupted", "rollout_id": rollout_id, "wall_time": time.time(),
-                                      "by": "operator", "reason": reason})
+            stored = {"status": "corrupted", "result": {**stored["result"], "reasons": reasons + [tag]}}
+            self.put(rollout_id, stored)
+            self.event("corrupted", rollout_id, by="operator", reason=reason)
         return stored
 
     def event(self, event: str, rollout_id: str | None, **info) -> None:
