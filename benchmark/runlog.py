@@ -20,8 +20,9 @@ dropped, and TensorBoard events after the checkpoint's last scalar step are purg
 run rewrites exactly what the killed one lost. Without a checkpoint the run starts afresh.
 resume=False on a directory that already holds a run raises instead of mixing two runs.
 
-Checkpoints are written with torch.save (envs.durable.write_durable: tmp file, fsync, rename, fsync of the directory) and read with
-torch.load(weights_only=False): they hold pickled learner and RNG states, so load only your own.
+Checkpoints are written with torch.save and envs.durable.write_durable (tmp file, fsync, rename,
+fsync of the directory) and read with torch.load(weights_only=False): they hold pickled learner
+and RNG states, so load only your own.
 """
 
 from __future__ import annotations
