@@ -123,15 +123,18 @@ class Simulator:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=num_threads, thread_name_prefix="mujoco-rollout")
         self._scratch = mujoco.MjData(self.model)
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
+        """Stop the worker threads (`wait`: and join them)."""
         pool = getattr(self, "_pool", None)
         if pool is not None:
-            pool.shutdown(wait=True)
+            pool.shutdown(wait=wait)
             self._pool = None
 
     def __del__(self):
+        # never join threads here: the garbage collector may run this inside threading's own
+        # bookkeeping while another thread starts, and a join there deadlocks (seen in CI)
         try:
-            self.close()
+            self.close(wait=False)
         except Exception:
             pass
 

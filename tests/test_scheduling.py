@@ -92,3 +92,23 @@ def test_an_error_in_the_callers_thread_stops_the_workers(monkeypatch):
     monkeypatch.undo()
     again = sim.rollout(th, seeds=[0, 1, 2, 3])  # the pool's threads are free again
     np.testing.assert_array_equal(good.duration, again.duration)
+
+
+def test_a_simulator_collected_while_threads_start_does_not_block(monkeypatch):
+    """__del__ must not join its threads: the collector may run it inside Thread.start()."""
+    import concurrent.futures
+
+    joined = []
+    real = concurrent.futures.ThreadPoolExecutor.shutdown
+
+    def spy(self, wait=True, **kw):
+        joined.append(wait)
+        return real(self, wait=False, **kw)
+
+    monkeypatch.setattr(concurrent.futures.ThreadPoolExecutor, "shutdown", spy)
+    sim = Simulator(task_cfg=task_config(noise="none", time_limit=0.2), num_threads=2)
+    sim.rollout(hand_tuned().numpy()[None])
+    sim.__del__()
+    assert joined == [False]
+    sim.close()  # closed already: nothing more
+    assert joined == [False]
