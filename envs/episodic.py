@@ -27,6 +27,7 @@ from torchrl.envs import EnvBase
 
 from envs.config import ModelConfig, TaskConfig, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
+from envs.physics_loop import noise_seed
 from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
 
 OBS_KEYS = METRIC_KEYS  # duration, catches, peak_acc_g, torque_limit_fraction, clips
@@ -115,8 +116,7 @@ class JugglingEpisodicEnv(EnvBase):
         n = arr.shape[0]
         seeds = np.arange(self._next_seed, self._next_seed + n, dtype=np.int64)
         self._next_seed += n
-        noisy = not self.sim.task_cfg.noise.is_zero
-        res = self.sim.rollout(arr, seeds=seeds.tolist() if noisy else None)
+        res = self.sim.rollout(arr, seeds=seeds.tolist())  # a noise-free task ignores the seeds
         return episodic_step_output(self, res.metrics(), seeds)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -129,10 +129,9 @@ class JugglingEpisodicEnv(EnvBase):
         """
         th = np.asarray(theta.detach().cpu() if torch.is_tensor(theta) else theta, dtype=np.float64)
         thetas = validate_batch(np.tile(th.reshape(1, -1), (rollouts, 1)), self.sim.policy_cfg)
-        noisy = not self.sim.task_cfg.noise.is_zero
-        seeds = list(range(seed, seed + rollouts)) if noisy else None
+        seeds = [noise_seed(self.sim.task_cfg, s) for s in range(seed, seed + rollouts)]
         res = self.sim.rollout(thetas, seeds=seeds, duration=duration)
-        return {**res.metrics(), "seeds": np.asarray(seeds if seeds is not None else [-1] * rollouts)}
+        return {**res.metrics(), "seeds": np.asarray([-1 if s is None else s for s in seeds])}
 
     def close(self, *, raise_if_closed: bool = True):
         self.sim.close()

@@ -16,6 +16,7 @@ import numpy as np
 
 from envs.config import TaskConfig, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate
+from envs.physics_loop import noise_seed
 from envs.simulate import METRIC_KEYS, Simulator
 
 
@@ -46,11 +47,11 @@ class JugglingEpisodicGymEnv(gym.Env):
         theta = validate(np.asarray(action, dtype=np.float64), self.sim.policy_cfg)
         seed = self._next_seed
         self._next_seed += 1
-        noisy = not self.sim.task_cfg.noise.is_zero
-        res = self.sim.rollout(theta[None], seeds=[seed] if noisy else None)
+        seed = noise_seed(self.sim.task_cfg, seed)
+        res = self.sim.rollout(theta[None], seeds=[seed])
         obs = np.array([float(getattr(res, k)[0]) for k in METRIC_KEYS], dtype=np.float64)
         info = {k: float(v) for k, v in zip(METRIC_KEYS, obs)}
-        info["seed"] = seed if noisy else None
+        info["seed"] = seed  # None: the noise-free set-up
         return obs, float(res.duration[0]), True, False, info
 
     def close(self):

@@ -22,7 +22,7 @@ from dm_env import specs
 from envs.config import ModelConfig, TaskConfig
 from envs.model import BALL_NAMES, FUNNEL_SITE, JOINT_NAMES, Indices, build_mjcf, build_model
 from envs.policy import PolicyConfig, control_sequence
-from envs.simulate import STATE_SPEC, MetricAccumulator, initial_state
+from envs.physics_loop import STATE_SPEC, MetricAccumulator, dropped, initial_state, juggling_reward, noise_seed
 
 import mujoco
 
@@ -97,7 +97,7 @@ class JugglingTask(base.Task):
         if seed is None and not self.task_cfg.noise.is_zero:
             seed = int(self.random.randint(2**31 - 1))
         state = initial_state(physics.model.ptr, physics.data.ptr, self.model_cfg, self.task_cfg,
-                              self.policy_cfg, seed)
+                              self.policy_cfg, noise_seed(self.task_cfg, seed))
         mujoco.mj_setState(physics.model.ptr, physics.data.ptr, state, STATE_SPEC)
         self._metrics = MetricAccumulator(1, physics.ix, self.model_cfg, self.task_cfg)
         self._failed = False
@@ -115,7 +115,7 @@ class JugglingTask(base.Task):
         for s in (*ix.s_ball_rel, ix.s_funnel_vel):
             row[s] = self._pos_row[s]
         self._metrics.update(np.array([0]), row[None, None, :], np.array([[True]]))
-        self._failed = bool((physics.ball_heights() < self.task_cfg.reward_threshold).any())
+        self._failed = bool(dropped(physics.ball_heights(), self.task_cfg.reward_threshold))
 
     def get_observation(self, physics: Physics) -> collections.OrderedDict:
         obs = collections.OrderedDict()
@@ -127,7 +127,7 @@ class JugglingTask(base.Task):
         return obs
 
     def get_reward(self, physics: Physics) -> float:
-        return float((physics.ball_heights() >= self.task_cfg.reward_threshold).all())
+        return float(juggling_reward(physics.ball_heights(), self.task_cfg.reward_threshold))
 
     def get_termination(self, physics: Physics):
         return 0.0 if self._failed else None

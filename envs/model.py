@@ -201,3 +201,40 @@ class Indices:
         self.s_ball_rel = [sens(f"{n}_rel") for n in BALL_NAMES]
         self.s_funnel_vel = sens("funnel_vel")
         self.s_tau = slice(sens("tau_J0").start, sens("tau_J3").stop)
+        self.state = StateLayout(model, self)
+
+
+class StateLayout:
+    """Named views into a mjSTATE_FULLPHYSICS state vector: [time, qpos, qvel, act, ...].
+
+    Every index into a recorded or initial state goes through these (dm_control's named views
+    are the model), so no file indexes the state by hand. Works on any leading batch dims.
+    """
+
+    def __init__(self, model: mujoco.MjModel, ix: "Indices"):
+        nq = model.nq
+        self.time = 0
+        self.arm_q = 1 + ix.arm_qpos  # [4]
+        self.arm_qd = 1 + nq + ix.arm_qvel  # [4]
+        self.ball_pos = np.array([1 + a + np.arange(3) for a in ix.ball_qpos])  # [2, 3]
+        self.ball_quat = np.array([1 + a + 3 + np.arange(4) for a in ix.ball_qpos])  # [2, 4]
+        self.ball_vel = np.array([1 + nq + v + np.arange(3) for v in ix.ball_qvel])  # [2, 3] linear
+        self.ball_z = self.ball_pos[:, 2].copy()  # [2]
+
+    def arm_positions(self, states: np.ndarray) -> np.ndarray:
+        return states[..., self.arm_q]
+
+    def arm_velocities(self, states: np.ndarray) -> np.ndarray:
+        return states[..., self.arm_qd]
+
+    def ball_positions(self, states: np.ndarray) -> np.ndarray:
+        """[..., 2, 3] ball centres (m)."""
+        return states[..., self.ball_pos]
+
+    def ball_velocities(self, states: np.ndarray) -> np.ndarray:
+        """[..., 2, 3] ball linear velocities (m/s)."""
+        return states[..., self.ball_vel]
+
+    def ball_heights(self, states: np.ndarray) -> np.ndarray:
+        """[..., 2] heights of the ball centres above the floor (m)."""
+        return states[..., self.ball_z]

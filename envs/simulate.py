@@ -11,8 +11,6 @@ worker threads share the chunks of a batch (see `_Batch`).
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
-import functools
 import os
 import queue
 import threading
@@ -20,14 +18,16 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from mujoco import rollout as mj_rollout
 
 from envs.config import ModelConfig, TaskConfig
 from envs.model import Indices, build_model
+from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, RolloutCursor, initial_state,
+                               noise_seed)
 from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 
-STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
-G = 9.81
+# STATE_SPEC, MetricAccumulator and initial_state live in envs.physics_loop (imported here for old callers)
+__all__ = ["Simulator", "RolloutResult", "METRIC_KEYS", "STATE_SPEC", "MetricAccumulator", "initial_state",
+           "default_num_threads", "DEFAULT_CHUNK_SECONDS"]
 
 # 0.2 s: early stopping wastes half a chunk per rollout on average, and a chunk's Python work
 # (~50 us) is 1 % of its simulation; 0.1-0.5 s measured alike within the noise (benchmark.speed)
@@ -57,36 +57,6 @@ class RolloutResult:
 
 def default_num_threads() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-@functools.lru_cache(maxsize=16)
-def _ball_rest_offset(model_cfg: ModelConfig, stroke_q0: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Where ball 1 settles in the still funnel at the start pose, in the funnel site frame
-    (position, orientation quaternion); computed once per model by a 1.5 s settling simulation."""
-    model = build_model(model_cfg)
-    ix = Indices(model)
-    data = mujoco.MjData(model)
-    data.qpos[ix.arm_qpos] = stroke_q0
-    data.ctrl[:4] = stroke_q0
-    mujoco.mj_forward(model, data)
-    b = ix.ball_qpos[0]
-    site_pos = data.site_xpos[ix.funnel_site].copy()
-    axis = data.site_xmat[ix.funnel_site].reshape(3, 3)[:, 2]
-    data.qpos[b:b + 3] = site_pos + 0.005 * axis
-    data.qpos[b + 3:b + 7] = (1, 0, 0, 0)
-    b2 = ix.ball_qpos[1]
-    data.qpos[b2:b2 + 3] = (0.0, 2.0, 0.2)  # out of the way
-    for _ in range(int(1.5 / model.opt.timestep)):
-        mujoco.mj_step(model, data)
-    mat = data.site_xmat[ix.funnel_site].reshape(3, 3)
-    rel = mat.T @ (data.qpos[b:b + 3] - data.site_xpos[ix.funnel_site])
-    site_quat = np.empty(4)
-    mujoco.mju_mat2Quat(site_quat, data.site_xmat[ix.funnel_site])
-    neg = np.empty(4)
-    mujoco.mju_negQuat(neg, site_quat)
-    rel_quat = np.empty(4)
-    mujoco.mju_mulQuat(rel_quat, neg, data.qpos[b + 3:b + 7])
-    return rel, rel_quat
 
 
 class Simulator:
@@ -148,7 +118,8 @@ class Simulator:
                 initial_states: np.ndarray | None = None, early_stop: bool = True) -> RolloutResult:
         """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
 
-        seeds: one int per rollout (noise draws), or None for the noise-free set-up.
+        seeds: one int per rollout (noise draws), or None for the noise-free set-up; a task
+            without noise ignores them (`envs.physics_loop.noise_seed`).
         record: keep the full state and sensor trajectories (for rendering and tests).
         """
         thetas = validate_batch(thetas, self.policy_cfg)
@@ -163,7 +134,7 @@ class Simulator:
             raise ValueError(f"seeds must have one entry per rollout ({n}), got {len(seeds)}")
         vps = [to_viapoints(th, self.policy_cfg, warn=False) for th in thetas]
         if initial_states is None:
-            states = np.stack([self.initial_state(None if s is None else int(s)) for s in seeds])
+            states = np.stack([self.initial_state(noise_seed(self.task_cfg, s)) for s in seeds])
         else:
             states = np.array(initial_states, dtype=np.float64, copy=True)
         batch = _Batch(self, vps, states, n_steps, early_stop, record)
@@ -198,14 +169,11 @@ class _Batch:
         self.sim, self.vps, self.n_steps, self.early_stop = sim, vps, n_steps, early_stop
         n = len(vps)
         self.n = n
-        self.states = states  # row i: the state of rollout i at the start of its next chunk
-        self.warm = np.zeros((n, sim.model.nv))  # qacc_warmstart at that point (MuJoCo's reset value)
-        self.end = np.full(n, -1, dtype=np.int64)  # the first failing step, -1: none yet
-        self.simulated = np.zeros(n, dtype=np.int64)
+        thr = sim.task_cfg.reward_threshold
+        self.cursors = [RolloutCursor(states[i], sim.model.nv, n_steps, thr, sim.ix.state, early_stop)
+                        for i in range(n)]
         self.rec_state = np.zeros((n, n_steps, sim.nstate)) if record else None
         self.rec_sens = np.zeros((n, n_steps, sim.model.nsensordata)) if record else None
-        self.thr = sim.task_cfg.reward_threshold
-        self.qz = [1 + adr + 2 for adr in sim.ix.ball_qpos]  # z of each ball in the state vector
         self.ctrl = [None] * n  # per rollout: (first step, controls [1, L, 8]) of its current block
         self.pending = [[] for _ in range(n)]  # sensor data of counted steps not yet handed over
         self.pending_steps = np.zeros(n, dtype=np.int64)
@@ -215,12 +183,22 @@ class _Batch:
         self.alive = n
         self.stop = False
 
+    @property
+    def end(self) -> np.ndarray:
+        """[N] the first failing step of each rollout, -1: none."""
+        return np.array([c.end for c in self.cursors], dtype=np.int64)
+
+    @property
+    def simulated(self) -> np.ndarray:
+        """[N] steps MuJoCo simulated per rollout."""
+        return np.array([c.start for c in self.cursors], dtype=np.int64)
+
     def run(self, pool: concurrent.futures.ThreadPoolExecutor, datas):
         """Yields (rollout index, sensordata [k, nsensordata]) of counted steps, in step order per rollout."""
         if self.n == 0 or self.n_steps == 0:
             return
         for i in range(self.n):
-            self.tasks.put((i, 0))
+            self.tasks.put(i)
         workers = [pool.submit(self._work, d) for d in datas]
         try:
             while True:
@@ -247,150 +225,39 @@ class _Batch:
         return blk[1][:, start - blk[0]:start - blk[0] + m]
 
     def _work(self, data: mujoco.MjData) -> None:
-        sim = self.sim
-        model, chunk = sim.model, sim.chunk_steps
-        runner = mj_rollout.Rollout(nthread=0)  # on this thread
-        st_buf = np.empty((1, chunk, sim.nstate))
-        sd_buf = np.empty((1, chunk, model.nsensordata))
+        runner = ChunkRunner(self.sim.model, self.sim.chunk_steps)  # on this thread
         try:
             while not self.stop:
                 task = self.tasks.get()
                 if task is None:
                     return
-                self._chunk(runner, model, data, *task, st_buf, sd_buf)
+                self._chunk(runner, data, task)
         except BaseException as e:  # handed to the caller's thread, which raises it
             self.stop = True
             self.results.put(e)
         finally:
             runner.close()
 
-    def _chunk(self, runner, model, data, i: int, start: int, st_buf, sd_buf) -> None:
+    def _chunk(self, runner: ChunkRunner, data, i: int) -> None:
+        cur = self.cursors[i]
+        start = cur.start
         m = min(self.sim.chunk_steps, self.n_steps - start)
-        st, sd = st_buf[:, :m], sd_buf[:, :m]
-        runner.rollout([model], [data], self.states[i:i + 1], self._controls(i, start, m), skip_checks=True,
-                       nstep=m, initial_warmstart=self.warm[i:i + 1], state=st, sensordata=sd)
-        self.warm[i] = data.qacc_warmstart
-        st, sd = st[0], sd[0]
-        self.states[i] = st[m - 1]
-        self.simulated[i] += m
+        ch = cur.advance(runner, data, self._controls(i, start, m))
         if self.rec_state is not None:
-            self.rec_state[i, start:start + m] = st
-            self.rec_sens[i, start:start + m] = sd
-        low = (st[:, self.qz[0]] < self.thr) | (st[:, self.qz[1]] < self.thr)
-        counted = 0
-        if self.end[i] < 0:  # not ended in an earlier chunk (that happens only without early stop)
-            if low.any():
-                first = int(low.argmax())
-                self.end[i] = start + first
-                counted = first + 1  # the failing step counts for the metrics
-            else:
-                counted = m
-        if counted:
-            self.pending[i].append(sd[:counted].copy())
-            self.pending_steps[i] += counted
-        nxt = start + m
-        go_on = nxt < self.n_steps and (self.end[i] < 0 or not self.early_stop)
+            self.rec_state[i, start:start + m] = ch.states
+            self.rec_sens[i, start:start + m] = ch.sensordata
+        if ch.counted:
+            self.pending[i].append(ch.sensordata[:ch.counted].copy())
+            self.pending_steps[i] += ch.counted
+        go_on = cur.going_on
         if self.pending_steps[i] and (not go_on or self.pending_steps[i] >= self.sim.control_block_steps):
             self.results.put((i, np.concatenate(self.pending[i]) if len(self.pending[i]) > 1 else self.pending[i][0]))
             self.pending[i], self.pending_steps[i] = [], 0
         if go_on:
-            self.tasks.put((i, nxt))
+            self.tasks.put(i)
             return
         with self.lock:
             self.alive -= 1
             last = self.alive == 0
         if last:
             self.results.put(self._DONE)
-
-
-def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,
-                  policy_cfg: PolicyConfig, seed: int | None, ix: Indices | None = None) -> np.ndarray:
-    """The full physics state at t = 0 (mjSTATE_FULLPHYSICS); `seed` draws the set-up noise.
-
-    The arm stands at stroke via-point 0 (plus joint noise) holding ball 1 where it settles in
-    the funnel; ball 2 was released from the launcher at `release.time` <= 0 (plus noise) and is
-    in free fall. `data` is scratch space. The same seed gives the same state, bit for bit.
-    """
-    noise = task_cfg.noise
-    rng = np.random.default_rng(seed)
-    # draw all noise in a fixed order so that one field's std does not shift another's draws
-    dq = rng.standard_normal(4) * noise.init_qpos_std
-    dpos = rng.standard_normal(3) * noise.release_pos_std
-    dvel = rng.standard_normal(3) * noise.release_vel_std
-    dtime = rng.standard_normal() * noise.release_time_std
-    if seed is None:
-        dq[:], dpos[:], dvel[:], dtime = 0.0, 0.0, 0.0, 0.0
-    ix = Indices(model) if ix is None else ix
-    mujoco.mj_resetData(model, data)
-    data.qpos[ix.arm_qpos] = np.asarray(policy_cfg.stroke_q0) + dq
-    mujoco.mj_kinematics(model, data)
-    rel, rel_quat = _ball_rest_offset(model_cfg, tuple(policy_cfg.stroke_q0))
-    site_mat = data.site_xmat[ix.funnel_site].reshape(3, 3)
-    b1 = ix.ball_qpos[0]
-    data.qpos[b1:b1 + 3] = data.site_xpos[ix.funnel_site] + site_mat @ rel
-    site_quat = np.empty(4)
-    mujoco.mju_mat2Quat(site_quat, data.site_xmat[ix.funnel_site])
-    mujoco.mju_mulQuat(data.qpos[b1 + 3:b1 + 7], site_quat, rel_quat)
-    release = task_cfg.release
-    t_fall = -min(release.time + dtime, 0.0)
-    p = np.array([release.x, release.y, release.height]) + dpos
-    v = np.asarray(release.velocity) + dvel
-    g = np.array([0.0, 0.0, model_cfg.physics.gravity])
-    b2, v2 = ix.ball_qpos[1], ix.ball_qvel[1]
-    data.qpos[b2:b2 + 3] = p + v * t_fall + 0.5 * g * t_fall**2
-    data.qpos[b2 + 3:b2 + 7] = (1, 0, 0, 0)
-    data.qvel[v2:v2 + 3] = v + g * t_fall
-    state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
-    mujoco.mj_getState(model, data, state, STATE_SPEC)
-    return state
-
-
-class MetricAccumulator:
-    """Per-rollout metrics over chunks of steps, shared by every way of running the task.
-
-    update(rows, sensordata [len(rows), m, nsensordata], valid [len(rows), m]) adds the steps that
-    count (those up to and including the failing one) for the rollouts `rows` of the batch.
-    """
-
-    def __init__(self, n: int, ix: Indices, model_cfg: ModelConfig, task_cfg: TaskConfig):
-        self.ix, self.task_cfg = ix, task_cfg
-        self.dt = model_cfg.physics.timestep
-        self.prev_vel = np.full((n, 3), np.nan)  # the funnel's velocity at the last step seen
-        self.torque_limit = np.asarray(model_cfg.controller.torque_limit)
-        self.catches = np.zeros(n, dtype=np.int64)
-        self.in_funnel = np.zeros((n, 2), dtype=np.int8)
-        self.in_funnel[:, 0] = 1  # ball 1 starts in the funnel
-        self.in_funnel[:, 1] = -1  # ball 2 starts in the air
-        self.peak = np.zeros(n)
-        self.at_limit = np.zeros(n, dtype=np.int64)
-        self.steps = np.zeros(n, dtype=np.int64)
-
-    def update(self, rows: np.ndarray, sd: np.ndarray, valid: np.ndarray) -> None:
-        ix, tc = self.ix, self.task_cfg
-        vel = sd[:, :, ix.s_funnel_vel]
-        prev = self.prev_vel[rows]
-        first = np.isnan(prev[:, 0])
-        prev[first] = vel[first, 0]  # the first step of a rollout: no difference yet
-        dv = np.diff(np.concatenate([prev[:, None, :], vel], axis=1), axis=1)
-        acc_g = np.sqrt((dv * dv).sum(axis=2)) / (self.dt * G)
-        self.prev_vel[rows] = vel[:, -1]
-        self.peak[rows] = np.maximum(self.peak[rows], np.where(valid, acc_g, 0.0).max(axis=1))
-        tau = np.abs(sd[:, :, ix.s_tau])
-        at_lim = (tau >= self.torque_limit * (1 - 1e-9)).any(axis=2)
-        self.at_limit[rows] += (at_lim & valid).sum(axis=1)
-        self.steps[rows] += valid.sum(axis=1)
-        steps_idx = np.arange(sd.shape[1] + 1)[None, :]
-        for b in range(2):
-            rel = sd[:, :, ix.s_ball_rel[b]]
-            dist = np.sqrt((rel * rel).sum(axis=2))
-            event = np.where(dist < tc.catch_distance, 1, np.where(dist > tc.catch_leave_distance, -1, 0))
-            event = np.concatenate([self.in_funnel[rows, b][:, None], np.where(valid, event, 0)], axis=1)
-            # forward-fill the last nonzero event: hysteresis without a Python loop over time
-            last = np.maximum.accumulate(np.where(event != 0, steps_idx, 0), axis=1)
-            filled = np.take_along_axis(event, last, axis=1)
-            self.catches[rows] += ((filled[:, 1:] == 1) & (filled[:, :-1] == -1)).sum(axis=1)
-            self.in_funnel[rows, b] = filled[:, -1]
-
-    def result(self) -> dict[str, np.ndarray]:
-        return {"catches": self.catches.copy(), "peak_acc_g": self.peak.copy(),
-                "torque_limit_fraction": self.at_limit / np.maximum(self.steps, 1), "steps": self.steps.copy()}

@@ -43,13 +43,13 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
-from mujoco import rollout as mj_rollout
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.config import ModelConfig, TaskConfig, resolve_task_config
-from envs.model import Indices, N_JOINTS
+from envs.model import N_JOINTS
+from envs.physics_loop import ChunkRunner, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
 from envs.policy import reference as spline_reference
 from envs.simulate import Simulator, default_num_threads
@@ -101,6 +101,10 @@ class StepCore:
         # the simulator gives the model, the initial states and the configs; stepping is ours
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=1)
         self.model = self.sim.model
+        if self.sim.model_cfg.physics.warmstart:
+            # the batch runs in C threads that share MjData, so no rollout's warm start can be carried
+            raise ValueError("model_cfg.physics.warmstart must be false for the step-based env: its batch "
+                             "runs in shared C threads, which cannot carry each rollout's solver warm start")
         self.dt = self.sim.dt
         physics_hz = 1.0 / self.dt
         if (not isinstance(control_hz, (int, np.integer)) or isinstance(control_hz, bool) or control_hz < 1
@@ -130,7 +134,6 @@ class StepCore:
         q, qd = spline_reference(vp, np.arange(n_phys) * self.dt)
         self.ref_q, self.ref_qd = np.ascontiguousarray(q), np.ascontiguousarray(qd)
         self.period = pc.period
-        self.noisy = not base.noise.is_zero
         self.threshold = base.reward_threshold
         if num_threads is None:
             num_threads = min(default_num_threads(), self.batch)
@@ -138,16 +141,11 @@ class StepCore:
             raise ValueError(f"num_threads must be an integer >= 1, got {num_threads!r}")
         self.num_threads = int(num_threads)
         nthread = self.num_threads if self.num_threads > 1 else 0  # 0: on the calling thread
-        self._runner = mj_rollout.Rollout(nthread=nthread)
+        self._runner = ChunkRunner(self.model, self.nstep, nthread=nthread)
         self._datas = [mujoco.MjData(self.model) for _ in range(max(self.num_threads, 1))]
         self._models = [self.model] * self.batch
-        ix = Indices(self.model)
-        nq = self.model.nq
-        self._z = [1 + a + 2 for a in ix.ball_qpos]  # ball heights in the state vector
-        self._obs_idx = np.concatenate([
-            1 + ix.arm_qpos, 1 + nq + ix.arm_qvel,
-            *[1 + a + np.arange(3) for a in ix.ball_qpos],
-            *[1 + nq + v + np.arange(3) for v in ix.ball_qvel]])
+        self.layout = lay = self.sim.ix.state
+        self._obs_idx = np.concatenate([lay.arm_q, lay.arm_qd, lay.ball_pos.ravel(), lay.ball_vel.ravel()])
         nstate = self.sim.nstate
         self.states = np.zeros((self.batch, nstate))
         self.k = np.zeros(self.batch, dtype=np.int64)  # control steps taken in the episode
@@ -172,7 +170,7 @@ class StepCore:
         for i in rows:
             seed = self.next_seed
             self.next_seed += 1
-            self.states[i] = self.sim.initial_state(seed if self.noisy else None)
+            self.states[i] = self.sim.initial_state(noise_seed(self.sim.task_cfg, seed))
             self.seeds[i] = seed
             self.k[i] = 0
             self.juggled[i] = 0
@@ -212,12 +210,11 @@ class StepCore:
         else:
             ctrl[:, :, :N_JOINTS] = (self.q_centre + self.q_half * a)[:, None, :]
             ctrl[:, :, N_JOINTS:] = 0.0
-        self._runner.rollout(self._models, self._datas, self.states, ctrl, nstep=n, skip_checks=True,
-                             state=self._out_state, sensordata=self._out_sens)
+        self._runner.step_batch(self._models, self._datas, self.states, ctrl, self._out_state, self._out_sens)
         st = self._out_state
-        low = (st[:, :, self._z[0]] < self.threshold) | (st[:, :, self._z[1]] < self.threshold)
-        failed = low.any(axis=1)
-        counted = np.where(failed, low.argmax(axis=1), n)  # physics steps before the first drop
+        first = first_drop(self.layout.ball_heights(st), self.threshold)
+        failed = first >= 0
+        counted = np.where(failed, first, n)  # physics steps before the first drop
         self.states[:] = st[:, -1]
         self.k += 1
         self.juggled += counted

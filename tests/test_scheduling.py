@@ -58,10 +58,10 @@ def test_a_failing_chunk_reaches_the_caller_and_the_simulator_recovers(monkeypat
     good = sim.rollout(th, seeds=[0, 1, 2, 3])
     original = simulate._Batch._chunk
 
-    def broken(self, runner, model, data, i, start, *rest):
-        if i == 2 and start >= 200:
+    def broken(self, runner, data, i):
+        if i == 2 and self.cursors[i].start >= 200:
             raise RuntimeError("injected fault in rollout 2")
-        return original(self, runner, model, data, i, start, *rest)
+        return original(self, runner, data, i)
 
     monkeypatch.setattr(simulate._Batch, "_chunk", broken)
     with pytest.raises(RuntimeError, match="injected fault in rollout 2"):
