@@ -1,0 +1,98 @@
+"""The one physics loop (envs.physics_loop): state layout, drop test, catch counter, cursor."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from envs.config import ModelConfig, model_config, task_config
+from envs.model import Indices, build_model
+from envs.physics_loop import (STATE_SPEC, ChunkRunner, RolloutCursor, count_catches, dropped, first_drop,
+                               initial_state, juggling_reward, noise_seed)
+from envs.policies import hand_tuned
+from envs.policy import PolicyConfig, control_sequence
+
+
+def test_state_layout_names_the_same_numbers_as_mjdata():
+    model = build_model(ModelConfig())
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    data.qpos[:] = rng.standard_normal(model.nq)
+    data.qvel[:] = rng.standard_normal(model.nv)
+    data.time = 1.25
+    state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+    mujoco.mj_getState(model, data, state, STATE_SPEC)
+    lay = ix.state
+    assert state[lay.time] == 1.25
+    np.testing.assert_array_equal(lay.arm_positions(state), data.qpos[ix.arm_qpos])
+    np.testing.assert_array_equal(lay.arm_velocities(state), data.qvel[ix.arm_qvel])
+    for b in range(2):
+        a, v = ix.ball_qpos[b], ix.ball_qvel[b]
+        np.testing.assert_array_equal(lay.ball_positions(state)[b], data.qpos[a:a + 3])
+        np.testing.assert_array_equal(lay.ball_velocities(state)[b], data.qvel[v:v + 3])
+        assert lay.ball_heights(state)[b] == data.qpos[a + 2]
+    # batch dims pass through
+    assert lay.ball_heights(np.stack([state, state])[None]).shape == (1, 2, 2)
+
+
+def test_drop_test_and_reward_at_the_threshold():
+    h = np.array([[0.7, 0.6], [0.59999, 0.9], [0.6, 0.6]])
+    assert dropped(h, 0.6).tolist() == [False, True, False]
+    assert juggling_reward(h, 0.6).tolist() == [1.0, 0.0, 1.0]
+    seq = np.array([[[1, 1], [1, 1], [0.5, 1], [0.4, 1]], [[1, 1]] * 4])
+    assert first_drop(seq, 0.6).tolist() == [2, -1]
+
+
+def _catches_by_loop(dist, valid, state, catch, leave):
+    caught = 0
+    for d, ok in zip(dist, valid):
+        if not ok:
+            continue
+        if d < catch and state == -1:
+            caught, state = caught + 1, 1
+        elif d > leave:
+            state = -1
+    return caught, state
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_catch_counter_equals_the_plain_loop(seed):
+    rng = np.random.default_rng(seed)
+    dist = rng.uniform(0.0, 0.2, size=(6, 40))
+    valid = rng.random((6, 40)) > 0.2
+    state0 = rng.choice([-1, 1], size=6)
+    caught, state = count_catches(dist, valid, state0, 0.05, 0.12)
+    for r in range(6):
+        assert (caught[r], state[r]) == _catches_by_loop(dist[r], valid[r], state0[r], 0.05, 0.12)
+
+
+def test_noise_seed():
+    noisy, quiet = task_config(noise="default"), task_config(noise="none")
+    assert noise_seed(noisy, 7) == 7 and noise_seed(noisy, None) is None and noise_seed(quiet, 7) is None
+
+
+def test_a_cursor_in_chunks_equals_one_unbroken_rollout():
+    """Any chunking of a rollout (warm start on) gives the states of one call over all steps."""
+    cfg = model_config(physics={"warmstart": True})
+    model, tc, pc = build_model(cfg), task_config(noise="default"), PolicyConfig()
+    ix = Indices(model)
+    s0 = initial_state(model, mujoco.MjData(model), cfg, tc, pc, 3, ix)
+    n = 300
+    ctrl, _ = control_sequence(hand_tuned().numpy(), n, model.opt.timestep, pc)
+    runner = ChunkRunner(model, n)
+    whole = RolloutCursor(s0, model.nv, n, tc.reward_threshold, ix.state)
+    ref = whole.advance(runner, mujoco.MjData(model), ctrl[None]).states.copy()
+    cur = RolloutCursor(s0, model.nv, n, tc.reward_threshold, ix.state)
+    data = mujoco.MjData(model)
+    parts = []
+    for m in (7, 50, 1, 142, 100):
+        parts.append(cur.advance(runner, data, ctrl[None, cur.start:cur.start + m]).states.copy())
+    np.testing.assert_array_equal(np.concatenate(parts), ref)
+    assert cur.start == n and not cur.going_on
+
+
+def test_step_env_refuses_the_warm_start():
+    from envs.stepwise import JugglingStepEnv
+
+    with pytest.raises(ValueError, match="warmstart"):
+        JugglingStepEnv(2, model_cfg=model_config(physics={"warmstart": True}))
