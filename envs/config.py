@@ -223,6 +223,18 @@ class PhysicsConfig:
     # of contact changes outcomes. Either way a rollout split into chunks is bit-identical to one
     # stepped without a break (envs/simulate.py carries the warm start from chunk to chunk).
     warmstart: bool = False
+    # [thesis] 5.1: the WAM's controller is a 500 Hz loop. `substeps` physics steps make one
+    # control step: the reference (q_ref, qd_ref) is held over them (a zero-order hold of the
+    # set-point) while the PD + gravity compensation inside MuJoCo's step acts at the physics
+    # rate. The control period is timestep x substeps (v0: 2 ms x 1).
+    substeps: int = 1
+
+    @property
+    def control_timestep(self) -> float:
+        return self.timestep * self.substeps
+
+
+INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")
 
 
 @dataclass(frozen=True)
@@ -235,6 +247,64 @@ class ModelConfig:
     ball: BallConfig = field(default_factory=BallConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+    def __post_init__(self):
+        check_model_config(self)
+
+
+class ModelConfigError(ValueError):
+    """A model field is out of its physical range: the message names the field and the range."""
+
+
+def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        raise ModelConfigError(f"{name} = {value!r} is out of range: allowed {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+
+
+def _check_solref(name: str, solref: tuple, timestep: float) -> None:
+    if len(solref) != 2:
+        raise ModelConfigError(f"{name} must be (time constant s, damping ratio), got {solref!r}")
+    tc, ratio = solref
+    if isinstance(tc, (int, float)) and tc < 0:  # MuJoCo's direct (-stiffness, -damping) form
+        _check_range(f"{name}[1] (direct damping, negative)", -ratio, 0.0, 1e9)
+        return
+    # MuJoCo silently raises a time constant below 2 timesteps to 2 timesteps: refuse instead
+    _check_range(f"{name}[0] (time constant, s; >= 2 x physics.timestep = {2 * timestep:g})", tc,
+                 2 * timestep - 1e-12, 1.0)
+    _check_range(f"{name}[1] (damping ratio)", ratio, 0.0, 100.0, lo_open=True)
+
+
+def check_model_config(cfg: "ModelConfig") -> None:
+    """Refuse physically meaningless values before any model is built (names the field)."""
+    ph = cfg.physics
+    _check_range("physics.timestep (s)", ph.timestep, 0.0, 0.01, lo_open=True)
+    if isinstance(ph.substeps, bool) or not isinstance(ph.substeps, int) or not 1 <= ph.substeps <= 64:
+        raise ModelConfigError(f"physics.substeps = {ph.substeps!r} is out of range: allowed an integer in [1, 64]")
+    if ph.integrator not in INTEGRATORS:
+        raise ModelConfigError(f"physics.integrator = {ph.integrator!r}: allowed {list(INTEGRATORS)}")
+    _check_range("physics.gravity (m/s^2)", ph.gravity, -20.0, 0.0)
+    b = cfg.ball
+    _check_range("ball.mass (kg)", b.mass, 0.0, 1.0, lo_open=True)
+    _check_range("ball.radius (m)", b.radius, 0.0, 0.1, lo_open=True)
+    if b.condim not in (1, 3, 4, 6):
+        raise ModelConfigError(f"ball.condim = {b.condim!r}: allowed one of [1, 3, 4, 6]")
+    for name, fr in (("ball.friction", b.friction), ("funnel.friction", cfg.funnel.friction)):
+        if len(fr) != 3:
+            raise ModelConfigError(f"{name} must be (sliding, torsional, rolling), got {fr!r}")
+        for k, v in enumerate(fr):
+            _check_range(f"{name}[{k}]", v, 0.0, 10.0)
+    for name, sr in (("ball.solref", b.solref), ("funnel.solref", cfg.funnel.solref),
+                     ("floor.solref", cfg.floor.solref)):
+        _check_solref(name, sr, ph.timestep)
+    c = cfg.controller
+    for name, vec in (("controller.kp", c.kp), ("controller.kd", c.kd)):
+        for k, v in enumerate(vec):
+            _check_range(f"{name}[{k}]", v, 0.0, 1e5)
+    for k, v in enumerate(c.torque_limit):
+        _check_range(f"controller.torque_limit[{k}] (N m)", v, 0.0, 1e4, lo_open=True)
+    _check_range("arm.frictionloss (N m)", cfg.arm.frictionloss, 0.0, 100.0)
 
 
 @dataclass(frozen=True)

@@ -154,8 +154,10 @@ def load(model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = Non
 def reference_actions(theta, duration: float, model_cfg: ModelConfig | None = None,
                       policy_cfg: PolicyConfig | None = None) -> np.ndarray:
     """The action sequence [n_steps, 8] that executes theta's spline for `duration` s."""
-    dt = float(build_model(model_cfg or ModelConfig()).opt.timestep)
-    ctrl, _ = control_sequence(theta, int(round(duration / dt)), dt, policy_cfg or PolicyConfig())
+    model_cfg = model_cfg or ModelConfig()
+    dt = float(build_model(model_cfg).opt.timestep)
+    ctrl, _ = control_sequence(theta, int(round(duration / dt)), dt, policy_cfg or PolicyConfig(),
+                               substeps=model_cfg.physics.substeps)
     return ctrl
 
 

@@ -115,6 +115,16 @@ def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelCo
     return state
 
 
+def control_times(first_step: int, n: int, dt: float, substeps: int) -> np.ndarray:
+    """The times (s) at which the reference is sampled for physics steps first_step ..
+    first_step + n - 1: the start of each step's control tick (a zero-order hold of the
+    set-point over the `substeps` physics steps of a control step; substeps 1: t = k dt)."""
+    k = first_step + np.arange(n)
+    if substeps == 1:
+        return k * dt
+    return (k // substeps) * substeps * dt
+
+
 # ----------------------------------------------------------------------------- the reward
 def dropped(heights: np.ndarray, threshold: float) -> np.ndarray:
     """[thesis] 5.3: a ball has dropped when its centre is below the threshold. heights [..., 2]."""

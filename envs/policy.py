@@ -256,11 +256,13 @@ def reference(vp: ViaPoints, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def control_sequence(theta, n_steps: int, dt: float, cfg: PolicyConfig = PolicyConfig(),
-                     warn: bool = True) -> tuple[np.ndarray, list[str]]:
-    """The MuJoCo control sequence [n_steps, 8] = (q_ref, qd_ref) at t = k dt, and the clips.
+                     warn: bool = True, substeps: int = 1) -> tuple[np.ndarray, list[str]]:
+    """The MuJoCo control sequence [n_steps, 8] = (q_ref, qd_ref) of physics steps of `dt`, and the clips.
 
-    The control applied during step k (from t_k to t_k + dt) is the reference at t_k.
+    The control applied during step k (from t_k to t_k + dt) is the reference at the start of
+    its control tick, (k // substeps) * substeps * dt (substeps 1: at t_k).
     """
     vp = to_viapoints(theta, cfg, warn=warn)
-    q, qd = reference(vp, np.arange(n_steps) * dt)
+    k = np.arange(n_steps)
+    q, qd = reference(vp, k * dt if substeps == 1 else (k // substeps) * substeps * dt)
     return np.concatenate([q, qd], axis=1), vp.clipped

@@ -21,8 +21,8 @@ import numpy as np
 
 from envs.config import ModelConfig, TaskConfig
 from envs.model import Indices, build_model
-from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, RolloutCursor, initial_state,
-                               noise_seed)
+from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, RolloutCursor, control_times,
+                               initial_state, noise_seed)
 from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 
 # STATE_SPEC, MetricAccumulator and initial_state live in envs.physics_loop (imported here for old callers)
@@ -84,7 +84,8 @@ class Simulator:
         self.num_threads = num_threads
         self.model = build_model(self.model_cfg)
         self.ix = Indices(self.model)
-        self.dt = float(self.model.opt.timestep)
+        self.dt = float(self.model.opt.timestep)  # the physics step
+        self.substeps = self.model_cfg.physics.substeps  # physics steps per control step
         self.chunk_steps = max(1, int(round(chunk_seconds / self.dt)))
         self.nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
         self._datas = [mujoco.MjData(self.model) for _ in range(num_threads)]
@@ -220,7 +221,7 @@ class _Batch:
         if blk is None or start + m > blk[0] + blk[1].shape[1]:
             sim = self.sim
             length = min(sim.control_block_steps, self.n_steps - start)
-            q, qd = reference(self.vps[i], (start + np.arange(length)) * sim.dt)
+            q, qd = reference(self.vps[i], control_times(start, length, sim.dt, sim.substeps))
             blk = self.ctrl[i] = (start, np.concatenate([q, qd], axis=1)[None])
         return blk[1][:, start - blk[0]:start - blk[0] + m]
 

@@ -49,7 +49,7 @@ from torchrl.envs import EnvBase
 
 from envs.config import ModelConfig, TaskConfig, resolve_task_config
 from envs.model import N_JOINTS
-from envs.physics_loop import ChunkRunner, first_drop, noise_seed
+from envs.physics_loop import ChunkRunner, control_times, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
 from envs.policy import reference as spline_reference
 from envs.simulate import Simulator, default_num_threads
@@ -131,7 +131,7 @@ class StepCore:
         self.reference_theta = _reference_theta(reference, pc)
         vp = to_viapoints(self.reference_theta, pc, warn=False)
         # the reference at every physics step of an episode (and one past the end), as the episodic env
-        q, qd = spline_reference(vp, np.arange(n_phys) * self.dt)
+        q, qd = spline_reference(vp, control_times(0, n_phys, self.dt, self.sim.substeps))
         self.ref_q, self.ref_qd = np.ascontiguousarray(q), np.ascontiguousarray(qd)
         self.period = pc.period
         self.threshold = base.reward_threshold

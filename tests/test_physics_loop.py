@@ -96,3 +96,48 @@ def test_step_env_refuses_the_warm_start():
 
     with pytest.raises(ValueError, match="warmstart"):
         JugglingStepEnv(2, model_cfg=model_config(physics={"warmstart": True}))
+
+
+def test_substeps_hold_the_reference_over_a_control_tick():
+    """physics.substeps = 4 at 0.5 ms: the simulator equals a plain mj_step loop that sets the
+    reference at each 2 ms control tick and holds it for 4 physics steps."""
+    from envs.policy import reference, to_viapoints
+    from envs.simulate import Simulator
+
+    cfg = model_config(physics={"timestep": 0.0005, "substeps": 4},
+                       ball={"solref": (0.004, 1.0)}, funnel={"solref": (0.004, 1.0)})
+    tc = task_config(noise="default", time_limit=0.3)
+    sim = Simulator(cfg, tc, num_threads=1, chunk_seconds=0.05)
+    th = hand_tuned().numpy()
+    res = sim.rollout(th[None], seeds=[4], record=True, early_stop=False)
+    model = sim.model
+    data = mujoco.MjData(model)
+    mujoco.mj_setState(model, data, sim.initial_state(4), STATE_SPEC)
+    vp = to_viapoints(th, sim.policy_cfg, warn=False)
+    out = np.empty(sim.nstate)
+    for k in range(res.state.shape[1]):
+        if k % 4 == 0:
+            q, qd = reference(vp, np.array([k * 0.0005]))
+            data.ctrl[:4], data.ctrl[4:] = q[0], qd[0]
+        mujoco.mj_step(model, data)
+        mujoco.mj_getState(model, data, out, STATE_SPEC)
+        np.testing.assert_array_equal(out, res.state[0, k])
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"ball": {"mass": -0.05}}, "ball.mass"),
+    ({"ball": {"radius": 0.0}}, "ball.radius"),
+    ({"ball": {"solref": (0.0, 1.0)}}, "ball.solref[0]"),
+    ({"funnel": {"solref": (0.003, 1.0)}}, "funnel.solref[0]"),
+    ({"ball": {"solref": (0.01, -1.0)}}, "ball.solref[1]"),
+    ({"physics": {"substeps": 0}}, "physics.substeps"),
+    ({"physics": {"integrator": "euler"}}, "physics.integrator"),
+    ({"controller": {"torque_limit": (150.0, 125.0, 0.0, 60.0)}}, "controller.torque_limit[2]"),
+    ({"funnel": {"friction": (1.0, -0.1, 0.0)}}, "funnel.friction[1]"),
+])
+def test_bad_physics_values_are_refused_naming_the_field(overrides, field):
+    from envs.config import ModelConfigError
+
+    with pytest.raises(ModelConfigError) as err:
+        model_config(**overrides)
+    assert str(err.value).startswith(field) and "allowed" in str(err.value)
