@@ -1,0 +1,211 @@
+"""Does the simulation's outcome depend on the integration step? `python -m benchmark.convergence`
+
+For every contact family x integrator x (physics.timestep, physics.substeps) of
+configs/convergence.yaml and every policy, `rollouts` noisy rollouts of `duration` s (the same
+seeds in every cell): mean juggling duration and mean catches, each with a bootstrap 95 %
+interval. The task is chaotic, so single trajectories always diverge when the step changes; the
+statistics over many noisy rollouts are what must not. A step is *converged* for a family when,
+for every policy, both its means lie inside the intervals of the next finer step and the finer
+step's means inside its own.
+
+Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
+command and the machine) after every cell, so a killed run resumes where it stopped (cells
+already there with the same rollouts, seed and duration are skipped), and `figure` (PNG).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from benchmark.common import machine, resolve_theta
+
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
+
+
+def bootstrap_ci(x: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap 95 % interval of the mean of x."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def cell_key(family: str, integrator: str, timestep: float, substeps: int, policy: str) -> str:
+    return f"{family}|{integrator}|{timestep:g}|{substeps}|{policy}"
+
+
+def summarise(durations: np.ndarray, catches: np.ndarray, resamples: int) -> dict[str, Any]:
+    return {"mean_duration": float(np.mean(durations)), "ci_duration": bootstrap_ci(durations, resamples),
+            "mean_catches": float(np.mean(catches)), "ci_catches": bootstrap_ci(catches, resamples)}
+
+
+def _inside(value: float, ci) -> bool:
+    return ci[0] - 1e-12 <= value <= ci[1] + 1e-12
+
+
+def agrees(a: dict, b: dict) -> bool:
+    """Both statistics of cell a inside b's intervals and b's inside a's."""
+    return all(_inside(a[f"mean_{k}"], b[f"ci_{k}"]) and _inside(b[f"mean_{k}"], a[f"ci_{k}"])
+               for k in ("duration", "catches"))
+
+
+def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, Any]:
+    """Per family, integrator and step: converged (agrees with the next finer step for every policy)."""
+    out: dict[str, Any] = {}
+    for fam in families:
+        for integ in integrators:
+            for (dt, sub), (dt2, sub2) in zip(steps[:-1], steps[1:]):
+                per_policy = {}
+                for pol in policies:
+                    a = cells.get(cell_key(fam, integ, dt, sub, pol))
+                    b = cells.get(cell_key(fam, integ, dt2, sub2, pol))
+                    per_policy[pol] = None if a is None or b is None else agrees(a, b)
+                known = [v for v in per_policy.values() if v is not None]
+                out[f"{fam}|{integ}|{dt:g}|{sub}"] = {
+                    "finer": f"{dt2:g}|{sub2}", "per_policy": per_policy,
+                    "converged": None if len(known) < len(per_policy) else all(known)}
+    return out
+
+
+def _write(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def figure(data: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fams, integs, pols = data["families"], data["integrators"], data["policies"]
+    steps = data["steps"]
+    fig, axes = plt.subplots(2, len(fams) * len(integs), figsize=(3.2 * len(fams) * len(integs), 5.5),
+                             squeeze=False, sharex=True)
+    x = np.array([dt for dt, _ in steps]) * 1e3
+    for c, (fam, integ) in enumerate((f, i) for f in fams for i in integs):
+        for row, stat in enumerate(("duration", "catches")):
+            ax = axes[row, c]
+            for pol in pols:
+                cells = [data["cells"].get(cell_key(fam, integ, dt, sub, pol)) for dt, sub in steps]
+                pts = [(xx, cc) for xx, cc in zip(x, cells) if cc is not None]
+                if not pts:
+                    continue
+                xs = np.array([p[0] for p in pts])
+                m = np.array([p[1][f"mean_{stat}"] for p in pts])
+                ci = np.array([p[1][f"ci_{stat}"] for p in pts])
+                ax.errorbar(xs, m, yerr=[m - ci[:, 0], ci[:, 1] - m], marker="o", capsize=3,
+                            label=Path(pol).stem if "/" in pol else pol)
+            ax.set_xscale("log", base=2)
+            ax.invert_xaxis()
+            if row == 0:
+                ax.set_title(f"{fam}, {integ}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel("mean duration (s)" if stat == "duration" else "mean catches")
+            if row == 1:
+                ax.set_xlabel("physics step (ms)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"{data['rollouts']} noisy rollouts per point, {data['duration']:g} s cut, 95 % bootstrap intervals",
+                 fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    from envs.config import model_config, task_config
+    from envs.simulate import Simulator
+
+    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 2):
+        raise ValueError(f"rollouts must be an integer >= 2, got {cfg.rollouts!r}")
+    if not cfg.duration > 0:
+        raise ValueError(f"duration must be > 0 s, got {cfg.duration!r}")
+    families = OmegaConf.to_container(cfg.families, resolve=True)
+    steps = [(float(dt), int(sub)) for dt, sub in cfg.steps]
+    integrators = list(cfg.integrators)
+    policies = [str(p) for p in cfg.policies]
+    thetas = {p: resolve_theta(None if p.endswith((".json", ".npy", ".pt")) else p,
+                               p if p.endswith((".json", ".npy", ".pt")) else None)[0] for p in policies}
+    only = list(cfg.only) if cfg.get("only") else list(families)
+    unknown = [f for f in only if f not in families]
+    if unknown:
+        raise ValueError(f"only: unknown families {unknown}; allowed {list(families)}")
+    noise = OmegaConf.to_container(cfg.noise, resolve=True)
+    out = Path(hydra.utils.to_absolute_path(cfg.out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    data = json.loads(out.read_text()) if out.exists() else {}
+    cells = data.get("cells", {})
+    # every configuration is built (and refused if out of range) before any simulation
+    configs = {}
+    for fam in only:
+        for integ in integrators:
+            for dt, sub in steps:
+                over = json.loads(json.dumps(families[fam]))
+                over.setdefault("physics", {}).update({"timestep": dt, "substeps": sub, "integrator": integ})
+                configs[(fam, integ, dt, sub)] = model_config(**over)
+    tc = task_config(noise=noise, time_limit=float(cfg.duration))
+    seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
+    for (fam, integ, dt, sub), mcfg in configs.items():
+        todo = [p for p in policies
+                if (c := cells.get(cell_key(fam, integ, dt, sub, p))) is None
+                or (c["rollouts"], c["seed"], c["duration_limit"]) != (cfg.rollouts, cfg.seed, cfg.duration)]
+        if not todo:
+            continue
+        sim = Simulator(mcfg, tc, num_threads=cfg.num_threads)
+        try:
+            for pol in todo:
+                t0 = time.time()
+                res = sim.rollout(np.tile(thetas[pol], (len(seeds), 1)), seeds=seeds)
+                cell = {"family": fam, "integrator": integ, "timestep": dt, "substeps": sub, "policy": pol,
+                        "rollouts": int(cfg.rollouts), "seed": int(cfg.seed), "duration_limit": float(cfg.duration),
+                        **summarise(res.duration, res.catches, int(cfg.bootstrap)),
+                        "durations": res.duration.round(6).tolist(), "catches": res.catches.tolist(),
+                        "wall_seconds": round(time.time() - t0, 2)}
+                cells[cell_key(fam, integ, dt, sub, pol)] = cell
+                print(f"{fam:8s} {integ:12s} dt={dt * 1e3:g} ms x{sub}  {pol:40s} duration {cell['mean_duration']:6.2f} "
+                      f"[{cell['ci_duration'][0]:.2f}, {cell['ci_duration'][1]:.2f}] s  catches "
+                      f"{cell['mean_catches']:5.2f}  ({cell['wall_seconds']:.0f} s)", flush=True)
+                data.update({"cells": cells})
+                _write(out, data)
+        finally:
+            sim.close()
+    all_families = sorted({c["family"] for c in cells.values()} | set(families))
+    data.update({
+        "what": "outcome statistics of the juggling simulation against the physics step (benchmark.convergence)",
+        "command": "python -m benchmark.convergence " + " ".join(sys.argv[1:]),
+        "machine": machine(), "noise": noise, "rollouts": int(cfg.rollouts), "duration": float(cfg.duration),
+        "seed": int(cfg.seed), "steps": steps, "integrators": integrators, "policies": policies,
+        "families": [f for f in all_families if f in families] + [f for f in all_families if f not in families],
+        "family_overrides": {**data.get("family_overrides", {}), **{f: families[f] for f in only}},
+        "cells": cells,
+        "verdicts": verdicts(cells, all_families, integrators, steps, policies),
+    })
+    _write(out, data)
+    if cfg.figure:
+        figure(data, Path(hydra.utils.to_absolute_path(cfg.figure)))
+    return data
+
+
+@hydra.main(config_path=CONFIG_DIR, config_name="convergence", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    data = run(cfg)
+    for k, v in data["verdicts"].items():
+        print(f"{k:40s} -> {v['finer']:14s} converged: {v['converged']}")
+
+
+if __name__ == "__main__":
+    main()
