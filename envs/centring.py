@@ -80,6 +80,99 @@ def drop_test(offsets_mm=(0.0, 10.0, 20.0, 30.0, 40.0), directions=4, height: fl
             "ball_site_height_mm": cfg.funnel.ball_site_height * 1e3}
 
 
+def _ball_contacts(model: mujoco.MjModel, data: mujoco.MjData, ball_geom: int) -> int:
+    return sum(1 for i in range(data.ncon) if ball_geom in (data.contact[i].geom1, data.contact[i].geom2))
+
+
+def _place_idle(model, data, ix, q) -> None:
+    """Arm held at q by its controller, ball 2 resting on the floor far from everything."""
+    mujoco.mj_resetData(model, data)
+    data.qpos[ix.arm_qpos] = q
+    data.ctrl[:4] = q
+    data.ctrl[4:] = 0.0
+    b2 = ix.ball_qpos[1]
+    data.qpos[b2:b2 + 3] = (-1.5, 1.5, model.geom_size[model.geom("ball2").id][0])
+    data.qpos[b2 + 3:b2 + 7] = (1, 0, 0, 0)
+
+
+def rebound_test(model_cfg: ModelConfig | None = None, onto: str = "floor", height: float = 1.0,
+                 seconds: float = 1.5) -> dict:
+    """[thesis] 5.2: the sand-filled balls do not bounce. Ball 1 dropped from rest, its lowest
+    point `height` above the floor (onto="floor") or its centre `height` above the resting spot
+    of the still, upright funnel (onto="funnel"); the rebound is the highest the centre rises
+    after the first impact above where it ends (m)."""
+    if onto not in ("floor", "funnel"):
+        raise ValueError(f"onto must be 'floor' or 'funnel', got {onto!r}")
+    cfg = model_cfg or ModelConfig()
+    model = build_model(cfg)
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+    q = upright_pose(model)
+    _place_idle(model, data, ix, q)
+    b1 = ix.ball_qpos[0]
+    r = cfg.ball.radius
+    if onto == "floor":
+        start = np.array([0.0, -1.5, height + r])
+    else:
+        mujoco.mj_forward(model, data)
+        start = data.site_xpos[ix.funnel_site] + np.array([0.0, 0.0, height])
+    data.qpos[b1:b1 + 3] = start
+    data.qpos[b1 + 3:b1 + 7] = (1, 0, 0, 0)
+    geom = model.geom("ball1").id
+    z, touched = [], -1
+    for k in range(int(round(seconds / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+        z.append(float(data.qpos[b1 + 2]))
+        if touched < 0 and _ball_contacts(model, data, geom):
+            touched = k
+    z = np.asarray(z)
+    if touched < 0:
+        raise RuntimeError(f"the ball dropped onto the {onto} never touched it within {seconds} s")
+    rest = float(z[-1])
+    # after the impact: the lowest point of the first compression, then the highest rise
+    low = touched + int(np.argmin(z[touched:touched + int(0.2 / model.opt.timestep)]))
+    return {"onto": onto, "height_m": height, "rebound_m": float(max(z[low:].max() - rest, 0.0)),
+            "rest_z_m": rest, "impact_s": (touched + 1) * float(model.opt.timestep)}
+
+
+def settle_test(model_cfg: ModelConfig | None = None, offset: float = 0.03, drop: float = 0.05,
+                tolerance: float = 0.005, seconds: float = 2.0, directions: int = 4) -> dict:
+    """A ball landing `offset` m off the axis of the still, upright funnel (dropped from rest
+    `drop` m above the resting spot): the time from its first contact until its centre stays
+    within `tolerance` of the resting spot on the axis (the worst of `directions` directions)."""
+    cfg = model_cfg or ModelConfig()
+    model = build_model(cfg)
+    ix = Indices(model)
+    data = mujoco.MjData(model)
+    q = upright_pose(model)
+    geom = model.geom("ball1").id
+    b1 = ix.ball_qpos[0]
+    dt = float(model.opt.timestep)
+    times, finals = [], []
+    for k in range(directions):
+        a = 2 * np.pi * k / directions
+        _place_idle(model, data, ix, q)
+        mujoco.mj_forward(model, data)
+        site = data.site_xpos[ix.funnel_site].copy()
+        mat = data.site_xmat[ix.funnel_site].reshape(3, 3).copy()
+        data.qpos[b1:b1 + 3] = site + mat @ np.array([offset * np.cos(a), offset * np.sin(a), drop])
+        data.qpos[b1 + 3:b1 + 7] = (1, 0, 0, 0)
+        touched, dist = -1, []
+        for step in range(int(round(seconds / dt))):
+            mujoco.mj_step(model, data)
+            if touched < 0 and _ball_contacts(model, data, geom):
+                touched = step
+            rel = data.site_xmat[ix.funnel_site].reshape(3, 3).T @ (data.qpos[b1:b1 + 3] - data.site_xpos[ix.funnel_site])
+            dist.append(float(np.hypot(rel[0], rel[1])))  # off the axis
+        dist = np.asarray(dist)
+        outside = np.flatnonzero(dist > tolerance)
+        settled = (outside[-1] + 1) if outside.size else 0
+        times.append(np.inf if settled >= len(dist) else max(settled - max(touched, 0), 0) * dt)
+        finals.append(float(dist[-1]))
+    return {"offset_m": offset, "drop_m": drop, "tolerance_m": tolerance, "settle_s": times,
+            "worst_settle_s": float(max(times)), "final_off_axis_m": finals}
+
+
 if __name__ == "__main__":
     import sys
 
