@@ -321,27 +321,102 @@ class TaskConfig:
     catch_leave_distance: float = 0.12
 
 
-def _replace_nested(obj: Any, overrides: dict[str, Any]) -> Any:
+# --- physics versions ----------------------------------------------------------------------
+# Each version is the full set of the fields that any version changes, as overrides of the
+# dataclass defaults: so a version reproduces its results bit for bit whatever the defaults
+# become. The dataclass defaults are the newest version. Every result names its version.
+PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
+    # the first model: contacts at the 2 ms step's limit (4 ms time constant), the reference
+    # and the PD both at 2 ms; juggles only at this step (benchmark.convergence)
+    "v0": {
+        "model": {
+            "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.004, 1.0), "condim": 6,
+                     "friction": (1e-4, 1e-4, 0.05)},
+            "funnel": {"solref": (0.004, 1.0), "friction": (1.0, 0.005, 0.0001)},
+            "floor": {"solref": (0.004, 1.0)},
+            "physics": {"timestep": 0.002, "substeps": 1, "integrator": "Euler", "warmstart": False},
+        },
+        "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
+    },
+}
+DEFAULT_PHYSICS = "v0"
+
+
+def physics_configs(version: str = DEFAULT_PHYSICS, model: dict | None = None,
+                    task: dict | None = None) -> tuple["ModelConfig", "TaskConfig"]:
+    """(ModelConfig, TaskConfig) of a physics version with field overrides on top, e.g.
+    physics_configs("v1", model={"ball": {"mass": 0.057}}). Errors name the field."""
+    if version not in PHYSICS_VERSIONS:
+        raise ValueError(f"physics must be one of {sorted(PHYSICS_VERSIONS)}, got {version!r}")
+    preset = PHYSICS_VERSIONS[version]
+    mcfg = _replace_nested(ModelConfig(), preset.get("model", {}), "model")
+    tcfg = _replace_nested(TaskConfig(), preset.get("task", {}), "task")
+    if model:
+        mcfg = _replace_nested(mcfg, dict(model), "model")
+    if task:
+        tcfg = _replace_nested(tcfg, dict(task), "task")
+    return mcfg, tcfg
+
+
+def env_configs(physics: str | None = None, model: dict | None = None, task: dict | None = None,
+                model_cfg: "ModelConfig | None" = None,
+                task_cfg: "TaskConfig | None" = None) -> tuple["ModelConfig", "TaskConfig"]:
+    """The configs an env runs: `model_cfg` / `task_cfg` where given, else those of the physics
+    version (default DEFAULT_PHYSICS); then the `model` / `task` field overrides on top."""
+    mcfg, tcfg = physics_configs(physics or DEFAULT_PHYSICS)
+    mcfg, tcfg = model_cfg or mcfg, task_cfg or tcfg
+    if model:
+        mcfg = _replace_nested(mcfg, dict(model), "model")
+    if task:
+        tcfg = _replace_nested(tcfg, dict(task), "task")
+    return mcfg, tcfg
+
+
+def physics_version(model_cfg: "ModelConfig", task_cfg: "TaskConfig | None" = None) -> str:
+    """The name of the version these configs are (noise, time limit and threshold aside), or
+    'custom' when a field differs from every version."""
+    for name in PHYSICS_VERSIONS:
+        m, t = physics_configs(name)
+        if m == model_cfg and (task_cfg is None or t.release == task_cfg.release):
+            return name
+    return "custom"
+
+
+def _replace_nested(obj: Any, overrides: dict[str, Any], path: str = "") -> Any:
     """dataclasses.replace for nested frozen dataclasses from a nested dict (YAML, Hydra)."""
     fields = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for key, value in overrides.items():
+        name = f"{path}.{key}" if path else key
         if key not in fields:
             raise ValueError(
-                f"unknown field '{key}' in {type(obj).__name__}; allowed: {sorted(fields)}")
+                f"unknown field '{name}' in {type(obj).__name__}; allowed: {sorted(fields)}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            changes[key] = _replace_nested(current, value)
+            changes[key] = _replace_nested(current, value, name)
         elif dataclasses.is_dataclass(current) and dataclasses.is_dataclass(value):
             changes[key] = value
+        elif dataclasses.is_dataclass(current):
+            raise ValueError(f"field '{name}' is a group of fields {sorted(f.name for f in dataclasses.fields(current))}, "
+                             f"got {value!r}")
         elif isinstance(current, tuple):
+            if not isinstance(value, (list, tuple)) or len(value) != len(current):
+                raise ValueError(f"field '{name}' must be a list of {len(current)} values, got {value!r}")
             changes[key] = _to_tuple(value)
         elif isinstance(current, bool):
-            changes[key] = bool(value)
-        elif isinstance(current, (int, float)) and not isinstance(value, (int, float)):
-            raise ValueError(f"field '{key}' of {type(obj).__name__} must be a number, got {value!r}")
+            if not isinstance(value, bool):
+                raise ValueError(f"field '{name}' must be true or false, got {value!r}")
+            changes[key] = value
+        elif isinstance(current, int):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+                raise ValueError(f"field '{name}' must be an integer, got {value!r}")
+            changes[key] = int(value)
+        elif isinstance(current, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"field '{name}' of {type(obj).__name__} must be a number, got {value!r}")
+            changes[key] = float(value)
         else:
-            changes[key] = type(current)(value) if isinstance(current, (int, float, str)) else value
+            changes[key] = type(current)(value) if isinstance(current, str) else value
     return dataclasses.replace(obj, **changes)
 
 

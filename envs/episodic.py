@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, resolve_task_config
+from envs.config import ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
 from envs.physics_loop import noise_seed
 from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
@@ -78,7 +78,9 @@ class JugglingEpisodicEnv(EnvBase):
         reward_threshold: ball height (m) below which a ball has dropped (thesis: 0.6).
         num_threads: threads that run MuJoCo (GIL released) and share a batch (default: the
             CPUs this process may use).
-        model_cfg, task_cfg, policy_cfg: the full configs, for everything else.
+        physics: the physics version ('v0', 'v1', ...; envs.config.PHYSICS_VERSIONS), default
+            the newest; model, task: field overrides on top (e.g. model={"ball": {"mass": 0.057}}).
+        model_cfg, task_cfg, policy_cfg: the full configs (instead of the version's), for everything else.
         seed: the first rollout seed; rollout k of the env's life gets seed + k.
     """
 
@@ -86,10 +88,12 @@ class JugglingEpisodicEnv(EnvBase):
                  time_limit: float | None = None, reward_threshold: float | None = None,
                  num_threads: int | None = None, model_cfg: ModelConfig | None = None,
                  task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
-                 seed: int = 0, chunk_seconds: float = DEFAULT_CHUNK_SECONDS, device: str = "cpu"):
-        if not isinstance(population, int) or population < 1:
+                 seed: int = 0, chunk_seconds: float = DEFAULT_CHUNK_SECONDS, device: str = "cpu",
+                 physics: str | None = None, model: dict | None = None, task: dict | None = None):
+        if not isinstance(population, int) or isinstance(population, bool) or population < 1:
             raise ValueError(f"population must be an integer >= 1, got {population!r}")
         super().__init__(device=device, batch_size=torch.Size([population]))
+        model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=num_threads, chunk_seconds=chunk_seconds)
         self.population = population
@@ -100,6 +104,15 @@ class JugglingEpisodicEnv(EnvBase):
     @property
     def task_cfg(self) -> TaskConfig:
         return self.sim.task_cfg
+
+    @property
+    def model_cfg(self) -> ModelConfig:
+        return self.sim.model_cfg
+
+    @property
+    def physics(self) -> str:
+        """The physics version this env runs ('custom' when a field differs from every version)."""
+        return physics_version(self.sim.model_cfg, self.sim.task_cfg)
 
     @property
     def num_threads(self) -> int:

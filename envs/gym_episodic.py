@@ -14,7 +14,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from envs.config import TaskConfig, resolve_task_config
+from envs.config import TaskConfig, env_configs, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate
 from envs.physics_loop import noise_seed
 from envs.simulate import METRIC_KEYS, Simulator
@@ -22,14 +22,18 @@ from envs.simulate import METRIC_KEYS, Simulator
 
 class JugglingEpisodicGymEnv(gym.Env):
     """One rollout per episode. kwargs: noise ('none' | 'default' | dict), time_limit (s),
-    reward_threshold (m), num_threads, task_cfg, model_cfg, policy_cfg."""
+    reward_threshold (m), num_threads, physics ('v0', 'v1', ...), model / task (field overrides),
+    task_cfg, model_cfg, policy_cfg."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, noise: str | dict = "default", time_limit: float | None = None,
                  reward_threshold: float | None = None, num_threads: int | None = 1,
-                 model_cfg=None, task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None):
-        cfg = resolve_task_config(task_cfg, noise if task_cfg is None else None, time_limit, reward_threshold)
+                 model_cfg=None, task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
+                 physics: str | None = None, model: dict | None = None, task: dict | None = None):
+        noise = noise if task_cfg is None else None  # a given task_cfg brings its own noise
+        model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
+        cfg = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, cfg, policy_cfg, num_threads=num_threads)
         self.action_space = gym.spaces.Box(low=np.asarray(LOWER), high=np.asarray(UPPER),
                                            shape=(N_PARAMS,), dtype=np.float64)

@@ -47,7 +47,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, resolve_task_config
+from envs.config import ModelConfig, TaskConfig, env_configs, resolve_task_config
 from envs.model import N_JOINTS
 from envs.physics_loop import ChunkRunner, control_times, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
@@ -90,13 +90,15 @@ class StepCore:
                  noise: str | dict | None = "default", time_limit: float | None = None,
                  reward_threshold: float | None = None, num_threads: int | None = None,
                  model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
-                 policy_cfg: PolicyConfig | None = None, seed: int = 0):
+                 policy_cfg: PolicyConfig | None = None, seed: int = 0, physics: str | None = None,
+                 model: dict | None = None, task: dict | None = None):
         if not isinstance(batch, (int, np.integer)) or isinstance(batch, bool) or batch < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch!r}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got '{mode}'")
         if not (isinstance(residual_scale, (int, float)) and 0 < residual_scale <= 1.0):
             raise ValueError(f"residual_scale must be in (0, 1] rad, got {residual_scale!r}")
+        model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         # the simulator gives the model, the initial states and the configs; stepping is ours
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=1)
@@ -251,7 +253,9 @@ class JugglingStepEnv(EnvBase):
         time_limit: episode length (s), a multiple of 1 / control_hz. Default 10 (thesis).
         reward_threshold: ball height (m) below which a ball has dropped (thesis: 0.6).
         num_threads: C threads that share the batch (default: min(CPUs, B)).
-        model_cfg, task_cfg, policy_cfg: the full configs.
+        physics: the physics version ('v0', 'v1', ...), default the newest; model, task: field
+            overrides on top of it (e.g. model={"ball": {"mass": 0.057}}).
+        model_cfg, task_cfg, policy_cfg: the full configs (instead of the version's).
         seed: the first episode seed; episode k of the env's life gets seed + k.
         action_dtype: torch.float32 (default) or torch.float64.
 
@@ -265,7 +269,8 @@ class JugglingStepEnv(EnvBase):
                  time_limit: float | None = None, reward_threshold: float | None = None,
                  num_threads: int | None = None, model_cfg: ModelConfig | None = None,
                  task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
-                 seed: int = 0, action_dtype: torch.dtype = torch.float32, device: str = "cpu"):
+                 seed: int = 0, action_dtype: torch.dtype = torch.float32, device: str = "cpu",
+                 physics: str | None = None, model: dict | None = None, task: dict | None = None):
         if isinstance(batch_size, (torch.Size, tuple, list)):
             if len(batch_size) != 1:
                 raise ValueError(f"batch_size must have one dimension, got {tuple(batch_size)}")
@@ -275,7 +280,8 @@ class JugglingStepEnv(EnvBase):
         self.core = StepCore(batch_size, control_hz=control_hz, mode=mode, reference=reference,
                              residual_scale=residual_scale, noise=noise, time_limit=time_limit,
                              reward_threshold=reward_threshold, num_threads=num_threads, model_cfg=model_cfg,
-                             task_cfg=task_cfg, policy_cfg=policy_cfg, seed=seed)
+                             task_cfg=task_cfg, policy_cfg=policy_cfg, seed=seed, physics=physics, model=model,
+                             task=task)
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
         n = batch_size
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, ACTION_DIM), dtype=action_dtype)
