@@ -1,0 +1,135 @@
+"""How much of its juggling does a policy keep when the model moves? `python -m benchmark.robustness`
+
+One model parameter at a time is scaled by 1 + s for every s in `shifts` (controller gains,
+the funnel's sliding friction, ball mass and radius, the contacts' time constant, the
+launcher's release height); each shifted model runs `rollouts` noisy rollouts with the seeds of
+the nominal model's. Reported per parameter and shift: the mean duration and the fraction of the
+nominal mean it keeps. JSON (the command, the machine, the physics version) and a figure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from benchmark.common import machine, output_path, resolve_theta, write_json
+
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
+PARAMETERS = ("controller.kp", "controller.kd", "funnel.friction", "ball.mass", "ball.radius",
+              "contact.timeconst", "task.release.height")
+
+
+def shifted(model_cfg, task_cfg, name: str, shift: float):
+    """(ModelConfig, TaskConfig) with parameter `name` scaled by 1 + shift."""
+    f = 1.0 + shift
+    if name == "controller.kp":
+        return dataclasses.replace(model_cfg, controller=dataclasses.replace(
+            model_cfg.controller, kp=tuple(k * f for k in model_cfg.controller.kp))), task_cfg
+    if name == "controller.kd":
+        return dataclasses.replace(model_cfg, controller=dataclasses.replace(
+            model_cfg.controller, kd=tuple(k * f for k in model_cfg.controller.kd))), task_cfg
+    if name == "funnel.friction":
+        fr = model_cfg.funnel.friction
+        return dataclasses.replace(model_cfg, funnel=dataclasses.replace(
+            model_cfg.funnel, friction=(fr[0] * f, *fr[1:]))), task_cfg
+    if name == "ball.mass":
+        return dataclasses.replace(model_cfg, ball=dataclasses.replace(model_cfg.ball, mass=model_cfg.ball.mass * f)), task_cfg
+    if name == "ball.radius":
+        return dataclasses.replace(model_cfg, ball=dataclasses.replace(model_cfg.ball, radius=model_cfg.ball.radius * f)), task_cfg
+    if name == "contact.timeconst":
+        def scale(sr):
+            return (sr[0] * f, sr[1]) if sr[0] > 0 else sr  # direct (-k, -b) contacts: not a time constant
+        return dataclasses.replace(
+            model_cfg, ball=dataclasses.replace(model_cfg.ball, solref=scale(model_cfg.ball.solref)),
+            funnel=dataclasses.replace(model_cfg.funnel, solref=scale(model_cfg.funnel.solref)),
+            floor=dataclasses.replace(model_cfg.floor, solref=scale(model_cfg.floor.solref))), task_cfg
+    if name == "task.release.height":
+        rel = task_cfg.release
+        return model_cfg, dataclasses.replace(task_cfg, release=dataclasses.replace(rel, height=rel.height * f))
+    raise ValueError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
+
+
+def figure(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, rows in result["shifts"].items():
+        s = [r["shift"] * 100 for r in rows]
+        ax.plot(s, [r["kept"] for r in rows], marker="o", label=name)
+    ax.axhline(1.0, color="k", lw=0.5)
+    ax.axhline(0.5, color="k", lw=0.5, ls=":")
+    ax.set_xlabel("parameter shift (%)")
+    ax.set_ylabel("mean duration kept (fraction of nominal)")
+    ax.set_title(f"{result['policy']} on physics {result['physics']}: nominal {result['nominal_mean_duration']:.2f} s "
+                 f"({result['rollouts']} rollouts, {result['duration']:g} s cut)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    from envs.config import DEFAULT_PHYSICS, physics_configs, task_config
+    from envs.simulate import Simulator
+
+    theta, name = resolve_theta(cfg.policy, cfg.params)
+    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
+        raise ValueError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
+    unknown = [p for p in cfg.parameters if p not in PARAMETERS]
+    if unknown:
+        raise ValueError(f"parameters: unknown {unknown}; allowed {list(PARAMETERS)}")
+    shifts = [float(s) for s in cfg.shifts]
+    if any(not -0.5 < s < 0.5 for s in shifts):
+        raise ValueError(f"shifts must lie in (-0.5, 0.5), got {shifts}")
+    physics = cfg.physics or DEFAULT_PHYSICS
+    model_cfg, task_cfg = physics_configs(physics)
+    noise = OmegaConf.to_container(cfg.noise, resolve=True)
+    task_cfg = dataclasses.replace(task_cfg, noise=task_config(noise=noise).noise, time_limit=float(cfg.duration))
+    # every shifted model is built (and refused if out of range) before any simulation
+    models = {(p, s): shifted(model_cfg, task_cfg, p, s) for p in cfg.parameters for s in shifts}
+    out = output_path(cfg.out, "robustness.json")
+    seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
+    thetas = np.tile(theta, (len(seeds), 1))
+
+    def mean_duration(mc, tc) -> float:
+        sim = Simulator(mc, tc, num_threads=cfg.num_threads)
+        try:
+            return float(sim.rollout(thetas, seeds=seeds).duration.mean())
+        finally:
+            sim.close()
+
+    nominal = mean_duration(model_cfg, task_cfg)
+    rows: dict[str, list] = {}
+    for (p, s), (mc, tc) in models.items():
+        m = mean_duration(mc, tc)
+        rows.setdefault(p, []).append({"shift": s, "mean_duration": m, "kept": m / nominal if nominal > 0 else float("nan")})
+        print(f"{p:22s} {s * 100:+5.1f} %: mean {m:6.2f} s, kept {rows[p][-1]['kept']:.2f}", flush=True)
+    result = {"what": "mean duration kept under one-parameter model shifts (benchmark.robustness)",
+              "command": "python -m benchmark.robustness " + " ".join(sys.argv[1:]), "machine": machine(),
+              "policy": name, "theta": theta.tolist(), "physics": physics, "noise": noise,
+              "rollouts": int(cfg.rollouts), "duration": float(cfg.duration), "seed": int(cfg.seed),
+              "nominal_mean_duration": nominal, "shifts": rows,
+              "worst_kept": min(r["kept"] for rs in rows.values() for r in rs)}
+    write_json(out, result)
+    figure(result, Path(hydra.utils.to_absolute_path(cfg.figure)) if cfg.figure else out.with_suffix(".png"))
+    print(f"nominal {nominal:.2f} s; worst kept {result['worst_kept']:.2f}; wrote {out}")
+    return result
+
+
+@hydra.main(config_path=CONFIG_DIR, config_name="robustness", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()
