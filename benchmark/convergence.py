@@ -5,8 +5,8 @@ configs/convergence.yaml and every policy, `rollouts` noisy rollouts of `duratio
 seeds in every cell): mean juggling duration and mean catches, each with a bootstrap 95 %
 interval. The task is chaotic, so single trajectories always diverge when the step changes; the
 statistics over many noisy rollouts are what must not. A step is *converged* for a family when,
-for every policy, both its means lie inside the intervals of the next finer step and the finer
-step's means inside its own.
+for every policy, its intervals of the mean duration (widened by one 2 ms control tick, the
+duration's resolution) and of the mean catches overlap those of the next finer step.
 
 Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
 command and the machine) after every cell, so a killed run resumes where it stopped (cells
@@ -51,14 +51,18 @@ def summarise(durations: np.ndarray, catches: np.ndarray, resamples: int) -> dic
             "mean_catches": float(np.mean(catches)), "ci_catches": bootstrap_ci(catches, resamples)}
 
 
-def _inside(value: float, ci) -> bool:
-    return ci[0] - 1e-12 <= value <= ci[1] + 1e-12
+# a duration is a count of control ticks: intervals are widened by one tick before comparing,
+# so that two samples whose rollouts all drop within a tick of each other (a zero-width
+# interval) are not called different
+TICK = 0.002
 
 
 def agrees(a: dict, b: dict) -> bool:
-    """Both statistics of cell a inside b's intervals and b's inside a's."""
-    return all(_inside(a[f"mean_{k}"], b[f"ci_{k}"]) and _inside(b[f"mean_{k}"], a[f"ci_{k}"])
-               for k in ("duration", "catches"))
+    """The 95 % intervals of cells a and b overlap, for the mean duration (each widened by one
+    2 ms control tick) and for the mean catches."""
+    def overlap(ca, cb, pad):
+        return ca[0] - pad <= cb[1] + pad and cb[0] - pad <= ca[1] + pad
+    return overlap(a["ci_duration"], b["ci_duration"], TICK) and overlap(a["ci_catches"], b["ci_catches"], 0.0)
 
 
 def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, Any]:

@@ -17,8 +17,8 @@ base:                   # ModelConfig overrides under every candidate: the physi
 # their shells are stiff (time constants of milliseconds), friction of a fabric-like shell on
 # a plastic funnel is 0.3-1.0; the launcher's release time is a detection latency of 0.15-0.19 s.
 axes:
-  contact.solref: [[0.006, 1.0], [0.01, 1.0], [0.015, 1.0], [0.02, 1.0], [0.01, 1.5], [0.015, 1.5]]
-  funnel.friction: [[1.0, 0.005, 0.0001], [0.5, 0.005, 0.0001]]
+  contact.solref: [[0.01, 1.0], [0.0125, 1.0], [0.015, 1.0], [0.0175, 1.0], [0.0125, 1.5], [0.015, 1.5]]
+  funnel.friction: [[1.0, 0.005, 0.0001], [0.7, 0.005, 0.0001]]
   ball.friction: [[0.0001, 0.0001, 0.05], [0.0001, 0.0001, 0.005]]
   task.release.time: [-0.17]
 rollouts: 60            # noisy expert_init rollouts for (a)

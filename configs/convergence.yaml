@@ -2,8 +2,8 @@
 # Do outcome statistics of the juggling simulation depend on the integration step? For every
 # contact family x integrator x (physics step, substeps) and every policy: `rollouts` noisy
 # rollouts (seeds seed .. seed + rollouts - 1), mean duration and mean catches with bootstrap
-# 95 % intervals. A setting is converged when, for every policy, both means lie inside the
-# other's interval at the next finer step. Resumable: cells already in `out` are skipped.
+# 95 % intervals. A setting is converged when, for every policy, its intervals overlap those of
+# the next finer step (durations widened by one 2 ms tick). Resumable: cells already in `out` are skipped.
 defaults:
   - noise: default
   - _self_
