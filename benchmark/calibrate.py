@@ -136,7 +136,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 3):
         raise ValueError(f"rollouts must be an integer >= 3, got {cfg.rollouts!r}")
     base = OmegaConf.to_container(cfg.base, resolve=True)
-    axes = OmegaConf.to_container(cfg.axes, resolve=True)
+    axes_list = OmegaConf.to_container(cfg.axes, resolve=True)
+    for ax in axes_list:
+        if not isinstance(ax, dict) or set(ax) != {"field", "values"} or not ax["values"]:
+            raise ValueError(f"axes: every axis is {{field: <dotted field>, values: [...]}} with values, got {ax!r}")
+    axes = {ax["field"]: ax["values"] for ax in axes_list}
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     th = named("expert_init").numpy()
     hold = float(cfg.hold_time) if cfg.hold_time is not None else float(PolicyConfig().period / 2 - th[20])

@@ -11,16 +11,16 @@ defaults:
   - _self_
 base:                   # ModelConfig overrides under every candidate: the physics step
   physics: {timestep: 0.0005, substeps: 4, integrator: Euler}
-# each axis: a dotted field of the model (envs.config.ModelConfig) or of the task (task.*), and
-# its values; "contact.solref" sets ball, funnel and floor solref together (time constant s,
+# each axis: {field: a dotted field of the model (envs.config.ModelConfig) or of the task (task.*), and
+# values: [...]}; "contact.solref" sets ball, funnel and floor solref together (time constant s,
 # damping ratio). Ranges: 75 mm sand-filled balls of 50-67 g do not bounce (damping ratio >= 1),
 # their shells are stiff (time constants of milliseconds), friction of a fabric-like shell on
 # a plastic funnel is 0.3-1.0; the launcher's release time is a detection latency of 0.15-0.19 s.
 axes:
-  contact.solref: [[0.01, 1.0], [0.0125, 1.0], [0.015, 1.0], [0.0175, 1.0], [0.0125, 1.5], [0.015, 1.5]]
-  funnel.friction: [[1.0, 0.005, 0.0001], [0.7, 0.005, 0.0001]]
-  ball.friction: [[0.0001, 0.0001, 0.05], [0.0001, 0.0001, 0.005]]
-  task.release.time: [-0.17]
+  - {field: contact.solref, values: [[0.01, 1.0], [0.0125, 1.0], [0.015, 1.0], [0.0175, 1.0], [0.0125, 1.5], [0.015, 1.5]]}
+  - {field: funnel.friction, values: [[1.0, 0.005, 0.0001], [0.7, 0.005, 0.0001]]}
+  - {field: ball.friction, values: [[0.0001, 0.0001, 0.05], [0.0001, 0.0001, 0.005]]}
+  - {field: task.release.time, values: [-0.17]}
 rollouts: 60            # noisy expert_init rollouts for (a)
 duration: 10.0
 seed: 0

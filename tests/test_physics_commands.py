@@ -1,0 +1,66 @@
+"""benchmark.convergence, benchmark.calibrate and benchmark.robustness through their command lines."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, cwd=ROOT, ok=True):
+    p = subprocess.run([sys.executable, "-m", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    if ok:
+        assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def test_convergence_writes_cells_and_verdicts_and_resumes(tmp_path):
+    out = tmp_path / "conv.json"
+    args = ["benchmark.convergence", "rollouts=3", "duration=0.3", "steps=[[0.002,1],[0.001,2]]",
+            "integrators=[Euler]", "only=[v0]", "policies=[expert_init]", f"out={out}",
+            f"figure={tmp_path / 'conv.png'}", f"hydra.run.dir={tmp_path}"]
+    first = _run(args)
+    data = json.loads(out.read_text())
+    cells = data["cells"]
+    assert set(cells) == {"v0|Euler|0.002|1|expert_init", "v0|Euler|0.001|2|expert_init"}
+    c = cells["v0|Euler|0.002|1|expert_init"]
+    assert len(c["durations"]) == 3 and c["ci_duration"][0] <= c["mean_duration"] <= c["ci_duration"][1]
+    assert data["verdicts"]["v0|Euler|0.002|1"]["converged"] in (True, False)
+    assert (tmp_path / "conv.png").stat().st_size > 0
+    assert "dt=2 ms" in first.stdout
+    second = _run(args)  # every cell is there: nothing is simulated again
+    assert "dt=2 ms" not in second.stdout
+    assert json.loads(out.read_text())["cells"] == cells
+
+
+def test_calibrate_scores_a_candidate(tmp_path):
+    out = tmp_path / "cal.json"
+    _run(["benchmark.calibrate", "rollouts=3", "duration=1.0", "acc_seconds=0.5",
+          "axes=[{field: contact.solref, values: [[0.01, 1.0]]}, {field: task.release.time, values: [-0.17]}]", f"out={out}",
+          f"hydra.run.dir={tmp_path}"])
+    data = json.loads(out.read_text())
+    (cand,) = data["candidates"]
+    s = cand["scores"]
+    assert cand["model"]["ball"]["solref"] == [0.01, 1.0] == cand["model"]["floor"]["solref"]
+    assert set(s["pass"]) == {"a", "b", "c", "d"} and s["passes"] == all(s["pass"].values())
+    assert 0 <= s["b_floor_rebound_m"] < 1.0 and s["c_hold_time_s"] == pytest.approx(0.95 / 2 - 0.095, abs=0.05)
+
+
+def test_robustness_reports_kept_fractions(tmp_path):
+    out = tmp_path / "rob.json"
+    _run(["benchmark.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05,0.05]",
+          "parameters=[ball.mass,controller.kp]", f"out={out}", f"hydra.run.dir={tmp_path}"])
+    data = json.loads(out.read_text())
+    assert data["physics"] == "v0" and set(data["shifts"]) == {"ball.mass", "controller.kp"}
+    assert all(r["kept"] == pytest.approx(r["mean_duration"] / data["nominal_mean_duration"])
+               for rows in data["shifts"].values() for r in rows)
+    assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_a_shift_below_the_contact_limit_is_refused_before_simulating(tmp_path):
+    p = _run(["benchmark.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05]",
+              "parameters=[contact.timeconst]", f"out={tmp_path / 'r.json'}", f"hydra.run.dir={tmp_path}"], ok=False)
+    assert p.returncode != 0 and "ball.solref[0]" in p.stderr and not (tmp_path / "r.json").exists()
