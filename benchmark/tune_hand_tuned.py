@@ -15,6 +15,7 @@ from `expert_init()`, never from this vector.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -24,7 +25,7 @@ from pathlib import Path
 import cma
 import numpy as np
 
-from envs.config import task_config
+from envs.config import physics_configs, task_config
 from envs.policies import expert_init
 from envs.policy import LOWER, UPPER, PolicyParameterError, validate
 from envs.simulate import Simulator
@@ -43,10 +44,15 @@ def main(argv=None) -> None:
                     help="noisy rollouts that pick the final vector among the best sample and the mean")
     ap.add_argument("--noise-free-weight", type=float, default=0.5,
                     help="weight of the noise-free rollout in a candidate's score (the rest: noisy mean)")
-    ap.add_argument("--out", type=str, default="envs/hand_tuned.json")
+    ap.add_argument("--physics", type=str, default="v0", help="the physics version (envs.config.PHYSICS_VERSIONS)")
+    ap.add_argument("--out", type=str, default=None, help="default: envs/hand_tuned.json (v0), envs/hand_tuned_<physics>.json")
     args = ap.parse_args(argv)
+    if args.out is None:
+        args.out = "envs/hand_tuned.json" if args.physics == "v0" else f"envs/hand_tuned_{args.physics}.json"
 
-    sim = Simulator(task_cfg=task_config(noise="default", time_limit=args.time_limit))
+    model_cfg, task_cfg = physics_configs(args.physics)
+    sim = Simulator(model_cfg, dataclasses.replace(task_cfg, noise=task_config(noise="default").noise,
+                                                   time_limit=args.time_limit))
     x0 = np.asarray(json.loads(Path(args.x0).read_text())["theta"]) if args.x0 else expert_init().numpy()
     es = cma.CMAEvolutionStrategy(x0, args.sigma, {
         "popsize": args.popsize, "seed": args.seed, "verbose": -9, "verb_log": 0,
@@ -104,7 +110,8 @@ def main(argv=None) -> None:
                                            selection[k]["mean_duration"]))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({
-        "theta": selection[chosen]["theta"], "chosen": chosen, "selection": selection,
+        "theta": selection[chosen]["theta"], "physics": args.physics, "time_limit": args.time_limit,
+        "chosen": chosen, "selection": selection,
         "rollouts_used": rollouts, "iterations": args.iterations, "wall_seconds": time.time() - t0,
         "command": "python -m benchmark.tune_hand_tuned " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),

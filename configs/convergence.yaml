@@ -21,6 +21,8 @@ families:
   v0: {}
   tc10: {ball: {solref: [0.01, 1.0]}, funnel: {solref: [0.01, 1.0]}, floor: {solref: [0.01, 1.0]}}
   tc20: {ball: {solref: [0.02, 1.0]}, funnel: {solref: [0.02, 1.0]}, floor: {solref: [0.02, 1.0]}}
+  # the calibrated contacts (results/calibration.json's chosen candidate)
+  v1: {ball: {solref: [0.015, 1.0], friction: [0.0001, 0.0001, 0.005]}, funnel: {solref: [0.015, 1.0]}, floor: {solref: [0.015, 1.0]}}
   # the thesis simulator's direct (-stiffness, -damping) contacts ([facts], kploeger/mujoco_robots)
   mr: {ball: {solref: [-160000, -200]}, funnel: {solref: [-16000, -300]}, floor: {solref: [-16000, -200]}}
 only: null              # a list of family names to run now (null: all); others stay as they are

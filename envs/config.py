@@ -338,6 +338,20 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         },
         "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
     },
+    # converged and calibrated: contacts of 15 ms time constant at critical damping, rolling
+    # friction 0.005 (results/calibration.json's chosen candidate, scored against [thesis]
+    # observations); 1 ms physics steps, 2 per 2 ms control tick (results/convergence.json: the
+    # outcome statistics of every policy agree with 0.5 ms and 0.5 ms with 0.25 ms)
+    "v1": {
+        "model": {
+            "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
+                     "friction": (1e-4, 1e-4, 0.005)},
+            "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
+            "floor": {"solref": (0.015, 1.0)},
+            "physics": {"timestep": 0.001, "substeps": 2, "integrator": "Euler", "warmstart": False},
+        },
+        "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
+    },
 }
 DEFAULT_PHYSICS = "v0"
 
