@@ -19,9 +19,32 @@ PROTOCOL_VERSION = 1  # the major version: client and server must agree exactly
 CALLS = ("status", "validate", "execute", "go_home", "abort", "mark_corrupted")
 STATUSES = ("ok", "rejected", "aborted", "corrupted", "operator_abort", "busy", "error")
 CORRUPTION_REASONS = ("operator", "mocap_lost", "release_not_detected", "ball_count")
-ROLLOUT_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
-MAX_MESSAGE_BYTES = 1 << 20  # a request is small: anything larger is refused unparsed
+# \A...\Z: `$` would also match before a trailing newline
+ROLLOUT_ID_RE = re.compile(r"\A[A-Za-z0-9._:\-]{1,128}\Z")
+MAX_MESSAGE_BYTES = 1 << 20  # a request is small: anything larger is answered with an error, unparsed
+MAX_DEPTH = 6  # nesting of maps and lists in a request (a valid one needs 4: message, args, array map, shape)
+MAX_ARRAY_DIMS = 4
 ARRAY_DTYPES = ("<f8", "<i8", "|b1")
+ERROR_CODES = ("malformed", "schema", "version", "id_conflict", "unknown_rollout", "backend", "internal", "busy")
+
+# The request schema, one table: check_request enforces it and the fuzz test generates from it.
+# kind: "params" (a list, or an encoded array; its contents are the safety checks'), "rollout_id",
+# "int" / "number" (exact types, bool is not a number) within [lo, hi], "str" with a length range;
+# nullable: nil allowed; required: must be present.
+ARG_SPECS = {
+    "params": {"kind": "params"},
+    "time_limit": {"kind": "number", "lo": 1e-3, "hi": 1e4, "nullable": True},
+    "rollout_id": {"kind": "rollout_id"},
+    "seed": {"kind": "int", "lo": 0, "hi": 2**63 - 1, "nullable": True},
+    "reason": {"kind": "str", "lo": 1, "hi": 500},
+}
+CALL_ARGS = {  # call: {arg: required}
+    "status": {}, "abort": {}, "go_home": {},
+    "validate": {"params": True, "time_limit": False},
+    "execute": {"rollout_id": True, "params": True, "seed": True, "time_limit": False},
+    "mark_corrupted": {"rollout_id": True, "reason": True},
+}
+MAX_PARAMS = 64  # a params list longer than this is refused by the schema (21 are needed)
 
 
 class ProtocolError(ValueError):
@@ -51,18 +74,51 @@ def _default(obj):
 
 
 def _object_hook(obj):
-    if obj.get("__nd__") == 1:
-        dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
-        if dtype not in ARRAY_DTYPES or not isinstance(shape, list) or not isinstance(data, bytes):
-            raise ProtocolError("array", f"bad array encoding (dtype must be one of {ARRAY_DTYPES})")
-        if not all(isinstance(s, int) and s >= 0 for s in shape):
-            raise ProtocolError("array", "array shape must be non-negative integers")
-        n = int(np.prod(shape)) if shape else 1
-        if n * np.dtype(dtype).itemsize != len(data):
-            raise ProtocolError("array", f"array data has {len(data)} bytes, shape {shape} needs "
-                                f"{n * np.dtype(dtype).itemsize}")
-        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    nd = obj.get("__nd__")
+    if type(nd) is int and nd == 1:
+        try:
+            return _decode_array(obj)
+        except ProtocolError:
+            raise
+        except Exception as e:  # noqa: BLE001 - any failure to decode is a malformed array
+            raise ProtocolError("array", f"bad array encoding ({type(e).__name__})") from None
     return obj
+
+
+def _decode_array(obj):
+    if set(obj) != {"__nd__", "dtype", "shape", "data"}:
+        raise ProtocolError("array", "an array map has exactly the keys __nd__, dtype, shape, data")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if type(dtype) is not str or dtype not in ARRAY_DTYPES:
+        raise ProtocolError("array", f"array dtype must be one of {list(ARRAY_DTYPES)}")
+    if type(shape) is not list or len(shape) > MAX_ARRAY_DIMS or type(data) is not bytes:
+        raise ProtocolError("array", f"array shape must be a list of at most {MAX_ARRAY_DIMS} integers and data bytes")
+    if not all(type(s) is int and 0 <= s <= MAX_MESSAGE_BYTES for s in shape):
+        raise ProtocolError("array", f"array shape must be integers in [0, {MAX_MESSAGE_BYTES}]")
+    n = math.prod(shape)
+    if n * np.dtype(dtype).itemsize != len(data):
+        raise ProtocolError("array", f"array data has {len(data)} bytes, shape {shape} needs "
+                            f"{n * np.dtype(dtype).itemsize}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def _check_structure(msg) -> None:
+    """Bounded nesting, string map keys: walked without recursion, so no input can overflow a stack."""
+    stack = [(msg, 1, "message")]
+    while stack:
+        obj, depth, where = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ProtocolError(where, f"nested deeper than {MAX_DEPTH} levels")
+        if type(obj) is dict:
+            for k, v in obj.items():
+                if type(k) is not str:
+                    raise ProtocolError(where, f"map keys must be strings, got a key of type {type(k).__name__}")
+                if type(v) in (dict, list):
+                    stack.append((v, depth + 1, k if where == "message" else f"{where}.{k}"[:80]))
+        elif type(obj) is list:
+            for v in obj:
+                if type(v) in (dict, list):
+                    stack.append((v, depth + 1, where))
 
 
 def pack(msg: dict) -> bytes:
@@ -76,13 +132,14 @@ def unpack(data: bytes) -> dict:
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError("message", f"{len(data)} bytes is more than the {MAX_MESSAGE_BYTES} allowed")
     try:
-        msg = msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=True)
+        msg = msgpack.unpackb(bytes(data), object_hook=_object_hook, raw=False, strict_map_key=False)
     except ProtocolError:
         raise
-    except Exception as e:  # msgpack raises many types on garbage
+    except Exception as e:  # noqa: BLE001 - msgpack raises many types on garbage
         raise ProtocolError("message", f"not valid msgpack ({type(e).__name__})") from None
-    if not isinstance(msg, dict):
+    if type(msg) is not dict:
         raise ProtocolError("message", f"must be a map, got {type(msg).__name__}")
+    _check_structure(msg)
     return msg
 
 
@@ -102,64 +159,87 @@ def request(call: str, **args) -> dict:
     return {"v": PROTOCOL_VERSION, "id": uuid.uuid4().hex, "call": call, "args": args}
 
 
+def _short(value) -> str:
+    """A bounded description of a bad value for an error message (never a deep repr)."""
+    if type(value) in (int, float, bool) or value is None:
+        return repr(value)
+    if type(value) is str:
+        return repr(value[:40] + ("..." if len(value) > 40 else ""))
+    return f"a value of type {type(value).__name__}"
+
+
 def _number(name, value, lo=-math.inf, hi=math.inf, integer=False):
-    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if not ok or isinstance(value, bool):
-        raise ProtocolError(name, f"must be {'an integer' if integer else 'a number'}, got {type(value).__name__}")
-    if not (lo <= value <= hi):
-        raise ProtocolError(name, f"must be in [{lo}, {hi}], got {value}")
+    ok = type(value) is int if integer else type(value) in (int, float)
+    if not ok:
+        raise ProtocolError(name, f"must be {'an integer' if integer else 'a number'} in [{lo}, {hi}], "
+                            f"got {_short(value)}")
+    if not (lo <= value <= hi):  # NaN fails this too
+        raise ProtocolError(name, f"must be in [{lo}, {hi}], got {_short(value)}")
     return value
+
+
+def check_arg(name: str, value):
+    """One argument against ARG_SPECS (exact types; raises ProtocolError naming args.<name>)."""
+    spec, field = ARG_SPECS[name], f"args.{name}"
+    if value is None and spec.get("nullable"):
+        return
+    kind = spec["kind"]
+    if kind == "params":
+        if type(value) is list:
+            if len(value) > MAX_PARAMS:
+                raise ProtocolError(field, f"must be a list of {MAX_PARAMS} numbers at most, got {len(value)}")
+        elif not isinstance(value, np.ndarray):
+            raise ProtocolError(field, f"must be a list of numbers, got {_short(value)}")
+        elif value.size > MAX_PARAMS:
+            raise ProtocolError(field, f"must have {MAX_PARAMS} entries at most, got {value.size}")
+    elif kind == "rollout_id":
+        if type(value) is not str or not ROLLOUT_ID_RE.fullmatch(value):
+            raise ProtocolError(field, f"must match {ROLLOUT_ID_RE.pattern}, got {_short(value)}")
+    elif kind == "str":
+        if type(value) is not str or not spec["lo"] <= len(value) <= spec["hi"]:
+            raise ProtocolError(field, f"must be a string of {spec['lo']} to {spec['hi']} characters, "
+                                f"got {_short(value)}")
+    else:
+        _number(field, value, spec["lo"], spec["hi"], integer=kind == "int")
 
 
 def check_request(msg: dict) -> tuple[str, dict]:
     """The schema check of a request (the 'schema' safety check): returns (call, args).
 
-    The parameters are only checked for being a list here; their shape, finiteness and bounds
-    are the safety checks' (safety.check_params), so that a rejection names the check.
+    Exact types (bool is neither an integer nor a number, `v` is the integer 1), every field
+    named in the error. The parameters' contents (shape, finiteness, bounds) are the safety
+    checks' (safety.check_params), so that a rejection names the check.
     """
+    if type(msg) is not dict:
+        raise ProtocolError("message", f"must be a map, got {type(msg).__name__}")
+    extra = [k for k in msg if k not in ("v", "id", "call", "args")]
+    if extra:
+        raise ProtocolError(_short(extra[0]).strip("'"), "unknown field; allowed: args, call, id, v")
     for key in ("v", "id", "call", "args"):
         if key not in msg:
             raise ProtocolError(key, "missing")
-    extra = set(msg) - {"v", "id", "call", "args"}
-    if extra:
-        raise ProtocolError(sorted(extra)[0], "unknown field")
-    if msg["v"] != PROTOCOL_VERSION:
-        raise ProtocolError("v", f"protocol version {msg['v']!r} is not supported; this server speaks "
-                            f"version {PROTOCOL_VERSION}")
-    if not isinstance(msg["id"], str) or not 1 <= len(msg["id"]) <= 64:
-        raise ProtocolError("id", "must be a string of 1 to 64 characters")
+    v = msg["v"]
+    if type(v) is not int or v != PROTOCOL_VERSION:
+        raise ProtocolError("v", f"protocol version {_short(v)} is not supported; this server speaks "
+                            f"version {PROTOCOL_VERSION} (the integer {PROTOCOL_VERSION})")
+    if type(msg["id"]) is not str or not 1 <= len(msg["id"]) <= 64:
+        raise ProtocolError("id", f"must be a string of 1 to 64 characters, got {_short(msg['id'])}")
     call, args = msg["call"], msg["args"]
-    if call not in CALLS:
-        raise ProtocolError("call", f"must be one of {list(CALLS)}, got {call!r}")
-    if not isinstance(args, dict):
-        raise ProtocolError("args", "must be a map")
-    allowed = {"status": set(), "abort": set(), "go_home": set(),
-               "validate": {"params", "time_limit"},
-               "execute": {"rollout_id", "params", "seed", "time_limit"},
-               "mark_corrupted": {"rollout_id", "reason"}}[call]
-    extra = set(args) - allowed
-    if extra:
-        raise ProtocolError(f"args.{sorted(extra)[0]}", f"unknown for '{call}'; allowed: {sorted(allowed)}")
-    if call in ("validate", "execute"):
-        if "params" not in args:
-            raise ProtocolError("args.params", "missing")
-        if not isinstance(args["params"], (list, np.ndarray)):
-            raise ProtocolError("args.params", f"must be a list of numbers, got {type(args['params']).__name__}")
-        if "time_limit" in args and args["time_limit"] is not None:
-            _number("args.time_limit", args["time_limit"], 1e-3, 1e4)
-    if call == "mark_corrupted":
-        reason = args.get("reason")
-        if not isinstance(reason, str) or not 1 <= len(reason) <= 500:
-            raise ProtocolError("args.reason", f"must be a string of 1 to 500 characters, got {reason!r}")
-    if call in ("execute", "mark_corrupted"):
-        rid = args.get("rollout_id")
-        if not isinstance(rid, str) or not ROLLOUT_ID_RE.match(rid):
-            raise ProtocolError("args.rollout_id", f"must match {ROLLOUT_ID_RE.pattern}, got {rid!r}")
-    if call == "execute":
-        if "seed" not in args:
-            raise ProtocolError("args.seed", "missing (an integer >= 0, or nil for the noise-free set-up)")
-        if args["seed"] is not None:
-            _number("args.seed", args["seed"], 0, 2**63 - 1, integer=True)
+    if type(call) is not str or call not in CALLS:
+        raise ProtocolError("call", f"must be one of {list(CALLS)}, got {_short(call)}")
+    if type(args) is not dict:
+        raise ProtocolError("args", f"must be a map, got {_short(args)}")
+    allowed = CALL_ARGS[call]
+    for k in args:
+        if k not in allowed:
+            raise ProtocolError(f"args.{k}"[:80], f"unknown for '{call}'; allowed: {sorted(allowed)}")
+    for name, required in allowed.items():
+        if name not in args:
+            if required:
+                hint = " (an integer >= 0, or nil for the noise-free set-up)" if name == "seed" else ""
+                raise ProtocolError(f"args.{name}", f"missing{hint}")
+            continue
+        check_arg(name, args[name])
     return call, args
 
 
