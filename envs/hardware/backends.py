@@ -7,6 +7,9 @@ digest first, so what moves is exactly what was checked. Interface (what the ser
     move(traj, abort)                           a checked slow move (e.g. to the start)
     execute(traj, seed, time_limit, abort)      one rollout -> dict(logs, mocap, metrics)
     info() -> dict                              for the status reply and the heartbeat
+    stop(reason)                                stop the arm now and hold it (any thread may call it)
+    watchdog_arm(timeout) / watchdog_kick() / watchdog_disarm() / watchdog_tripped()
+                                                the robot-side watchdog (PROTOCOL.md section 7)
     close()
 
 `SimBackend` (backend=sim) runs envs.simulate's physics and initial state for the checked
@@ -18,6 +21,8 @@ refuses to run until one is configured.
 from __future__ import annotations
 
 import importlib
+import json
+import os
 import threading
 import time
 
@@ -27,7 +32,7 @@ from mujoco import rollout as mj_rollout
 
 from envs.config import ModelConfig, TaskConfig
 from envs.hardware.safety import CheckedTrajectory
-from envs.hardware.tracking import N_BALLS, FrameSource, Track
+from envs.hardware.tracking import N_BALLS, FrameSource, Track, subsample
 from envs.model import Indices, build_model
 from envs.policy import PolicyConfig
 from envs.simulate import STATE_SPEC, MetricAccumulator, initial_state
@@ -37,7 +42,8 @@ INJECTABLE = ("mocap_lost", "release_not_detected", "ball_count")
 
 
 class Aborted(Exception):
-    """The rollout was stopped by an abort request (or the robot's own stop)."""
+    """The rollout was stopped by an abort request, the server's stop or the robot-side watchdog
+    (the message says which: "abort", "watchdog: ...", "stop: ...")."""
 
 
 class OperatorStopped(Aborted):
@@ -52,8 +58,98 @@ class NotConfigured(RuntimeError):
     """The backend cannot run (fails closed): the message says what to configure."""
 
 
+class _Box:
+    """A value holder with the interface of multiprocessing.Value (`.value`), for in-process use."""
+
+    def __init__(self, value):
+        self.value = value
+
+
+class Watchdog:
+    """The robot-side watchdog's state: armed with a timeout, kicked by the server, expired when
+    no kick came within the timeout. The clock is time.monotonic (CLOCK_MONOTONIC, one clock for
+    every process of the machine), so the boxes may be shared memory read by another process."""
+
+    def __init__(self, last_kick=None, timeout=None):
+        self.last_kick = last_kick if last_kick is not None else _Box(0.0)
+        self.timeout = timeout if timeout is not None else _Box(0.0)  # 0: disarmed
+
+    def arm(self, timeout: float) -> None:
+        if not (isinstance(timeout, (int, float)) and 0 < timeout < 3600):
+            raise ValueError(f"watchdog timeout must be in (0, 3600) s, got {timeout!r}")
+        self.last_kick.value = time.monotonic()
+        self.timeout.value = float(timeout)
+
+    def kick(self) -> None:
+        self.last_kick.value = time.monotonic()
+
+    def disarm(self) -> None:
+        self.timeout.value = 0.0
+
+    def expired(self) -> str | None:
+        timeout = self.timeout.value
+        if timeout <= 0:
+            return None
+        age = time.monotonic() - self.last_kick.value
+        return f"no kick for {age:.3f} s (timeout {timeout} s)" if age > timeout else None
+
+
+class StopSignal:
+    """What a control loop checks between chunks and while it paces (the `abort` it is given):
+    an abort request, a stop by the server, or an expired watchdog. `reason` says which."""
+
+    def __init__(self, abort=None, watchdog: Watchdog | None = None, stop_reason=None, on_check=None):
+        self.abort, self.watchdog, self.stop_reason, self.on_check = abort, watchdog, stop_reason, on_check
+        self.reason: str | None = None
+
+    def is_set(self) -> bool:
+        if self.on_check is not None:
+            self.on_check()
+        if self.reason is None:
+            expired = self.watchdog.expired() if self.watchdog is not None else None
+            stop = self.stop_reason.value if self.stop_reason is not None else None
+            if expired:
+                self.reason = f"watchdog: {expired}"
+            elif stop:
+                self.reason = f"stop: {stop}"
+            elif self.abort is not None and self.abort.is_set():
+                self.reason = "abort"
+        return self.reason is not None
+
+    def wait(self, seconds: float, slice_s: float = 0.005) -> bool:
+        """Sleep up to `seconds`, checking every `slice_s` s; True as soon as it is set."""
+        end = time.monotonic() + seconds
+        while not self.is_set():
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            time.sleep(min(slice_s, left))
+        return True
+
+
 class Backend:
     name = "base"
+    pace = 1.0  # wall seconds per trajectory second (the executor's deadline); the sim twin: its realtime_factor
+
+    def stop(self, reason: str) -> None:
+        """Stop the arm now and hold it; the running move or rollout raises Aborted. Held until
+        the next watchdog_arm(). Called by the executor on any exit and by its watchdog."""
+        raise NotImplementedError
+
+    def watchdog_arm(self, timeout: float) -> None:
+        """From now on the robot side stops and holds the arm if no kick comes within `timeout` s.
+        Also releases a hold left by an earlier stop or trip."""
+        raise NotImplementedError
+
+    def watchdog_kick(self) -> None:
+        raise NotImplementedError
+
+    def watchdog_disarm(self) -> None:
+        raise NotImplementedError
+
+    def watchdog_tripped(self) -> str | None:
+        """Why the robot side stopped the arm since the last arm (None: it did not)."""
+        return None
 
     def measured_joints(self) -> np.ndarray:
         raise NotImplementedError
@@ -91,7 +187,15 @@ class SimBackend(Backend):
     `duration_mocap`; it differs from the 500 Hz one by less than a frame).
 
     realtime_factor: 0 runs as fast as possible; 1 paces rollouts and moves to wall-clock time
-    (as a robot takes), used by the fault tests. `inject`: test faults, a list of
+    (as a robot takes), used by the fault tests.
+
+    The watchdog hooks: the loop checks a `StopSignal` (the abort request, stop(), the
+    watchdog) after every chunk and every 5 ms while it paces; a stop is recorded in `stops`
+    (and as a JSON line in `trip_log`, if set) with the arm's joints, and the arm holds until
+    the next watchdog_arm(). In this process the watchdog cannot outlive the server: for that
+    the twin runs in its own process (envs.hardware.twin_process.TwinProcess).
+
+    `inject`: test faults, a list of
     {"seed": S, "reason": one of INJECTABLE, "times": k}: the first k executions of that seed
     get mocap frames that the server's automatic checks flag.
     """
@@ -101,7 +205,8 @@ class SimBackend(Backend):
     def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
                  policy_cfg: PolicyConfig | None = None, realtime_factor: float = 0.0,
                  mocap_rate: float | None = None, initial_q=None, inject=None,
-                 chunk_seconds: float = 0.5):
+                 chunk_seconds: float = 0.5, trip_log: str | None = None, watchdog: Watchdog | None = None,
+                 stop_reason=None, on_check=None):
         self.model_cfg = model_cfg or ModelConfig()
         self.task_cfg = task_cfg or TaskConfig()
         self.policy_cfg = policy_cfg or PolicyConfig()
@@ -128,6 +233,54 @@ class SimBackend(Backend):
                 raise ValueError(f"backend.inject reason must be one of {INJECTABLE}, got {item.get('reason')!r}")
             self.inject.append({"seed": int(item["seed"]), "reason": item["reason"], "times": int(item.get("times", 1))})
         self._lock = threading.Lock()
+        self.watchdog = watchdog or Watchdog()
+        self._stop_reason = stop_reason if stop_reason is not None else _Box("")
+        self._on_check = on_check
+        self._tripped: str | None = None
+        self.trip_log = trip_log
+        self.stops: list[dict] = []  # every stop of the arm: reason, wall time, joints, sim time done
+        self._sim_time = 0.0  # seconds of the running trajectory stepped so far
+
+    @property
+    def pace(self) -> float:
+        return self.realtime_factor
+
+    # ------------------------------------------------------------------ watchdog hooks
+    def watchdog_arm(self, timeout: float) -> None:
+        self._stop_reason.value = ""
+        self._tripped = None
+        self.watchdog.arm(timeout)
+
+    def watchdog_kick(self) -> None:
+        self.watchdog.kick()
+
+    def watchdog_disarm(self) -> None:
+        self.watchdog.disarm()
+
+    def watchdog_tripped(self) -> str | None:
+        return self._tripped
+
+    def stop(self, reason: str) -> None:
+        self._stop_reason.value = str(reason)[:200] or "stop"
+
+    def record(self, event: str, reason: str) -> dict:
+        rec = {"event": event, "reason": reason, "wall_time": time.time(), "monotonic": time.monotonic(),
+               "q": self.measured_joints().tolist(), "sim_time": self._sim_time, "pid": os.getpid()}
+        self.stops.append(rec)
+        if self.trip_log:
+            with open(self.trip_log, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+        return rec
+
+    def _signal(self, abort) -> StopSignal:
+        """The loop's stop signal; refuses to start while a stop or trip holds the arm."""
+        if self._tripped:
+            raise Aborted(f"held: {self._tripped}")
+        if self._stop_reason.value:
+            raise Aborted(f"held: stop: {self._stop_reason.value}")
+        return StopSignal(abort, self.watchdog, self._stop_reason, self._on_check)
 
     def info(self) -> dict:
         with self._lock:
@@ -143,18 +296,25 @@ class SimBackend(Backend):
         with self._lock:
             self.q = np.asarray(q, dtype=np.float64).copy()
 
-    def _pace(self, t_wall0: float, sim_seconds: float, abort: threading.Event | None) -> None:
+    def _pace(self, t_wall0: float, sim_seconds: float, abort) -> None:
+        self._sim_time = sim_seconds
         if self.realtime_factor > 0:
             wait = t_wall0 + sim_seconds * self.realtime_factor - time.monotonic()
             if wait > 0:
                 (abort.wait(wait) if abort is not None else time.sleep(wait))
         if abort is not None and abort.is_set():
-            raise Aborted("aborted")
+            reason = getattr(abort, "reason", None) or "abort"
+            if reason.startswith(("watchdog", "stop")):  # the arm stops here and holds
+                if reason.startswith("watchdog"):
+                    self._tripped = reason
+                self.record("watchdog_stop" if reason.startswith("watchdog") else "stop", reason)
+            raise Aborted(reason)
 
     def move(self, traj: CheckedTrajectory, abort: threading.Event | None = None) -> None:
         traj.verify()
         if traj.kind != "move":
             raise ValueError("move() takes a checked move trajectory")
+        abort = self._signal(abort)
         t0 = time.monotonic()
         n = traj.n_steps
         for start in range(0, n, self.chunk_steps):
@@ -170,6 +330,7 @@ class SimBackend(Backend):
         traj.verify()
         if traj.kind != "rollout":
             raise ValueError("execute() takes a checked rollout trajectory")
+        abort = self._signal(abort)
         model, ix, dt = self.model, self.ix, self.dt
         noisy = not self.task_cfg.noise.is_zero
         state = initial_state(model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg,
@@ -225,7 +386,6 @@ class SimBackend(Backend):
                         "tau": np.concatenate(tau_log)},
                "mocap": mocap.to_dict(), "metrics": metrics}
         if self.mocap_rate:
-            from envs.hardware.tracking import subsample
             out["mocap_subsampled"] = subsample(mocap, self.mocap_rate).to_dict()
         return out
 
@@ -264,8 +424,33 @@ class WamController:
         raise NotImplementedError
 
     def stop(self) -> None:
-        """Hold the current position (called on abort and on errors)."""
+        """Hold the current position (called on abort, on errors, by the watchdog and before the
+        server exits). Must be safe to call from any thread, also while run() is running."""
         raise NotImplementedError
+
+    # The robot-side watchdog (PROTOCOL.md section 7), enforced by the lab's real-time loop, NOT
+    # by the server's Python process: if no kick arrives within the armed timeout (the server
+    # was killed, frozen, or stopped kicking because its worker or the client's link failed),
+    # the controller stops the arm and holds it until the next watchdog_arm(). ur_rtde's
+    # setWatchdog/kickWatchdog and Polymetis's fall-back controller work so.
+    def watchdog_arm(self, timeout: float) -> None:
+        """Start enforcing: stop and hold if no kick within `timeout` s. Clears an earlier trip."""
+        raise NotImplementedError
+
+    def watchdog_kick(self) -> None:
+        """The server is alive and every check holds (called every timeout / 4 while armed)."""
+        raise NotImplementedError
+
+    def watchdog_disarm(self) -> None:
+        """The motion ended normally; stop enforcing (the arm holds at rest)."""
+        raise NotImplementedError
+
+    def watchdog_tripped(self) -> str | None:
+        """Why the watchdog stopped the arm since the last arm, or None."""
+        raise NotImplementedError
+
+
+WATCHDOG_HOOKS = ("stop", "watchdog_arm", "watchdog_kick", "watchdog_disarm", "watchdog_tripped")
 
 
 def load_controller(spec: str | None, **kwargs) -> WamController:
@@ -280,7 +465,17 @@ def load_controller(spec: str | None, **kwargs) -> WamController:
     ctrl = getattr(importlib.import_module(mod), cls)(**kwargs)
     if not isinstance(ctrl, WamController):
         raise NotConfigured(f"{spec} is not a subclass of envs.hardware.backends.WamController")
+    check_controller(ctrl)
     return ctrl
+
+
+def check_controller(ctrl: WamController) -> None:
+    """Fail closed: a controller without the stop and watchdog hooks may not drive the arm."""
+    missing = [h for h in WATCHDOG_HOOKS if getattr(type(ctrl), h) is getattr(WamController, h)]
+    if missing:
+        raise NotConfigured(f"{type(ctrl).__name__} does not implement {missing} of WamController: the server "
+                            "cannot stop the arm on a lost server or link without them (PROTOCOL.md section 7). "
+                            "Refusing to run.")
 
 
 class WamBackend(Backend):
@@ -302,6 +497,7 @@ class WamBackend(Backend):
         if tracking is None:
             raise NotConfigured("backend=wam needs ball tracking: set backend.tracking.source to natnet "
                                 "(OptiTrack) or replay. Refusing to run.")
+        check_controller(controller)
         self.controller, self.tracking = controller, tracking
         self.model_cfg = model_cfg or ModelConfig()
         self.task_cfg = task_cfg or TaskConfig()
@@ -317,6 +513,21 @@ class WamBackend(Backend):
     def info(self) -> dict:
         return {"backend": self.name, "executions": self.executions, "moves": self.moves,
                 "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
+
+    def stop(self, reason: str) -> None:
+        self.controller.stop()
+
+    def watchdog_arm(self, timeout: float) -> None:
+        self.controller.watchdog_arm(timeout)
+
+    def watchdog_kick(self) -> None:
+        self.controller.watchdog_kick()
+
+    def watchdog_disarm(self) -> None:
+        self.controller.watchdog_disarm()
+
+    def watchdog_tripped(self) -> str | None:
+        return self.controller.watchdog_tripped()
 
     def _wait_for_release(self, abort: threading.Event) -> None:
         if self.release_timeout is None:
@@ -357,7 +568,10 @@ class WamBackend(Backend):
             raise
         if abort.is_set():
             self.controller.stop()
-            raise Aborted("aborted")
+            raise Aborted(getattr(abort, "reason", None) or "abort")
+        tripped = self.controller.watchdog_tripped()
+        if tripped:
+            raise Aborted(f"watchdog: {tripped}")
         return {k: np.asarray(logs[k], dtype=np.float64) for k in ("t", "q", "qd", "tau")}
 
     def move(self, traj: CheckedTrajectory, abort: threading.Event) -> None:
