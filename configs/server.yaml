@@ -11,7 +11,16 @@ bind: tcp://127.0.0.1:5555        # requests (ROUTER); loopback needs no keys, a
 pub_bind: tcp://127.0.0.1:5556    # heartbeat and state (PUB); null: none
 store_dir: wam_server_store       # every executed rollout's reply, fsynced before it is sent
 heartbeat_interval: 0.25          # s
-reward_threshold: 0.6             # m ([thesis] 5.3), the mocap reward's threshold
+reward_threshold: 0.6             # m ([thesis] 5.3): the one threshold; the backend stops and the server scores at it
+                                  # (with backend.time_limit, the longest rollout, the server's one task config)
+watchdog:                         # the robot-side watchdog (PROTOCOL.md section 7), seconds
+  timeout: 0.5                    # no kick for this long while the arm moves: the robot side stops and holds it
+  link_timeout: 2.0               # the executing client's connection gone this long: the arm is stopped
+  worker_grace: 5.0               # a motion overrunning its duration x pace by this much: the arm is stopped
+bounds:                           # state the request thread keeps (PROTOCOL.md section 4, 9)
+  final_reply_max: 1000           # retry cache of aborted / rejected / failed outcomes: entries (oldest dropped)
+  final_reply_ttl: 300.0          # s each of them is answered from the cache
+  refused_keys_max: 256           # refused CURVE keys remembered (each logged once while remembered)
 home_q: null                      # go_home target (rad); null: the policy's start pose
 curve:
   server_secret_file: null        # this server's .key_secret (python -m envs.hardware.keys DIR server)

@@ -412,6 +412,29 @@ class PerfectTracker(WamController):
         return {"t": np.arange(len(ctrl)) * dt, "q": ctrl[:, :4], "qd": ctrl[:, 4:], "tau": np.zeros((len(ctrl), 4))}
 
     def stop(self):
+        self.stops = getattr(self, "stops", 0) + 1
+
+    def watchdog_arm(self, timeout):
+        self.armed = timeout
+
+    def watchdog_kick(self):
+        self.kicks = getattr(self, "kicks", 0) + 1
+
+    def watchdog_disarm(self):
+        self.armed = None
+
+    def watchdog_tripped(self):
+        return None
+
+
+class NoWatchdog(WamController):
+    def joint_positions(self):
+        return np.zeros(4)
+
+    def run(self, ctrl, dt, abort, on_start):
+        raise AssertionError("never called")
+
+    def stop(self):
         pass
 
 
@@ -423,6 +446,9 @@ def test_wam_backend_fails_closed_until_configured_and_runs_a_lab_controller(tmp
         build_server(cfg)
     with pytest.raises(NotConfigured, match="tracking"):
         WamBackend(PerfectTracker(), None)
+    # a controller without the watchdog hooks may not drive the arm
+    with pytest.raises(NotConfigured, match="watchdog_arm"):
+        WamBackend(NoWatchdog(), ReplaySource(DATA / "ok.jsonl"))
     replay = ReplaySource(DATA / "ok.jsonl")
     replay._clock = 12.5  # the mocap clock reads 12.5 s when the trajectory starts
     ctrl = PerfectTracker()
@@ -434,6 +460,7 @@ def test_wam_backend_fails_closed_until_configured_and_runs_a_lab_controller(tmp
         assert rep["status"] == "ok", rep
         res = rep["result"]
         assert res["backend"] == "wam" and ctrl.runs == 1
+        assert ctrl.armed is None  # armed for the motion, disarmed after it
         assert abs(res["duration"] - 2.0) < 1 / 120 + 1e-9  # from the replayed frames
         assert res["metrics"]["catches"] >= 1 and res["metrics"]["peak_acc_g"] > 1.0
         np.testing.assert_array_equal(res["logs"]["q"], SafetyChecker().check_rollout(expert(), 2.0).q)

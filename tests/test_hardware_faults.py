@@ -366,14 +366,23 @@ def test_malformed_and_fuzzed_messages_get_an_error_reply_and_the_server_keeps_s
                                              "rollout_id": rand_obj(), "params": rand_obj(), "seed": rand_obj()}})
             rep = raw_send(addr, payload)
             assert rep["status"] in ("error", "rejected", "ok"), rep
-        # a DEALER without the REQ envelope also gets an error
+        # a DEALER without the empty delimiter gets its replies framed as it sent: [reply]
         d = zmq.Context.instance().socket(zmq.DEALER)
         d.setsockopt(zmq.LINGER, 0)
         d.connect(addr)
         d.send(b"garbage")
         assert d.poll(5000)
-        rep = P.unpack_reply(d.recv_multipart()[-1])
-        assert rep["status"] == "error" and rep["error"]["field"] == "envelope"
+        frames = d.recv_multipart()
+        rep = P.unpack_reply(frames[0])
+        assert len(frames) == 1 and rep["status"] == "error" and rep["error"]["field"] == "message"
+        d.send(P.pack(P.request("status")))
+        assert d.poll(5000)
+        frames = d.recv_multipart()
+        assert len(frames) == 1 and P.unpack_reply(frames[0])["status"] == "ok"
+        d.send_multipart([b"", P.pack(P.request("status"))])  # a DEALER speaking REQ's framing
+        assert d.poll(5000)
+        frames = d.recv_multipart()
+        assert len(frames) == 2 and frames[0] == b"" and P.unpack_reply(frames[1])["status"] == "ok"
         d.close()
         assert raw_call(addr, "status")["status"] == "ok"  # still serving
         assert srv.backend.executions == 0

@@ -6,3 +6,6 @@ realtime_factor: 0.0    # 0: as fast as possible; 1: paced to wall-clock like th
 mocap_rate: null        # Hz: also report a duration from frames at this rate (e.g. 120); null: off
 initial_q: null         # the twin's joints at start-up (rad); null: the policy's start pose
 inject: []              # test faults: [{seed: S, reason: mocap_lost|release_not_detected|ball_count, times: k}]
+process: false          # true: the twin's controller runs in its own process, as a robot's does: its
+                        # watchdog stops the arm when the server is killed or frozen (the fault tests)
+trip_log: null          # a file: every stop of the twin's arm as a JSON line (reason, time, joints)

@@ -21,11 +21,14 @@ import time
 from pathlib import Path
 
 from envs.durable import append_line, read_lines, write_durable
-from envs.hardware.protocol import pack, unpack_reply
+from envs.hardware.protocol import ROLLOUT_ID_RE, pack, unpack_reply
 
 
 def _fname(rollout_id: str) -> str:
-    # ids match [A-Za-z0-9._:-]: '~' never occurs in one, so this map is one-to-one
+    # ids match [A-Za-z0-9._:-]: '~' never occurs in one, so this map is one-to-one; anything
+    # else (a newline, a slash) never becomes a file name
+    if not isinstance(rollout_id, str) or not ROLLOUT_ID_RE.fullmatch(rollout_id):
+        raise ValueError(f"invalid rollout id {rollout_id!r}: must match {ROLLOUT_ID_RE.pattern}")
     return rollout_id.replace(":", "~") + ".msgpack"
 
 
@@ -39,7 +42,10 @@ class RolloutStore:
         self._lock = threading.RLock()  # mark_corrupted calls put and event under it
         # ids started by an earlier server process that never completed: it died mid-rollout
         started, finished = set(), set()
+        # the status summary, kept up to date by event() (status never re-reads the file)
+        self._counts: dict[str, int] = {}
         for e in read_lines(self.events):
+            self._counts[e.get("event")] = self._counts.get(e.get("event"), 0) + 1
             if e.get("event") == "started":
                 started.add(e["rollout_id"])
             elif e.get("event") in ("completed", "aborted", "interrupted", "failed", "rejected"):
@@ -82,8 +88,19 @@ class RolloutStore:
     def event(self, event: str, rollout_id: str | None, **info) -> None:
         with self._lock:
             append_line(self.events, {"event": event, "rollout_id": rollout_id, "wall_time": time.time(), **info})
+            self._counts[event] = self._counts.get(event, 0) + 1
+
+    def summary(self) -> dict[str, int]:
+        """Events of each kind in events.jsonl (counted once at start-up, then kept by event())."""
+        with self._lock:
+            return dict(self._counts)
+
+    def completed_count(self) -> int:
+        with self._lock:
+            return self._counts.get("completed", 0)
 
     def completed_ids(self) -> list[str]:
+        """Reads the whole file: for tools and tests, never on the server's request path."""
         return [e["rollout_id"] for e in read_lines(self.events) if e.get("event") == "completed"]
 
 

@@ -1,0 +1,289 @@
+"""The server's rollout service: requests, the store, retries, de-duplication, state.
+
+It runs on the request loop's thread and never blocks it on a long computation: safety checks
+go to the executor's checker thread, motions to its worker. Everything that the request loop
+and those threads share (the running job, the state, the retry cache, the link) is behind one
+lock.
+
+Bounds (PROTOCOL.md section 4):
+    final replies   aborted / rejected-at-start / failed outcomes kept for retries: at most
+                    `final_reply_max` entries (the oldest dropped) and `final_reply_ttl` s each
+    status          from the store's counters, kept by each event (never a re-read of the file)
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs.hardware import protocol as P
+from envs.hardware.safety import Rejection
+
+log = logging.getLogger("envs.hardware.server")
+
+
+class FinalReplies:
+    """The retry cache of outcomes that are not stored: bounded by count and by age."""
+
+    def __init__(self, max_entries: int = 1000, ttl: float = 300.0, clock=time.monotonic):
+        if not (isinstance(max_entries, int) and max_entries >= 1):
+            raise ValueError(f"final_reply_max must be an integer >= 1, got {max_entries!r}")
+        if not ttl > 0:
+            raise ValueError(f"final_reply_ttl must be > 0 s, got {ttl!r}")
+        self.max_entries, self.ttl, self.clock = max_entries, float(ttl), clock
+        self._d: OrderedDict[str, tuple[float, str | None, dict]] = OrderedDict()
+
+    def _expire(self) -> None:
+        now = self.clock()
+        while self._d:
+            k, (t, _, _) = next(iter(self._d.items()))
+            if now - t < self.ttl:
+                break
+            self._d.popitem(last=False)
+
+    def put(self, key: str, digest: str | None, reply: dict) -> None:
+        self._d.pop(key, None)
+        self._d[key] = (self.clock(), digest, reply)
+        self._expire()
+        while len(self._d) > self.max_entries:
+            self._d.popitem(last=False)
+
+    def get(self, key: str, digest: str | None) -> dict | None:
+        self._expire()
+        hit = self._d.get(key)
+        return hit[2] if hit is not None and hit[1] == digest else None
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+
+@dataclass
+class Job:
+    kind: str  # "execute" | "go_home"
+    key: str
+    digest: str | None
+    waiters: list = field(default_factory=list)  # (envelope, request id)
+    seed: int | None = None
+    time_limit: float | None = None
+    traj: object = None
+    aborted: bool = False
+    peers: set = field(default_factory=set)  # open connections of its waiters (transport fds)
+    tracked: bool = False  # some waiter's connection is known: the link is watched
+    link_lost_since: float | None = None
+
+    def join(self, envelope, req_id, peer) -> None:
+        self.waiters.append((envelope, req_id))
+        if peer is not None:
+            self.peers.add(peer)
+            self.tracked = True
+            self.link_lost_since = None
+
+
+def _error(req_id, code, message, field=None) -> dict:
+    return P.reply(req_id, "error", error={"code": code, "field": field, "message": message})
+
+
+class RolloutService:
+    def __init__(self, store, executor, transport, backend, task, server_id: str,
+                 final_reply_max: int = 1000, final_reply_ttl: float = 300.0):
+        self.store, self.executor, self.transport, self.backend = store, executor, transport, backend
+        self.task, self.server_id = task, server_id
+        self.final = FinalReplies(final_reply_max, final_reply_ttl)
+        self._lock = threading.Lock()
+        self._state = {"state": "idle", "rollout_id": None}
+        self.current: Job | None = None
+        self._peer = None  # the connection of the request being handled (request thread only)
+        executor.on_done = self._job_done
+        executor.set_state = self.set_state
+
+    # ------------------------------------------------------------------ shared state
+    def set_state(self, state: str, rid: str | None) -> None:
+        with self._lock:
+            self._state = {"state": state, "rollout_id": rid}
+
+    def state(self) -> dict:
+        with self._lock:
+            return dict(self._state)
+
+    def on_disconnect(self, peer: int) -> None:
+        """A connection closed: if it was the last one waiting for the running job, the link is lost."""
+        with self._lock:
+            cur = self.current
+            if cur is None or peer not in cur.peers:
+                return
+            cur.peers.discard(peer)
+            if not cur.peers and cur.link_lost_since is None:
+                cur.link_lost_since = time.monotonic()
+                log.warning("the link to the client of %s is down", cur.key)
+
+    def link_lost_for(self) -> float:
+        with self._lock:
+            cur = self.current
+            since = None if cur is None else cur.link_lost_since
+        return 0.0 if since is None else time.monotonic() - since
+
+    def _job_done(self, job: Job, rep: dict) -> None:
+        with self._lock:
+            if job.kind == "execute" and rep["status"] not in ("ok", "corrupted"):
+                self.final.put(job.key, job.digest, rep)
+            if self.current is job:
+                self.current = None
+            waiters = list(job.waiters)
+        for envelope, req_id in waiters:
+            self.transport.reply(envelope, {**rep, "id": req_id})
+
+    # ------------------------------------------------------------------ requests
+    def handle(self, body: bytes, envelope: list[bytes], peer: int | None = None) -> dict | None:
+        req_id = None
+        try:
+            msg = P.unpack(body)
+            req_id = msg.get("id") if type(msg.get("id")) is str and len(msg["id"]) <= 64 else None
+            call, args = P.check_request(msg)
+        except P.ProtocolError as e:
+            code = "version" if e.field == "v" else ("malformed" if e.field in ("message", "array") else "schema")
+            log.info("bad request: %s", str(e)[:300])
+            return _error(req_id, code, str(e)[:1000], e.field)
+        try:
+            self._peer = peer
+            return getattr(self, f"_call_{call}")(envelope, req_id, args)
+        except Exception as e:  # noqa: BLE001 - answered; the transport logs nothing more
+            log.exception("internal error on %s", call)
+            return _error(req_id, "internal", f"{type(e).__name__}: {e}"[:1000])
+
+    def status(self) -> dict:
+        return {"protocol_version": P.PROTOCOL_VERSION, "server_id": self.server_id,
+                "q": self.backend.last_joints().tolist(), **self.state(), **self.backend.info(),
+                "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
+                "completed": self.store.completed_count(), "curve": self.transport.use_curve,
+                "watchdog_timeout": self.executor.wd.timeout, "link_timeout": self.executor.wd.link_timeout}
+
+    def _call_status(self, envelope, req_id, args) -> dict:
+        return P.reply(req_id, "ok", self.status())
+
+    def _call_abort(self, envelope, req_id, args) -> dict:
+        with self._lock:
+            running = self._state.get("rollout_id")
+            cur = self.current
+            if cur is not None:
+                cur.aborted = True
+                running = running or cur.key
+                self.executor.abort.set()
+        self.store.event("abort_requested", running)
+        return P.reply(req_id, "ok", {"aborting": running})
+
+    def _time_limit(self, args) -> float:
+        tl = args.get("time_limit")
+        return self.task.max_time_limit if tl is None else float(tl)
+
+    def _too_long(self, tl: float) -> Rejection | None:
+        if tl > self.task.max_time_limit:
+            return Rejection("schema", f"time_limit {tl} s is more than this server's {self.task.max_time_limit} s")
+        return None
+
+    def _call_validate(self, envelope, req_id, args) -> dict | None:
+        tl = self._time_limit(args)
+        r = self._too_long(tl)
+        if r is not None:
+            return P.reply(req_id, "rejected", error=r.to_dict())
+
+        def done(traj, err):
+            if isinstance(err, Rejection):
+                rep = P.reply(req_id, "rejected", error=err.to_dict())
+            elif err is not None:
+                rep = _error(req_id, "internal", f"{type(err).__name__}: {err}"[:1000])
+            else:
+                move = self.executor.move_checker.start_mismatch(self.backend.last_joints(), traj) is not None
+                rep = P.reply(req_id, "ok", {"report": traj.report, "n_steps": traj.n_steps, "move_to_start": move})
+            self.transport.reply(envelope, rep)
+
+        self.executor.check_async(args["params"], tl, done)
+        return None
+
+    def _call_execute(self, envelope, req_id, args) -> dict | None:
+        rid, seed, tl = args["rollout_id"], args["seed"], self._time_limit(args)
+        params = args["params"]
+        try:
+            digest = P.params_digest(np.asarray(params, dtype=np.float64).reshape(-1), seed, tl)
+        except (TypeError, ValueError, OverflowError):
+            digest = None
+        stored = self.store.get(rid)
+        if stored is not None:
+            if stored["result"].get("digest") != digest:
+                return _error(req_id, "id_conflict", f"rollout id {rid} was executed with other params, seed or "
+                              "time_limit", "args.rollout_id")
+            log.info("execute %s: stored result returned, not executed again", rid)
+            self.store.event("replayed", rid)
+            return P.reply(req_id, stored["status"], {**stored["result"], "replayed": True})
+        with self._lock:
+            fin = self.final.get(rid, digest)
+            if fin is not None:
+                log.info("execute %s: a retry after its %s outcome, not executed again", rid, fin["status"])
+                return {**fin, "id": req_id}
+            cur = self.current
+            if cur is not None:
+                if cur.key == rid and cur.digest == digest:
+                    cur.join(envelope, req_id, self._peer)  # a retry of the running rollout: answered when done
+                    log.info("execute %s: already running, the retry will get its result", rid)
+                    return None
+                return P.reply(req_id, "busy", error={"code": "busy", "field": None,
+                                                      "message": f"executing {cur.key}"})
+            r = self._too_long(tl)
+            if r is not None:
+                rej = r
+            else:
+                rej = None
+                job = Job("execute", rid, digest, seed=seed, time_limit=tl)
+                job.join(envelope, req_id, self._peer)
+                self.current = job
+                self.executor.abort.clear()
+        if rej is not None:
+            self.store.event("rejected", rid, **rej.to_dict())
+            return P.reply(req_id, "rejected", error=rej.to_dict())
+        self.executor.check_async(params, tl, lambda traj, err: self._checked(job, traj, err))
+        return None
+
+    def _checked(self, job: Job, traj, err) -> None:
+        """On the checker thread: queue the checked trajectory, or answer the rejection."""
+        if err is None:
+            job.traj = traj
+            self.executor.submit(job)
+            return
+        if isinstance(err, Rejection):
+            self.store.event("rejected", job.key, **err.to_dict())
+            log.info("execute %s rejected: %s", job.key, err)
+            rep = P.reply(None, "rejected", error=err.to_dict())
+        else:
+            rep = _error(None, "internal", f"{type(err).__name__}: {err}"[:1000])
+        with self._lock:
+            if self.current is job:
+                self.current = None
+            waiters = list(job.waiters)
+        for envelope, req_id in waiters:
+            self.transport.reply(envelope, {**rep, "id": req_id})
+
+    def _call_mark_corrupted(self, envelope, req_id, args) -> dict:
+        rid = args["rollout_id"]
+        stored = self.store.mark_corrupted(rid, args["reason"])
+        if stored is None:
+            return _error(req_id, "unknown_rollout", f"no stored result for rollout id {rid}: only an executed "
+                          "rollout can be marked corrupted", "args.rollout_id")
+        log.info("rollout %s marked corrupted by the operator: %s", rid, args["reason"])
+        return P.reply(req_id, "ok", {"rollout_id": rid, "status": stored["status"],
+                                      "reasons": stored["result"]["reasons"]})
+
+    def _call_go_home(self, envelope, req_id, args) -> dict | None:
+        with self._lock:
+            if self.current is not None:
+                return P.reply(req_id, "busy", error={"code": "busy", "field": None,
+                                                      "message": f"executing {self.current.key}"})
+            job = Job("go_home", "go_home", None)
+            job.join(envelope, req_id, self._peer)
+            self.current = job
+            self.executor.abort.clear()
+        self.executor.submit(job)
+        return None

@@ -1,0 +1,268 @@
+"""The server's transport: ZeroMQ sockets, CURVE, framing, the heartbeat, link probes.
+
+One thread (the request loop) owns the sockets. It hands each request body to a handler and
+sends what comes back; replies made on other threads go through `reply()` (a queue the loop
+drains). Every message is handled inside a catch-all: whatever a handler raises becomes an
+`error` / `internal` reply and a log line, never the end of the loop.
+
+Framing: a request is `[identity, <envelope frames>, b"", body]` (REQ) or `[identity, body]`
+(a DEALER without a delimiter); the reply repeats the request's envelope exactly, so both get
+it. More than one body frame gets an `error` with `field: "envelope"`.
+
+Bounds (PROTOCOL.md section 1, 9): a body over MAX_MESSAGE_BYTES gets an `error` reply;
+beyond `hard_limit_bytes` ZeroMQ drops the connection (never read into memory). Refused CURVE
+keys are kept in a map bounded by `refused_keys_max` (oldest dropped), each logged and put in
+the store's events once while it is in the map.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import zmq
+from zmq.utils.monitor import parse_monitor_message
+
+from envs.hardware import protocol as P
+from envs.hardware.keys import is_loopback, load_allow_list, load_secret
+
+log = logging.getLogger("envs.hardware.server")
+
+HARD_LIMIT_BYTES = 16 << 20
+
+
+@dataclass
+class CurveConfig:
+    server_secret_file: str | None = None
+    clients_dir: str | None = None
+    required: bool = False  # also on loopback (tests; paranoid labs)
+
+
+class _AllowList:
+    """zmq.auth credentials provider: admits the listed client keys, reports every refusal."""
+
+    def __init__(self, keys: set[bytes], on_refused):
+        self.keys, self.on_refused = keys, on_refused
+
+    def callback(self, domain, key: bytes) -> bool:
+        if key in self.keys:
+            return True
+        try:
+            self.on_refused(key)
+        except Exception:  # noqa: BLE001 - a refusal must stay a refusal
+            log.error("recording a refused key failed: %s", traceback.format_exc())
+        return False
+
+
+class Transport:
+    def __init__(self, bind: str, pub_bind: str | None, curve: CurveConfig | None = None,
+                 heartbeat_interval: float = 0.25, refused_keys_max: int = 256, on_refused_event=None,
+                 zmtp_heartbeat: float = 0.2, zmtp_timeout: float = 1.0):
+        if not (isinstance(refused_keys_max, int) and refused_keys_max >= 1):
+            raise ValueError(f"refused_keys_max must be an integer >= 1, got {refused_keys_max!r}")
+        if not heartbeat_interval > 0:
+            raise ValueError(f"heartbeat_interval must be > 0 s, got {heartbeat_interval!r}")
+        self.bind, self.pub_bind = bind, pub_bind
+        self.curve = curve or CurveConfig()
+        self.heartbeat_interval = float(heartbeat_interval)
+        self.refused_keys_max = refused_keys_max
+        self.on_refused_event = on_refused_event
+        self.zmtp_heartbeat, self.zmtp_timeout = zmtp_heartbeat, zmtp_timeout
+        self.use_curve = self._check_security()
+        self._refused: OrderedDict[str, int] = OrderedDict()
+        self._refused_lock = threading.Lock()
+        self._outbox: queue.Queue = queue.Queue()
+        self.port = None
+        self.pub_port = None
+        self.last_loop = time.monotonic()  # the request loop's liveness, read by the executor's watchdog
+        self.handled = 0
+        self.internal_errors = 0
+
+    # ------------------------------------------------------------------ security
+    def _check_security(self) -> bool:
+        endpoints = [self.bind] + ([self.pub_bind] if self.pub_bind else [])
+        open_bind = [e for e in endpoints if not is_loopback(e)]
+        have = bool(self.curve.server_secret_file and self.curve.clients_dir)
+        if (open_bind or self.curve.required) and not have:
+            what = f"binding to {open_bind}" if open_bind else "curve.required=true"
+            raise ValueError(f"{what} requires CURVE keys: set curve.server_secret_file (the server's "
+                             ".key_secret) and curve.clients_dir (the allow-list of client public keys); "
+                             "make them with python -m envs.hardware.keys")
+        if have:
+            self._server_keys = load_secret(self.curve.server_secret_file)
+            self._allowed = load_allow_list(self.curve.clients_dir)
+        return have
+
+    def refused(self, key: bytes) -> None:
+        k = key.decode(errors="replace") if isinstance(key, bytes) else str(key)
+        with self._refused_lock:
+            new = k not in self._refused
+            self._refused[k] = self._refused.pop(k, 0) + 1
+            while len(self._refused) > self.refused_keys_max:
+                self._refused.popitem(last=False)
+        if new:
+            log.warning("refused client with unknown CURVE key %s", k)
+            if self.on_refused_event is not None:
+                self.on_refused_event(k)
+
+    @property
+    def refused_keys(self) -> list[str]:
+        with self._refused_lock:
+            return list(self._refused)
+
+    def _secure(self, sock) -> None:
+        if self.use_curve:
+            sock.curve_server = True
+            sock.curve_publickey, sock.curve_secretkey = self._server_keys
+
+    # ------------------------------------------------------------------ replies from any thread
+    def reply(self, envelope: list[bytes], msg: dict) -> None:
+        self._outbox.put((envelope, msg))
+
+    # ------------------------------------------------------------------ the loop
+    def open(self) -> None:
+        self.ctx = zmq.Context()
+        self.auth = None
+        if self.use_curve:
+            from zmq.auth.thread import ThreadAuthenticator
+            self.auth = ThreadAuthenticator(self.ctx, log=logging.getLogger("envs.hardware.server.auth"))
+            self.auth.start()
+            self.auth.configure_curve_callback("*", credentials_provider=_AllowList(self._allowed, self.refused))
+        r = self.ctx.socket(zmq.ROUTER)
+        r.setsockopt(zmq.LINGER, 0)
+        r.setsockopt(zmq.MAXMSGSIZE, HARD_LIMIT_BYTES)
+        r.setsockopt(zmq.HEARTBEAT_IVL, int(self.zmtp_heartbeat * 1000))  # a frozen or vanished peer
+        r.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(self.zmtp_timeout * 1000))  # is disconnected
+        self._secure(r)
+        r.bind(self.bind)
+        self.router = r
+        # the link: each request's connection (its file descriptor, SRCFD) and every disconnection
+        self.monitor = r.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        self.port = _port(r)
+        self.pub = None
+        if self.pub_bind:
+            self.pub = self.ctx.socket(zmq.PUB)
+            self.pub.setsockopt(zmq.LINGER, 0)
+            self._secure(self.pub)
+            self.pub.bind(self.pub_bind)
+            self.pub_port = _port(self.pub)
+
+    def run(self, handler, beat, stop: threading.Event, on_disconnect=None) -> None:
+        """Serve until `stop` is set. handler(body: bytes, envelope, peer) -> reply dict or None
+        (answered later through reply()); peer: the request's connection (an fd, or None);
+        beat(seq) -> heartbeat dict; on_disconnect(peer) when a connection closes (also a peer
+        that stopped answering ZMTP heartbeats for zmtp_timeout s)."""
+        self._on_disconnect = on_disconnect
+        poller = zmq.Poller()
+        poller.register(self.router, zmq.POLLIN)
+        poller.register(self.monitor, zmq.POLLIN)
+        last_beat, seq = 0.0, 0
+        while not stop.is_set():
+            self.last_loop = time.monotonic()
+            try:
+                events = dict(poller.poll(10))
+                self._drain_monitor()
+                for _ in range(100):  # bounded per turn: replies and the heartbeat still go out
+                    if self.router not in events:
+                        break
+                    # disconnections first: an fd reused by a new connection is then never taken
+                    # for the old one (its accept and first message come after the old one closed)
+                    self._drain_monitor()
+                    try:
+                        frames = self.router.recv_multipart(zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        break
+                    self._handle(frames, handler)
+                self._flush()
+                now = time.monotonic()
+                if self.pub is not None and now - last_beat >= self.heartbeat_interval:
+                    seq += 1
+                    last_beat = now
+                    self.pub.send_multipart([b"heartbeat", P.pack(beat(seq))], zmq.NOBLOCK)
+            except zmq.ContextTerminated:
+                raise
+            except Exception:  # noqa: BLE001 - the loop never ends on an error; it is logged
+                self.internal_errors += 1
+                log.error("request loop error (serving on): %s", traceback.format_exc())
+                time.sleep(0.01)
+
+    def _drain_monitor(self) -> None:
+        while True:
+            try:
+                ev = parse_monitor_message(self.monitor.recv_multipart(zmq.NOBLOCK))
+            except zmq.Again:
+                return
+            if self._on_disconnect is not None and ev["event"] == zmq.EVENT_DISCONNECTED:
+                self._on_disconnect(int(ev["value"]))
+
+    def _handle(self, zframes, handler) -> None:
+        self.handled += 1
+        try:
+            peer = int(zframes[-1].get(zmq.SRCFD))
+        except Exception:  # noqa: BLE001 - no fd (inproc): the link is not tracked
+            peer = None
+        peer = peer if peer is not None and peer >= 0 else None
+        frames = [f.bytes for f in zframes]
+        identity, rest = frames[0], frames[1:]
+        if b"" in rest:
+            i = rest.index(b"")
+            envelope, body = [identity, *rest[:i + 1]], rest[i + 1:]
+        else:
+            envelope, body = [identity], rest
+        if len(body) != 1:
+            self._send(envelope, P.reply(None, "error", error={
+                "code": "malformed", "field": "envelope",
+                "message": f"a request is one frame after the envelope, got {len(body)}"}))
+            return
+        try:
+            out = handler(body[0], envelope, peer)
+        except Exception as e:  # noqa: BLE001 - the catch-all: any input gets an answer
+            self.internal_errors += 1
+            log.error("internal error on a request (answered, serving on): %s", traceback.format_exc())
+            out = P.reply(None, "error", error={"code": "internal", "field": None,
+                                                "message": f"{type(e).__name__} while handling the request"})
+        if out is not None:
+            self._send(envelope, out)
+
+    def _flush(self) -> None:
+        while True:
+            try:
+                envelope, msg = self._outbox.get_nowait()
+            except queue.Empty:
+                return
+            self._send(envelope, msg)
+
+    def _send(self, envelope: list[bytes], msg: dict) -> None:
+        try:
+            data = P.pack(msg)
+        except Exception:  # noqa: BLE001 - a reply that cannot be encoded becomes an internal error
+            log.error("reply not encodable: %s", traceback.format_exc())
+            data = P.pack(P.reply(msg.get("id") if isinstance(msg.get("id"), str) else None, "error",
+                                  error={"code": "internal", "field": None, "message": "reply not encodable"}))
+        try:
+            self.router.send_multipart([*envelope, data], zmq.NOBLOCK)
+        except zmq.ZMQError as e:  # the peer went away: its retry will get the stored result
+            log.info("reply to a gone client dropped (%s)", e)
+
+    def close(self) -> None:
+        self.router.disable_monitor()
+        self.monitor.close()
+        self.router.close()
+        if self.pub is not None:
+            self.pub.close()
+        if self.auth is not None:
+            self.auth.stop()
+        self.ctx.term()
+
+
+def _port(sock) -> int | None:
+    ep = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
+    try:
+        return int(ep.rsplit(":", 1)[1])
+    except (IndexError, ValueError):
+        return None

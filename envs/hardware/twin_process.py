@@ -1,0 +1,225 @@
+"""The sim twin's controller in its own process, as a robot's real-time controller is.
+
+`TwinProcess` is the server-side handle (a Backend); the physics runs in a child process
+(multiprocessing, spawn) in an unchanged `SimBackend`. The watchdog state (the last kick, the
+armed timeout, the server's stop) is shared memory, so the child enforces the watchdog itself:
+if the server process is killed (kill -9) or frozen (SIGSTOP), its kicks stop, and the child
+stops the twin's arm within the watchdog timeout and holds it, as the lab's controller must do
+for the real WAM (PROTOCOL.md section 7). Every stop is appended to `trip_log` (JSON lines:
+event, reason, wall_time, monotonic, q, sim_time, pid), and when the server process is gone the
+child writes a `twin_exit` line with the joints it held and exits.
+
+backend=sim runs the twin this way unless `backend.process: false` (the in-process SimBackend,
+used by most tests, cannot outlive its server).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import time
+
+import numpy as np
+
+from envs.hardware.backends import Aborted, Backend, StopSignal, Watchdog
+
+
+class _StrBox:
+    """A short string in shared memory, with the `.value` interface of a Box."""
+
+    def __init__(self, arr):
+        self._arr = arr
+
+    @property
+    def value(self) -> str:
+        return self._arr.value.decode(errors="replace")
+
+    @value.setter
+    def value(self, v: str) -> None:
+        self._arr.value = str(v).encode()[:250]
+
+
+class _Flag:
+    """An abort flag in shared memory with the is_set() of an Event."""
+
+    def __init__(self, v):
+        self._v = v
+
+    def is_set(self) -> bool:
+        return bool(self._v.value)
+
+
+def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
+    from envs.hardware.backends import SimBackend
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C goes to the whole group: the server decides
+    kick, timeout, stop, abort, q, counts = shared
+    backend = None
+
+    def publish():
+        if backend is not None:
+            q[:] = backend.q.tolist()  # the loop updates backend.q after every chunk
+            counts[0], counts[1] = backend.executions, backend.moves
+
+    backend = SimBackend(**sim_kwargs, trip_log=trip_log, watchdog=Watchdog(kick, timeout),
+                         stop_reason=_StrBox(stop), on_check=publish)
+    publish()
+    conn.send(("ready", os.getpid()))
+    while True:
+        if not conn.poll(0.02):
+            if os.getppid() != parent_pid:
+                backend.record("twin_exit", "the server process is gone: the arm holds where it stopped")
+                return
+            continue
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            backend.record("twin_exit", "the server closed the link to the twin")
+            return
+        op = msg[0]
+        if op == "close":
+            return
+        try:
+            if op == "execute":
+                out = backend.execute(msg[1], msg[2], msg[3], _Flag(abort))
+            elif op == "move":
+                out = backend.move(msg[1], _Flag(abort))
+            elif op == "set_measured":
+                out = backend.set_measured(msg[1])
+            else:
+                raise ValueError(f"unknown twin operation {op!r}")
+            publish()
+            conn.send(("ok", out))
+        except Aborted as e:
+            publish()
+            conn.send(("aborted", str(e), backend.watchdog_tripped()))
+        except Exception as e:  # noqa: BLE001 - reported to the server as a backend failure
+            publish()
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class TwinProcess(Backend):
+    """A SimBackend in a child process (same arguments), with the robot-side watchdog there."""
+
+    name = "sim"
+
+    def __init__(self, model_cfg=None, task_cfg=None, policy_cfg=None, realtime_factor: float = 0.0,
+                 mocap_rate=None, initial_q=None, inject=None, trip_log: str | None = None,
+                 start_timeout: float = 120.0):
+        from envs.config import ModelConfig, TaskConfig
+        from envs.policy import PolicyConfig
+
+        if not realtime_factor >= 0:
+            raise ValueError(f"backend.realtime_factor must be >= 0, got {realtime_factor}")
+        self.model_cfg = model_cfg or ModelConfig()
+        self.task_cfg = task_cfg or TaskConfig()
+        self.policy_cfg = policy_cfg or PolicyConfig()
+        self.realtime_factor = float(realtime_factor)
+        self.trip_log = trip_log
+        ctx = mp.get_context("spawn")
+        self._kick = ctx.Value("d", 0.0, lock=False)
+        self._timeout = ctx.Value("d", 0.0, lock=False)
+        self._stop = ctx.Array("c", 256, lock=False)
+        self._abort = ctx.Value("b", 0, lock=False)
+        self._q = ctx.Array("d", 4, lock=False)
+        self._counts = ctx.Array("q", 2, lock=False)
+        self.watchdog = Watchdog(self._kick, self._timeout)
+        self._stop_box = _StrBox(self._stop)
+        self._tripped: str | None = None
+        self._conn, child_conn = ctx.Pipe()
+        sim_kwargs = dict(model_cfg=self.model_cfg, task_cfg=self.task_cfg, policy_cfg=self.policy_cfg,
+                          realtime_factor=realtime_factor, mocap_rate=mocap_rate, initial_q=initial_q, inject=inject)
+        shared = (self._kick, self._timeout, self._stop, self._abort, self._q, self._counts)
+        self.proc = ctx.Process(target=_child, args=(child_conn, sim_kwargs, shared, os.getpid(), trip_log),
+                                name="wam-twin", daemon=True)
+        self.proc.start()
+        child_conn.close()
+        if not self._conn.poll(start_timeout):
+            self.proc.kill()
+            raise RuntimeError(f"the twin process did not start within {start_timeout} s")
+        tag, self.pid = self._conn.recv()
+        self.mocap_rate = mocap_rate
+
+    @property
+    def pace(self) -> float:
+        return self.realtime_factor
+
+    @property
+    def executions(self) -> int:
+        return int(self._counts[0])
+
+    @property
+    def moves(self) -> int:
+        return int(self._counts[1])
+
+    def info(self) -> dict:
+        return {"backend": self.name, "executions": self.executions, "moves": self.moves,
+                "noise": {k: float(v) for k, v in vars(self.task_cfg.noise).items()},
+                "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
+
+    def measured_joints(self) -> np.ndarray:
+        return np.array(self._q[:], dtype=np.float64)
+
+    # ------------------------------------------------------------------ watchdog hooks
+    def watchdog_arm(self, timeout: float) -> None:
+        self._stop_box.value = ""
+        self._tripped = None
+        self.watchdog.arm(timeout)
+
+    def watchdog_kick(self) -> None:
+        self.watchdog.kick()
+
+    def watchdog_disarm(self) -> None:
+        self.watchdog.disarm()
+
+    def watchdog_tripped(self) -> str | None:
+        return self._tripped
+
+    def stop(self, reason: str) -> None:
+        self._stop_box.value = str(reason) or "stop"
+
+    # ------------------------------------------------------------------ motion
+    def _call(self, op, *args, abort=None):
+        if not self.proc.is_alive():
+            raise RuntimeError(f"the twin process ended (exit code {self.proc.exitcode})")
+        self._abort.value = 0
+        self._conn.send((op, *args))
+        while not self._conn.poll(0.01):
+            if abort is not None and abort.is_set():
+                self._abort.value = 1
+            if not self.proc.is_alive():
+                raise RuntimeError(f"the twin process ended during {op} (exit code {self.proc.exitcode})")
+        rep = self._conn.recv()
+        if rep[0] == "aborted":
+            if rep[2]:
+                self._tripped = rep[2]
+            raise Aborted(rep[1])
+        if rep[0] == "error":
+            raise RuntimeError(f"twin: {rep[1]}")
+        return rep[1]
+
+    def move(self, traj, abort=None) -> None:
+        self._call("move", traj, abort=abort)
+
+    def execute(self, traj, seed, time_limit: float, abort=None, early_stop: bool = True) -> dict:
+        if not early_stop:
+            raise ValueError("the twin process always stops early, as the server's rollouts do")
+        return self._call("execute", traj, seed, time_limit, abort=abort)
+
+    def set_measured(self, q) -> None:
+        self._call("set_measured", np.asarray(q, dtype=np.float64))
+
+    def close(self) -> None:
+        if self.proc.is_alive():
+            try:
+                self._conn.send(("close",))
+            except OSError:
+                pass
+            self.proc.join(5)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(5)
+
+
+__all__ = ["TwinProcess", "StopSignal"]
