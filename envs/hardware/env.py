@@ -125,6 +125,10 @@ class WamEpisodicEnv(EnvBase):
                     hb.close()
                 if beat.get("server_id") != self.server.get("server_id"):
                     raise ProtocolMismatch("the heartbeat comes from another server than the request socket")
+                for key in ("reward_threshold", "max_time_limit"):
+                    if beat.get(key) != self.server.get(key):
+                        raise ProtocolMismatch(f"the server's heartbeat says {key} = {beat.get(key)!r}, its status "
+                                               f"{self.server.get(key)!r}: one of them is wrong, refusing it")
         except BaseException:
             self.client.close()
             raise
@@ -143,6 +147,10 @@ class WamEpisodicEnv(EnvBase):
         if abs(float(s.get("reward_threshold", -1)) - tc.reward_threshold) > 1e-12:
             raise ValueError(f"reward_threshold {tc.reward_threshold} m differs from the server's "
                              f"{s.get('reward_threshold')} m")
+        if "time_limit" in s and abs(float(s["time_limit"]) - float(s.get("max_time_limit", -1))) > 1e-12:
+            raise ProtocolMismatch(f"the server's backend time_limit {s['time_limit']} s differs from its "
+                                   f"max_time_limit {s.get('max_time_limit')} s: it has two task configs")
+
         if s.get("backend") == "sim" and check_noise:
             ours = {k: float(v) for k, v in dataclasses.asdict(tc.noise).items()}
             theirs = s.get("noise") or {}
@@ -244,6 +252,12 @@ class WamEpisodicEnv(EnvBase):
             raise ProtocolMismatch(f"unexpected status {status!r} for execute")
         if res.get("rollout_id") != rid or res.get("digest") != digest:
             raise ProtocolMismatch(f"the reply is for {res.get('rollout_id')}/{res.get('digest')}, not {rid}/{digest}")
+        if res.get("time_limit") != time_limit:
+            raise ProtocolMismatch(f"rollout {rid}: the server ran it with time_limit {res.get('time_limit')!r} s, "
+                                   f"this env asked for {time_limit} s")
+        if "reward_threshold" in res and res["reward_threshold"] != self._task_cfg.reward_threshold:
+            raise ProtocolMismatch(f"rollout {rid}: the server scored it at reward_threshold "
+                                   f"{res['reward_threshold']!r} m, this env uses {self._task_cfg.reward_threshold} m")
         track = Track.from_dict(res["mocap"])
         duration = juggling_duration(track, self._task_cfg.reward_threshold, time_limit)
         if duration != res["duration"]:

@@ -148,6 +148,9 @@ class RolloutService:
             code = "version" if e.field == "v" else ("malformed" if e.field in ("message", "array") else "schema")
             log.info("bad request: %s", str(e)[:300])
             return _error(req_id, code, str(e)[:1000], e.field)
+        except Exception as e:  # noqa: BLE001 - a check that raised: answered, logged, serving on
+            log.exception("internal error in the request checks")
+            return _error(req_id, "internal", f"{type(e).__name__} in the request checks")
         try:
             self._peer = peer
             return getattr(self, f"_call_{call}")(envelope, req_id, args)

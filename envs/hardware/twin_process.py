@@ -54,7 +54,7 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
     from envs.hardware.backends import SimBackend
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C goes to the whole group: the server decides
-    kick, timeout, stop, abort, q, counts = shared
+    kick, timeout, stop, abort, q, counts, arm_gen = shared
     backend = None
 
     def publish():
@@ -66,6 +66,7 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
                          stop_reason=_StrBox(stop), on_check=publish)
     publish()
     conn.send(("ready", os.getpid()))
+    gen = arm_gen.value
     while True:
         if not conn.poll(0.02):
             if os.getppid() != parent_pid:
@@ -80,6 +81,17 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
         op = msg[0]
         if op == "close":
             return
+        if arm_gen.value != gen:  # the server armed the watchdog again: a trip no longer holds the arm
+            gen = arm_gen.value
+            backend._tripped = None
+        def send(*reply) -> bool:
+            try:
+                conn.send(reply)
+                return True
+            except (OSError, EOFError):  # the server is gone: hold, say so, end
+                backend.record("twin_exit", "the server process is gone: the arm holds where it stopped")
+                return False
+
         try:
             if op == "execute":
                 out = backend.execute(msg[1], msg[2], msg[3], _Flag(abort))
@@ -90,13 +102,15 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
             else:
                 raise ValueError(f"unknown twin operation {op!r}")
             publish()
-            conn.send(("ok", out))
+            ok = send("ok", out)
         except Aborted as e:
             publish()
-            conn.send(("aborted", str(e), backend.watchdog_tripped()))
+            ok = send("aborted", str(e), backend.watchdog_tripped())
         except Exception as e:  # noqa: BLE001 - reported to the server as a backend failure
             publish()
-            conn.send(("error", f"{type(e).__name__}: {e}"))
+            ok = send("error", f"{type(e).__name__}: {e}")
+        if not ok:
+            return
 
 
 class TwinProcess(Backend):
@@ -124,13 +138,14 @@ class TwinProcess(Backend):
         self._abort = ctx.Value("b", 0, lock=False)
         self._q = ctx.Array("d", 4, lock=False)
         self._counts = ctx.Array("q", 2, lock=False)
+        self._arm_gen = ctx.Value("q", 0, lock=False)
         self.watchdog = Watchdog(self._kick, self._timeout)
         self._stop_box = _StrBox(self._stop)
         self._tripped: str | None = None
         self._conn, child_conn = ctx.Pipe()
         sim_kwargs = dict(model_cfg=self.model_cfg, task_cfg=self.task_cfg, policy_cfg=self.policy_cfg,
                           realtime_factor=realtime_factor, mocap_rate=mocap_rate, initial_q=initial_q, inject=inject)
-        shared = (self._kick, self._timeout, self._stop, self._abort, self._q, self._counts)
+        shared = (self._kick, self._timeout, self._stop, self._abort, self._q, self._counts, self._arm_gen)
         self.proc = ctx.Process(target=_child, args=(child_conn, sim_kwargs, shared, os.getpid(), trip_log),
                                 name="wam-twin", daemon=True)
         self.proc.start()
@@ -165,6 +180,7 @@ class TwinProcess(Backend):
     def watchdog_arm(self, timeout: float) -> None:
         self._stop_box.value = ""
         self._tripped = None
+        self._arm_gen.value += 1
         self.watchdog.arm(timeout)
 
     def watchdog_kick(self) -> None:
