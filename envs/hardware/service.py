@@ -97,6 +97,7 @@ class RolloutService:
         self._lock = threading.Lock()
         self._state = {"state": "idle", "rollout_id": None}
         self.current: Job | None = None
+        self.internal_errors = 0  # requests answered by a catch-all (a bug: the fuzz test wants 0)
         self._peer = None  # the connection of the request being handled (request thread only)
         executor.on_done = self._job_done
         executor.set_state = self.set_state
@@ -149,12 +150,14 @@ class RolloutService:
             log.info("bad request: %s", str(e)[:300])
             return _error(req_id, code, str(e)[:1000], e.field)
         except Exception as e:  # noqa: BLE001 - a check that raised: answered, logged, serving on
+            self.internal_errors += 1
             log.exception("internal error in the request checks")
             return _error(req_id, "internal", f"{type(e).__name__} in the request checks")
         try:
             self._peer = peer
             return getattr(self, f"_call_{call}")(envelope, req_id, args)
         except Exception as e:  # noqa: BLE001 - answered; the transport logs nothing more
+            self.internal_errors += 1
             log.exception("internal error on %s", call)
             return _error(req_id, "internal", f"{type(e).__name__}: {e}"[:1000])
 
