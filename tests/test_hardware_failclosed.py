@@ -502,3 +502,20 @@ def test_validate_of_a_130_s_trajectory_leaves_abort_and_heartbeat_on_time(tmp_p
     finally:
         hb.close()
         srv.stop()
+
+
+# ----------------------------------------------------------------------------- the commands
+def test_bench_latency_and_record_commands(tmp_path):
+    out = tmp_path / "latency.json"
+    r = subprocess.run([PY, "-m", "envs.hardware.bench_latency", "--no-before", "--repeats", "1", "--out", str(out)],
+                       cwd=ROOT, env=python_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    run = res["after"]["runs"][0]
+    assert run["validate_status"] == "ok" and run["abort_ok"] and "before" not in res
+    assert run["abort_latency_s"] < 0.5 and run["max_heartbeat_gap_s"] < 0.6 and res["machine"]["cpu_count"] >= 1
+    rec = tmp_path / "rec.jsonl"
+    r = subprocess.run([PY, "-m", "envs.hardware.record", str(rec), "--seed", "11", "--duration", "0.5"],
+                       cwd=ROOT, env=python_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert len(rec.read_text().splitlines()) == 60  # 0.5 s at 120 Hz

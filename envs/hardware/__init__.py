@@ -17,6 +17,7 @@ _LAZY = {
     "SimBackend": ("envs.hardware.backends", "SimBackend"),
     "WamBackend": ("envs.hardware.backends", "WamBackend"),
     "WamController": ("envs.hardware.backends", "WamController"),
+    "TwinProcess": ("envs.hardware.twin_process", "TwinProcess"),
 }
 
 
