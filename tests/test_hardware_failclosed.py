@@ -424,30 +424,51 @@ def test_retry_cache_is_bounded_by_count_and_age():
 
 
 def test_server_bounds_hold_over_twice_their_size(tmp_path, monkeypatch):
-    srv = make_server(tmp_path, final_reply_max=3, refused_keys_max=4)
+    start = np.array([-0.10, 1.20, 0.0, 1.25])
+    srv = make_server(tmp_path, final_reply_max=3, refused_keys_max=4, initial_q=start + [0.0, 0.1, 0.0, 0.0],
+                      safety={"auto_move_to_start": False})
+    addr = address(srv)
+
+    def rejected_events(rid):
+        return sum(e["event"] == "rejected" and e["rollout_id"] == rid for e in events(tmp_path / "store"))
     try:
-        # the retry cache through the server: 6 rejected-at-start outcomes, 3 kept
+        # 6 outcomes rejected at the start (by the worker: cached for retries), 3 kept, the oldest dropped
         for i in range(6):
-            srv.service.final.put(f"x:{i}", None, P.reply(None, "aborted", {"rollout_id": f"x:{i}"}))
+            assert raw_call(addr, "execute", rollout_id=f"b:{i}", params=expert().tolist(), seed=1)["status"] == "rejected"
         assert len(srv.service.final) == 3
-        # refused keys: 8 distinct keys refused twice each, 4 remembered, each logged once while remembered
+        raw_call(addr, "execute", rollout_id="b:5", params=expert().tolist(), seed=1)  # cached: not run again
+        raw_call(addr, "execute", rollout_id="b:0", params=expert().tolist(), seed=1)  # dropped: runs again
+        assert rejected_events("b:5") == 1 and rejected_events("b:0") == 2 and len(srv.service.final) == 3
+        # refused keys: 8 distinct keys refused twice each, 4 remembered
         for _ in range(2):
             for i in range(8):
                 srv.transport.refused(f"key{i}".encode())
-        assert len(srv.refused_keys) == 4
+        assert srv.refused_keys == [f"key{i}" for i in range(4, 8)]
         # status from the counters: never re-reads events.jsonl, and stays right
         import envs.hardware.journal as J
 
         def no_reads(*a, **k):
             raise AssertionError("status re-read events.jsonl")
         monkeypatch.setattr(J, "read_lines", no_reads)
-        before = raw_call(address(srv), "status")["result"]["completed"]
+        before = raw_call(addr, "status")["result"]["completed"]
         for i in range(2):
-            assert raw_call(address(srv), "execute", rollout_id=f"c:{i}", params=expert().tolist(), seed=i,
+            srv.backend.set_measured(SafetyChecker().check_rollout(expert(), 0.5).q[0])  # at the start pose
+            assert raw_call(addr, "execute", rollout_id=f"c:{i}", params=expert().tolist(), seed=i,
                             time_limit=0.5)["status"] == "ok"
-        assert raw_call(address(srv), "status")["result"]["completed"] == before + 2
+        assert raw_call(addr, "status")["result"]["completed"] == before + 2
     finally:
         srv.stop()
+
+
+def test_no_import_circle_between_backends_and_tracking():
+    import ast
+
+    for mod, other in (("tracking", "backends"), ("protocol", "server"), ("transport", "service"),
+                       ("service", "executor")):
+        tree = ast.parse((ROOT / "envs" / "hardware" / f"{mod}.py").read_text())
+        names = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module] + \
+                [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert not [n for n in names if n.endswith(f"hardware.{other}")], (mod, other)
 
 
 # ----------------------------------------------------------------------------- 5. keys, validation latency
