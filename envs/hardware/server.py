@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 import uuid
 
 import numpy as np
@@ -90,7 +91,6 @@ class WamServer:
         self.store.event("refused_client", None, client_key=key)
 
     def _liveness(self) -> list[str]:
-        import time
         out = []
         stalled = time.monotonic() - self.transport.last_loop
         if stalled > self.executor.wd.timeout:
@@ -105,7 +105,7 @@ class WamServer:
             q = self.backend.last_joints().tolist()
         except Exception:  # noqa: BLE001
             q = None
-        return {"v": P.PROTOCOL_VERSION, "seq": seq, "time": __import__("time").time(), "server_id": self.server_id,
+        return {"v": P.PROTOCOL_VERSION, "seq": seq, "time": time.time(), "server_id": self.server_id,
                 "q": q, **self.service.state(), **self.backend.info(),
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "watchdog_timeout": self.executor.wd.timeout}
