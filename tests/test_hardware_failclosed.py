@@ -306,6 +306,22 @@ def test_a_worker_that_misses_its_deadline_has_the_arm_stopped(tmp_path):
         srv.stop()
 
 
+def test_the_worker_deadline_covers_the_motion_and_the_wait_for_the_release(tmp_path):
+    from envs.hardware.backends import WamBackend
+    from envs.hardware.tracking import ReplaySource
+    from test_hardware import PerfectTracker
+    from test_hardware_common import DATA
+
+    wam = WamBackend(PerfectTracker(), ReplaySource(DATA / "ok.jsonl"), task_cfg=task_config(time_limit=10.0),
+                     release_timeout=30.0)
+    srv = WamServer(wam, SafetyChecker(), tmp_path / "a", bind="tcp://127.0.0.1:*", pub_bind=None)
+    assert srv.executor.budget(10.0, rollout=True) == 10.0 + 30.0 + 5.0  # the release may take 30 s
+    assert srv.executor.budget(2.0, rollout=False) == 2.0 + 5.0  # a move waits for nothing
+    fast = WamServer(SimBackend(task_cfg=task_config(time_limit=10.0)), SafetyChecker(), tmp_path / "b",
+                     bind="tcp://127.0.0.1:*", pub_bind=None, watchdog=WatchdogConfig(worker_grace=1.0))
+    assert fast.executor.budget(10.0, rollout=True) == 11.0  # the fast twin: at least real time
+
+
 def test_a_lost_link_to_the_executing_client_stops_the_arm(tmp_path):
     be = SimBackend(task_cfg=task_config(noise="default", time_limit=4.0), realtime_factor=1.0)
     srv = WamServer(be, SafetyChecker(), tmp_path / "store", bind="tcp://127.0.0.1:*", pub_bind=None,

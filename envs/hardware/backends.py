@@ -130,6 +130,7 @@ class StopSignal:
 class Backend:
     name = "base"
     pace = 1.0  # wall seconds per trajectory second (the executor's deadline); the sim twin: its realtime_factor
+    start_wait = 0.0  # s a rollout may wait before the arm moves (the WAM: the release), also in the deadline
 
     def stop(self, reason: str) -> None:
         """Stop the arm now and hold it; the running move or rollout raises Aborted. Held until
@@ -509,6 +510,7 @@ class WamBackend(Backend):
         if release_timeout is not None and not release_timeout > 0:
             raise ValueError(f"backend.release_timeout must be > 0 s or null, got {release_timeout}")
         self.release_timeout, self.release_drop = release_timeout, float(release_drop)
+        self.start_wait = float(release_timeout or 0.0)
 
     def info(self) -> dict:
         return {"backend": self.name, "executions": self.executions, "moves": self.moves,

@@ -148,10 +148,16 @@ class Executor:
         except Exception:  # noqa: BLE001 - stopping must never raise past here
             log.error("backend.stop(%r) failed: %s", reason, traceback.format_exc())
 
-    def _motion(self, fn, seconds: float):
+    def budget(self, seconds: float, rollout: bool) -> float:
+        """Wall seconds a motion of `seconds` trajectory time may take before the worker counts as stuck:
+        duration x pace (at least 1) + worker_grace, + the wait for the release before a rollout."""
+        wait = float(getattr(self.backend, "start_wait", 0.0) or 0.0) if rollout else 0.0
+        return seconds * max(1.0, float(self.backend.pace)) + wait + self.wd.worker_grace
+
+    def _motion(self, fn, seconds: float, rollout: bool = False):
         """Run one motion of `seconds` trajectory time with the watchdog armed."""
         self._trip = None
-        self._deadline = time.monotonic() + seconds * max(1.0, float(self.backend.pace)) + self.wd.worker_grace
+        self._deadline = time.monotonic() + self.budget(seconds, rollout)
         self.backend.watchdog_arm(self.wd.timeout)
         self._armed = True
         try:
@@ -220,7 +226,8 @@ class Executor:
         self.set_state("executing", rid)
         t_wall = time.time()
         try:
-            meas = self._motion(lambda: self.backend.execute(traj, seed, tl, self.abort), traj.n_steps * traj.dt)
+            meas = self._motion(lambda: self.backend.execute(traj, seed, tl, self.abort), traj.n_steps * traj.dt,
+                                rollout=True)
         except ReleaseNotDetected as e:
             # nothing moved: a corrupted attempt with no measurement, repeated by the client
             empty = {"t": np.zeros(0), "pos": np.zeros((0, 2, 3)), "valid": np.zeros((0, 2), bool),
