@@ -120,9 +120,7 @@ def control_times(first_step: int, n: int, dt: float, substeps: int) -> np.ndarr
     first_step + n - 1: the start of each step's control tick (a zero-order hold of the
     set-point over the `substeps` physics steps of a control step; substeps 1: t = k dt)."""
     k = first_step + np.arange(n)
-    if substeps == 1:
-        return k * dt
-    return (k // substeps) * substeps * dt
+    return (k // substeps) * (dt * substeps)  # tick index x control period (substeps 1: k dt)
 
 
 # ----------------------------------------------------------------------------- the reward

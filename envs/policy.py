@@ -260,9 +260,9 @@ def control_sequence(theta, n_steps: int, dt: float, cfg: PolicyConfig = PolicyC
     """The MuJoCo control sequence [n_steps, 8] = (q_ref, qd_ref) of physics steps of `dt`, and the clips.
 
     The control applied during step k (from t_k to t_k + dt) is the reference at the start of
-    its control tick, (k // substeps) * substeps * dt (substeps 1: at t_k).
+    its control tick, (k // substeps) * (dt * substeps) (substeps 1: at t_k).
     """
     vp = to_viapoints(theta, cfg, warn=warn)
     k = np.arange(n_steps)
-    q, qd = reference(vp, k * dt if substeps == 1 else (k // substeps) * substeps * dt)
+    q, qd = reference(vp, (k // substeps) * (dt * substeps))
     return np.concatenate([q, qd], axis=1), vp.clipped

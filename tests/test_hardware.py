@@ -3,6 +3,7 @@ tracking and the WAM seam. Faults, security and fuzzing: tests/test_hardware_fau
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import threading
@@ -570,3 +571,22 @@ def test_sim_backend_carries_the_warm_start_across_chunks_like_the_simulator():
     ref = sim.rollout(expert()[None], seeds=[3], record=True, early_stop=False)
     np.testing.assert_array_equal(np.asarray(out["logs"]["q"]), ref.state[0][:, 1 + sim.ix.arm_qpos])
     assert out["metrics"]["sim_duration"] == ref.duration[0]
+
+
+def test_the_twin_holds_each_2ms_tick_over_the_substeps_like_the_simulator():
+    """physics v1 (1 ms steps, 2 per control tick): the checked trajectory is sampled at the
+    WAM's 2 ms tick, the twin holds each tick over two physics steps, and its rollout is the
+    simulator's, state for state."""
+    from envs.config import physics_configs
+    from envs.simulate import Simulator
+
+    model, task = physics_configs("v1")
+    task = dataclasses.replace(task, noise=task_config(noise="default").noise, time_limit=1.2)
+    traj = SafetyChecker(model_cfg=model).check_rollout(expert(), 1.2)
+    assert traj.dt == 0.002 and traj.n_steps == 600
+    out = SimBackend(model, task, chunk_seconds=0.05).execute(traj, 5, 1.2, early_stop=False)
+    sim = Simulator(model, task, num_threads=1)
+    ref = sim.rollout(expert()[None], seeds=[5], record=True, early_stop=False)
+    np.testing.assert_array_equal(np.asarray(out["logs"]["q"]), sim.ix.state.arm_positions(ref.state[0]))
+    assert out["metrics"]["sim_duration"] == ref.duration[0]
+    assert out["metrics"]["catches"] == ref.catches[0]

@@ -28,16 +28,14 @@ import time
 
 import mujoco
 import numpy as np
-from mujoco import rollout as mj_rollout
 
 from envs.config import ModelConfig, TaskConfig
 from envs.hardware.safety import CheckedTrajectory
 from envs.hardware.tracking import N_BALLS, FrameSource, Track, subsample
 from envs.model import Indices, build_model
 from envs.policy import PolicyConfig
-from envs.simulate import STATE_SPEC, MetricAccumulator, initial_state
-
-G = 9.81
+from envs.physics_loop import (ChunkRunner, MetricAccumulator, RolloutCursor, count_catches, initial_in_funnel,
+                               initial_state, noise_seed)
 INJECTABLE = ("mocap_lost", "release_not_detected", "ball_count")
 
 
@@ -223,6 +221,7 @@ class SimBackend(Backend):
         self.chunk_steps = max(1, int(round(chunk_seconds / self.dt)))
         self._data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
+        self._runner = ChunkRunner(self.model, self.chunk_steps)  # the simulator's chunk runner
         q0 = self.policy_cfg.stroke_q0 if initial_q is None else initial_q
         self.q = np.asarray(q0, dtype=np.float64).copy()
         self.executions = 0  # rollouts run (the twin's arm moved)
@@ -332,49 +331,34 @@ class SimBackend(Backend):
         if traj.kind != "rollout":
             raise ValueError("execute() takes a checked rollout trajectory")
         abort = self._signal(abort)
-        model, ix, dt = self.model, self.ix, self.dt
-        noisy = not self.task_cfg.noise.is_zero
+        model, ix, dt, lay = self.model, self.ix, self.dt, self.ix.state
+        sub = self.model_cfg.physics.substeps
+        if abs(traj.dt - dt * sub) > 1e-12:
+            raise ValueError(f"the trajectory's tick {traj.dt} s is not this model's control period {dt * sub} s")
         state = initial_state(model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg,
-                              None if (seed is None or not noisy) else int(seed))
-        n_steps = traj.n_steps
-        thr = self.task_cfg.reward_threshold
-        qz = [1 + adr + 2 for adr in ix.ball_qpos]
-        nq = model.nq
+                              noise_seed(self.task_cfg, seed))
+        n_steps = traj.n_steps * sub  # physics steps: each control tick held over `sub` of them
+        cursor = RolloutCursor(state, model.nv, n_steps, self.task_cfg.reward_threshold, lay, early_stop)
         acc = MetricAccumulator(1, ix, self.model_cfg, self.task_cfg)
         q_log, qd_log, tau_log, ball_log = [], [], [], []
-        end = -1
-        start = 0
         t_wall0 = time.monotonic()
         with self._lock:
             self.executions += 1
-        warm = np.zeros((1, model.nv))  # the solver's warm start, carried from chunk to chunk
-        while start < n_steps:
-            m = min(self.chunk_steps, n_steps - start)
-            ctrl = np.asarray(traj.ctrl[start:start + m])[None]
-            st, sd = mj_rollout.rollout(model, self._data, state[None], ctrl, nstep=m, initial_warmstart=warm)
-            warm = self._data.qacc_warmstart.copy()[None]
-            s0, d0 = st[0], sd[0]
-            q_log.append(s0[:, 1 + ix.arm_qpos])
-            qd_log.append(s0[:, 1 + nq + ix.arm_qvel])
-            tau_log.append(d0[:, ix.s_tau])
+        while cursor.going_on:
+            m = min(self.chunk_steps, n_steps - cursor.start)
+            ticks = np.arange(cursor.start, cursor.start + m) // sub
+            ch = cursor.advance(self._runner, self._data, np.asarray(traj.ctrl)[ticks][None])
+            q_log.append(lay.arm_positions(ch.states).copy())
+            qd_log.append(lay.arm_velocities(ch.states).copy())
+            tau_log.append(ch.sensordata[:, ix.s_tau].copy())
             # ball positions from the state after each step (sensors are evaluated before it)
-            ball_log.append(np.stack([s0[:, 1 + adr:1 + adr + 3] for adr in ix.ball_qpos], axis=1))
-            low = (st[0, :, qz[0]] < thr) | (st[0, :, qz[1]] < thr)
-            failed = bool(low.any())
-            first = int(low.argmax()) if failed else m
-            valid = (np.arange(m) < min(first + 1, m))[None]
-            acc.update(np.array([0]), sd, valid)
-            state = st[0, -1].copy()
+            ball_log.append(lay.ball_positions(ch.states).copy())
+            acc.update(np.array([0]), ch.sensordata[None], (np.arange(m) < ch.counted)[None])
             with self._lock:
-                self.q = np.array(st[0, -1][1 + ix.arm_qpos])
-            start += m
-            self._pace(t_wall0, start * dt, abort)
-            if failed and end < 0:
-                end = start - m + first
-                if early_stop:
-                    break
+                self.q = lay.arm_positions(ch.states[-1]).copy()
+            self._pace(t_wall0, cursor.start * dt, abort)
+        k_end = cursor.steps_juggled()
         steps = sum(len(x) for x in q_log)
-        k_end = end if end >= 0 else n_steps
         t = (np.arange(steps) + 1) * dt  # the time after each step: the mocap timestamps
         balls = np.concatenate(ball_log)
         mocap = Track(t, balls, np.ones((steps, N_BALLS), bool), np.arange(steps))
@@ -389,6 +373,9 @@ class SimBackend(Backend):
         if self.mocap_rate:
             out["mocap_subsampled"] = subsample(mocap, self.mocap_rate).to_dict()
         return out
+
+    def close(self) -> None:
+        self._runner.close()
 
     def _inject_faults(self, seed, mocap: Track) -> None:
         for item in self.inject:
@@ -610,23 +597,18 @@ def metrics_from_logs(logs: dict, track: Track, model, ix: Indices, data, model_
         mujoco.mj_kinematics(model, data)
         funnel[k] = data.site_xpos[ix.funnel_site]
     dt = float(np.median(np.diff(t))) if n > 1 else float(model.opt.timestep)
-    acc = np.zeros(1) if n < 3 else np.linalg.norm(np.diff(funnel, 2, axis=0), axis=1) / dt**2 / G
+    g = abs(model_cfg.physics.gravity)
+    acc = np.zeros(1) if n < 3 else np.linalg.norm(np.diff(funnel, 2, axis=0), axis=1) / dt**2 / g
     lim = np.asarray(model_cfg.controller.torque_limit)
     at_lim = (np.abs(tau) >= lim * (1 - 1e-9)).any(axis=1) if n else np.zeros(0, bool)
     catches = 0
     if n and track.t.size:
         idx = np.clip(np.searchsorted(t, track.t), 0, n - 1)
-        for b in range(N_BALLS):
-            state = 1 if b == 0 else -1
-            for k in range(track.t.size):
-                if not track.valid[k, b]:
-                    continue
-                d = np.linalg.norm(track.pos[k, b] - funnel[idx[k]])
-                if d < task_cfg.catch_distance and state == -1:
-                    catches += 1
-                    state = 1
-                elif d > task_cfg.catch_leave_distance:
-                    state = -1
+        # the simulator's catch counter over the mocap frames (untracked frames change nothing)
+        dist = np.linalg.norm(track.pos - funnel[idx][:, None, :], axis=2).T  # [balls, frames]
+        caught, _ = count_catches(dist, track.valid.T, initial_in_funnel(1)[0],
+                                  task_cfg.catch_distance, task_cfg.catch_leave_distance)
+        catches = int(caught.sum())
     return {"catches": int(catches), "peak_acc_g": float(acc.max()),
             "torque_limit_fraction": float(at_lim.mean()) if n else 0.0}
 

@@ -258,7 +258,9 @@ class SafetyChecker:
         self.policy_cfg = policy_cfg or PolicyConfig()
         self.model = build_model(self.model_cfg)
         self.ix = Indices(self.model)
-        self.dt = float(self.model.opt.timestep)
+        # trajectories are sampled at the controller's tick (the WAM's 500 Hz), not at the
+        # physics step: the twin holds each tick over physics.substeps steps, as the simulator
+        self.dt = float(self.model_cfg.physics.control_timestep)
         self._data = mujoco.MjData(self.model)
         limit = self.cfg.torque_limit or ControllerConfig().torque_limit
         if self.cfg.torque_limit is None:
