@@ -16,8 +16,8 @@
 - Every learner has a config dataclass that validates itself in __post_init__ (so Hydra
   structured configs are checked too): `algos.config_class(name)`; `algos.make` also rejects
   unknown keys with a ConfigError (a TypeError and a ValueError) that lists the allowed ones.
-- Step-based learners (PPO) register with `algos.register_stepwise(name, Config, runner="m:f")`
-  and are run by benchmark.train through that runner.
+- Step-based learners (PPO) register with `algos.register_stepwise(name, Config, trainer="m:Class")`
+  (a benchmark.contract.Trainer) and run in benchmark.train's one loop like the episodic ones.
 - Your own learner: subclass EpisodicLearner in any module, implement `_ask`, `_tell` and
   `mean`, list the state attributes, and decorate it with `@algos.register("name", Config)`.
 """

@@ -51,7 +51,7 @@ class PPOConfig:
     `num_envs * steps_per_env` frames, i.e. updates * num_envs * steps_per_env / control_hz
     seconds of simulated experience."""
 
-    # --- the env (read by benchmark.train_ppo; the learner itself sees specs only)
+    # --- the env (read by benchmark.ppo_trainer; the learner itself sees specs only)
     mode: str = "residual"  # 'residual' around `reference`, or 'absolute' joint targets
     reference: str = "expert_init"  # residual mode's reference: 'expert_init' (the episodic learners' start) or 'hand_tuned'
     residual_scale: float = 0.05  # rad of joint target per unit action (residual mode)
@@ -72,7 +72,6 @@ class PPOConfig:
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     init_std: float = 0.1  # initial action std (action units; x residual_scale rad in residual mode)
     min_std: float = 1e-3
-    eval_every: int = 5  # evaluate the deterministic policy (eval_rollouts episodes) every k updates
     seed: int = 0  # set by the runner's seed
 
     def __post_init__(self):
@@ -83,7 +82,7 @@ class PPOConfig:
                "residual_scale", self.residual_scale, "(0, 1] rad")
         _check(isinstance(self.control_hz, int) and self.control_hz >= 1 and 500 % self.control_hz == 0,
                "control_hz", self.control_hz, "a positive integer dividing 500")
-        for name in ("num_envs", "steps_per_env", "epochs", "minibatch_size", "eval_every"):
+        for name in ("num_envs", "steps_per_env", "epochs", "minibatch_size"):
             v = getattr(self, name)
             _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, v, "an integer >= 1")
         _check(self.num_threads is None or (isinstance(self.num_threads, int) and self.num_threads >= 1),
@@ -219,4 +218,4 @@ class PPOAgent:
         self.optim.load_state_dict(state["optim"])
 
 
-register_stepwise("ppo", PPOConfig, runner="benchmark.train_ppo:run")
+register_stepwise("ppo", PPOConfig, trainer="benchmark.ppo_trainer:PPOTrainer")

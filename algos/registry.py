@@ -1,10 +1,11 @@
 """Learners by name.
 
 Episodic (ask/tell) learners: `@register(name, Config)` on a class, `make(name, x0, sigma0, **config)`
-to build one. Step-based learners (PPO) that run their own loop: `register_stepwise(name, Config,
-runner="module:function")`; benchmark.train validates the config the same way and then calls
-`runner(cfg, run_dir, log) -> summary dict`. The runner is a string so that algos never imports
-benchmark (ARCHITECTURE.md: algos sees vectors and returns only).
+to build one. Step-based learners (PPO): `register_stepwise(name, Config, trainer="module:Class")`, where the
+class implements benchmark.contract.Trainer (learn one update, evaluate, state_dict); benchmark.train
+validates the config the same way and runs it in the same loop as the episodic learners. The
+trainer is a string so that algos never imports benchmark (ARCHITECTURE.md: algos sees vectors
+and returns only).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from algos.validation import ConfigError
 #: name -> (learner class, config dataclass)
 REGISTRY: dict[str, tuple[type[EpisodicLearner], type]] = {}
 
-#: name -> (config dataclass, "module:function" of its runner), for step-based learners
+#: name -> (config dataclass, "module:Class" of its benchmark.contract.Trainer), for step-based learners
 REGISTRY_STEPWISE: dict[str, tuple[type, str]] = {}
 
 L = TypeVar("L", bound=type[EpisodicLearner])
@@ -55,25 +56,25 @@ def register(name: str, config_cls: type) -> Callable[[L], L]:
     return decorator
 
 
-def register_stepwise(name: str, config_cls: type, runner: str) -> None:
-    """Register a step-based learner: its config dataclass and its runner "module:function".
+def register_stepwise(name: str, config_cls: type, trainer: str) -> None:
+    """Register a step-based learner: its config dataclass and its Trainer class "module:Class".
 
     benchmark.train builds `config_cls(**cfg.algo)` (same checks as episodic configs: unknown keys
-    and out-of-range values fail at once) and then calls `runner(cfg, run_dir, log)`.
+    and out-of-range values fail at once) and then runs `Class(run)` in its one loop.
     """
     if not isinstance(name, str) or not name:
         raise ValueError(f"learner name must be a non-empty string (got {name!r})")
     if not (isinstance(config_cls, type) and dataclasses.is_dataclass(config_cls)):
         raise TypeError(f"config_cls for learner {name!r} must be a @dataclass class (got {config_cls!r})")
-    if not (isinstance(runner, str) and runner.count(":") == 1 and all(runner.split(":"))):
-        raise ValueError(f"runner for learner {name!r} must be a 'module:function' string (got {runner!r})")
+    if not (isinstance(trainer, str) and trainer.count(":") == 1 and all(trainer.split(":"))):
+        raise ValueError(f"trainer for learner {name!r} must be a 'module:Class' string (got {trainer!r})")
     if name in REGISTRY:
         raise ValueError(f"learner name {name!r} is already registered as an episodic learner")
     old = REGISTRY_STEPWISE.get(name)
     if old is not None and (old[0].__module__, old[0].__qualname__, old[1]) != (
-            config_cls.__module__, config_cls.__qualname__, runner):
+            config_cls.__module__, config_cls.__qualname__, trainer):
         raise ValueError(f"step-based learner {name!r} is already registered with {old}")
-    REGISTRY_STEPWISE[name] = (config_cls, runner)
+    REGISTRY_STEPWISE[name] = (config_cls, trainer)
 
 
 def is_stepwise(name: str) -> bool:

@@ -14,8 +14,10 @@ from envs.policies import POLICIES, named
 
 
 def machine() -> dict:
-    """What a figure was measured on."""
-    cpu = platform.processor() or ""
+    """What a result was measured on (every command's JSON has this one record)."""
+    import mujoco
+
+    cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -23,10 +25,39 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    import mujoco
-
     return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
+            "cpus_usable": len(os.sched_getaffinity(0)),
+            "load_average_at_start": list(os.getloadavg()),  # other processes share the CPUs
             "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
+
+
+def envs_sha256() -> str:
+    """sha256 of the simulation's code and data: envs/*.py and envs/*.json (envs/hardware, the
+    real-robot adapter, does not enter a simulated run)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1] / "envs"
+    digest = hashlib.sha256()
+    for path in sorted(root.glob("*.py")) + sorted(root.glob("*.json")):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def code_version() -> dict:
+    """The commit, uncommitted changes in envs/ algos/ benchmark/, and envs_sha256()."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"commit": git("rev-parse", "HEAD"),
+            "uncommitted_changes": git("status", "--porcelain", "--", "envs", "algos", "benchmark").splitlines(),
+            "envs_sha256": envs_sha256()}
 
 
 def load_params(path: str | os.PathLike) -> np.ndarray:

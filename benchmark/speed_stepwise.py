@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import numpy as np
 import torch
 from mujoco import rollout as mj_rollout
 
+from benchmark.common import machine
 from envs.simulate import default_num_threads
 from envs.stepwise import JugglingStepEnv
 
@@ -93,13 +92,6 @@ def measure(batch: int = 32, control_hz: int = 50, num_threads: int | None = Non
         "env_wall_seconds": env_wall, "raw_wall_seconds": raw_wall,
         "target_ratio": 0.5,
     }
-
-
-def machine() -> dict:
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "cpus_available": default_num_threads(),
-            "load_average_at_start": list(os.getloadavg()),  # other processes share the CPUs
-            "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
 
 
 def main(argv=None) -> dict:

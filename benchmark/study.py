@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import shutil
 import statistics
@@ -40,6 +38,7 @@ from typing import Any
 from hydra import compose, initialize_config_dir
 
 from benchmark import train
+from benchmark.common import code_version, machine
 from benchmark.runlog import to_jsonable
 
 
@@ -56,38 +55,6 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or any(s < 0 for s in seeds):
         raise argparse.ArgumentTypeError(f"--seeds must list ints >= 0 like 0-9 or 0,2,5 (got {text!r})")
     return seeds
-
-
-def machine() -> dict[str, Any]:
-    import mujoco
-    import torch
-
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
-            "python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
-            "load_average_at_start": list(os.getloadavg())}
-
-
-def code_version() -> dict[str, Any]:
-    """The commit, uncommitted changes in envs/ algos/ benchmark/, and a hash of the simulation's files."""
-    import hashlib
-    import subprocess
-
-    repo = Path(__file__).resolve().parents[1]
-
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=30).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    digest = hashlib.sha256()
-    # the simulation's code and data (envs/hardware, the real-robot adapter, does not enter a sim run)
-    for path in sorted((repo / "envs").glob("*.py")) + sorted((repo / "envs").glob("*.json")):
-        digest.update(path.read_bytes())
-    return {"commit": git("rev-parse", "HEAD"),
-            "uncommitted_changes": git("status", "--porcelain", "--", "envs", "algos", "benchmark").splitlines(),
-            "envs_sha256": digest.hexdigest()}
 
 
 def _median(values: list[float]) -> float | None:

@@ -1,39 +1,33 @@
 """Train a learner on the juggling benchmark: `python -m benchmark.train algo=ereps seed=0`.
 
-The thesis protocol ([thesis] 6.1/6.2, configs/train.yaml): from `envs.policies.expert_init()`
-with a per-parameter initial std, `updates` (20) updates of `rollouts_per_update` (25) rollouts
-each, every rollout cut at env.time_limit (10 s); after every update the learner's mean policy is
-evaluated `eval_rollouts` (10) times on fresh seeds. Evaluations are measurements, not learning
-data: they are not told to the learner and not counted in rollouts_used. `eval_every: k`
-evaluates only after update 0, every k-th update and the last (on the robot the evaluations of
-every update cost ~40 % more robot time); first_success_update is then the first evaluated update
-that succeeded, and summary.json lists `evaluated_updates`.
+Every learner, episodic (ask/tell: ereps, cmaes, sepcmaes, random, plug-ins) or step-based (ppo),
+runs through the one loop of `run_training` (benchmark/contract.py: the Trainer interface and
+the TrainSummary every run writes). The thesis protocol ([thesis] 6.1/6.2, configs/train.yaml):
+from `envs.policies.expert_init()` with a per-parameter initial std, `updates` (20) updates of
+`rollouts_per_update` (25) rollouts each, every rollout cut at env.time_limit (10 s); after
+update 0 (the initial policy), every `eval_every`-th update and the last, the learner's current
+policy is evaluated `eval_rollouts` (10) times on fresh seeds. Evaluations are measurements, not
+learning data: they are not told to the learner and not counted in rollouts_used.
+first_success_update is the first evaluated update whose evaluations all reached the time limit.
 
 Run directory (`hydra.run.dir`, see benchmark/runlog.py): rollouts.jsonl (one line per learning
-rollout: update, index, theta as executed, duration, catches, seed, clipped, wall_time),
-TensorBoard scalars per update, checkpoints/ (one per update: learner state + counters + history),
-summary.json (algo, seed, rollouts_used, first_success_update, final_mean_duration,
-experience_seconds, ...) and timing.json (wall clock, kept apart so that summary.json is
-reproducible).
+rollout), TensorBoard scalars per update, checkpoints/ (one per update: trainer state + counters +
+evaluation history + config fingerprint), summary.json (benchmark.contract.TrainSummary),
+timing.json (wall clock, kept apart so that summary.json is reproducible) and code.json (the
+commit and the hash of the simulation's files, benchmark.common.code_version()).
 
-Seeds are a function of (run seed, update, index) only: learning rollout i of update u
-(u = 1..updates) uses `(seed * 10000 + u) * 1000 + i`; evaluation j after update u (u = 0 is the
-initial mean) uses the same base + 500 + j. The learner draws from its own generator seeded with
-`seed`. So `resume=true` (same hydra.run.dir) continues from the last checkpoint and ends with the
-same rollouts.jsonl (up to wall_time) and the same summary.json as an uninterrupted run.
+Seeds are a function of (run seed, update, index) only (benchmark/seeds.py), and the learner
+draws from its own generator seeded with `seed`. So `resume=true` (same hydra.run.dir) continues
+from the last checkpoint, after checking that the config is the checkpointed run's, and ends with
+the same rollouts.jsonl (up to wall_time) and the same summary.json as an uninterrupted run.
 
-Samples outside envs.policy's parameter box (LOWER, UPPER) are handled by `out_of_bounds`:
-"clip" (default) executes the projection onto the box, logs the executed theta with clipped=true
-and tells the learner the sample it asked for with the return of its projection (pycma requires
-its own samples back; for eREPS this keeps the update a fit to its own search distribution);
-"error" stops the run with the env's message naming the batch index and the parameter.
-
-Config errors (a typo'd key, an out-of-range value) fail before any rollout: top-level keys are
-checked against `TrainConfig`, the algo group against the learner's config dataclass, the noise
-group against envs.config.NoiseConfig, and the env group by the env class's signature.
-
-Step-based learners registered with `algos.register_stepwise` are handed over to their runner
-`run(cfg, run_dir, log) -> summary dict`; summary.json is written from what it returns.
+Keys left null take the learner kind's defaults (the episodic learners: the thesis protocol,
+benchmark.trainers.EpisodicTrainer.defaults); a key a learner kind cannot honour
+(Trainer.unsupported: for ppo rollouts_per_update, init.*, out_of_bounds) is refused, naming it.
+Config errors (a typo'd key, an out-of-range value) fail before any rollout: Hydra checks keys
+and types against the dataclasses registered in its ConfigStore (`register_configs`: TrainConfig,
+every registered learner's config), the runner checks ranges, the noise group against
+envs.config.NoiseConfig, and the env group by the env class's signature.
 """
 
 from __future__ import annotations
@@ -44,31 +38,26 @@ import inspect
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, get_type_hints
 
 import hydra
 import numpy as np
-import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 import algos
+from benchmark.contract import RunSpec, TrainConfigError, Trainer, TrainSummary
 from benchmark.runlog import RunLog
+from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (re-exported)
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
-# tests: a simulated kill (os._exit) right after this update's checkpoint, or in the middle of the
-# update (its rollouts logged, no checkpoint yet)
+# tests: a simulated kill (os._exit) right after this update's checkpoint
 CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"
-CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
-SUMMARY_KEYS = ("algo", "seed", "rollouts_used", "first_success_update", "final_mean_duration",
-                "experience_seconds")
 _MAX_UPDATES = 9999
-_MAX_BATCH = 500
-
-
-class TrainConfigError(ValueError):
-    """The run config is wrong; the message names the key and what it allows."""
+GROUPS = ("algo", "env", "noise")
+RUN_SET = ("seed", "popsize")  # learner config fields the run sets (seed, rollouts_per_update)
 
 
 # --- the config -----------------------------------------------------------------------------
@@ -76,29 +65,64 @@ class TrainConfigError(ValueError):
 
 @dataclass
 class InitConfig:
-    policy: str = "expert_init"
-    std_rad: float = 0.005
-    std_s: float = 0.005
-    std: Optional[list] = None
+    """The episodic learners' initial search distribution (null: the learner kind's default)."""
+
+    policy: Optional[str] = None  # expert_init | hand_tuned (envs.policies); null: expert_init
+    std_rad: Optional[float] = None  # initial std of the joint angles (rad); null: 0.005
+    std_s: Optional[float] = None  # initial std of the via-point times (s); null: 0.005
+    std: Optional[list[float]] = None  # or 21 stds (overrides std_rad / std_s)
 
 
 @dataclass
 class TrainConfig:
     """Top-level keys of configs/train.yaml (the algo, env and noise groups are checked apart)."""
 
-    seed: int = 0
-    rollouts_per_update: int = 25
-    updates: int = 20
-    eval_rollouts: int = 10
-    eval_every: int = 1
-    init: InitConfig = dataclasses.field(default_factory=InitConfig)
-    out_of_bounds: str = "clip"
-    resume: bool = False
-    keep_checkpoints: Optional[int] = None
-    progress: bool = True
+    seed: int = 0  # run seed: learner seed, and rollout seeds = f(seed, update, index)
+    rollouts_per_update: Optional[int] = None  # N per update; null: 25 ([thesis]) for episodic learners
+    updates: int = 20  # [thesis] 20 episodes
+    eval_rollouts: int = 10  # evaluations of the current policy per evaluated update
+    eval_every: int = 1  # k: evaluate after update 0, every k-th update and the last only
+    init: InitConfig = field(default_factory=InitConfig)
+    out_of_bounds: Optional[str] = None  # clip | error (samples outside the box); null: clip
+    resume: bool = False  # continue the run in hydra.run.dir from its last checkpoint
+    keep_checkpoints: Optional[int] = None  # null: keep one checkpoint per update; k: only the last k
+    progress: bool = True  # tqdm progress bar
 
 
-GROUPS = ("algo", "env", "noise")
+@dataclass
+class TrainNode(TrainConfig):
+    """The ConfigStore schema of configs/train.yaml: TrainConfig plus its groups."""
+
+    algo: Any = None
+    env: Any = None
+    noise: Any = None
+
+
+def algo_node(name: str) -> type:
+    """A learner's ConfigStore schema: its config dataclass's fields minus those the run sets,
+    plus `name` (and `module`, a plug-in's module)."""
+    cls = algos.config_class(name)
+    hints = get_type_hints(cls)
+    fields = [("name", str, field(default=name)), ("module", Optional[str], field(default=None))]
+    for f in dataclasses.fields(cls):
+        if f.name in RUN_SET or not f.init:
+            continue
+        default = field(default_factory=f.default_factory) if f.default_factory is not dataclasses.MISSING \
+            else field(default=f.default)
+        fields.append((f.name, hints[f.name], default))
+    return dataclasses.make_dataclass(f"{cls.__name__}Node", fields)
+
+
+def register_configs() -> None:
+    """Hydra's ConfigStore: `train_schema` (configs/train.yaml's defaults list names it) and
+    `algo/schema_<name>` for every registered learner (named by configs/algo/<name>.yaml)."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainNode)
+    for name in algos.registered_names():
+        cs.store(group="algo", name=f"schema_{name}", node=algo_node(name))
+
+
+register_configs()
 
 
 def _int_in(name: str, value: Any, lo: int, hi: int | None = None, allow_none: bool = False) -> Optional[int]:
@@ -117,9 +141,9 @@ def _positive(name: str, value: Any) -> float:
     return float(value)
 
 
-def check_train_config(cfg: DictConfig) -> TrainConfig:
-    """The top-level keys as a TrainConfig; unknown keys and bad values raise TrainConfigError."""
-    top = {k: v for k, v in cfg.items() if k not in GROUPS}
+def _top(cfg: DictConfig) -> dict[str, Any]:
+    """The top-level keys as a plain dict; unknown keys raise TrainConfigError."""
+    top = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in GROUPS}
     allowed = [f.name for f in dataclasses.fields(TrainConfig)]
     unknown = sorted(k for k in top if k not in allowed)
     if unknown:
@@ -127,31 +151,42 @@ def check_train_config(cfg: DictConfig) -> TrainConfig:
     for g in GROUPS:
         if g not in cfg:
             raise TrainConfigError(f"config group '{g}' is missing (configs/{g}/*.yaml)")
-    init = top.get("init", {})
-    init = OmegaConf.to_container(init, resolve=True) if isinstance(init, DictConfig) else dict(init or {})
+    init = top.get("init") or {}
     init_allowed = [f.name for f in dataclasses.fields(InitConfig)]
     bad = sorted(k for k in init if k not in init_allowed)
     if bad:
         raise TrainConfigError(f"unknown config key(s) {['init.' + k for k in bad]}; allowed: "
                                f"{['init.' + k for k in init_allowed]}")
-    tc = TrainConfig(**{k: v for k, v in top.items() if k != "init"}, init=InitConfig(**init))
+    return top
+
+
+def _get(top: dict[str, Any], key: str) -> Any:
+    head, _, tail = key.partition(".")
+    return (top.get(head) or {}).get(tail) if tail else top.get(key)
+
+
+def check_train_config(cfg: DictConfig) -> TrainConfig:
+    """The top-level keys as a TrainConfig; unknown keys and bad values raise TrainConfigError."""
+    top = _top(cfg)
+    tc = TrainConfig(**{k: v for k, v in top.items() if k != "init"}, init=InitConfig(**(top.get("init") or {})))
     tc.seed = _int_in("seed", tc.seed, 0, 10**11)
-    tc.rollouts_per_update = _int_in("rollouts_per_update", tc.rollouts_per_update, 2, _MAX_BATCH)
+    tc.rollouts_per_update = _int_in("rollouts_per_update", tc.rollouts_per_update, 2, MAX_BATCH, allow_none=True)
     tc.updates = _int_in("updates", tc.updates, 1, _MAX_UPDATES)
-    tc.eval_rollouts = _int_in("eval_rollouts", tc.eval_rollouts, 1, _MAX_BATCH)
+    tc.eval_rollouts = _int_in("eval_rollouts", tc.eval_rollouts, 1, MAX_BATCH)
     tc.eval_every = _int_in("eval_every", tc.eval_every, 1, _MAX_UPDATES)
     tc.keep_checkpoints = _int_in("keep_checkpoints", tc.keep_checkpoints, 1, allow_none=True)
-    if tc.out_of_bounds not in ("clip", "error"):
+    if tc.out_of_bounds not in (None, "clip", "error"):
         raise TrainConfigError(f"out_of_bounds must be one of ['clip', 'error'] (got {tc.out_of_bounds!r})")
     for name in ("resume", "progress"):
         if not isinstance(getattr(tc, name), bool):
             raise TrainConfigError(f"{name} must be true or false (got {getattr(tc, name)!r})")
     from envs.policies import POLICIES
 
-    if tc.init.policy not in POLICIES:
+    if tc.init.policy is not None and tc.init.policy not in POLICIES:
         raise TrainConfigError(f"init.policy must be one of {sorted(POLICIES)} (got {tc.init.policy!r})")
-    tc.init.std_rad = _positive("init.std_rad", tc.init.std_rad)
-    tc.init.std_s = _positive("init.std_s", tc.init.std_s)
+    for name in ("std_rad", "std_s"):
+        if getattr(tc.init, name) is not None:
+            setattr(tc.init, name, _positive(f"init.{name}", getattr(tc.init, name)))
     if tc.init.std is not None:
         from envs.policy import N_PARAMS
 
@@ -234,198 +269,165 @@ def check_env_config(cfg: DictConfig) -> None:
         _positive("env.time_limit", tl)
 
 
-def rollout_seed(seed: int, update: int, index: int) -> int:
-    """Seed of learning rollout `index` of update `update` (1-based) in run `seed`."""
-    return (seed * 10_000 + update) * 1_000 + index
+def trainer_class(name: str) -> type[Trainer]:
+    """The Trainer of a registered learner: EpisodicTrainer for ask/tell learners, else the
+    step-based learner's own (`algos.register_stepwise(..., trainer="module:Class")`)."""
+    if not algos.is_stepwise(name):
+        from benchmark.trainers import EpisodicTrainer
+
+        return EpisodicTrainer
+    path = algos.REGISTRY_STEPWISE[name][1]
+    module, _, attr = path.partition(":")
+    cls = getattr(importlib.import_module(module), attr)
+    if not (isinstance(cls, type) and issubclass(cls, Trainer)):
+        raise TypeError(f"the trainer {path} of learner {name!r} is not a benchmark.contract.Trainer")
+    return cls
 
 
-def eval_seed(seed: int, update: int) -> int:
-    """First seed of the evaluations after update `update` (0: the initial mean)."""
-    return (seed * 10_000 + update) * 1_000 + _MAX_BATCH
-
-
-def initial_distribution(tc: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """x0 = the named initial policy, sigma0 = per-parameter std (rad for angles, s for times)."""
-    from envs.policies import named
-    from envs.policy import N_PARAMS, TIME_IDX
-
-    x0 = named(tc.init.policy)
-    if tc.init.std is not None:
-        sigma0 = torch.tensor(tc.init.std, dtype=torch.float64)
-    else:
-        sigma0 = torch.full((N_PARAMS,), tc.init.std_rad, dtype=torch.float64)
-        sigma0[list(TIME_IDX)] = tc.init.std_s
-    return x0, sigma0
+def resolve(cfg: DictConfig) -> tuple[DictConfig, type[Trainer]]:
+    """cfg with the learner kind's defaults filled into the keys left null, and its Trainer;
+    a key the kind cannot honour (Trainer.unsupported) raises TrainConfigError naming it."""
+    algo_cfg = cfg.get("algo")
+    if not isinstance(algo_cfg, DictConfig) or "name" not in algo_cfg:
+        raise TrainConfigError("the algo group needs a 'name:' key (configs/algo/<name>.yaml)")
+    load_algo_module(algo_cfg)
+    name = algo_cfg.name
+    if name not in algos.registered_names():
+        raise TrainConfigError(f"algo.name {name!r} is not a registered learner; registered: "
+                               f"{algos.registered_names()} (a plug-in needs algo.module)")
+    cls = trainer_class(name)
+    top = _top(cfg)
+    for key, why in cls.unsupported.items():
+        if _get(top, key) is not None:
+            raise TrainConfigError(f"{key} = {_get(top, key)!r} cannot be honoured by algo={name} ({why}); "
+                                   f"leave {key} unset (null)")
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        for key, value in getattr(cls, "defaults", {}).items():
+            if OmegaConf.select(cfg, key) is None:
+                OmegaConf.update(cfg, key, value, merge=False)
+    return cfg, cls
 
 
 def fingerprint(cfg: DictConfig) -> dict[str, Any]:
-    """The parts of the config that determine the run's results (for resume checks)."""
+    """The parts of the (resolved) config that determine the run's results (for resume checks)."""
     c = OmegaConf.to_container(cfg, resolve=True)
     for k in ("resume", "progress", "keep_checkpoints"):
         c.pop(k, None)
     c.get("env", {}).pop("num_threads", None)  # results do not depend on the thread count
+    if c.get("algo", {}).get("module", "") is None:
+        c["algo"].pop("module")  # the schema's empty plug-in slot
     return c
 
 
-# --- the training loop -----------------------------------------------------------------------
+# --- the training loop: one for every learner ----------------------------------------------
+
+
+def _eval_record(update: int, d: np.ndarray, time_limit: float, state: dict[str, Any]) -> dict[str, Any]:
+    at_cap = time_limit - 1e-9
+    return {"update": update, "rollouts_used": state["rollouts_used"],
+            "experience_seconds": state["experience_seconds"], "mean_duration": float(d.mean()),
+            "min_duration": float(d.min()), "success_fraction": float((d >= at_cap).mean()),
+            "success": bool((d >= at_cap).all())}
 
 
 def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
-    """Run (or resume) one training run into run_dir; returns the summary dict."""
+    """Run (or resume) one training run of any registered learner into run_dir; returns the
+    summary (benchmark.contract.TrainSummary as a dict, also written to summary.json)."""
+    from tqdm import tqdm
+
+    from benchmark.common import code_version
+
     t_start = time.time()
+    cfg, trainer_cls = resolve(cfg)
     tc = check_train_config(cfg)
     name, algo_kwargs = learner_fields(cfg, tc)
     noise = noise_fields(cfg)
     check_env_config(cfg)
+    fp = fingerprint(cfg)
+    run = RunSpec(algo=name, algo_config=algo_kwargs, seed=tc.seed, updates=tc.updates,
+                  eval_rollouts=tc.eval_rollouts, rollouts_per_update=tc.rollouts_per_update,
+                  init=dataclasses.asdict(tc.init), out_of_bounds=tc.out_of_bounds, noise=noise,
+                  env=OmegaConf.to_container(cfg.env, resolve=True))
 
-    if algos.is_stepwise(name) and tc.eval_every != 1:
-        raise TrainConfigError(f"eval_every={tc.eval_every}: the step-based learner {name!r} evaluates "
-                               f"every algo.eval_every updates; set that instead")
-    log = RunLog(run_dir, resume=tc.resume, keep_checkpoints=tc.keep_checkpoints)
-    try:
-        if algos.is_stepwise(name):
-            _, runner = algos.REGISTRY_STEPWISE[name]
-            module, _, func = runner.partition(":")
-            summary = getattr(importlib.import_module(module), func)(cfg, Path(run_dir), log)
-            missing = [k for k in SUMMARY_KEYS if k not in summary]
-            if missing:
-                raise RuntimeError(f"runner {runner} of {name!r} returned a summary without {missing}")
-            log.write_summary(summary)
-            return summary
-        return _episodic(cfg, tc, name, algo_kwargs, noise, log, t_start)
-    finally:
-        log.close()
+    with RunLog(run_dir, resume=tc.resume, keep_checkpoints=tc.keep_checkpoints) as log:
+        trainer = trainer_cls(run)
+        try:
+            state = {"history": [], "rollouts_used": 0, "experience_seconds": 0.0, "wall_seconds": 0.0}
+            start = 1
+            ckpt = log.load_checkpoint() if tc.resume else None
+            if ckpt is not None:
+                done, saved = ckpt
+                if saved.get("fingerprint") != fp:
+                    raise TrainConfigError(f"resume=true: the config differs from the checkpointed run's "
+                                           f"({saved.get('fingerprint')}); resume with the same config")
+                trainer.load_state_dict(saved["trainer"])
+                state = saved["counters"]
+                start = done + 1
+            else:
+                log.write_json("code.json", code_version())
 
-
-def _episodic(cfg: DictConfig, tc: TrainConfig, name: str, algo_kwargs: dict[str, Any],
-              noise: dict[str, float], log: RunLog, t_start: float) -> dict[str, Any]:
-    from tensordict import TensorDict
-    from tqdm import tqdm
-
-    from envs.policy import LOWER, UPPER
-
-    x0, sigma0 = initial_distribution(tc)
-    learner = algos.make(name, x0, sigma0, **algo_kwargs)
-    n = tc.rollouts_per_update
-    if learner.popsize != n:
-        raise TrainConfigError(f"learner {name!r} asks {learner.popsize} samples per update, but "
-                               f"rollouts_per_update is {n}: give its config a popsize field")
-    env = hydra.utils.instantiate(cfg.env, population=n, noise=noise, seed=rollout_seed(tc.seed, 1, 0),
-                                  _convert_="all")  # plain dicts, not DictConfig
-    try:
-        task_cfg = getattr(env, "task_cfg", None)
-        time_limit = float(task_cfg.time_limit if task_cfg is not None else cfg.env.time_limit)
-        at_cap = time_limit - 1e-9
-        lower, upper = torch.as_tensor(LOWER), torch.as_tensor(UPPER)
-
-        state = {"history": [], "experience_seconds": 0.0, "clipped_samples": 0, "wall_seconds": 0.0}
-        start = 1
-        ckpt = log.load_checkpoint() if tc.resume else None
-        if ckpt is not None:
-            done, saved = ckpt
-            if saved["fingerprint"] != fingerprint(cfg):
-                raise TrainConfigError(f"resume=true: the config differs from the checkpointed run's "
-                                       f"({saved['fingerprint']}); resume with the same config")
-            learner.load_state_dict(saved["learner"])
-            state = saved["counters"]
-            start = done + 1
-
-        def evaluate(update: int) -> dict[str, Any]:
-            theta = learner.mean
-            if tc.out_of_bounds == "clip":
-                theta = torch.minimum(torch.maximum(theta, lower), upper)
-            res = env.evaluate(theta, tc.eval_rollouts, seed=eval_seed(tc.seed, update))
-            d = np.asarray(res["duration"], dtype=np.float64).reshape(-1)
-            return {"update": update, "mean_duration": float(d.mean()), "min_duration": float(d.min()),
-                    "success_fraction": float((d >= at_cap).mean()), "success": bool((d >= at_cap).all())}
-
-        def log_eval(ev: dict[str, Any]) -> None:
-            log.scalars(ev["update"], {"eval/mean_policy_duration": ev["mean_duration"],
-                                       "eval/mean_policy_min_duration": ev["min_duration"],
-                                       "eval/mean_policy_success_fraction": ev["success_fraction"],
-                                       "eval/mean_policy_success": float(ev["success"])})
-
-        if start == 1:
-            ev0 = evaluate(0)
-            state["history"].append(ev0)
-            log_eval(ev0)
-
-        bar = tqdm(total=tc.updates, initial=start - 1, desc=f"{name} seed {tc.seed}", unit="update",
-                   disable=not tc.progress, dynamic_ncols=True)
-        for update in range(start, tc.updates + 1):
-            t0 = time.time()
-            asked = learner.ask()
-            executed = torch.minimum(torch.maximum(asked, lower), upper) if tc.out_of_bounds == "clip" else asked
-            clipped = (executed != asked).any(dim=1)
-            env.set_seed(rollout_seed(tc.seed, update, 0))
-            out = env.step(TensorDict({"action": executed.clone()}, batch_size=[n]))["next"]
-            durations = out["duration"].reshape(n).to(torch.float64)
-            catches = out["catches"].reshape(n)
-            seeds = out["seed"].reshape(n)
-            wall = time.time()
-            log.rollouts([{"update": update, "index": i, "theta": executed[i].tolist(),
-                           "duration": float(durations[i]), "catches": int(catches[i]),
-                           "seed": int(seeds[i]), "clipped": bool(clipped[i]),
-                           "wall_time": round(wall, 3)} for i in range(n)])
-            if os.environ.get(CRASH_MID_ENV) == str(update):
-                os._exit(75)
-            learner.tell(asked, durations)
-            state["experience_seconds"] += float(durations.sum())
-            state["clipped_samples"] += int(clipped.sum())
-
-            ev = evaluate(update) if update % tc.eval_every == 0 or update == tc.updates else None
-            if ev is not None:
+            def evaluate(update: int) -> None:
+                ev = _eval_record(update, trainer.evaluate(update), trainer.time_limit, state)
                 state["history"].append(ev)
-            d = durations.numpy()
-            scalars = {"charts/mean_duration": float(d.mean()), "charts/median_duration": float(np.median(d)),
-                       "charts/max_duration": float(d.max()), "charts/fraction_at_limit": float((d >= at_cap).mean()),
-                       "charts/clipped_fraction": float(clipped.double().mean()),
-                       "charts/rollouts_used": update * n, "charts/experience_seconds": state["experience_seconds"]}
-            scalars.update({f"learner/{k}": v for k, v in learner.diagnostics().items()})
-            log.scalars(update, scalars)
-            if ev is not None:
-                log_eval(ev)
-            state["wall_seconds"] += time.time() - t0
-            log.save_checkpoint(update, {"learner": learner.state_dict(), "counters": state,
-                                         "fingerprint": fingerprint(cfg)})
-            bar.update(1)
-            bar.set_postfix(mean=f"{d.mean():.2f}", at_limit=f"{(d >= at_cap).mean():.2f}",
-                            policy=f"{state['history'][-1]['mean_duration']:.2f}")
-            if os.environ.get(CRASH_ENV) == str(update):
-                os._exit(75)  # a simulated kill, right after this update's checkpoint
-        bar.close()
+                log.scalars(update, {"eval/mean_policy_duration": ev["mean_duration"],
+                                     "eval/mean_policy_min_duration": ev["min_duration"],
+                                     "eval/mean_policy_success_fraction": ev["success_fraction"],
+                                     "eval/mean_policy_success": float(ev["success"])})
 
-        history = state["history"]
-        first = next((h["update"] for h in history if h["success"]), None)
-        final = history[-1]
-        summary = {
-            "algo": name, "seed": tc.seed,
-            "rollouts_used": tc.updates * n,
-            "first_success_update": first,
-            "rollouts_to_first_success": None if first is None else first * n,
-            "final_mean_duration": final["mean_duration"],
-            "final_success": final["success"],
-            "final_success_fraction": final["success_fraction"],
-            "experience_seconds": state["experience_seconds"],
-            "eval_rollouts_used": len(history) * tc.eval_rollouts,
-            "clipped_samples": state["clipped_samples"],
-            "updates": tc.updates, "rollouts_per_update": n, "eval_rollouts": tc.eval_rollouts,
-            "eval_every": tc.eval_every, "evaluated_updates": [h["update"] for h in history],
-            "time_limit": time_limit, "init_policy": tc.init.policy, "init": dataclasses.asdict(tc.init),
-            "mean_policy_duration_per_update": [h["mean_duration"] for h in history],
-            "mean_policy_success_per_update": [h["success_fraction"] for h in history],
-            "final_mean": learner.mean.tolist(),
-            "algo_config": {k: v for k, v in algo_kwargs.items()},
-            "noise": noise,
-        }
+            if start == 1:
+                evaluate(0)
+            bar = tqdm(total=tc.updates, initial=start - 1, desc=f"{name} seed {tc.seed}", unit="update",
+                       disable=not tc.progress, dynamic_ncols=True)
+            for update in range(start, tc.updates + 1):
+                t0 = time.time()
+                res = trainer.learn(update, log)
+                state["rollouts_used"] += res.rollouts
+                state["experience_seconds"] += res.experience_seconds
+                log.scalars(update, {**res.scalars, "charts/rollouts_used": state["rollouts_used"],
+                                     "charts/experience_seconds": state["experience_seconds"]})
+                if update % tc.eval_every == 0 or update == tc.updates:
+                    evaluate(update)
+                state["wall_seconds"] += time.time() - t0
+                log.save_checkpoint(update, {"trainer": trainer.state_dict(), "counters": state, "fingerprint": fp})
+                bar.update(1)
+                bar.set_postfix(**res.progress, policy=f"{state['history'][-1]['mean_duration']:.2f}")
+                if os.environ.get(CRASH_ENV) == str(update):
+                    os._exit(75)  # a simulated kill, right after this update's checkpoint
+            bar.close()
+            summary = _summary(run, tc, trainer, state)
+        finally:
+            trainer.close()
         log.write_summary(summary)
         log.write_json("timing.json", {"wall_seconds_updates": state["wall_seconds"],
                                        "wall_seconds_this_process": time.time() - t_start,
                                        "resumed_from_update": log.resumed_from,
-                                       "num_threads": getattr(env, "num_threads", None)})
-        return summary
-    finally:
-        env.close()
+                                       "num_threads": getattr(trainer, "num_threads", None)})
+    return summary
+
+
+def _summary(run: RunSpec, tc: TrainConfig, trainer: Trainer, state: dict[str, Any]) -> dict[str, Any]:
+    from benchmark.runlog import to_jsonable
+
+    history = state["history"]
+    first = next((h for h in history if h["success"]), None)
+    final = history[-1]
+    summary = TrainSummary(
+        algo=run.algo, kind="stepwise" if algos.is_stepwise(run.algo) else "episodic", seed=run.seed,
+        updates=run.updates, rollouts_per_update=run.rollouts_per_update, rollouts_used=state["rollouts_used"],
+        experience_seconds=state["experience_seconds"], eval_rollouts=run.eval_rollouts, eval_every=tc.eval_every,
+        eval_rollouts_used=len(history) * run.eval_rollouts, evaluated_updates=[h["update"] for h in history],
+        mean_policy_duration_per_update=[h["mean_duration"] for h in history],
+        mean_policy_success_per_update=[h["success_fraction"] for h in history],
+        rollouts_used_per_evaluated_update=[h["rollouts_used"] for h in history],
+        experience_seconds_per_evaluated_update=[h["experience_seconds"] for h in history],
+        first_success_update=None if first is None else first["update"],
+        rollouts_to_first_success=None if first is None else first["rollouts_used"],
+        experience_seconds_to_first_success=None if first is None else first["experience_seconds"],
+        final_mean_duration=final["mean_duration"], final_success=final["success"],
+        final_success_fraction=final["success_fraction"], time_limit=trainer.time_limit, noise=run.noise,
+        algo_config=dict(run.algo_config), **trainer.summary_fields())
+    return to_jsonable(summary.to_dict())  # nan (e.g. no complete episode in an update) -> None
 
 
 @hydra.main(config_path=CONFIG_DIR, config_name="train", version_base="1.3")

@@ -1,9 +1,14 @@
-# python -m benchmark.train algo=ereps|cmaes|sepcmaes|random env=sim noise=default seed=0
+# python -m benchmark.train algo=ereps|cmaes|sepcmaes|random|ppo env=sim noise=default seed=0
 # The thesis protocol ([thesis] 6.1/6.2): 25 rollouts per update, 20 updates, rollouts cut at
-# 10 s (env.time_limit), from the expert initialisation. Sweeps: add -m, e.g.
+# 10 s (env.time_limit), from the expert initialisation. The keys and their types are
+# benchmark.train.TrainConfig (Hydra's ConfigStore: train_schema), and this file holds its
+# defaults (tests/test_configs.py). null: the learner kind's default (the episodic learners: the
+# thesis protocol, benchmark.trainers.EpisodicTrainer.defaults); a key a learner cannot honour
+# (for ppo: rollouts_per_update, init.*, out_of_bounds) must stay null. Sweeps: add -m, e.g.
 #   python -m benchmark.train -m algo=ereps,cmaes seed=0,1,2          (joblib, this machine)
 #   python -m benchmark.train -m hydra/launcher=slurm algo=ereps seed='range(10)'   (Slurm)
 defaults:
+  - train_schema                     # benchmark.train.TrainNode, in Hydra's ConfigStore
   - algo: ereps
   - env: sim
   - noise: default
@@ -11,19 +16,19 @@ defaults:
   - _self_
 
 seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, update, index)
-rollouts_per_update: 25   # N per update ([thesis] 25); every learner's popsize is set to this
+rollouts_per_update: null # N per update (null: [thesis] 25); every episodic learner's popsize
 updates: 20               # updates ([thesis] 20 episodes)
-eval_rollouts: 10         # evaluations of the mean policy after every update ([issue 4]: 10)
+eval_rollouts: 10         # evaluations of the current policy per evaluated update ([issue 4]: 10)
 eval_every: 1             # k: evaluate after update 0, every k-th update and the last only
 init:
-  policy: expert_init     # expert_init | hand_tuned: the initial mean (envs.policies)
-  # initial std per parameter: joint angles (rad) and via-point times (s). 0.005 is what the
+  policy: null            # expert_init | hand_tuned: the initial mean (envs.policies); null: expert_init
+  # initial std per parameter: joint angles (rad) and via-point times (s); null: 0.005, what the
   # facts sheet found to work for CMA-ES from expert_init; 0.02 was too wide (almost every
   # sample dropped a ball at once).
-  std_rad: 0.005
-  std_s: 0.005
+  std_rad: null
+  std_s: null
   std: null               # or a list of 21 stds (overrides std_rad/std_s)
-out_of_bounds: clip       # clip | error: samples outside envs.policy's parameter box
+out_of_bounds: null       # clip | error: samples outside envs.policy's parameter box; null: clip
 resume: false             # continue the run in hydra.run.dir from its last checkpoint
 keep_checkpoints: null    # null: keep one checkpoint per update; k: only the last k
 progress: true            # tqdm progress bar

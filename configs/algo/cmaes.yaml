@@ -1,4 +1,7 @@
 # CMA-ES via pycma: algos.cmaes.CmaesConfig (popsize = rollouts_per_update, seed = run seed)
+defaults:
+  - schema_cmaes   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - _self_
 name: cmaes
 lower: null           # optional bounds (a list of 21, or of 1 for all)
 upper: null

@@ -1,8 +1,12 @@
-# PPO from TorchRL's parts on the step-based env (algos.ppo.PPOConfig; benchmark.train_ppo runs it).
-#   python -m benchmark.train algo=ppo seed=0 updates=105                  # residual around hand_tuned
-#   python -m benchmark.train algo=ppo algo.mode=absolute seed=0 updates=105
+# PPO from TorchRL's parts on the step-based env (algos.ppo.PPOConfig; benchmark.ppo_trainer.PPOTrainer runs it).
+#   python -m benchmark.train algo=ppo seed=0 updates=105 eval_every=5     # residual around expert_init
+#   python -m benchmark.train algo=ppo algo.mode=absolute seed=0 updates=105 eval_every=5
 # Budget: `updates` iterations of num_envs * steps_per_env frames = updates * 320 s of simulated
-# experience with these values (top-level rollouts_per_update does not apply to PPO).
+# experience with these values (top-level rollouts_per_update, init.* and out_of_bounds do not
+# apply to PPO and are refused).
+defaults:
+  - schema_ppo   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - _self_
 name: ppo
 # --- the step env (envs.stepwise.JugglingStepEnv); time_limit, reward_threshold from env=sim
 mode: residual            # residual: q_ref = reference spline + residual_scale * a | absolute: joint targets
@@ -26,4 +30,3 @@ max_grad_norm: 0.5
 hidden: [64, 64]          # tanh MLPs for actor and critic, on observations normalised by the first batch
 init_std: 0.1             # initial action std (x residual_scale = 5 mrad per 20 ms in residual mode)
 min_std: 1.0e-3
-eval_every: 5             # evaluate the deterministic policy (eval_rollouts episodes) every k updates

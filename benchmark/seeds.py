@@ -1,0 +1,34 @@
+"""Every seed a training run uses, as a function of (run seed, update, index) only.
+
+So a resumed run repeats exactly the rollouts the killed one would have made, and no two
+rollouts of the suite share a seed:
+
+- learning rollout `index` of update `update` (1-based) of an episodic learner:
+  `(seed * 10000 + update) * 1000 + index` (index < 500, the largest batch);
+- evaluation j after update u (u = 0: the initial policy), every learner: the same base + 500 + j;
+- learning episode `index` (in start order) of update u of a step-based learner:
+  10^12 + seed * 10^9 + u * 10^5 + index, past every seed above (an update may start up to
+  10^5 episodes).
+"""
+
+from __future__ import annotations
+
+MAX_BATCH = 500  # rollouts per update at most; evaluations start at this index
+_STEP_OFFSET = 10**12
+_STEP_STRIDE_RUN = 10**9
+_STEP_STRIDE_UPDATE = 10**5
+
+
+def rollout_seed(seed: int, update: int, index: int) -> int:
+    """Seed of learning rollout `index` of update `update` (1-based) in run `seed` (episodic)."""
+    return (int(seed) * 10_000 + int(update)) * 1_000 + int(index)
+
+
+def eval_seed(seed: int, update: int) -> int:
+    """First seed of the evaluations after update `update` (0: the initial policy)."""
+    return rollout_seed(seed, update, MAX_BATCH)
+
+
+def episode_seed(seed: int, update: int, index: int) -> int:
+    """Seed of learning episode `index` (in start order) of update `update` of a step-based learner."""
+    return _STEP_OFFSET + int(seed) * _STEP_STRIDE_RUN + int(update) * _STEP_STRIDE_UPDATE + int(index)

@@ -1,0 +1,126 @@
+"""The episodic learners' Trainer: ask/tell learners (algos.REGISTRY) on an episodic env.
+
+One update: the learner asks `rollouts_per_update` vectors theta; they run as one batch (one
+step of the env's `_target_`, e.g. envs.JugglingEpisodicEnv or the real WAM's
+envs.hardware.WamEpisodicEnv) with the seeds benchmark.seeds.rollout_seed(seed, update, i);
+the learner is told the durations. Evaluations run the learner's mean.
+
+Samples outside envs.policy's parameter box (LOWER, UPPER) are handled by `out_of_bounds`:
+"clip" (default) executes the projection onto the box, logs the executed theta with clipped=true
+and tells the learner the sample it asked for with the return of its projection (pycma requires
+its own samples back; for eREPS this keeps the update a fit to its own search distribution);
+"error" stops the run with the env's message naming the batch index and the parameter.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any, ClassVar
+
+import hydra
+import numpy as np
+import torch
+
+import algos
+from benchmark.contract import RunSpec, TrainConfigError, Trainer, UpdateResult
+from benchmark.seeds import eval_seed, rollout_seed
+
+# tests: a simulated kill (os._exit) in the middle of this update (its rollouts logged, no checkpoint)
+CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
+
+
+def initial_distribution(init: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """x0 = the named initial policy, sigma0 = per-parameter std (rad for angles, s for times)."""
+    from envs.policies import named
+    from envs.policy import N_PARAMS, TIME_IDX
+
+    x0 = named(init["policy"])
+    if init.get("std") is not None:
+        sigma0 = torch.tensor(init["std"], dtype=torch.float64)
+    else:
+        sigma0 = torch.full((N_PARAMS,), init["std_rad"], dtype=torch.float64)
+        sigma0[list(TIME_IDX)] = init["std_s"]
+    return x0, sigma0
+
+
+class EpisodicTrainer(Trainer):
+    """ask -> one batch of whole rollouts -> tell, for every learner in algos.REGISTRY."""
+
+    # the thesis protocol ([thesis] 6.1/6.2) for the keys a run leaves null
+    defaults: ClassVar[dict[str, Any]] = {"rollouts_per_update": 25, "init.policy": "expert_init",
+                                          "init.std_rad": 0.005, "init.std_s": 0.005,
+                                          "out_of_bounds": "clip"}
+
+    def __init__(self, run: RunSpec):
+        from envs.policy import LOWER, UPPER
+
+        self.run = run
+        self.init = dict(run.init)
+        x0, sigma0 = initial_distribution(self.init)
+        self.learner = algos.make(run.algo, x0, sigma0, **run.algo_config)
+        n = run.rollouts_per_update
+        if self.learner.popsize != n:
+            raise TrainConfigError(f"learner {run.algo!r} asks {self.learner.popsize} samples per update, but "
+                             f"rollouts_per_update is {n}: give its config a popsize field")
+        self.env = hydra.utils.instantiate(run.env, population=n, noise=run.noise, seed=rollout_seed(run.seed, 1, 0),
+                                           _convert_="all")  # plain dicts, not DictConfig
+        task_cfg = getattr(self.env, "task_cfg", None)
+        self.time_limit = float(task_cfg.time_limit if task_cfg is not None else run.env["time_limit"])
+        self.num_threads = getattr(self.env, "num_threads", None)
+        self.lower, self.upper = torch.as_tensor(LOWER), torch.as_tensor(UPPER)
+        self.clipped_samples = 0
+
+    def _project(self, theta: torch.Tensor) -> torch.Tensor:
+        if self.run.out_of_bounds == "clip":
+            return torch.minimum(torch.maximum(theta, self.lower), self.upper)
+        return theta
+
+    def learn(self, update: int, log) -> UpdateResult:
+        from tensordict import TensorDict
+
+        n = self.run.rollouts_per_update
+        asked = self.learner.ask()
+        executed = self._project(asked)
+        clipped = (executed != asked).any(dim=1)
+        self.env.set_seed(rollout_seed(self.run.seed, update, 0))
+        out = self.env.step(TensorDict({"action": executed.clone()}, batch_size=[n]))["next"]
+        durations = out["duration"].reshape(n).to(torch.float64)
+        catches = out["catches"].reshape(n)
+        seeds = out["seed"].reshape(n)
+        wall = time.time()
+        log.rollouts([{"update": update, "index": i, "theta": executed[i].tolist(),
+                       "duration": float(durations[i]), "catches": int(catches[i]),
+                       "seed": int(seeds[i]), "clipped": bool(clipped[i]),
+                       "wall_time": round(wall, 3)} for i in range(n)])
+        if os.environ.get(CRASH_MID_ENV) == str(update):
+            os._exit(75)
+        self.learner.tell(asked, durations)
+        self.clipped_samples += int(clipped.sum())
+        d = durations.numpy()
+        at_cap = self.time_limit - 1e-9
+        scalars = {"charts/mean_duration": float(d.mean()), "charts/median_duration": float(np.median(d)),
+                   "charts/max_duration": float(d.max()), "charts/fraction_at_limit": float((d >= at_cap).mean()),
+                   "charts/clipped_fraction": float(clipped.double().mean()),
+                   **{f"learner/{k}": v for k, v in self.learner.diagnostics().items()}}
+        return UpdateResult(rollouts=n, experience_seconds=float(durations.sum()), scalars=scalars,
+                            progress={"mean": f"{d.mean():.2f}", "at_limit": f"{(d >= at_cap).mean():.2f}"})
+
+    def evaluate(self, update: int) -> np.ndarray:
+        res = self.env.evaluate(self._project(self.learner.mean), self.run.eval_rollouts,
+                                seed=eval_seed(self.run.seed, update))
+        return np.asarray(res["duration"], dtype=np.float64).reshape(-1)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"learner": self.learner.state_dict(), "clipped_samples": self.clipped_samples}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.clipped_samples = int(state["clipped_samples"])
+
+    def summary_fields(self) -> dict[str, Any]:
+        return {"init_policy": self.init["policy"], "init": self.init, "clipped_samples": self.clipped_samples,
+                "final_mean": self.learner.mean.tolist()}
+
+    def close(self) -> None:
+        self.env.close()
