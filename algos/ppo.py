@@ -52,27 +52,47 @@ class PPOConfig:
     seconds of simulated experience."""
 
     # --- the env (read by benchmark.ppo_trainer; the learner itself sees specs only)
-    mode: str = "residual"  # 'residual' around `reference`, or 'absolute' joint targets
-    reference: str = "expert_init"  # residual mode's reference: 'expert_init' (the episodic learners' start) or 'hand_tuned'
-    residual_scale: float = 0.05  # rad of joint target per unit action (residual mode)
-    control_hz: int = 50  # control rate (Hz), divides 500
-    num_envs: int = 32  # B sub-envs stepped together in C
-    steps_per_env: int = 500  # frames per env and iteration: 500 = one whole 10 s episode at 50 Hz
-    num_threads: int | None = None  # C threads of the env (None: all CPUs this process may use)
+    mode: str = "residual"
+    """'residual' around `reference`, or 'absolute' joint targets."""
+    reference: str = "expert_init"
+    """Residual mode's reference: 'expert_init' (the episodic learners' start) or 'hand_tuned'."""
+    residual_scale: float = 0.05
+    """Rad of joint target per unit action (residual mode)."""
+    control_hz: int = 50
+    """Control rate (Hz), divides 500."""
+    num_envs: int = 32
+    """B sub-envs stepped together in C."""
+    steps_per_env: int = 500
+    """Frames per env and iteration: 500 = one whole 10 s episode at 50 Hz."""
+    num_threads: int | None = None
+    """C threads of the env (None: all CPUs this process may use)."""
     # --- PPO
-    gamma: float = 0.995  # discount per 20 ms step: a 4 s horizon
-    lmbda: float = 0.95  # GAE lambda
-    epochs: int = 4  # passes over each batch
-    minibatch_size: int = 2000  # frames per gradient step
+    gamma: float = 0.995
+    """Discount per 20 ms step: a 4 s horizon."""
+    lmbda: float = 0.95
+    """GAE lambda."""
+    epochs: int = 4
+    """Passes over each batch."""
+    minibatch_size: int = 2000
+    """Frames per gradient step."""
     lr: float = 3e-4
+    """Adam learning rate."""
     clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.0  # binary reward, tiny std: an entropy bonus only widens the noise that drops balls
+    """PPO clip range of the probability ratio."""
+    entropy_coeff: float = 0.0
+    """Binary reward, tiny std: an entropy bonus only widens the noise that drops balls."""
     critic_coeff: float = 0.5
+    """Weight of the critic's loss in the total loss."""
     max_grad_norm: float = 0.5
+    """Gradients are clipped to this global norm."""
     hidden: list[int] = field(default_factory=lambda: [64, 64])
-    init_std: float = 0.1  # initial action std (action units; x residual_scale rad in residual mode)
+    """Widths of the tanh MLPs of actor and critic."""
+    init_std: float = 0.1
+    """Initial action std (action units; x residual_scale rad in residual mode)."""
     min_std: float = 1e-3
-    seed: int = 0  # set by the runner's seed
+    """Lower bound of the action std (action units)."""
+    seed: int = 0
+    """Seed of the networks' initialisation and the action noise (set by the runner to the run seed)."""
 
     def __post_init__(self):
         _check(self.mode in MODES, "mode", self.mode, f"one of {list(MODES)}")
@@ -85,6 +105,8 @@ class PPOConfig:
         for name in ("num_envs", "steps_per_env", "epochs", "minibatch_size"):
             v = getattr(self, name)
             _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, v, "an integer >= 1")
+        _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", self.seed,
+               "an integer >= 0")
         _check(self.num_threads is None or (isinstance(self.num_threads, int) and self.num_threads >= 1),
                "num_threads", self.num_threads, "None or an integer >= 1")
         _check(0 < self.gamma <= 1, "gamma", self.gamma, "(0, 1]")

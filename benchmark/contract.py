@@ -162,7 +162,9 @@ def _legacy(d: dict[str, Any]) -> dict[str, Any]:
         ev = d["eval_curve"]
         limit_frac = [e["success_fraction"] for e in ev]
         first = d.get("first_success_update")
-        return {**{k: v for k, v in d.items() if k not in ("config", "eval_curve")},
+        return {**{k: v for k, v in d.items() if k not in ("config", "eval_curve", "envs_sha256")},
+                # train_ppo hashed every file under envs/ (hardware and .xml too): not envs_sha256
+                "envs_sha256_train_ppo": d.get("envs_sha256"),
                 "kind": "stepwise", "algo_config": d.get("config"), "rollouts_per_update": None,
                 "eval_every": (d.get("config") or {}).get("eval_every"),
                 "eval_rollouts_used": len(ev) * d["eval_rollouts"],

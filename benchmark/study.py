@@ -1,10 +1,12 @@
 """The learning study: several learners x several seeds of benchmark.train, one process, one run at a time.
 
-    python -m benchmark.study --algos ereps cmaes random --seeds 0-9 \
+    python -m benchmark.study --algos ereps cmaes random ppo --seeds 0-9 \
         --out results/train/study.json [-- extra Hydra overrides, e.g. updates=40 env.num_threads=2]
     python -m benchmark.study --table results/train/study.json     # markdown, one line per learner
 
-Each run is `benchmark.train` with `algo=<name> seed=<s>` plus the extra overrides, composed from
+Any registered learner, episodic or step-based: the study reads only the one summary schema
+(benchmark.contract.TrainSummary). Each run is `benchmark.train` with `algo=<name> seed=<s>` plus
+the extra overrides (e.g. `updates=3`), composed from
 configs/train.yaml and run in this process (sequentially, so that wall-clock figures are not
 shared between runs). Run directories go under --runs-dir (default: outputs/study/<out stem>);
 the per-run summaries (plus their wall clock) are copied next to the study JSON, under
@@ -13,9 +15,9 @@ the per-run summaries (plus their wall clock) are copied next to the study JSON,
 - final_success_fraction: seeds whose final mean policy juggles the whole time limit in all of
   its eval_rollouts evaluations;
 - ever_success_fraction and median_rollouts_to_first_success: seeds with an update whose mean
-  policy did, and the median over those of updates x rollouts_per_update until the first one
+  policy did, and the median over those of the learning rollouts until the first one
   (`median_rollouts_to_first_success_all` counts the others as not reached: null if half or more
-  never did);
+  never did), and of the experience seconds until then;
 - final mean-policy durations, the learning rollouts' mean duration in the last update, and the
   wall clock per run.
 
@@ -39,7 +41,12 @@ from hydra import compose, initialize_config_dir
 
 from benchmark import train
 from benchmark.common import code_version, machine
+from benchmark.contract import TrainSummary
 from benchmark.runlog import to_jsonable
+
+
+PROTOCOL = ("updates", "rollouts_per_update", "eval_rollouts", "eval_every", "init", "time_limit", "init_policy",
+            "noise")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -67,6 +74,8 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
     failed = [r for r in runs if r.get("error")]
     ok = [r for r in runs if not r.get("error")] or [{"rollouts_used": None, "eval_rollouts_used": None}]
     to_first = [r["rollouts_to_first_success"] for r in runs if r["rollouts_to_first_success"] is not None]
+    exp_first = [r["experience_seconds_to_first_success"] for r in runs
+                 if r.get("experience_seconds_to_first_success") is not None]
     all_first = sorted(r["rollouts_to_first_success"] if r["rollouts_to_first_success"] is not None
                        else float("inf") for r in runs)
     med_all = statistics.median(all_first) if all_first else None
@@ -81,11 +90,13 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "ever_success_fraction": len(to_first) / n,
         "median_rollouts_to_first_success": _median(to_first),
         "median_rollouts_to_first_success_all": None if med_all in (None, float("inf")) else float(med_all),
+        "median_experience_seconds_to_first_success": _median(exp_first),
         "final_mean_duration_median": _median(final),
         "final_mean_duration_mean": sum(final) / len(final) if final else None,
         "final_mean_duration_per_seed": [r["final_mean_duration"] for r in runs],
         "last_update_mean_rollout_duration_mean": sum(last_rollouts) / len(last_rollouts) if last_rollouts else None,
         "rollouts_used": ok[0]["rollouts_used"],
+        "rollouts_used_per_seed": [r["rollouts_used"] for r in runs],
         "eval_rollouts_used": ok[0]["eval_rollouts_used"],
         "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
         "wall_seconds_per_run_mean": sum(walls) / len(walls) if walls else None,
@@ -103,6 +114,7 @@ def _failed_run(algo: str, seed: int, run_dir: Path, exc: Exception) -> dict[str
     return {"algo": algo, "seed": seed, "error": f"{type(exc).__name__}: {exc}",
             "failed_in_update": max((r["update"] for r in records), default=0),
             "first_success_update": None, "rollouts_to_first_success": None, "final_success": False,
+            "experience_seconds_to_first_success": None,
             "final_mean_duration": None, "rollouts_used": len(records), "eval_rollouts_used": None,
             "experience_seconds": sum(r["duration"] for r in records),
             "last_update_mean_rollout_duration": None, "algo_config": None, **timing}
@@ -123,13 +135,12 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
         with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
             cfg = compose("train", overrides=[f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
         run_dir.mkdir(parents=True)
-        (run_dir / "code.json").write_text(json.dumps(code_version()))
-        try:
+        try:  # benchmark.train writes code.json (the commit and envs_sha256) into run_dir
             train.run_training(cfg, run_dir)
         except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
             return _failed_run(algo, seed, run_dir, exc)
         marker.write_text(json.dumps(overrides))
-    summary = json.loads(summary_path.read_text())
+    summary = TrainSummary.from_dict(json.loads(summary_path.read_text())).to_dict()  # the one schema
     timing = json.loads((run_dir / "timing.json").read_text())
     last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
     last = [r["duration"] for r in last if r["update"] == summary["updates"]]
@@ -143,7 +154,8 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
 def table(study: dict[str, Any]) -> str:
     """A markdown table, one line per learner (for results/README.md)."""
     p = study["protocol"]
-    head = (f"| learner | seeds | rollouts (x {p['rollouts_per_update']}/update) | final mean policy 10 s in "
+    per = f"x {p['rollouts_per_update']}/update" if p.get("rollouts_per_update") else "learning"
+    head = (f"| learner | seeds | rollouts ({per}) | final mean policy 10 s in "
             f"{p['eval_rollouts']}/{p['eval_rollouts']} evals | ever | median rollouts to first success | "
             "final mean-policy duration (median, s) | last-update rollouts (mean, s) | wall per run (mean / max, s) |\n"
             "|---|---|---|---|---|---|---|---|---|\n")
@@ -204,11 +216,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   f"{s['final_mean_duration']:.2f} s (success {s['final_success']}), last-update rollouts "
                   f"{s['last_update_mean_rollout_duration']:.2f} s, {s['wall_seconds']:.1f} s wall", flush=True)
         good = [r for r in runs if not r.get("error")]
-        study["algos"][algo] = {"config": good[0]["algo_config"] if good else None, **aggregate(runs)}
-        if study["protocol"] is None and good:
-            r = good[0]
-            study["protocol"] = {k: r[k] for k in ("updates", "rollouts_per_update", "eval_rollouts", "init",
-                                                   "time_limit", "init_policy", "noise")}
+        protocol = {k: good[0][k] for k in PROTOCOL} if good else None
+        study["algos"][algo] = {"config": good[0]["algo_config"] if good else None, "kind": good[0]["kind"] if good
+                                else None, "protocol": protocol, **aggregate(runs)}
+        if study["protocol"] is None:
+            study["protocol"] = protocol  # the first learner's (each learner's: algos.<name>.protocol)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         study["study_wall_seconds"] = time.time() - t0
         args.out.write_text(json.dumps(to_jsonable(study), indent=2) + "\n")  # after every learner

@@ -143,7 +143,7 @@ def _positive(name: str, value: Any) -> float:
 
 def _top(cfg: DictConfig) -> dict[str, Any]:
     """The top-level keys as a plain dict; unknown keys raise TrainConfigError."""
-    top = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in GROUPS}
+    top = OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k not in GROUPS]), resolve=True)
     allowed = [f.name for f in dataclasses.fields(TrainConfig)]
     unknown = sorted(k for k in top if k not in allowed)
     if unknown:

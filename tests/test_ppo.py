@@ -16,12 +16,14 @@ from hydra import compose, initialize_config_dir
 import algos
 from algos.ppo import PPOConfig
 from algos.validation import ConfigError
-from benchmark import train, train_ppo
+from benchmark import train
+from benchmark.contract import TrainSummary
+from benchmark.seeds import episode_seed, eval_seed
 
 REPO = Path(__file__).resolve().parents[1]
 # 4 envs x 25 steps per update at 50 Hz = 2 s of experience per update; 1 s episodes
 TINY = ["algo=ppo", "updates=2", "eval_rollouts=2", "env.time_limit=1.0", "env.num_threads=1",
-        "algo.num_envs=4", "algo.steps_per_env=25", "algo.minibatch_size=50", "algo.eval_every=1",
+        "algo.num_envs=4", "algo.steps_per_env=25", "algo.minibatch_size=50", "eval_every=1",
         "progress=false"]
 
 
@@ -35,16 +37,15 @@ def lines(path: Path) -> list[dict]:
 
 
 def test_ppo_is_a_registered_step_based_learner_with_a_config_group():
-    assert algos.is_stepwise("ppo") and algos.REGISTRY_STEPWISE["ppo"] == (PPOConfig, "benchmark.train_ppo:run")
+    assert algos.is_stepwise("ppo") and algos.REGISTRY_STEPWISE["ppo"] == (PPOConfig, "benchmark.ppo_trainer:PPOTrainer")
     assert (REPO / "configs" / "algo" / "ppo.yaml").is_file()
 
 
 @pytest.mark.parametrize("mode", ["residual", "absolute"])
 def test_ppo_runs_two_iterations_through_benchmark_train(mode, tmp_path):
     summary = train.run_training(config(*TINY, f"algo.mode={mode}", "seed=4"), tmp_path)
-    assert summary["algo"] == "ppo" and summary["seed"] == 4 and summary["mode"] == mode
-    for key in train.SUMMARY_KEYS:
-        assert key in summary
+    assert summary["algo"] == "ppo" and summary["seed"] == 4 and summary["algo_config"]["mode"] == mode
+    assert list(summary) == list(TrainSummary.KEYS) and summary["kind"] == "stepwise"
     assert summary["experience_seconds"] == pytest.approx(2 * 4 * 25 / 50)
     assert 0 < summary["final_mean_duration"] <= 1.0
     records = lines(tmp_path / "rollouts.jsonl")
@@ -54,7 +55,7 @@ def test_ppo_runs_two_iterations_through_benchmark_train(mode, tmp_path):
     assert all(0 <= r["duration"] <= 1.0 and r["steps"] >= 1 for r in records)
     # seeds: a function of (run seed, update, index in the update)
     for u in (1, 2):
-        base = train_ppo.rollout_seed(4, u, 0)
+        base = episode_seed(4, u, 0)
         rec = [r for r in records if r["update"] == u]
         seeds = [r["seed"] for r in rec]
         assert len(set(seeds)) == len(seeds) and set(seeds) <= set(range(base, base + len(rec)))
@@ -64,7 +65,7 @@ def test_ppo_runs_two_iterations_through_benchmark_train(mode, tmp_path):
     assert exp == sorted(exp) and exp[-1] <= summary["experience_seconds"]
     # finite losses in every checkpointed iteration
     ckpt = torch.load(tmp_path / "checkpoints" / "update_000002.pt", weights_only=False)
-    history = ckpt["state"]["counters"]["history"]
+    history = ckpt["state"]["trainer"]["counters"]["history"]
     assert [h["update"] for h in history] == [1, 2]
     for h in history:
         for k in ("loss_objective", "loss_critic", "kl_approx", "grad_norm"):
@@ -72,7 +73,9 @@ def test_ppo_runs_two_iterations_through_benchmark_train(mode, tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["update_000001.pt", "update_000002.pt"]
     assert any((tmp_path / "tensorboard").iterdir())
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
-    assert [e["update"] for e in summary["eval_curve"]] == [0, 1, 2]
+    assert summary["evaluated_updates"] == [0, 1, 2]
+    assert summary["rollouts_used_per_evaluated_update"][-1] == summary["rollouts_used"]
+    assert summary["experience_seconds_per_evaluated_update"] == [0.0, 2.0, 4.0]
 
 
 def test_the_initial_policy_is_the_reference_up_to_a_tiny_residual(tmp_path):
@@ -97,10 +100,10 @@ def test_the_initial_policy_is_the_reference_up_to_a_tiny_residual(tmp_path):
             td = env.step(td)["next"]
     env.close()
     summary = train.run_training(config(*TINY, "updates=1", "seed=2"), tmp_path)
-    ev0 = summary["eval_curve"][0]
+    ev0 = summary["mean_policy_duration_per_update"][0]
     epi = JugglingEpisodicEnv(2, noise="default", time_limit=1.0)
-    ref = epi.evaluate(expert_init(), rollouts=2, seed=train.eval_seed(2, 0))["duration"]
-    assert ev0["mean_duration"] == pytest.approx(float(ref.mean()), abs=1e-12)
+    ref = epi.evaluate(expert_init(), rollouts=2, seed=eval_seed(2, 0))["duration"]
+    assert ev0 == pytest.approx(float(ref.mean()), abs=1e-12)
     epi.close()
 
 
@@ -113,7 +116,7 @@ def test_kill_and_resume_gives_identical_logs(tmp_path):
                               capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=300)
 
     assert cli(f"hydra.run.dir={full}").returncode == 0
-    killed = cli(f"hydra.run.dir={cut}", env={train_ppo.CRASH_ENV: "2"})
+    killed = cli(f"hydra.run.dir={cut}", env={train.CRASH_ENV: "2"})
     assert killed.returncode == 75, killed.stderr
     assert not (cut / "summary.json").exists()
     done = cli(f"hydra.run.dir={cut}", "resume=true")
@@ -127,7 +130,7 @@ def test_kill_and_resume_gives_identical_logs(tmp_path):
     ("algo.mode=torque", r"PPOConfig.mode = 'torque'; allowed: one of \['residual', 'absolute'\]"),
     ("algo.gamma=1.5", r"PPOConfig.gamma = 1.5; allowed: \(0, 1\]"),
     ("algo.control_hz=30", "PPOConfig.control_hz = 30; allowed: a positive integer dividing 500"),
-    ("+algo.gama=0.9", "unknown config key"),
+
 ])
 def test_bad_ppo_config_fails_before_any_rollout(override, message, tmp_path):
     with pytest.raises((ConfigError, train.TrainConfigError, TypeError, ValueError), match=message):
@@ -151,12 +154,31 @@ def test_ppo_module_imports_no_env_and_no_mujoco():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_top_level_eval_every_is_refused_for_ppo_naming_its_own_key(tmp_path):
-    from benchmark import train
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=["algo=ppo", "eval_every=3"])
-    with pytest.raises(train.TrainConfigError, match="algo.eval_every"):
-        train.run_training(cfg, tmp_path)
+@pytest.mark.parametrize("override,key", [
+    ("rollouts_per_update=8", "rollouts_per_update"), ("init.policy=hand_tuned", "init.policy"),
+    ("init.std_rad=0.01", "init.std_rad"), ("out_of_bounds=clip", "out_of_bounds"),
+    ("+experiment=thesis", "rollouts_per_update"),
+])
+def test_settings_ppo_cannot_honour_are_refused_naming_the_key(override, key, tmp_path):
+    with pytest.raises(train.TrainConfigError, match=rf"^{key} = .* cannot be honoured by algo=ppo"):
+        train.run_training(config(*TINY, override), tmp_path)
     assert not (tmp_path / "rollouts.jsonl").exists()
+
+
+def test_ppo_refuses_the_robot_env_and_unknown_algo_keys(tmp_path):
+    with pytest.raises(train.TrainConfigError, match="algo=ppo runs on the simulation only"):
+        train.run_training(config(*[o for o in TINY if not o.startswith("env.")], "env=wam",
+                                  f"env.journal_dir={tmp_path}"), tmp_path)
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="Could not override 'algo.eval_every'"):
+        config(*TINY, "algo.eval_every=5")  # the cadence is the run's top-level eval_every, as for every learner
+    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['gama'\] for learner 'ppo'"):
+        train.run_training(config(*TINY, "+algo.gama=0.9"), tmp_path)  # '+' passes Hydra's schema; the runner's check
+
+
+def test_the_command_line_refuses_a_setting_ppo_cannot_honour(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "benchmark.train", *TINY, "rollouts_per_update=8",
+                           f"hydra.run.dir={tmp_path}"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "rollouts_per_update = 8 cannot be honoured by algo=ppo" in proc.stderr, proc.stderr[-2000:]

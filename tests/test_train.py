@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
+from omegaconf.errors import ConfigAttributeError
 
 import algos
 from benchmark import train
@@ -64,7 +65,7 @@ def test_every_learner_runs_two_updates(name, tmp_path):
     assert any((tmp_path / "tensorboard").iterdir())
     # the learner's state in the checkpoint restores it
     update, state = RunLog(tmp_path, resume=True).load_checkpoint()
-    assert update == 2 and state["learner"]["num_updates"] == 2
+    assert update == 2 and state["trainer"]["learner"]["num_updates"] == 2
 
 
 def _strip_wall(records: list[dict]) -> list[dict]:
@@ -120,16 +121,18 @@ def test_typos_fail_at_once_with_a_clear_message(tmp_path):
     with pytest.raises(train.TrainConfigError, match=r"unknown config key\(s\) \['updatess'\]; allowed"):
         train.run_training(cfg, tmp_path)
     cfg = config(*TINY)
-    with open_dict(cfg):
-        cfg.algo.epsilom = 1.0
-    with pytest.raises(algos.ConfigError, match=r"unknown config key\(s\) \['epsilom'\].*allowed keys.*'epsilon'"):
-        train.run_training(cfg, tmp_path)
+    with pytest.raises(ConfigAttributeError, match="Key 'epsilom' not in 'ErepsConfigNode'"):
+        with open_dict(cfg):  # the algo group is typed by its ConfigStore schema
+            cfg.algo.epsilom = 1.0
     cfg = config(*TINY)
     with open_dict(cfg):
         cfg.env.time_limt = 1.0
     with pytest.raises(train.TrainConfigError, match=r"unknown env key\(s\) \['time_limt'\]"):
         train.run_training(cfg, tmp_path)
-    cfg = config(*TINY)
+    with pytest.raises(ConfigAttributeError, match="Key 'seed' not in 'ErepsConfigNode'"):
+        with open_dict(cfg):
+            cfg.algo.seed = 4
+    cfg = config("algo=my_cem", *TINY)  # a plug-in's yaml has no schema: the runner's check
     with open_dict(cfg):
         cfg.algo.seed = 4
     with pytest.raises(train.TrainConfigError, match="algo.seed is set by the run: use the top-level key 'seed'"):
