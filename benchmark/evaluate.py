@@ -13,6 +13,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
+import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
 from envs.episodic import JugglingEpisodicEnv
 from envs.policy import validate
 

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
 from benchmark.common import noise_choice, output_path, resolve_theta  # noqa: E402
+import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
 from envs.config import task_config  # noqa: E402
 from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 

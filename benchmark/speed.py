@@ -42,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
+import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
 from envs.config import ModelConfig, PhysicsConfig, task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load

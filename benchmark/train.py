@@ -49,6 +49,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 import algos
 from benchmark.contract import RunSpec, TrainConfigError, Trainer, TrainSummary
+import benchmark.schemas  # noqa: F401  (the noise, env and command schemas)
 from benchmark.runlog import RunLog
 from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (re-exported)
 

@@ -1,6 +1,7 @@
 # python -m benchmark.evaluate policy=hand_tuned rollouts=30 duration=10 noise=default seed=0
 # The thesis evaluation (Fig. 6.3) is rollouts=30 duration=120.
 defaults:
+  - evaluate_schema   # benchmark.schemas.EvaluateConfig (Hydra ConfigStore)
   - noise: default   # the set-up noise group: none | default (configs/noise/)
   - _self_
 policy: hand_tuned      # a named policy: hand_tuned | expert_init (ignored when params is set)

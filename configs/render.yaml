@@ -1,5 +1,6 @@
 # python -m benchmark.render policy=hand_tuned duration=4 out=results/render/hand_tuned.mp4
 defaults:
+  - render_schema   # benchmark.schemas.RenderConfig (Hydra ConfigStore)
   - noise: none   # the set-up noise group: none | default (configs/noise/)
   - _self_
 policy: hand_tuned      # hand_tuned | expert_init (ignored when params is set)

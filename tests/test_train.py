@@ -125,6 +125,10 @@ def test_typos_fail_at_once_with_a_clear_message(tmp_path):
         with open_dict(cfg):  # the algo group is typed by its ConfigStore schema
             cfg.algo.epsilom = 1.0
     cfg = config(*TINY)
+    with pytest.raises(ConfigAttributeError, match="Key 'time_limt' not in 'SimEnvConfig'"):
+        with open_dict(cfg):  # env=sim is typed by benchmark.schemas.SimEnvConfig
+            cfg.env.time_limt = 1.0
+    cfg = config("env=wam", "env.journal_dir=j")  # an env group without a schema: the class's signature
     with open_dict(cfg):
         cfg.env.time_limt = 1.0
     with pytest.raises(train.TrainConfigError, match=r"unknown env key\(s\) \['time_limt'\]"):

@@ -1,5 +1,8 @@
 # The simulated episodic env (envs.episodic.JugglingEpisodicEnv). The runner adds population,
 # noise (the noise group) and seed.
+defaults:
+  - schema_sim   # benchmark.schemas.SimEnvConfig
+  - _self_
 _target_: envs.JugglingEpisodicEnv
 time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
 reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])

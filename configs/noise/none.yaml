@@ -1,4 +1,7 @@
 # the noise-free simulation
+defaults:
+  - schema   # envs.config.NoiseConfig's fields (benchmark.schemas)
+  - _self_
 release_pos_std: 0.0
 release_vel_std: 0.0
 release_time_std: 0.0

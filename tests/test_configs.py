@@ -1,0 +1,109 @@
+"""Every YAML under configs/ holds its dataclass's defaults, and names it (Hydra's ConfigStore)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import inspect
+import shutil
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+import algos
+from benchmark import schemas, train
+from benchmark.trainers import EpisodicTrainer
+
+CONFIGS = Path(train.CONFIG_DIR)
+# not this suite's dataclasses: the robot server's (envs.hardware, its own tests) and Hydra's
+# launcher plugins (their yaml sets the values that differ from the plugin's defaults)
+OTHERS = {"server.yaml", "backend/sim.yaml", "backend/wam.yaml", "env/wam.yaml",
+          "hydra/launcher/local.yaml", "hydra/launcher/slurm.yaml"}
+
+
+def defaults_of(cls) -> dict:
+    return OmegaConf.to_container(OmegaConf.structured(cls))
+
+
+def values(path: str, drop=("defaults", "hydra")) -> dict:
+    return {k: v for k, v in OmegaConf.to_container(OmegaConf.load(CONFIGS / path)).items() if k not in drop}
+
+
+def expected(path: str) -> dict:
+    """The defaults the file must hold, from its dataclass."""
+    from envs.config import NOISE_PRESETS
+
+    if path == "train.yaml":
+        return {k: v for k, v in defaults_of(train.TrainConfig).items()}
+    if path in schemas.COMMANDS:
+        return {k: v for k, v in defaults_of(schemas.COMMANDS[path]).items() if k != "noise"}
+    if path.startswith("noise/"):
+        return dataclasses.asdict(NOISE_PRESETS[Path(path).stem])
+    if path == "env/sim.yaml":
+        return defaults_of(schemas.SimEnvConfig)
+    if path.startswith("algo/"):
+        name = values(path)["name"]
+        module = values(path).get("module")
+        if module:  # a plug-in: its module registers it
+            importlib.import_module(module)
+            cls = algos.config_class(name)
+            return {"name": name, "module": module, **{f.name: f.default for f in dataclasses.fields(cls)
+                                                       if f.name not in train.RUN_SET}}
+        return {k: v for k, v in defaults_of(train.algo_node(name)).items() if k != "module"}
+    if path == "experiment/thesis.yaml":  # the thesis protocol: the episodic defaults, spelled out
+        tc = defaults_of(train.TrainConfig)
+        return {"rollouts_per_update": EpisodicTrainer.defaults["rollouts_per_update"], "updates": tc["updates"],
+                "eval_rollouts": tc["eval_rollouts"], "env": {"time_limit": defaults_of(schemas.SimEnvConfig)["time_limit"]}}
+    raise AssertionError(f"configs/{path} has no dataclass in this test: add it (or to OTHERS, saying why)")
+
+
+ALL = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", [p for p in ALL if p not in OTHERS])
+def test_every_yaml_equals_its_dataclass_defaults(path):
+    got = values(path)
+    if path == "train.yaml":
+        got = {k: v for k, v in got.items()}
+    assert got == expected(path)
+
+
+def test_the_thesis_defaults_and_the_yaml_agree():
+    # EpisodicTrainer.defaults fill the keys train.yaml leaves null: the documented thesis values
+    assert EpisodicTrainer.defaults == {"rollouts_per_update": 25, "init.policy": "expert_init",
+                                        "init.std_rad": 0.005, "init.std_s": 0.005, "out_of_bounds": "clip"}
+    from envs.config import NoiseConfig, task_config
+
+    assert dataclasses.asdict(NoiseConfig()) == values("noise/default.yaml")
+    assert task_config().time_limit == values("env/sim.yaml")["time_limit"]
+    params = inspect.signature(importlib.import_module("envs").JugglingEpisodicEnv.__init__).parameters
+    assert {k for k in values("env/sim.yaml") if not k.startswith("_")} <= set(params)
+
+
+def test_every_yaml_with_a_dataclass_names_its_schema():
+    for path in ALL:
+        if path in OTHERS or path.startswith("experiment/"):
+            continue
+        raw = OmegaConf.to_container(OmegaConf.load(CONFIGS / path))
+        if raw.get("module"):  # a plug-in's learner is registered only when its module is imported
+            continue
+        names = [d for d in raw.get("defaults", []) if isinstance(d, str)]
+        assert any(n.endswith("schema") or n.startswith("schema") for n in names), path
+
+
+def test_a_typo_in_a_yaml_fails_when_hydra_composes_it(tmp_path):
+    conf = tmp_path / "configs"
+    shutil.copytree(CONFIGS, conf)
+    text = (conf / "algo" / "cmaes.yaml").read_text()
+    (conf / "algo" / "cmaes.yaml").write_text(text.replace("options: null", "optoins: null"))
+    (conf / "noise" / "default.yaml").write_text((conf / "noise" / "default.yaml").read_text()
+                                                 .replace("release_vel_std: 0.01", "release_vel_std: fast"))
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match="optoins"):
+            compose("train", overrides=["algo=cmaes"])
+        with pytest.raises(ConfigCompositionException, match="release_vel_std"):
+            compose("train", overrides=["algo=ereps"])
+        compose("train", overrides=["algo=ereps", "noise=none"])  # the other files still compose
