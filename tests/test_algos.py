@@ -359,7 +359,7 @@ def field_docstrings(cls) -> dict[str, str]:
     return docs
 
 
-@pytest.mark.parametrize("name", sorted(algos.REGISTRY))
+@pytest.mark.parametrize("name", algos.registered_names())  # both registries: episodic and step-based
 def test_config_dataclasses_document_every_field_and_work_with_hydra(name):
     cls = algos.config_class(name)
     assert dataclasses.is_dataclass(cls) and cls.__doc__
@@ -368,9 +368,17 @@ def test_config_dataclasses_document_every_field_and_work_with_hydra(name):
     omegaconf = pytest.importorskip("omegaconf")
     cfg = omegaconf.OmegaConf.structured(cls)  # usable as a Hydra structured config
     assert omegaconf.OmegaConf.to_object(cfg) == cls()
-    bad = omegaconf.OmegaConf.merge(cfg, {"popsize": 1 if name != "random" else 0})
-    with pytest.raises(ValueError, match="popsize"):  # __post_init__ runs in to_object
+    bad = omegaconf.OmegaConf.merge(cfg, {"seed": -1})  # every learner's seed is an int >= 0
+    with pytest.raises(ValueError, match="seed"):  # __post_init__ runs in to_object
         omegaconf.OmegaConf.to_object(bad)
+    with pytest.raises(algos.ConfigError, match="unknown config key"):
+        algos.make_config(name, no_such_key=1)
+
+
+def test_the_two_registries_are_disjoint_and_cover_the_registered_names():
+    assert not set(algos.REGISTRY) & set(algos.REGISTRY_STEPWISE)
+    assert {"ereps", "cmaes", "sepcmaes", "random"} <= set(algos.REGISTRY) and "ppo" in algos.REGISTRY_STEPWISE
+    assert algos.registered_names() == sorted({*algos.REGISTRY, *algos.REGISTRY_STEPWISE})
 
 
 @pytest.mark.parametrize("x0,sigma0,message", [
@@ -481,7 +489,7 @@ def test_register_stepwise_validates_and_separates_the_registries():
             check_float(self, "lr", gt=0.0)
 
     try:
-        algos.register_stepwise("_test_step", StepConfig, runner="some.module:run")
+        algos.register_stepwise("_test_step", StepConfig, trainer="some.module:Trainer")
         assert algos.is_stepwise("_test_step") and "_test_step" in algos.registered_names()
         assert algos.config_class("_test_step") is StepConfig
         assert algos.make_config("_test_step", lr=1e-3).lr == 1e-3
@@ -491,9 +499,9 @@ def test_register_stepwise_validates_and_separates_the_registries():
             algos.make_config("_test_step", lrr=1.0)
         with pytest.raises(ValueError, match="step-based learner: it has no ask/tell"):
             algos.make("_test_step", torch.zeros(3), 0.1)
-        with pytest.raises(ValueError, match="'module:function'"):
-            algos.register_stepwise("_test_step2", StepConfig, runner="no_colon")
+        with pytest.raises(ValueError, match="'module:Class'"):
+            algos.register_stepwise("_test_step2", StepConfig, trainer="no_colon")
         with pytest.raises(ValueError, match="already registered as an episodic"):
-            algos.register_stepwise("ereps", StepConfig, runner="m:f")
+            algos.register_stepwise("ereps", StepConfig, trainer="m:C")
     finally:
         algos.REGISTRY_STEPWISE.pop("_test_step", None)

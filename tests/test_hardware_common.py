@@ -21,7 +21,7 @@ from envs.hardware.server import CurveConfig, WamServer
 from envs.policies import expert_init, hand_tuned
 
 ROOT = Path(__file__).resolve().parents[1]
-PY = str(ROOT / ".venv" / "bin" / "python")
+PY = sys.executable  # the interpreter running the tests, whatever environment holds the project
 DATA = ROOT / "tests" / "data" / "hardware"
 
 
