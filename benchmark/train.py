@@ -54,8 +54,10 @@ from benchmark.runlog import RunLog
 from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (re-exported)
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
-# tests: a simulated kill (os._exit) right after this update's checkpoint
+# tests: a simulated kill (os._exit) right after this update's checkpoint, or in the middle of the
+# update (its rollouts logged, no checkpoint yet)
 CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"
+CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
 _MAX_UPDATES = 9999
 GROUPS = ("algo", "env", "noise")
 RUN_SET = ("seed", "popsize")  # learner config fields the run sets (seed, rollouts_per_update)
@@ -383,6 +385,8 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
             for update in range(start, tc.updates + 1):
                 t0 = time.time()
                 res = trainer.learn(update, log)
+                if os.environ.get(CRASH_MID_ENV) == str(update):
+                    os._exit(75)
                 state["rollouts_used"] += res.rollouts
                 state["experience_seconds"] += res.experience_seconds
                 log.scalars(update, {**res.scalars, "charts/rollouts_used": state["rollouts_used"],

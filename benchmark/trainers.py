@@ -14,7 +14,6 @@ its own samples back; for eREPS this keeps the update a fit to its own search di
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any, ClassVar
 
@@ -26,8 +25,6 @@ import algos
 from benchmark.contract import RunSpec, TrainConfigError, Trainer, UpdateResult
 from benchmark.seeds import eval_seed, rollout_seed
 
-# tests: a simulated kill (os._exit) in the middle of this update (its rollouts logged, no checkpoint)
-CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
 
 
 def initial_distribution(init: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,8 +90,6 @@ class EpisodicTrainer(Trainer):
                        "duration": float(durations[i]), "catches": int(catches[i]),
                        "seed": int(seeds[i]), "clipped": bool(clipped[i]),
                        "wall_time": round(wall, 3)} for i in range(n)])
-        if os.environ.get(CRASH_MID_ENV) == str(update):
-            os._exit(75)
         self.learner.tell(asked, durations)
         self.clipped_samples += int(clipped.sum())
         d = durations.numpy()

@@ -37,7 +37,7 @@ def expected(path: str) -> dict:
     from envs.config import NOISE_PRESETS
 
     if path == "train.yaml":
-        return {k: v for k, v in defaults_of(train.TrainConfig).items()}
+        return defaults_of(train.TrainConfig)
     if path in schemas.COMMANDS:
         return {k: v for k, v in defaults_of(schemas.COMMANDS[path]).items() if k != "noise"}
     if path.startswith("noise/"):
@@ -65,10 +65,7 @@ ALL = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml"))
 
 @pytest.mark.parametrize("path", [p for p in ALL if p not in OTHERS])
 def test_every_yaml_equals_its_dataclass_defaults(path):
-    got = values(path)
-    if path == "train.yaml":
-        got = {k: v for k, v in got.items()}
-    assert got == expected(path)
+    assert values(path) == expected(path)
 
 
 def test_the_thesis_defaults_and_the_yaml_agree():

@@ -116,14 +116,15 @@ def test_kill_and_resume_gives_identical_logs(tmp_path):
                               capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=300)
 
     assert cli(f"hydra.run.dir={full}").returncode == 0
-    killed = cli(f"hydra.run.dir={cut}", env={train.CRASH_ENV: "2"})
+    # killed inside update 2 (its episodes logged, no checkpoint): the one loop's crash hook, as the episodic runs'
+    killed = cli(f"hydra.run.dir={cut}", env={train.CRASH_MID_ENV: "2"})
     assert killed.returncode == 75, killed.stderr
-    assert not (cut / "summary.json").exists()
+    assert not (cut / "summary.json").exists() and {r["update"] for r in lines(cut / "rollouts.jsonl")} == {1, 2}
     done = cli(f"hydra.run.dir={cut}", "resume=true")
     assert done.returncode == 0, done.stderr
     assert lines(cut / "rollouts.jsonl") == lines(full / "rollouts.jsonl")
     assert (cut / "summary.json").read_bytes() == (full / "summary.json").read_bytes()
-    assert json.loads((cut / "timing.json").read_text())["resumed_from_update"] == 2
+    assert json.loads((cut / "timing.json").read_text())["resumed_from_update"] == 1
 
 
 @pytest.mark.parametrize("override,message", [
