@@ -27,6 +27,8 @@ REFERENCE_RUNS = {
     "ppo": ["algo=ppo", "seed=1", "updates=2", "eval_rollouts=2", "env.time_limit=2.5", "env.num_threads=1",
             "algo.num_envs=4", "algo.steps_per_env=125", "algo.minibatch_size=250", "progress=false"],
 }
+# the package's own learners, both registries (tests register more, e.g. test_algos' test_hillclimb)
+REGISTERED = [n for n in algos.registered_names() if algos.config_class(n).__module__.startswith("algos.")]
 # tiny budgets per learner kind, for the loops over every registered learner
 TINY = {"episodic": ["rollouts_per_update=4", "updates=2", "eval_rollouts=2", "env.time_limit=1.0",
                      "env.num_threads=1", "progress=false"],
@@ -77,7 +79,7 @@ def test_ppo_runs_are_those_of_the_code_before_the_contract(tmp_path):
         k: v for k, v in old["algo_config"].items() if k != "eval_every"}
 
 
-@pytest.mark.parametrize("name", algos.registered_names())
+@pytest.mark.parametrize("name", REGISTERED)
 def test_every_registered_learner_runs_the_one_loop_and_writes_the_one_schema(name, tmp_path):
     kind = "stepwise" if algos.is_stepwise(name) else "episodic"
     summary = train.run_training(config(f"algo={name}", "seed=2", *TINY[kind]), tmp_path)
@@ -97,7 +99,8 @@ def test_every_registered_learner_has_a_trainer_a_config_group_and_a_schema():
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance().repo["algo"]
-    for name in algos.registered_names():
+    assert {"ereps", "cmaes", "sepcmaes", "random", "ppo"} <= set(REGISTERED)
+    for name in REGISTERED:
         assert issubclass(train.trainer_class(name), Trainer)
         assert (REPO / "configs" / "algo" / f"{name}.yaml").is_file(), name
         assert f"schema_{name}.yaml" in store, name
