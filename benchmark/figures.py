@@ -40,6 +40,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmark.common import machine, write_json  # noqa: E402
+from benchmark.contract import TrainSummary  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
 from envs.durable import read_lines  # noqa: E402
 
@@ -169,15 +170,16 @@ def curves(study_path: Path) -> tuple[plt.Figure, dict]:
         per_seed, x = [], None
         for seed in agg["seeds"]:
             path = runs_dir / algo / f"seed{seed}.json"
-            r = _read_json(path, "--study (a per-run summary)")
-            if r.get("error"):
+            raw = _read_json(path, "--study (a per-run summary)")
+            if raw.get("error"):
                 continue
-            ups = r.get("evaluated_updates") or list(range(len(r["mean_policy_duration_per_update"])))
-            xs = [u * r["rollouts_per_update"] for u in ups]
+            r = TrainSummary.from_dict(raw)  # the one schema (also reads summaries written before it)
+            xs = r.rollouts_used_per_evaluated_update
             if x is not None and xs != x:
-                raise SystemExit(f"--study: {path} was evaluated at other rollout counts than seed {agg['seeds'][0]}")
+                raise SystemExit(f"--study: {path} was evaluated at other rollout counts than seed {agg['seeds'][0]}"
+                                 " (a step-based learner's episodes per update vary: draw it on its own)")
             x = xs
-            per_seed.append(r["mean_policy_duration_per_update"])
+            per_seed.append(r.mean_policy_duration_per_update)
         if not per_seed:
             continue
         d = np.asarray(per_seed, dtype=float)

@@ -69,3 +69,22 @@ def test_fig6_3_and_clear_errors(tmp_path):
         figures.main(["fig6_2", "--run", str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="--out must end in .png"):
         figures.main(["fig6_3", "--evals", str(a), "--out", str(tmp_path / "x.jpg")])
+
+
+@pytest.mark.parametrize("name,args", [
+    ("curves", ["--study", "results/train/study.json"]),
+    ("fig6_1", ["--studies", "results/train/fig6_1/n10.json", "results/train/fig6_1/n25.json",
+                "results/train/fig6_1/n50.json"]),
+])
+def test_committed_figures_are_redrawn_from_the_committed_results(name, args, tmp_path, monkeypatch):
+    """The readers of results/ still read the files committed before the one summary schema:
+    the plotted numbers equal the committed figure JSON's."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(repo)
+    figure = "curves" if name.startswith("curves") else name
+    new = figures.main([figure, *args, "--out", str(tmp_path / "f.png")])
+    old = json.loads((repo / "results" / "figures" / f"{name}.json").read_text())
+    key = "lines" if figure == "curves" else "groups"
+    assert json.loads(json.dumps(new[key])) == old[key]
