@@ -61,10 +61,12 @@ class Trainer(abc.ABC):
     """One learner kind behind the loop of benchmark.train (see the module docstring).
 
     `unsupported`: run keys (top-level, dotted for init.*) this kind cannot honour; the runner
-    refuses a run that sets one of them, naming it, before anything is built.
+    refuses a run that sets one of them, naming it, before anything is built. `defaults`: the
+    values this kind gives the run keys left null (they enter the config fingerprint).
     """
 
     unsupported: ClassVar[dict[str, str]] = {}  # key -> why / what to set instead
+    defaults: ClassVar[dict[str, Any]] = {}  # key -> value for run keys left null (e.g. rollouts_per_update)
     time_limit: float  # s, a rollout's cut (success = every evaluation reaches it)
 
     @abc.abstractmethod

@@ -306,7 +306,7 @@ def resolve(cfg: DictConfig) -> tuple[DictConfig, type[Trainer]]:
                                    f"leave {key} unset (null)")
     cfg = cfg.copy()
     with open_dict(cfg):
-        for key, value in getattr(cls, "defaults", {}).items():
+        for key, value in cls.defaults.items():
             if OmegaConf.select(cfg, key) is None:
                 OmegaConf.update(cfg, key, value, merge=False)
     return cfg, cls
@@ -361,6 +361,9 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
             ckpt = log.load_checkpoint() if tc.resume else None
             if ckpt is not None:
                 done, saved = ckpt
+                if "trainer" not in saved:
+                    raise TrainConfigError(f"resume=true: the checkpoints in {run_dir} were written before the one "
+                                           "training contract (issue 10) and cannot be resumed; start the run again")
                 if saved.get("fingerprint") != fp:
                     raise TrainConfigError(f"resume=true: the config differs from the checkpointed run's "
                                            f"({saved.get('fingerprint')}); resume with the same config")
