@@ -24,6 +24,7 @@ is made the default physics (v1) in envs/config.py by hand, each field's comment
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import json
 import os
@@ -36,7 +37,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.common import machine
+import benchmark.schemas  # noqa: F401  (registers the config schemas)
+from benchmark.common import machine, resolve_theta
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 CATCH_RANGE = (1.0, 3.0)
@@ -76,21 +78,23 @@ def funnel_acc_p99(sim, theta: np.ndarray, seconds: float) -> float:
     return float(np.percentile(acc, 99))
 
 
-def score(model_over: dict, task_over: dict, cfg: DictConfig, noise: dict, hold_time: float) -> dict[str, Any]:
+def score(version: str, model_over: dict, task_over: dict, cfg: DictConfig, noise: dict,
+          hold_time: float) -> dict[str, Any]:
     from envs.centring import rebound_test, settle_test
-    from envs.config import model_config, task_config
+    from envs.config import physics_configs, task_config
     from envs.policies import named
     from envs.simulate import Simulator
 
-    mcfg = model_config(**model_over)
-    tc = task_config(noise=noise, time_limit=float(cfg.duration), **task_over)
+    mcfg, tc = physics_configs(version, model=model_over, task=task_over)
+    base_task = tc
+    tc = dataclasses.replace(tc, noise=task_config(noise=noise).noise, time_limit=float(cfg.duration))
     sim = Simulator(mcfg, tc, num_threads=cfg.num_threads)
     try:
         seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
         res = sim.rollout(np.tile(named("expert_init").numpy(), (len(seeds), 1)), seeds=seeds)
-        quiet = Simulator(mcfg, task_config(noise="none", **task_over), num_threads=1)
+        quiet = Simulator(mcfg, base_task, num_threads=1)  # noise-free
         try:
-            p99 = {p: funnel_acc_p99(quiet, named(p).numpy(), float(cfg.acc_seconds)) for p in cfg.acc_policies}
+            p99 = {p: funnel_acc_p99(quiet, resolve_theta(p, None)[0], float(cfg.acc_seconds)) for p in cfg.acc_policies}
         finally:
             quiet.close()
     finally:
@@ -129,13 +133,14 @@ def _write(path: Path, data: dict) -> None:
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    from envs.config import model_config
+    from envs.config import physics_configs
     from envs.policies import named
     from envs.policy import PolicyConfig
 
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 3):
         raise ValueError(f"rollouts must be an integer >= 3, got {cfg.rollouts!r}")
     base = OmegaConf.to_container(cfg.base, resolve=True)
+    version = base.pop("physics_version", "v0")  # the candidates' base: a physics version
     axes_list = OmegaConf.to_container(cfg.axes, resolve=True)
     for ax in axes_list:
         if not isinstance(ax, dict) or set(ax) != {"field", "values"} or not ax["values"]:
@@ -147,8 +152,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     grid = list(itertools.product(*axes.values()))
     # every candidate is built (refused if out of range) before any simulation
     points = [candidate_overrides(base, axes, values) for values in grid]
-    for model_over, _ in points:
-        model_config(**model_over)
+    for model_over, task_over in points:
+        physics_configs(version, model=model_over, task=task_over)
     out = Path(hydra.utils.to_absolute_path(cfg.out))
     out.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(out.read_text()) if out.exists() else {}
@@ -160,7 +165,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         if key in done:
             continue
         t0 = time.time()
-        s = score(model_over, task_over, cfg, noise, hold)
+        s = score(version, model_over, task_over, cfg, noise, hold)
         cand = {"axes": dict(zip(axes, values)), "model": model_over, "task": task_over,
                 "rollouts": int(cfg.rollouts), "seed": int(cfg.seed), "scores": s,
                 "wall_seconds": round(time.time() - t0, 1)}
@@ -176,7 +181,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     data.update({
         "what": "contact and launcher calibration against the thesis's observations (benchmark.calibrate)",
         "command": "python -m benchmark.calibrate " + " ".join(sys.argv[1:]),
-        "machine": machine(), "noise": noise, "base": base, "axes": axes, "hold_time_s": hold,
+        "machine": machine(), "noise": noise, "physics_version": version, "base": base, "axes": axes,
+        "hold_time_s": hold,
         "targets": {"a": f"mean catches in {list(CATCH_RANGE)}, share >= 2 catches >= {MIN_SHARE_TWO:.3f}",
                     "b": f"rebound < {MAX_REBOUND} m (1 m drop onto floor and into the funnel)",
                     "c": "worst settle time of a ball landing 3 cm off the axis <= hold time",

@@ -85,13 +85,15 @@ def load_params(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(arr, dtype=np.float64).reshape(-1)
 
 
-def resolve_theta(policy: str | None, params: str | None) -> tuple[np.ndarray, str]:
-    """The vector to run and its name: a saved vector if `params` is set, else a named policy."""
+def resolve_theta(policy: str | None, params: str | None, physics: str | None = None) -> tuple[np.ndarray, str]:
+    """The vector to run and its name: a saved vector if `params` is set, else a named policy;
+    `hand_tuned` is the one of `physics` (default the newest), `hand_tuned@v0` names a version's."""
     if params:
         return load_params(params), str(params)
-    if policy not in POLICIES:
+    name, _, version = (policy or "").partition("@")
+    if name not in POLICIES:
         raise ValueError(f"policy must be one of {sorted(POLICIES)} (or set params=path), got '{policy}'")
-    return named(policy).numpy(), policy
+    return named(name, version or physics).numpy(), policy
 
 
 def noise_choice(cfg) -> tuple[dict, str]:

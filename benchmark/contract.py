@@ -133,6 +133,7 @@ class TrainSummary:
     clipped_samples: int  # learning samples projected into the parameter box
     final_mean: Optional[list[float]]  # the episodic learner's final mean theta; None: step-based
     learner_metrics: dict[str, Any] = field(default_factory=dict)  # the kind's own extras (PPO: curves)
+    physics: Optional[str] = None  # the physics version the run ran (envs.config); read as v0 from older files
 
     KEYS: ClassVar[tuple[str, ...]]
 
@@ -148,6 +149,7 @@ class TrainSummary:
         if "kind" not in d:
             d = _legacy(d)
         known = {k: d.pop(k) for k in cls.KEYS if k in d}
+        known.setdefault("physics", "v0")  # every summary written before physics versions ran v0
         extra = known.setdefault("learner_metrics", {})
         known["learner_metrics"] = {**extra, **d}
         for k in cls.KEYS:

@@ -15,6 +15,7 @@ already there with the same rollouts, seed and duration are skipped), and `figur
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -26,6 +27,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+import benchmark.schemas  # noqa: F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -131,7 +133,7 @@ def figure(data: dict, path: Path) -> None:
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    from envs.config import model_config, task_config
+    from envs.config import physics_configs, task_config
     from envs.simulate import Simulator
 
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 2):
@@ -159,11 +161,12 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         for integ in integrators:
             for dt, sub in steps:
                 over = json.loads(json.dumps(families[fam]))
+                version = over.pop("physics_version", "v0")  # the family's base: a physics version
                 over.setdefault("physics", {}).update({"timestep": dt, "substeps": sub, "integrator": integ})
-                configs[(fam, integ, dt, sub)] = model_config(**over)
-    tc = task_config(noise=noise, time_limit=float(cfg.duration))
+                configs[(fam, integ, dt, sub)] = physics_configs(version, model=over)
     seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
-    for (fam, integ, dt, sub), mcfg in configs.items():
+    for (fam, integ, dt, sub), (mcfg, tc) in configs.items():
+        tc = dataclasses.replace(tc, noise=task_config(noise=noise).noise, time_limit=float(cfg.duration))
         todo = [p for p in policies
                 if (c := cells.get(cell_key(fam, integ, dt, sub, p))) is None
                 or (c["rollouts"], c["seed"], c["duration_limit"]) != (cfg.rollouts, cfg.seed, cfg.duration)]

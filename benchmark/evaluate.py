@@ -29,18 +29,22 @@ def check(cfg: DictConfig) -> None:
 
 def evaluate(cfg: DictConfig) -> dict:
     check(cfg)
-    theta, name = resolve_theta(cfg.policy, cfg.params)
+    theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
     theta = validate(theta)
     noise, noise_name = noise_choice(cfg)
     env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
-                              num_threads=cfg.num_threads)
+                              num_threads=cfg.num_threads, physics=cfg.physics,
+                              model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task))
     try:
+        physics = env.physics
         m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
     finally:
         env.close()
     d = m["duration"]
     return {
-        "policy": name, "theta": theta.tolist(), "rollouts": cfg.rollouts, "duration_limit": float(cfg.duration),
+        "policy": name, "theta": theta.tolist(), "physics": physics,
+        "model_overrides": OmegaConf.to_container(cfg.model), "task_overrides": OmegaConf.to_container(cfg.task),
+        "rollouts": cfg.rollouts, "duration_limit": float(cfg.duration),
         "noise": noise_name, "noise_config": noise, "seed": cfg.seed, "seeds": m["seeds"].tolist(),
         "durations": d.tolist(), "catches": m["catches"].astype(int).tolist(),
         "peak_acc_g": m["peak_acc_g"].tolist(), "torque_limit_fraction": m["torque_limit_fraction"].tolist(),
@@ -61,7 +65,8 @@ def _overrides() -> list[str]:
 
 
 def print_table(r: dict) -> None:
-    print(f"policy {r['policy']}: {r['rollouts']} rollouts of <= {r['duration_limit']:g} s, noise={r['noise']}")
+    print(f"policy {r['policy']}: {r['rollouts']} rollouts of <= {r['duration_limit']:g} s, noise={r['noise']}, "
+          f"physics {r['physics']}")
     print(f"{'#':>4s}{'seed':>8s}{'duration s':>12s}{'catches':>9s}{'peak g':>8s}{'at limit':>10s}{'clips':>7s}")
     for i in range(r["rollouts"]):
         print(f"{i:4d}{r['seeds'][i]:8d}{r['durations'][i]:12.3f}{r['catches'][i]:9d}"

@@ -46,7 +46,8 @@ def make_env(pcfg: PPOConfig, run: RunSpec, batch: int) -> JugglingStepEnv:
     return JugglingStepEnv(batch, control_hz=pcfg.control_hz, mode=pcfg.mode, reference=pcfg.reference,
                            residual_scale=pcfg.residual_scale, noise=run.noise, time_limit=env.get("time_limit"),
                            reward_threshold=env.get("reward_threshold"), num_threads=num_threads,
-                           seed=episode_seed(pcfg.seed, 0, 0))
+                           seed=episode_seed(pcfg.seed, 0, 0), physics=env.get("physics"),
+                           model=env.get("model") or None, task=env.get("task") or None)
 
 
 def evaluate_policy(agent: PPOAgent, env: JugglingStepEnv, episodes: int, seed: int) -> np.ndarray:
@@ -201,7 +202,8 @@ class PPOTrainer(Trainer):
 
     def summary_fields(self) -> dict[str, Any]:
         h = self.counters["history"]
-        return {"init_policy": None, "init": None, "clipped_samples": 0, "final_mean": None, "learner_metrics": {
+        return {"init_policy": None, "init": None, "clipped_samples": 0, "final_mean": None,
+                "physics": self.env.physics, "learner_metrics": {
             "frames": self.counters["frames"], "juggling_seconds": self.counters["juggling_seconds"],
             "final_eval_durations": self.last_eval,
             "final_train_mean_duration": h[-1]["mean_duration"] if h else None,

@@ -9,6 +9,8 @@ libgl1-mesa-dri) or OSMesa (`MUJOCO_GL=osmesa`, Debian libosmesa6), both install
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -19,24 +21,26 @@ import hydra  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from benchmark.common import noise_choice, output_path, resolve_theta  # noqa: E402
 import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
-from envs.config import task_config  # noqa: E402
+from envs.config import env_configs, task_config  # noqa: E402
 from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 
 
 def render_rollout(theta: np.ndarray, duration: float, noise: str | dict, seed: int, fps: int, width: int,
-                   height: int, camera: dict) -> tuple[list[np.ndarray], np.ndarray, dict]:
+                   height: int, camera: dict, physics: str | None = None, model: dict | None = None,
+                   task: dict | None = None) -> tuple[list[np.ndarray], np.ndarray, dict]:
     """Frames (RGB uint8) at `fps` of one rollout, their times, and the rollout's metrics."""
     if not duration > 0:
         raise ValueError(f"duration must be > 0 s, got {duration}")
     if not (isinstance(fps, int) and 1 <= fps <= 500):
         raise ValueError(f"fps must be an integer in [1, 500], got {fps!r}")
-    sim = Simulator(task_cfg=task_config(noise=noise, time_limit=duration), num_threads=1)
-    noisy = not sim.task_cfg.noise.is_zero
-    res = sim.rollout(theta[None], seeds=[seed] if noisy else None, record=True, early_stop=False)
+    model_cfg, task_cfg = env_configs(physics, model, task)
+    task_cfg = dataclasses.replace(task_cfg, noise=task_config(noise=noise).noise, time_limit=duration)
+    sim = Simulator(model_cfg, task_cfg, num_threads=1)
+    res = sim.rollout(theta[None], seeds=[seed], record=True, early_stop=False)  # noise-free: seed unused
     model = sim.model
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
@@ -73,13 +77,14 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
 
 @hydra.main(config_path="../configs", config_name="render", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    theta, name = resolve_theta(cfg.policy, cfg.params)
+    theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
     noise, _ = noise_choice(cfg)
     out = output_path(cfg.out, "rollout.mp4")
     if out.suffix not in (".mp4", ".gif"):
         raise ValueError(f"out must end in .mp4 or .gif, got '{out.name}'")
     frames, times, metrics = render_rollout(theta, float(cfg.duration), noise, int(cfg.seed), int(cfg.fps),
-                                            int(cfg.width), int(cfg.height), dict(cfg.camera))
+                                            int(cfg.width), int(cfg.height), dict(cfg.camera), cfg.physics,
+                                            OmegaConf.to_container(cfg.model), OmegaConf.to_container(cfg.task))
     write_video(frames, out, int(cfg.fps))
     print(f"{name}: juggled {metrics['duration']:.2f} s with {int(metrics['catches'])} catches; "
           f"{len(frames)} frames -> {out}")

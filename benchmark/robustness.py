@@ -18,6 +18,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+import benchmark.schemas  # noqa: F401  (registers the config schemas)
 from benchmark.common import machine, output_path, resolve_theta, write_json
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")

@@ -34,6 +34,9 @@ class SimEnvConfig:
     time_limit: float = 10.0  # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
     reward_threshold: float = 0.6  # m: a ball below this has dropped ([thesis])
     num_threads: Optional[int] = None  # C threads per batch (null: every CPU this process may use)
+    physics: str = "v1"  # the physics version (envs.config.PHYSICS_VERSIONS)
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig field overrides, e.g. env.model.ball.mass=0.057
+    task: dict[str, Any] = field(default_factory=dict)  # TaskConfig field overrides, e.g. env.task.release.height=2.9
 
 
 @dataclass
@@ -47,6 +50,9 @@ class EvaluateConfig:
     seed: int = 0  # rollout k uses seed + k
     num_threads: Optional[int] = None
     out: Optional[str] = None  # JSON path (null: evaluate.json in the run directory)
+    physics: str = "v1"  # the physics version; hand_tuned is that version's
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig field overrides (model.ball.mass=0.057)
+    task: dict[str, Any] = field(default_factory=dict)  # TaskConfig field overrides
     noise: Any = None  # the noise group
 
 
@@ -72,6 +78,9 @@ class RenderConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     out: Optional[str] = None  # .mp4 or .gif (null: rollout.mp4 in the run directory)
     frame_at: Optional[float] = None  # also save one PNG frame at this time (s)
+    physics: str = "v1"
+    model: dict[str, Any] = field(default_factory=dict)
+    task: dict[str, Any] = field(default_factory=dict)
     noise: Any = None
 
 
@@ -94,8 +103,88 @@ class SpeedConfig:
     noise: Any = None
 
 
+def _contacts(tc: float, ratio: float = 1.0, **extra) -> dict:
+    ball = {"solref": [tc, ratio], **extra.get("ball", {})}
+    return {"ball": ball, "funnel": {"solref": [tc, ratio]}, "floor": {"solref": [tc, ratio]}}
+
+
+@dataclass
+class ConvergenceConfig:
+    """configs/convergence.yaml: python -m benchmark.convergence."""
+
+    policies: list[str] = field(default_factory=lambda: [
+        "expert_init", "hand_tuned@v0", "results/train/study_5000/ereps/seed0.json"])
+    rollouts: int = 100
+    duration: float = 10.0
+    seed: int = 0
+    bootstrap: int = 2000
+    steps: list[Any] = field(default_factory=lambda: [[0.002, 1], [0.001, 2], [0.0005, 4], [0.00025, 8]])
+    integrators: list[str] = field(default_factory=lambda: ["Euler", "implicitfast"])
+    families: dict[str, Any] = field(default_factory=lambda: {
+        "v0": {"physics_version": "v0"},
+        "tc10": {"physics_version": "v0", **_contacts(0.01)},
+        "tc20": {"physics_version": "v0", **_contacts(0.02)},
+        "v1": {"physics_version": "v1"},
+        "mr": {"physics_version": "v0", "ball": {"solref": [-160000, -200]},
+               "funnel": {"solref": [-16000, -300]}, "floor": {"solref": [-16000, -200]}},
+    })
+    only: Optional[list[str]] = None
+    num_threads: Optional[int] = None
+    out: str = "results/convergence.json"
+    figure: Optional[str] = "results/convergence.png"
+    noise: Any = None
+
+
+@dataclass
+class CalibrateConfig:
+    """configs/calibrate.yaml: python -m benchmark.calibrate."""
+
+    base: dict[str, Any] = field(default_factory=lambda: {
+        "physics_version": "v0", "physics": {"timestep": 0.0005, "substeps": 4, "integrator": "Euler"}})
+    axes: list[Any] = field(default_factory=lambda: [
+        {"field": "contact.solref", "values": [[0.01, 1.0], [0.0125, 1.0], [0.015, 1.0], [0.0175, 1.0],
+                                               [0.0125, 1.5], [0.015, 1.5]]},
+        {"field": "funnel.friction", "values": [[1.0, 0.005, 0.0001], [0.7, 0.005, 0.0001]]},
+        {"field": "ball.friction", "values": [[0.0001, 0.0001, 0.05], [0.0001, 0.0001, 0.005]]},
+        {"field": "task.release.time", "values": [-0.17]},
+    ])
+    rollouts: int = 60
+    duration: float = 10.0
+    seed: int = 0
+    acc_policies: list[str] = field(default_factory=lambda: ["expert_init", "hand_tuned@v0"])
+    acc_seconds: float = 5.0
+    settle_tolerance: float = 0.005
+    hold_time: Optional[float] = None
+    choose: bool = True
+    num_threads: Optional[int] = None
+    out: str = "results/calibration.json"
+    noise: Any = None
+
+
+@dataclass
+class RobustnessConfig:
+    """configs/robustness.yaml: python -m benchmark.robustness."""
+
+    policy: str = "hand_tuned"
+    params: Optional[str] = None
+    physics: Optional[str] = None
+    rollouts: int = 30
+    duration: float = 10.0
+    seed: int = 0
+    shifts: list[float] = field(default_factory=lambda: [-0.10, -0.05, -0.02, 0.02, 0.05, 0.10])
+    parameters: list[str] = field(default_factory=lambda: [
+        "controller.kp", "controller.kd", "funnel.friction", "ball.mass", "ball.radius",
+        "contact.timeconst", "task.release.height"])
+    num_threads: Optional[int] = None
+    out: Optional[str] = None
+    figure: Optional[str] = None
+    noise: Any = None
+
+
 #: config file (relative to configs/) -> its schema, for the commands and tests/test_configs.py
-COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig, "speed.yaml": SpeedConfig}
+COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig, "speed.yaml": SpeedConfig,
+            "convergence.yaml": ConvergenceConfig, "calibrate.yaml": CalibrateConfig,
+            "robustness.yaml": RobustnessConfig}
 
 
 def register() -> None:

@@ -115,7 +115,7 @@ class EpisodicTrainer(Trainer):
 
     def summary_fields(self) -> dict[str, Any]:
         return {"init_policy": self.init["policy"], "init": self.init, "clipped_samples": self.clipped_samples,
-                "final_mean": self.learner.mean.tolist()}
+                "final_mean": self.learner.mean.tolist(), "physics": getattr(self.env, "physics", None)}
 
     def close(self) -> None:
         self.env.close()

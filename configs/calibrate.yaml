@@ -7,9 +7,11 @@
 #   (d) the 99th percentile of the funnel's acceleration <= 10 g (the thesis: up to 8 g)
 # Resumable: candidates already in `out` (same rollouts and seed) are not run again.
 defaults:
+  - calibrate_schema   # benchmark.schemas.CalibrateConfig
   - noise: default
   - _self_
-base:                   # ModelConfig overrides under every candidate: the physics step
+base:                   # every candidate: this physics version with these ModelConfig overrides
+  physics_version: v0
   physics: {timestep: 0.0005, substeps: 4, integrator: Euler}
 # each axis: {field: a dotted field of the model (envs.config.ModelConfig) or of the task (task.*), and
 # values: [...]}; "contact.solref" sets ball, funnel and floor solref together (time constant s,
@@ -24,7 +26,7 @@ axes:
 rollouts: 60            # noisy expert_init rollouts for (a)
 duration: 10.0
 seed: 0
-acc_policies: [expert_init, hand_tuned]   # (d): the arm motion of these, noise-free
+acc_policies: [expert_init, hand_tuned@v0]   # (d): the arm motion of these, noise-free
 acc_seconds: 5.0
 settle_tolerance: 0.005 # m off the axis that counts as settled, for (c)
 hold_time: null         # s for (c); null: T/2 - t1 of expert_init's cyclic pattern (catch to throw)

@@ -5,9 +5,10 @@
 # 95 % intervals. A setting is converged when, for every policy, its intervals overlap those of
 # the next finer step (durations widened by one 2 ms tick). Resumable: cells already in `out` are skipped.
 defaults:
+  - convergence_schema   # benchmark.schemas.ConvergenceConfig
   - noise: default
   - _self_
-policies: [expert_init, hand_tuned, results/train/study_5000/ereps/seed0.json]  # names or saved vectors
+policies: [expert_init, hand_tuned@v0, results/train/study_5000/ereps/seed0.json]  # names or saved vectors
 rollouts: 100
 duration: 10.0          # s per rollout (the learning cut)
 seed: 0
@@ -15,16 +16,17 @@ bootstrap: 2000         # resamples of the 95 % intervals
 # (physics.timestep s, physics.substeps): every step keeps the 2 ms control tick of the WAM
 steps: [[0.002, 1], [0.001, 2], [0.0005, 4], [0.00025, 8]]
 integrators: [Euler, implicitfast]
-# contact families: ModelConfig overrides (envs.config) applied at every step; solref is
-# (time constant s, damping ratio); v0's 4 ms is the least a 2 ms step allows
+# contact families: a physics version (physics_version) with ModelConfig overrides (envs.config)
+# on top, run at every step; solref is (time constant s, damping ratio); v0's 4 ms is the least a
+# 2 ms step allows
 families:
-  v0: {}
-  tc10: {ball: {solref: [0.01, 1.0]}, funnel: {solref: [0.01, 1.0]}, floor: {solref: [0.01, 1.0]}}
-  tc20: {ball: {solref: [0.02, 1.0]}, funnel: {solref: [0.02, 1.0]}, floor: {solref: [0.02, 1.0]}}
+  v0: {physics_version: v0}
+  tc10: {physics_version: v0, ball: {solref: [0.01, 1.0]}, funnel: {solref: [0.01, 1.0]}, floor: {solref: [0.01, 1.0]}}
+  tc20: {physics_version: v0, ball: {solref: [0.02, 1.0]}, funnel: {solref: [0.02, 1.0]}, floor: {solref: [0.02, 1.0]}}
   # the calibrated contacts (results/calibration.json's chosen candidate)
-  v1: {ball: {solref: [0.015, 1.0], friction: [0.0001, 0.0001, 0.005]}, funnel: {solref: [0.015, 1.0]}, floor: {solref: [0.015, 1.0]}}
+  v1: {physics_version: v1}
   # the thesis simulator's direct (-stiffness, -damping) contacts ([facts], kploeger/mujoco_robots)
-  mr: {ball: {solref: [-160000, -200]}, funnel: {solref: [-16000, -300]}, floor: {solref: [-16000, -200]}}
+  mr: {physics_version: v0, ball: {solref: [-160000, -200]}, funnel: {solref: [-16000, -300]}, floor: {solref: [-16000, -200]}}
 only: null              # a list of family names to run now (null: all); others stay as they are
 num_threads: null
 out: results/convergence.json

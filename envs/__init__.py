@@ -3,8 +3,8 @@
 Nothing here imports the learners (`algos`) or the runner (`benchmark`).
 
     from envs import JugglingEpisodicEnv          # TorchRL, one rollout per batch element and step
-    gymnasium.make("JugglingEpisodic-v0")         # Gymnasium, one step per episode
-    gymnasium.make("Juggling-v0")                 # Gymnasium, step-based (envs.stepwise)
+    gymnasium.make("envs:JugglingEpisodic-v1")    # Gymnasium, one step per episode (physics v1)
+    gymnasium.make("envs:Juggling-v1")            # Gymnasium, step-based (envs.stepwise)
 
 The TorchRL classes are imported lazily, so `import envs.config` stays light.
 """
@@ -38,9 +38,13 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
         _gym.register(id=env_id, entry_point=entry_point, **kwargs)
 
 
-# one step per episode: the action is theta, the reward the juggling duration (s)
-_register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv")
+# one step per episode: the action is theta, the reward the juggling duration (s); the id's
+# version is the physics version (envs.config.PHYSICS_VERSIONS): -v1 converged and calibrated,
+# -v0 the first model, kept to reproduce its results
+_register("JugglingEpisodic-v1", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v1"})
+_register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v0"})
 # step-based: joint targets or residuals at a control rate, the binary step reward
-_register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv")
+_register("Juggling-v1", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v1"})
+_register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v0"})
 
 __all__ = sorted(_LAZY)

@@ -106,15 +106,15 @@ class ControllerConfig:
 
 
 # [thesis] 5.2: the balls are sand-filled and do not bounce. [ours] The source model's direct
-# contact parameters (ball (-160000, -200), funnel (-16000, -300), floor (-16000, -200), mixed
-# by MuJoCo as averages) are underdamped (damping ratio 0.34-0.42): a ball dropped 1 m onto the
-# floor rebounds 0.145 m. Direct damping large enough for critical damping (b > 2 sqrt(k) ~ 600)
-# is beyond what the 2 ms Euler step keeps stable (b dt > 1: measured, b = 1000 made a 1 m drop
-# rebound 2.5 m). So every ball contact uses MuJoCo's (time constant, damping ratio) form with a
-# damping ratio of 1 (critical: no bounce) and the shortest stable time constant, 2 dt = 4 ms
-# (stiffness ~ 1 / (0.95 * 0.004)^2 = 69000 per unit mass, close to the source's mixed 88000).
-# tests/test_simulation.py checks the rebound.
-NON_BOUNCING_SOLREF: tuple[float, float] = (0.004, 1.0)
+# contact parameters (ball (-160000, -200), funnel (-16000, -300), floor (-16000, -200)) are
+# underdamped (damping ratio 0.34-0.42): a ball dropped 1 m onto the floor rebounds 0.145 m.
+# So every ball contact uses MuJoCo's (time constant, damping ratio) form at critical damping.
+# Physics v1 ([calibration] results/calibration.json, `python -m benchmark.calibrate`: the
+# candidate of 24 whose scores meet the thesis's observations (a)-(d) with expert_init's mean
+# catches nearest 2): a 15 ms time constant; a 1 m drop then rebounds 0.8 mm from the floor and
+# 2 mm in the funnel, and outcomes converge at 1 ms steps ([convergence] results/convergence.json).
+# v0 used 4 ms, the least a 2 ms step allows, and juggled only at that step.
+NON_BOUNCING_SOLREF: tuple[float, float] = (0.015, 1.0)
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,8 @@ class FunnelConfig:
     solref: tuple[float, float] = NON_BOUNCING_SOLREF
     # [mr] sets no friction on the funnel, so MuJoCo's default (1, 0.005, 0.0001) applies; a
     # contact takes the larger of its two geoms' coefficients, so against the funnel the ball
-    # slides with friction 1 and rolls with 0.05. With the ball's 1e-4 instead, a ball dropped
+    # slides with friction 1 and rolls with the ball's rolling coefficient ([calibration] kept
+    # sliding 1.0 against 0.7). With the ball's 1e-4 instead, a ball dropped
     # into the tilted funnel slides up the far wall and out (measured while building the model,
     # with the settling of envs.simulate._ball_rest_offset at the start pose)
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
@@ -157,7 +158,9 @@ class BallConfig:
     # (-160000, -200) bounces (see NON_BOUNCING_SOLREF), so [ours] the non-bouncing contact
     solref: tuple[float, float] = NON_BOUNCING_SOLREF
     condim: int = 6
-    friction: tuple[float, float, float] = (1e-4, 1e-4, 0.05)
+    # [calibration] rolling 0.005 (v0 and the source: 0.05; with 0.05 expert_init makes 1.67
+    # catches, with 0.005 2.00, both within the thesis's 1-3; chosen as nearest 2)
+    friction: tuple[float, float, float] = (1e-4, 1e-4, 0.005)
 
 
 @dataclass(frozen=True)
@@ -214,7 +217,9 @@ NOISE_PRESETS: dict[str, NoiseConfig] = {
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    timestep: float = 0.002  # [facts] 500 Hz, one physics step per control step
+    # [convergence] 1 ms: every policy's outcome statistics agree with 0.5 ms (and 0.5 with
+    # 0.25); at 2 ms they do not. v0 and the source model: 2 ms, one step per control step.
+    timestep: float = 0.001
     integrator: str = "Euler"  # [facts] source model uses Euler
     gravity: float = -9.81  # [facts]
     # [ours] the constraint solver's warm start. Off: every committed result was taken with it
@@ -226,8 +231,8 @@ class PhysicsConfig:
     # [thesis] 5.1: the WAM's controller is a 500 Hz loop. `substeps` physics steps make one
     # control step: the reference (q_ref, qd_ref) is held over them (a zero-order hold of the
     # set-point) while the PD + gravity compensation inside MuJoCo's step acts at the physics
-    # rate. The control period is timestep x substeps (v0: 2 ms x 1).
-    substeps: int = 1
+    # rate. The control period is timestep x substeps (v1: 1 ms x 2; v0: 2 ms x 1).
+    substeps: int = 2
 
     @property
     def control_timestep(self) -> float:
@@ -353,7 +358,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
     },
 }
-DEFAULT_PHYSICS = "v0"
+DEFAULT_PHYSICS = "v1"  # the dataclass defaults above are this version's values
 
 
 def physics_configs(version: str = DEFAULT_PHYSICS, model: dict | None = None,

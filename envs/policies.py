@@ -24,7 +24,14 @@ _EXPERT = (
     0.095,  # cyclic t1
 )
 
-_HAND_TUNED_FILE = Path(__file__).with_name("hand_tuned.json")
+def hand_tuned_file(physics: str | None = None) -> Path:
+    """Where the hand-tuned vector of a physics version lives (v0: hand_tuned.json)."""
+    from envs.config import DEFAULT_PHYSICS, PHYSICS_VERSIONS
+
+    physics = physics or DEFAULT_PHYSICS
+    if physics not in PHYSICS_VERSIONS:
+        raise ValueError(f"physics must be one of {sorted(PHYSICS_VERSIONS)}, got {physics!r}")
+    return Path(__file__).with_name("hand_tuned.json" if physics == "v0" else f"hand_tuned_{physics}.json")
 
 
 def expert_init() -> torch.Tensor:
@@ -32,20 +39,23 @@ def expert_init() -> torch.Tensor:
     return torch.tensor(_EXPERT, dtype=torch.float64)
 
 
-def hand_tuned() -> torch.Tensor:
-    """A policy that juggles the whole 10 s in the noise-free simulation.
+def hand_tuned(physics: str | None = None) -> torch.Tensor:
+    """A policy found for one physics version (default: the newest) that juggles there.
 
-    Found offline by `python -m benchmark.tune_hand_tuned` (CMA-ES from `expert_init()`); the
-    vector, the search's budget and its command are in envs/hand_tuned.json.
+    Found offline by `python -m benchmark.tune_hand_tuned --physics P` (CMA-ES from
+    `expert_init()`, a long-horizon noisy objective); the vector, the search's budget and its
+    command are in envs/hand_tuned_<P>.json (v0: envs/hand_tuned.json). The physics is a
+    model's, so a vector tuned on one version is a different policy on another.
     """
-    data = json.loads(_HAND_TUNED_FILE.read_text())
+    data = json.loads(hand_tuned_file(physics).read_text())
     return torch.tensor(data["theta"], dtype=torch.float64)
 
 
 POLICIES = {"expert_init": expert_init, "hand_tuned": hand_tuned}
 
 
-def named(name: str) -> torch.Tensor:
+def named(name: str, physics: str | None = None) -> torch.Tensor:
+    """A named policy; hand_tuned is the one of `physics` (default: the newest version)."""
     if name not in POLICIES:
         raise ValueError(f"policy must be one of {sorted(POLICIES)}, got '{name}'")
-    return POLICIES[name]()
+    return hand_tuned(physics) if name == "hand_tuned" else POLICIES[name]()

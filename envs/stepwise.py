@@ -47,7 +47,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, env_configs, resolve_task_config
+from envs.config import ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
 from envs.model import N_JOINTS
 from envs.physics_loop import ChunkRunner, control_times, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
@@ -67,13 +67,13 @@ class StepActionError(ValueError):
     """An action is not finite or outside [-1, 1]: the message names the batch index and joint."""
 
 
-def _reference_theta(reference_policy, policy_cfg: PolicyConfig) -> np.ndarray:
+def _reference_theta(reference_policy, policy_cfg: PolicyConfig, physics: str | None = None) -> np.ndarray:
     if isinstance(reference_policy, str):
         if reference_policy not in REFERENCES:
             raise ValueError(f"reference must be one of {list(REFERENCES)} or a 21-vector, got '{reference_policy}'")
         from envs.policies import named
 
-        theta = named(reference_policy).numpy()
+        theta = named(reference_policy, physics).numpy()
     else:
         theta = reference_policy.detach().cpu().numpy() if torch.is_tensor(reference_policy) else reference_policy
     return validate(theta, policy_cfg)
@@ -130,7 +130,7 @@ class StepCore:
         self.q_high = rng[:, 1] - pc.safety_margin
         self.q_centre = 0.5 * (self.q_low + self.q_high)
         self.q_half = 0.5 * (self.q_high - self.q_low)
-        self.reference_theta = _reference_theta(reference, pc)
+        self.reference_theta = _reference_theta(reference, pc, physics)
         vp = to_viapoints(self.reference_theta, pc, warn=False)
         # the reference at every physics step of an episode (and one past the end), as the episodic env
         q, qd = spline_reference(vp, control_times(0, n_phys, self.dt, self.sim.substeps))
@@ -301,6 +301,11 @@ class JugglingStepEnv(EnvBase):
     @property
     def task_cfg(self) -> TaskConfig:
         return self.core.sim.task_cfg
+
+    @property
+    def physics(self) -> str:
+        """The physics version this env runs ('custom' when a field differs from every version)."""
+        return physics_version(self.core.sim.model_cfg, self.core.sim.task_cfg)
 
     @property
     def control_hz(self) -> int:

@@ -18,13 +18,13 @@ from benchmark.contract import Trainer, TrainSummary
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO / "tests" / "data" / "train_reference"
-C = ["eval_rollouts=2", "env.time_limit=2.0", "env.num_threads=1", "progress=false"]
+C = ["eval_rollouts=2", "env.time_limit=2.0", "env.num_threads=1", "env.physics=v0", "progress=false"]
 # the commands of tests/data/train_reference/README.md
 REFERENCE_RUNS = {
     "ereps": ["algo=ereps", "seed=1", "rollouts_per_update=6", "updates=3", "eval_every=2", *C],
     "cmaes": ["algo=cmaes", "seed=1", "rollouts_per_update=6", "updates=2", *C],
     "random": ["algo=random", "seed=2", "init.std_rad=5.0", "rollouts_per_update=6", "updates=2", *C],
-    "ppo": ["algo=ppo", "seed=1", "updates=2", "eval_rollouts=2", "env.time_limit=2.5", "env.num_threads=1",
+    "ppo": ["algo=ppo", "seed=1", "updates=2", "eval_rollouts=2", "env.time_limit=2.5", "env.num_threads=1", "env.physics=v0",
             "algo.num_envs=4", "algo.steps_per_env=125", "algo.minibatch_size=250", "progress=false"],
 }
 # the package's own learners, both registries (tests register more, e.g. test_algos' test_hillclimb)

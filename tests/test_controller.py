@@ -23,7 +23,11 @@ def test_model_timestep_and_friction_from_facts():
     cfg = ModelConfig()
     model = build_model(cfg)
     ix = Indices(model)
-    assert model.opt.timestep == pytest.approx(0.002)
+    # [thesis] 5.1: a 500 Hz controller; v1 steps the physics twice per 2 ms tick, v0 once
+    assert model.opt.timestep * cfg.physics.substeps == pytest.approx(0.002)
+    from envs.config import physics_configs
+
+    assert build_model(physics_configs("v0")[0]).opt.timestep == pytest.approx(0.002)
     np.testing.assert_allclose(model.dof_frictionloss[ix.arm_qvel], cfg.arm.frictionloss)
     np.testing.assert_allclose(model.jnt_range[[model.joint(f"J{j}").id for j in range(4)]],
                                np.asarray(cfg.arm.joint_range))

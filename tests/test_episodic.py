@@ -103,7 +103,7 @@ def test_duration_equals_dm_control_task_stepped_through_torchrl():
             if bool(t["next", "done"]):
                 break
             t = step_mdp(t)
-        assert total * 0.002 == pytest.approx(float(out["duration"]), abs=1e-12)
+        assert total * env.sim.dt == pytest.approx(float(out["duration"]), abs=1e-12)  # reward per physics step
         m = dm.task.episode_metrics()
         assert m["catches"] == float(out["catches"])
         assert m["peak_acc_g"] == pytest.approx(float(out["peak_acc_g"]), rel=1e-12)

@@ -128,7 +128,7 @@ def test_substeps_hold_the_reference_over_a_control_tick():
     ({"ball": {"mass": -0.05}}, "ball.mass"),
     ({"ball": {"radius": 0.0}}, "ball.radius"),
     ({"ball": {"solref": (0.0, 1.0)}}, "ball.solref[0]"),
-    ({"funnel": {"solref": (0.003, 1.0)}}, "funnel.solref[0]"),
+    ({"funnel": {"solref": (0.0015, 1.0)}}, "funnel.solref[0]"),
     ({"ball": {"solref": (0.01, -1.0)}}, "ball.solref[1]"),
     ({"physics": {"substeps": 0}}, "physics.substeps"),
     ({"physics": {"integrator": "euler"}}, "physics.integrator"),
@@ -141,3 +141,39 @@ def test_bad_physics_values_are_refused_naming_the_field(overrides, field):
     with pytest.raises(ModelConfigError) as err:
         model_config(**overrides)
     assert str(err.value).startswith(field) and "allowed" in str(err.value)
+
+
+def test_physics_v0_reproduces_the_committed_results_bit_for_bit():
+    """results/evaluate/*.json were measured before physics versions existed: physics=v0 (and
+    v0's hand_tuned) gives their per-rollout durations, catches and accelerations exactly."""
+    import json
+    from pathlib import Path
+
+    from envs import JugglingEpisodicEnv
+
+    root = Path(__file__).resolve().parents[1] / "results" / "evaluate"
+    for name, policy in (("hand_tuned_10s", "hand_tuned"), ("expert_init_10s", "expert_init")):
+        ref = json.loads((root / f"{name}.json").read_text())
+        from envs.policies import named
+
+        theta = named(policy, "v0")
+        assert theta.tolist() == ref["theta"]
+        env = JugglingEpisodicEnv(1, physics="v0", noise="default", time_limit=10.0)
+        assert env.physics == "v0"
+        m = env.evaluate(theta, rollouts=ref["rollouts"], seed=ref["seed"], duration=10.0)
+        env.close()
+        assert m["duration"].tolist() == ref["durations"]
+        assert m["catches"].astype(int).tolist() == ref["catches"]
+        assert m["peak_acc_g"].tolist() == ref["peak_acc_g"]
+
+
+def test_gymnasium_ids_name_the_physics_version():
+    import gymnasium as gym
+
+    for version in ("v0", "v1"):
+        e = gym.make(f"envs:JugglingEpisodic-{version}", noise="none")
+        assert e.unwrapped.sim.model_cfg == __import__("envs.config").config.physics_configs(version)[0]
+        e.close()
+        s = gym.make(f"envs:Juggling-{version}", noise="none")
+        assert s.unwrapped.core.sim.model_cfg.physics.substeps == (1 if version == "v0" else 2)
+        s.close()

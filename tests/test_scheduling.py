@@ -29,9 +29,10 @@ def test_warm_start_is_carried_from_chunk_to_chunk():
     for i, seed in enumerate([1, 2, 3]):
         mujoco.mj_setState(model, data, sim.initial_state(seed), simulate.STATE_SPEC)
         data.qacc_warmstart[:] = 0.0
-        ctrl, _ = control_sequence(th[i], 750, sim.dt, warn=False)
+        n = chunked.state.shape[1]  # 1.5 s of physics steps
+        ctrl, _ = control_sequence(th[i], n, sim.dt, warn=False, substeps=sim.substeps)
         out = np.empty(sim.nstate)
-        for k in range(750):
+        for k in range(n):
             data.ctrl[:] = ctrl[k]
             mujoco.mj_step(model, data)
             mujoco.mj_getState(model, data, out, simulate.STATE_SPEC)
@@ -74,8 +75,8 @@ def test_a_failing_chunk_reaches_the_caller_and_the_simulator_recovers(monkeypat
 
 def test_more_threads_than_rollouts_and_a_single_step():
     sim = Simulator(task_cfg=task_config(noise="none", time_limit=1.0), num_threads=2)
-    r = sim.rollout(hand_tuned().numpy()[None], duration=0.002)
-    assert r.steps.tolist() == [1] and r.simulated_steps.tolist() == [1] and r.duration[0] == pytest.approx(0.002)
+    r = sim.rollout(hand_tuned().numpy()[None], duration=sim.dt)
+    assert r.steps.tolist() == [1] and r.simulated_steps.tolist() == [1] and r.duration[0] == pytest.approx(sim.dt)
 
 
 def test_an_error_in_the_callers_thread_stops_the_workers(monkeypatch):

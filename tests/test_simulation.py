@@ -69,7 +69,7 @@ def test_dm_control_task_accessors_reward_and_termination():
         if ts.last():
             break
     assert ts.discount == 0.0  # terminated by a drop, not by the time limit
-    assert total * 0.002 == pytest.approx(Simulator(task_cfg=task_config(noise="none")).rollout(
+    assert total * p.model.opt.timestep == pytest.approx(Simulator(task_cfg=task_config(noise="none")).rollout(
         expert_init().numpy()[None]).duration[0])
     m = env.task.episode_metrics()
     assert m["catches"] >= 1 and m["peak_acc_g"] > 1
@@ -95,35 +95,17 @@ def test_funnel_has_no_gap_a_ball_passes_through():
     assert np.abs(rest).max() < 2.0, rest[np.abs(rest).max(axis=1).argmax()]
 
 
-def _drop_rebound(target: str, height: float = 1.0) -> float:
-    """Highest rise (m) of a ball after its first impact, dropped from `height` onto the floor or
-    into the upright funnel."""
-    from envs.centring import upright_pose
-    from envs.model import Indices, build_model
+@pytest.mark.parametrize("onto, limit", [("floor", 0.002), ("funnel", 0.02)])
+def test_balls_do_not_bounce(onto, limit):
+    """Sand-filled balls ([thesis] 5.2; calibration target (b)): after a 1 m drop the centre of a
+    ball rises less than 2 mm above where it comes to rest on the floor, less than 2 cm in the
+    funnel (a dead impact on the 30 degree wall keeps the velocity along the wall, so the ball
+    slides across the bottom and a little up the far side). v0's 4 ms contacts rebound 4.3 cm
+    from the floor (the recovery of the contact's compression, not measured by v0's own test)."""
+    from envs.centring import rebound_test
+    from envs.config import physics_configs
 
-    model = build_model()
-    ix = Indices(model)
-    data = mujoco.MjData(model)
-    q = upright_pose(model) if target == "funnel" else np.array([-0.1, 1.2, 0.0, 1.25])
-    data.qpos[ix.arm_qpos] = q
-    data.ctrl[:4] = q
-    mujoco.mj_forward(model, data)
-    b1, b2 = ix.ball_qpos
-    start = data.site_xpos[ix.funnel_site] + (0, 0, height) if target == "funnel" else np.array([0.0, 1.5, height])
-    data.qpos[b1:b1 + 3] = start
-    data.qpos[b2:b2 + 3] = (0.5, 1.5, 0.04)
-    z = []
-    for _ in range(1500):
-        mujoco.mj_step(model, data)
-        z.append(data.qpos[b1 + 2])
-    z = np.array(z)
-    first = int(np.argmax(np.diff(z) > 0))  # the first step the ball moves up: the impact
-    return float(z[first:].max() - z[first:].min())
-
-
-@pytest.mark.parametrize("target, limit", [("floor", 0.002), ("funnel", 0.02)])
-def test_balls_do_not_bounce(target, limit):
-    """Sand-filled balls ([thesis] 5.2): after a 1 m drop a ball rises less than 2 mm off the
-    floor; in the funnel less than 2 cm (a dead impact on the 30 degree wall keeps the velocity
-    along the wall, so the ball slides across the bottom and a little up the far side)."""
-    assert _drop_rebound(target) < limit
+    r = rebound_test(None, onto)
+    assert 0.0 <= r["rebound_m"] < limit and r["impact_s"] == pytest.approx(0.45, abs=0.01)
+    if onto == "floor":
+        assert rebound_test(physics_configs("v0")[0], onto)["rebound_m"] > 0.02  # the test can fail

@@ -94,9 +94,10 @@ def test_a_residual_changes_the_rollout_and_stays_bounded():
     td["action"] = torch.tensor([[1.0, -1.0, 0.5, 0.0], [0.0, 0.0, 0.0, 0.0]])
     env.step(td)
     q = core._ctrl[:, :, :4]
-    np.testing.assert_allclose(q[1], core.ref_q[:10], atol=0)
-    np.testing.assert_allclose(q[0] - core.ref_q[:10], np.tile([0.05, -0.05, 0.025, 0.0], (10, 1)), atol=1e-12)
-    np.testing.assert_array_equal(core._ctrl[:, :, 4:], np.stack([core.ref_qd[:10]] * 2))
+    n = core.nstep  # physics steps of one 20 ms control step
+    np.testing.assert_allclose(q[1], core.ref_q[:n], atol=0)
+    np.testing.assert_allclose(q[0] - core.ref_q[:n], np.tile([0.05, -0.05, 0.025, 0.0], (n, 1)), atol=1e-12)
+    np.testing.assert_array_equal(core._ctrl[:, :, 4:], np.stack([core.ref_qd[:n]] * 2))
     env.close()
 
 
