@@ -54,12 +54,17 @@ def main(argv=None) -> dict:
             runs.append(one_run(v, args.seed, args.extra))
             print(json.dumps(runs[-1]), flush=True)
     med = {v: statistics.median(x["wall_seconds"] for x in runs if x["physics"] == v) for v in args.versions}
+    # the cost of one simulated second of learning rollouts (the protocol's wall time also pays
+    # for the evaluations, which last about as long as the learning rollouts)
+    per_s = {v: statistics.median(x["wall_seconds"] / x["experience_seconds"] for x in runs if x["physics"] == v)
+             for v in args.versions}
     base = args.versions[0]
     result = {"what": "wall time of the thesis protocol (benchmark.train algo=ereps) per physics version, "
                       "interleaved runs on one machine", "command": "python -m benchmark.protocol_cost " +
               " ".join(argv if argv is not None else sys.argv[1:]), "machine": machine(), "runs": runs,
-              "median_wall_seconds": med,
-              "ratio_to_" + base: {v: med[v] / med[base] for v in args.versions}}
+              "median_wall_seconds": med, "median_wall_per_experience_second": per_s,
+              "ratio_to_" + base: {v: med[v] / med[base] for v in args.versions},
+              "ratio_per_experience_second_to_" + base: {v: per_s[v] / per_s[base] for v in args.versions}}
     out.write_text(json.dumps(result, indent=1))
     print(json.dumps(result["ratio_to_" + base]))
     return result
