@@ -68,7 +68,8 @@ def agrees(a: dict, b: dict) -> bool:
 
 
 def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, Any]:
-    """Per family, integrator and step: converged (agrees with the next finer step for every policy)."""
+    """Per family, integrator and step: converged (agrees with the next finer step for every policy
+    that has both cells)."""
     out: dict[str, Any] = {}
     for fam in families:
         for integ in integrators:
@@ -79,9 +80,11 @@ def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, A
                     b = cells.get(cell_key(fam, integ, dt2, sub2, pol))
                     per_policy[pol] = None if a is None or b is None else agrees(a, b)
                 known = [v for v in per_policy.values() if v is not None]
+                # over the policies that have both cells (a family run before a policy was added
+                # is compared on the others; None: no policy has both)
                 out[f"{fam}|{integ}|{dt:g}|{sub}"] = {
-                    "finer": f"{dt2:g}|{sub2}", "per_policy": per_policy,
-                    "converged": None if len(known) < len(per_policy) else all(known)}
+                    "finer": f"{dt2:g}|{sub2}", "per_policy": per_policy, "policies_compared": len(known),
+                    "converged": all(known) if known else None}
     return out
 
 

@@ -26,6 +26,39 @@ def noise_node() -> type:
         "NoiseNode", [(f.name, float, field(default=f.default)) for f in dataclasses.fields(NoiseConfig)])
 
 
+def sparse_node(cls: type, instance: Any = None) -> type:
+    """A schema with every field of the (nested, frozen) envs.config dataclass `cls`, each None by
+    default: `model.ball.mass=0.057` sets one field, a typo (`model.ball.mas`) fails at compose,
+    and the fields left None keep the physics version's values (envs.config.env_configs)."""
+    fields = []
+    instance = cls() if instance is None else instance
+    for f in dataclasses.fields(cls):
+        value = getattr(instance, f.name)
+        if dataclasses.is_dataclass(value):
+            sub = sparse_node(type(value), value)
+            fields.append((f.name, sub, field(default_factory=sub)))
+        else:
+            fields.append((f.name, Any, field(default=None)))
+    return dataclasses.make_dataclass(f"Sparse{cls.__name__}", fields)
+
+
+def _model_node() -> type:
+    from envs.config import ModelConfig
+
+    return sparse_node(ModelConfig)
+
+
+def _task_node() -> type:
+    from envs.config import TaskConfig
+
+    node = sparse_node(TaskConfig)
+    return node
+
+
+ModelFields = _model_node()
+TaskFields = _task_node()
+
+
 @dataclass
 class SimEnvConfig:
     """configs/env/sim.yaml: envs.JugglingEpisodicEnv (the runner adds population, noise, seed)."""
@@ -35,8 +68,8 @@ class SimEnvConfig:
     reward_threshold: float = 0.6  # m: a ball below this has dropped ([thesis])
     num_threads: Optional[int] = None  # C threads per batch (null: every CPU this process may use)
     physics: str = "v1"  # the physics version (envs.config.PHYSICS_VERSIONS)
-    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig field overrides, e.g. env.model.ball.mass=0.057
-    task: dict[str, Any] = field(default_factory=dict)  # TaskConfig field overrides, e.g. env.task.release.height=2.9
+    model: Any = field(default_factory=ModelFields)  # ModelConfig fields, e.g. env.model.ball.mass=0.057
+    task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
 
 
 @dataclass
@@ -51,8 +84,8 @@ class EvaluateConfig:
     num_threads: Optional[int] = None
     out: Optional[str] = None  # JSON path (null: evaluate.json in the run directory)
     physics: str = "v1"  # the physics version; hand_tuned is that version's
-    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig field overrides (model.ball.mass=0.057)
-    task: dict[str, Any] = field(default_factory=dict)  # TaskConfig field overrides
+    model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
+    task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     noise: Any = None  # the noise group
 
 
@@ -79,8 +112,8 @@ class RenderConfig:
     out: Optional[str] = None  # .mp4 or .gif (null: rollout.mp4 in the run directory)
     frame_at: Optional[float] = None  # also save one PNG frame at this time (s)
     physics: str = "v1"
-    model: dict[str, Any] = field(default_factory=dict)
-    task: dict[str, Any] = field(default_factory=dict)
+    model: Any = field(default_factory=ModelFields)
+    task: Any = field(default_factory=TaskFields)
     noise: Any = None
 
 
@@ -113,7 +146,7 @@ class ConvergenceConfig:
     """configs/convergence.yaml: python -m benchmark.convergence."""
 
     policies: list[str] = field(default_factory=lambda: [
-        "expert_init", "hand_tuned@v0", "results/train/study_5000/ereps/seed0.json"])
+        "expert_init", "hand_tuned@v0", "hand_tuned@v1", "results/train/study_5000/ereps/seed0.json"])
     rollouts: int = 100
     duration: float = 10.0
     seed: int = 0

@@ -381,7 +381,9 @@ def env_configs(physics: str | None = None, model: dict | None = None, task: dic
                 model_cfg: "ModelConfig | None" = None,
                 task_cfg: "TaskConfig | None" = None) -> tuple["ModelConfig", "TaskConfig"]:
     """The configs an env runs: `model_cfg` / `task_cfg` where given, else those of the physics
-    version (default DEFAULT_PHYSICS); then the `model` / `task` field overrides on top."""
+    version (default DEFAULT_PHYSICS); then the `model` / `task` field overrides on top (fields
+    that are None, as a command line's sparse schema leaves them, keep their values)."""
+    model, task = _prune(model), _prune(task)
     mcfg, tcfg = physics_configs(physics or DEFAULT_PHYSICS)
     mcfg, tcfg = model_cfg or mcfg, task_cfg or tcfg
     if model:
@@ -391,14 +393,28 @@ def env_configs(physics: str | None = None, model: dict | None = None, task: dic
     return mcfg, tcfg
 
 
-def physics_version(model_cfg: "ModelConfig", task_cfg: "TaskConfig | None" = None) -> str:
+def _prune(tree: dict | None) -> dict | None:
+    """A nested dict without its None leaves and the groups they leave empty."""
+    if not tree:
+        return None
+    out = {}
+    for k, v in dict(tree).items():
+        if isinstance(v, dict):
+            v = _prune(v)
+        if v is not None:
+            out[k] = v
+    return out or None
+
+
+def physics_version(model_cfg: "ModelConfig", task_cfg: "TaskConfig | None" = None,
+                    base: str | None = None) -> str:
     """The name of the version these configs are (noise, time limit and threshold aside), or
-    'custom' when a field differs from every version."""
+    '<base>+custom' ('custom' without a base) when a field differs from every version."""
     for name in PHYSICS_VERSIONS:
         m, t = physics_configs(name)
         if m == model_cfg and (task_cfg is None or t.release == task_cfg.release):
             return name
-    return "custom"
+    return f"{base}+custom" if base else "custom"
 
 
 def _replace_nested(obj: Any, overrides: dict[str, Any], path: str = "") -> Any:

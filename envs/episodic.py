@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
+from envs.config import DEFAULT_PHYSICS, ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
 from envs.physics_loop import noise_seed
 from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
@@ -93,6 +93,7 @@ class JugglingEpisodicEnv(EnvBase):
         if not isinstance(population, int) or isinstance(population, bool) or population < 1:
             raise ValueError(f"population must be an integer >= 1, got {population!r}")
         super().__init__(device=device, batch_size=torch.Size([population]))
+        self._physics_base = None if (model_cfg or task_cfg) else (physics or DEFAULT_PHYSICS)
         model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=num_threads, chunk_seconds=chunk_seconds)
@@ -112,7 +113,7 @@ class JugglingEpisodicEnv(EnvBase):
     @property
     def physics(self) -> str:
         """The physics version this env runs ('custom' when a field differs from every version)."""
-        return physics_version(self.sim.model_cfg, self.sim.task_cfg)
+        return physics_version(self.sim.model_cfg, self.sim.task_cfg, self._physics_base)
 
     @property
     def num_threads(self) -> int:

@@ -47,7 +47,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.config import ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
+from envs.config import DEFAULT_PHYSICS, ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
 from envs.model import N_JOINTS
 from envs.physics_loop import ChunkRunner, control_times, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
@@ -98,6 +98,7 @@ class StepCore:
             raise ValueError(f"mode must be one of {list(MODES)}, got '{mode}'")
         if not (isinstance(residual_scale, (int, float)) and 0 < residual_scale <= 1.0):
             raise ValueError(f"residual_scale must be in (0, 1] rad, got {residual_scale!r}")
+        self.physics_base = None if (model_cfg or task_cfg) else (physics or DEFAULT_PHYSICS)
         model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         # the simulator gives the model, the initial states and the configs; stepping is ours
@@ -305,7 +306,7 @@ class JugglingStepEnv(EnvBase):
     @property
     def physics(self) -> str:
         """The physics version this env runs ('custom' when a field differs from every version)."""
-        return physics_version(self.core.sim.model_cfg, self.core.sim.task_cfg)
+        return physics_version(self.core.sim.model_cfg, self.core.sim.task_cfg, self.core.physics_base)
 
     @property
     def control_hz(self) -> int:

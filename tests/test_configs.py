@@ -65,7 +65,42 @@ ALL = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml"))
 
 @pytest.mark.parametrize("path", [p for p in ALL if p not in OTHERS])
 def test_every_yaml_equals_its_dataclass_defaults(path):
-    assert values(path) == expected(path)
+    exp = expected(path)
+    # the sparse model/task field schemas (every envs.config field, None) live in the schema only
+    for key in ("model", "task"):
+        if isinstance(exp.get(key), dict) and key not in values(path):
+            assert not _leaves(exp.pop(key)), f"{path}: {key} has set fields in its schema"
+    assert values(path) == exp
+
+
+def _leaves(tree: dict) -> list:
+    return [v for x in tree.values() for v in (_leaves(x) if isinstance(x, dict) else [x]) if v is not None]
+
+
+def test_the_model_and_task_schemas_cover_every_envs_config_field():
+    """Every ModelConfig / TaskConfig field is settable from the command line, a typo fails at compose."""
+    from envs.config import ModelConfig, TaskConfig
+
+    def names(obj, prefix=""):
+        out = []
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            out += names(v, f"{prefix}{f.name}.") if dataclasses.is_dataclass(v) else [prefix + f.name]
+        return out
+
+    for cls, node in ((ModelConfig, schemas.ModelFields), (TaskConfig, schemas.TaskFields)):
+        assert names(cls()) == names(node())
+    cfg = compose_cmd("evaluate", ["model.ball.mass=0.057", "task.release.height=2.9"])
+    assert cfg.model.ball.mass == 0.057 and cfg.task.release.height == 2.9 and cfg.model.ball.radius is None
+    with pytest.raises(ConfigCompositionException):
+        compose_cmd("evaluate", ["model.ball.mas=0.057"])
+
+
+def compose_cmd(name, overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose(name, overrides=overrides)
 
 
 def test_the_thesis_defaults_and_the_yaml_agree():

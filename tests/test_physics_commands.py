@@ -64,3 +64,20 @@ def test_a_shift_below_the_contact_limit_is_refused_before_simulating(tmp_path):
     p = _run(["benchmark.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05]",
               "parameters=[contact.timeconst]", f"out={tmp_path / 'r.json'}", f"hydra.run.dir={tmp_path}"], ok=False)
     assert p.returncode != 0 and "ball.solref[0]" in p.stderr and not (tmp_path / "r.json").exists()
+
+
+def test_physics_fields_from_the_command_line(tmp_path):
+    """env.model.* reaches the env (the summary names the physics), a bad value is refused before
+    any rollout naming the field, a typo fails at compose."""
+    base = ["benchmark.train", "algo=ereps", "updates=1", "rollouts_per_update=4", "eval_rollouts=2",
+            "env.time_limit=0.5", "env.num_threads=1", "progress=false"]
+    _run([*base, "env.model.ball.mass=0.057", f"hydra.run.dir={tmp_path / 'a'}"])
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["physics"] == "v1+custom"
+    _run([*base, "env.physics=v0", f"hydra.run.dir={tmp_path / 'v0'}"])
+    assert json.loads((tmp_path / "v0" / "summary.json").read_text())["physics"] == "v0"
+    bad = _run([*base, "env.model.ball.mass=-0.05", f"hydra.run.dir={tmp_path / 'b'}"], ok=False)
+    assert bad.returncode != 0 and "ball.mass" in bad.stderr
+    rollouts = tmp_path / "b" / "rollouts.jsonl"
+    assert not rollouts.exists() or rollouts.read_text() == ""
+    typo = _run([*base, "env.model.ball.mas=0.05", f"hydra.run.dir={tmp_path / 'c'}"], ok=False)
+    assert typo.returncode != 0 and "mas" in typo.stderr

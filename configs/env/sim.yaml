@@ -8,5 +8,5 @@ time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.
 reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])
 num_threads: null         # C threads per batch (null: every CPU this process may use)
 physics: v1               # the physics version: v1 (converged, calibrated) | v0 (the first model)
-model: {}                 # ModelConfig field overrides on top, e.g. env.model.ball.mass=0.057
-task: {}                  # TaskConfig field overrides, e.g. env.task.release.height=2.9
+# env.model.<field> / env.task.<field>: any envs.config ModelConfig / TaskConfig field on top of
+# the version, e.g. env.model.ball.mass=0.057 (the schema lists them all; unset fields keep the version's)
