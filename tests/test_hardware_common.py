@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -118,3 +119,18 @@ def python_env() -> dict:
 
 __all__ = ["DATA", "PY", "ROOT", "address", "env_kwargs", "expert", "free_port", "make_server", "python_env",
            "raw_call", "raw_send", "start_server_process", "thetas", "twin_state", "sys"]
+
+
+def in_thread(fn):
+    """Run fn() on a daemon thread: (thread, {"value": ... | "error": ...}) once it ends."""
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - reported by the test
+            out["error"] = e
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t, out

@@ -19,7 +19,7 @@ import pytest
 import torch
 import zmq
 from tensordict import TensorDict
-from test_hardware_common import (PY, ROOT, address, expert, free_port, make_server, python_env, raw_call, raw_send,
+from test_hardware_common import (in_thread, PY, ROOT, address, expert, free_port, make_server, python_env, raw_call, raw_send,
                                   start_server_process, thetas)
 
 from envs.config import task_config
@@ -55,20 +55,6 @@ def state(addr):
         return raw_call(addr, "status", timeout=0.5)["result"]["state"]
     except TimeoutError:
         return None
-
-
-def in_thread(fn):
-    out = {}
-
-    def run():
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - reported by the test
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t, out
 
 
 def trips(path: Path) -> list[dict]:

@@ -14,7 +14,7 @@ import pytest
 import torch
 import zmq
 from tensordict import TensorDict
-from test_hardware_common import (address, env_kwargs, expert, free_port, make_server, raw_call, raw_send,
+from test_hardware_common import (in_thread, address, env_kwargs, expert, free_port, make_server, raw_call, raw_send,
                                   start_server_process, thetas)
 
 from envs.episodic import JugglingEpisodicEnv
@@ -40,20 +40,6 @@ def sim_duration(theta, seed, time_limit):
         return float(env.evaluate(theta, 1, seed=seed)["duration"][0])
     finally:
         env.close()
-
-
-def in_thread(fn):
-    out = {}
-
-    def run():
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - reported by the test
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t, out
 
 
 def wait_for_state(addr, state, timeout=20.0):
