@@ -194,6 +194,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         finally:
             sim.close()
     all_families = sorted({c["family"] for c in cells.values()} | set(families))
+    # the verdicts and the figure cover every cell on file, also those of earlier runs' settings
+    policies = policies + [p for p in dict.fromkeys(c["policy"] for c in cells.values()) if p not in policies]
+    integrators = integrators + [i for i in dict.fromkeys(c["integrator"] for c in cells.values())
+                                 if i not in integrators]
     data.update({
         "what": "outcome statistics of the juggling simulation against the physics step (benchmark.convergence)",
         "command": "python -m benchmark.convergence " + " ".join(sys.argv[1:]),
