@@ -37,7 +37,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-import benchmark.schemas  # noqa: F401  (registers the config schemas)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.schemas import CalibrateConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -194,8 +195,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     return data
 
 
-@hydra.main(config_path=CONFIG_DIR, config_name="calibrate", version_base="1.3")
+@hydra_command("calibrate")
 def main(cfg: DictConfig) -> None:
+    check_command(cfg, CalibrateConfig)
+    check_writable(hydra.utils.to_absolute_path(cfg.out))  # before any rollout
     data = run(cfg)
     print(f"{data['passing']} of {len(data['candidates'])} candidates pass; chosen: "
           f"{json.dumps(data['chosen']['axes']) if data['chosen'] else None}")

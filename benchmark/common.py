@@ -60,28 +60,89 @@ def code_version() -> dict:
             "envs_sha256": envs_sha256()}
 
 
+PARAMS_FORMATS = ("a vector file (.json list, .npy, .pt tensor)", "a .json with 'theta', 'mean' or 'final_mean' "
+                  "(summary.json, evaluate.json, a study's per-run file)", "a training checkpoint "
+                  "(checkpoints/update_NNNNNN.pt: its learner's mean)", "a run directory (its summary.json, "
+                  "else its last checkpoint)")
+
+
+def _params_error(p: Path, why: str) -> "Exception":
+    from benchmark.cli import ConfigError
+
+    return ConfigError(f"params = {str(p)!r}: {why}; params takes {'; '.join(PARAMS_FORMATS)}")
+
+
+def checkpoint_mean(state: dict, p: Path) -> np.ndarray:
+    """The mean of the learner in a benchmark.train checkpoint, whatever the (episodic) learner."""
+    import importlib
+
+    import algos
+
+    inner = state.get("state", state)
+    trainer = inner.get("trainer") if isinstance(inner, dict) else None
+    fp = inner.get("fingerprint") or {} if isinstance(inner, dict) else {}
+    if not isinstance(trainer, dict):
+        raise _params_error(p, "a checkpoint written before the one training contract (issue 10), without a learner state")
+    learner = trainer.get("learner")
+    if not isinstance(learner, dict) or "dim" not in learner:
+        name = (fp.get("algo") or {}).get("name", "?")
+        raise _params_error(p, f"a checkpoint of the step-based learner {name!r}, whose policy is a network, "
+                               "not a 21-vector (evaluate it with its run's summary or its own trainer)")
+    module = (fp.get("algo") or {}).get("module")
+    if module:
+        importlib.import_module(module)
+    name = learner["learner"]
+    if name not in algos.registered_names():
+        raise _params_error(p, f"its learner {name!r} is not registered (a plug-in: is its module importable?)")
+    config = dict(learner.get("config") or {})
+    dim = int(learner["dim"])
+    obj = algos.make(name, torch.zeros(dim, dtype=torch.float64), torch.ones(dim, dtype=torch.float64), **config)
+    obj.load_state_dict(learner)
+    return obj.mean.detach().cpu().numpy()
+
+
 def load_params(path: str | os.PathLike) -> np.ndarray:
-    """A saved 21-vector: .json (a list, or a dict with 'theta', 'mean' or 'final_mean'), .npy, .pt."""
+    """A 21-vector from any file a user holds (PARAMS_FORMATS): a list / tensor (.json, .npy,
+    .pt), a JSON dict with 'theta', 'mean' or 'final_mean' (summary.json, evaluate.json), a
+    benchmark.train checkpoint (its learner's mean), or a run directory. Errors: ConfigError."""
     p = Path(path)
+    if p.is_dir():
+        if (p / "summary.json").is_file():
+            return load_params(p / "summary.json")
+        ckpts = sorted((p / "checkpoints").glob("update_*.pt"))
+        if ckpts:
+            return load_params(ckpts[-1])
+        raise _params_error(p, "a directory without summary.json or checkpoints/")
     if not p.is_file():
-        raise FileNotFoundError(f"params: no such file '{p}'")
+        raise _params_error(p, "no such file")
     if p.suffix == ".json":
-        data = json.loads(p.read_text())
+        try:
+            data = json.loads(p.read_text())
+        except ValueError as exc:
+            raise _params_error(p, f"not valid JSON ({exc})") from exc
         if isinstance(data, dict):
             for key in ("theta", "mean", "final_mean"):
-                if key in data:
+                if key in data and data[key] is not None:
                     data = data[key]
                     break
             else:
-                raise ValueError(f"params: {p} holds a dict without a 'theta', 'mean' or 'final_mean' key")
-        arr = np.asarray(data, dtype=np.float64)
+                raise _params_error(p, "a JSON dict without a 'theta', 'mean' or 'final_mean' vector "
+                                       "(a step-based learner's summary has final_mean null)")
+        try:
+            arr = np.asarray(data, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise _params_error(p, f"not a vector of numbers ({exc})") from exc
     elif p.suffix == ".npy":
         arr = np.load(p)
     elif p.suffix in (".pt", ".pth"):
-        arr = torch.load(p, map_location="cpu", weights_only=True)
-        arr = arr.numpy() if torch.is_tensor(arr) else np.asarray(arr)
+        # a checkpoint holds pickled learner and RNG states (benchmark.runlog): load only your own
+        obj = torch.load(p, map_location="cpu", weights_only=False)
+        if isinstance(obj, dict):
+            arr = checkpoint_mean(obj, p)
+        else:
+            arr = obj.numpy() if torch.is_tensor(obj) else np.asarray(obj)
     else:
-        raise ValueError(f"params: unknown file type '{p.suffix}' (allowed: .json, .npy, .pt)")
+        raise _params_error(p, f"unknown file type {p.suffix!r} (allowed: .json, .npy, .pt, a run directory)")
     return np.asarray(arr, dtype=np.float64).reshape(-1)
 
 
@@ -92,7 +153,10 @@ def resolve_theta(policy: str | None, params: str | None, physics: str | None = 
         return load_params(params), str(params)
     name, _, version = (policy or "").partition("@")
     if name not in POLICIES:
-        raise ValueError(f"policy must be one of {sorted(POLICIES)} (or set params=path), got '{policy}'")
+        from benchmark.cli import ConfigError
+
+        raise ConfigError(f"policy must be one of {sorted(POLICIES)} or name@version (or set params=path), "
+                          f"got {policy!r}")
     return named(name, version or physics).numpy(), policy
 
 

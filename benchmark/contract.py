@@ -26,8 +26,10 @@ from typing import Any, ClassVar, Optional
 
 import numpy as np
 
+from benchmark.cli import ConfigError
 
-class TrainConfigError(ValueError):
+
+class TrainConfigError(ConfigError):
     """The run config is wrong; the message names the key and what it allows."""
 
 

@@ -27,7 +27,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-import benchmark.schemas  # noqa: F401  (registers the config schemas)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.schemas import ConvergenceConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -214,8 +215,12 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     return data
 
 
-@hydra.main(config_path=CONFIG_DIR, config_name="convergence", version_base="1.3")
+@hydra_command("convergence")
 def main(cfg: DictConfig) -> None:
+    check_command(cfg, ConvergenceConfig)
+    check_writable(hydra.utils.to_absolute_path(cfg.out))  # before any rollout
+    if cfg.figure:
+        check_writable(hydra.utils.to_absolute_path(cfg.figure), field="figure", suffixes=(".png", ".pdf", ".svg"))
     data = run(cfg)
     for k, v in data["verdicts"].items():
         print(f"{k:40s} -> {v['finer']:14s} converged: {v['converged']}")

@@ -2,39 +2,46 @@
 
     python -m benchmark.evaluate policy=hand_tuned rollouts=30 duration=10 noise=default seed=0
     python -m benchmark.evaluate params=runs/ereps/summary.json rollouts=30 duration=120
+
+params= takes a vector file (.json list, .npy, .pt tensor), a JSON with theta / mean / final_mean
+(a run's summary.json, an evaluate.json), a training checkpoint (checkpoints/update_NNNNNN.pt: its
+learner's mean) or a run directory (benchmark.common.load_params). The output path is checked
+before the first rollout, and the table is printed before the JSON is written.
 """
 
 from __future__ import annotations
 
 
-import hydra
 import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from benchmark.cli import as_config_error, check_command, check_writable, hydra_command
 from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
-import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
-from envs.episodic import JugglingEpisodicEnv
+from benchmark.schemas import EvaluateConfig
+from envs.episodic import JugglingEpisodicEnv, check_evaluate_args
 from envs.policy import validate
 
 
 def check(cfg: DictConfig) -> None:
-    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
-        raise ValueError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
-    if not (isinstance(cfg.duration, (int, float)) and cfg.duration > 0):
-        raise ValueError(f"duration must be a number of seconds > 0, got {cfg.duration!r}")
-    if not isinstance(cfg.seed, int):
-        raise ValueError(f"seed must be an integer, got {cfg.seed!r}")
+    """Keys (unknown ones refused) and ranges, with JugglingEpisodicEnv.evaluate's messages."""
+    check_command(cfg, EvaluateConfig)
+    with as_config_error():
+        check_evaluate_args(cfg.rollouts, cfg.seed, cfg.duration)
+        if cfg.num_threads is not None and not (isinstance(cfg.num_threads, int) and cfg.num_threads >= 1):
+            raise ValueError(f"num_threads must be null or an int >= 1 (got {cfg.num_threads!r})")
 
 
 def evaluate(cfg: DictConfig) -> dict:
     check(cfg)
-    theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
-    theta = validate(theta)
+    with as_config_error():
+        theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
+        theta = validate(theta)
     noise, noise_name = noise_choice(cfg)
-    env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
-                              num_threads=cfg.num_threads, physics=cfg.physics,
-                              model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task))
+    with as_config_error():  # physics, model.* and task.* are checked by the env's configs
+        env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
+                                  num_threads=cfg.num_threads, physics=cfg.physics,
+                                  model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task))
     try:
         physics = env.physics
         m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
@@ -64,7 +71,7 @@ def _overrides() -> list[str]:
         return []
 
 
-def print_table(r: dict) -> None:
+def print_table(r: dict, flush: bool = False) -> None:
     print(f"policy {r['policy']}: {r['rollouts']} rollouts of <= {r['duration_limit']:g} s, noise={r['noise']}, "
           f"physics {r['physics']}")
     print(f"{'#':>4s}{'seed':>8s}{'duration s':>12s}{'catches':>9s}{'peak g':>8s}{'at limit':>10s}{'clips':>7s}")
@@ -72,14 +79,15 @@ def print_table(r: dict) -> None:
         print(f"{i:4d}{r['seeds'][i]:8d}{r['durations'][i]:12.3f}{r['catches'][i]:9d}"
               f"{r['peak_acc_g'][i]:8.1f}{r['torque_limit_fraction'][i]:10.3f}{r['clips'][i]:7d}")
     print(f"mean duration {r['mean_duration']:.3f} s (median {r['median_duration']:.3f}), mean catches "
-          f"{r['mean_catches']:.2f}, full length {r['full_length']}/{r['rollouts']}")
+          f"{r['mean_catches']:.2f}, full length {r['full_length']}/{r['rollouts']}", flush=flush)
 
 
-@hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
+@hydra_command("evaluate")
 def main(cfg: DictConfig) -> None:
+    out = check_writable(output_path(cfg.out, "evaluate.json"))  # before any rollout
     r = evaluate(cfg)
-    out = write_json(output_path(cfg.out, "evaluate.json"), r)
-    print_table(r)
+    print_table(r, flush=True)  # before the write: a failing write loses no result
+    write_json(out, r)
     print(f"wrote {out}")
 
 

@@ -39,6 +39,7 @@ matplotlib.use("Agg")  # headless: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmark.cli import argparse_command, check_writable
 from benchmark.common import machine, write_json  # noqa: E402
 from benchmark.contract import TrainSummary  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
@@ -201,6 +202,7 @@ def curves(study_path: Path) -> tuple[plt.Figure, dict]:
     return fig, {"study": str(study_path), "time_limit": limit, "lines": lines}
 
 
+@argparse_command
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -221,6 +223,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.out.suffix.lower() != ".png":
         raise SystemExit(f"--out must end in .png, got {args.out}")
+    check_writable(args.out, field="--out")  # and its .json, before anything is read or drawn
+    check_writable(args.out.with_suffix(".json"), field="--out (its .json)")
     if args.figure == "fig6_1":
         fig, data = fig6_1(args.studies, args.algo)
     elif args.figure == "fig6_2":

@@ -183,7 +183,7 @@ class PPOTrainer(Trainer):
             rollouts=len(records), experience_seconds=frames * self.period,
             scalars={"charts/mean_duration": row["mean_duration"], "charts/at_limit_fraction": row["at_limit_fraction"],
                      "charts/episodes": c["episodes"], **{f"losses/{k}": v for k, v in losses.items()}},
-            progress={"mean": f"{row['mean_duration']:.2f}", "kl": f"{losses['kl_approx']:.2g}"})
+            progress={"episode_mean_s": f"{row['mean_duration']:.2f}", "approx_kl": f"{losses['kl_approx']:.2g}"})
 
     def evaluate(self, update: int) -> np.ndarray:
         d = evaluate_policy(self.agent, self.eval_env, self.run.eval_rollouts, eval_seed(self.pcfg.seed, update))

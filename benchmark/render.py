@@ -17,14 +17,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pathlib import Path  # noqa: E402
 
-import hydra  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from benchmark.cli import as_config_error, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.common import noise_choice, output_path, resolve_theta  # noqa: E402
-import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
+from benchmark.schemas import RenderConfig  # noqa: E402
 from envs.config import env_configs, task_config  # noqa: E402
 from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 
@@ -75,13 +75,29 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
         raise ValueError(f"out must end in .mp4 or .gif, got '{path.name}'")
 
 
-@hydra.main(config_path="../configs", config_name="render", version_base="1.3")
+def check(cfg: DictConfig) -> None:
+    """Keys (unknown ones refused) and ranges, before anything is simulated."""
+    check_command(cfg, RenderConfig)
+    with as_config_error():
+        if not (isinstance(cfg.duration, (int, float)) and not isinstance(cfg.duration, bool) and cfg.duration > 0):
+            raise ValueError(f"duration must be a number of seconds > 0 (got {cfg.duration!r})")
+        if not (isinstance(cfg.fps, int) and 1 <= cfg.fps <= 500):
+            raise ValueError(f"fps must be an int in [1, 500] (got {cfg.fps!r})")
+        for k in ("width", "height"):
+            if not (isinstance(cfg[k], int) and 16 <= cfg[k] <= 4096):
+                raise ValueError(f"{k} must be an int in [16, 4096] (got {cfg[k]!r})")
+        if cfg.frame_at is not None and not (0 <= float(cfg.frame_at) <= float(cfg.duration)):
+            raise ValueError(f"frame_at must be null or in [0, duration = {cfg.duration}] s (got {cfg.frame_at!r})")
+        env_configs(cfg.physics, OmegaConf.to_container(cfg.model), OmegaConf.to_container(cfg.task))
+
+
+@hydra_command("render")
 def main(cfg: DictConfig) -> None:
-    theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
+    check(cfg)
+    out = check_writable(output_path(cfg.out, "rollout.mp4"), suffixes=(".mp4", ".gif"))  # before simulating
+    with as_config_error():
+        theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
     noise, _ = noise_choice(cfg)
-    out = output_path(cfg.out, "rollout.mp4")
-    if out.suffix not in (".mp4", ".gif"):
-        raise ValueError(f"out must end in .mp4 or .gif, got '{out.name}'")
     frames, times, metrics = render_rollout(theta, float(cfg.duration), noise, int(cfg.seed), int(cfg.fps),
                                             int(cfg.width), int(cfg.height), dict(cfg.camera), cfg.physics,
                                             OmegaConf.to_container(cfg.model), OmegaConf.to_container(cfg.task))

@@ -18,7 +18,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-import benchmark.schemas  # noqa: F401  (registers the config schemas)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.schemas import RobustnessConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, output_path, resolve_theta, write_json
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -127,8 +128,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     return result
 
 
-@hydra.main(config_path=CONFIG_DIR, config_name="robustness", version_base="1.3")
+@hydra_command("robustness")
 def main(cfg: DictConfig) -> None:
+    check_command(cfg, RobustnessConfig)
+    out = check_writable(output_path(cfg.out, "robustness.json"))  # before any rollout
+    check_writable(hydra.utils.to_absolute_path(cfg.figure) if cfg.figure else out.with_suffix(".png"), field="figure")
     run(cfg)
 
 

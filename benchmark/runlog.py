@@ -69,6 +69,31 @@ def dumps(record: Any) -> str:
     return json.dumps(to_jsonable(record), allow_nan=False, separators=(", ", ": "))
 
 
+def checkpoint_paths(run_dir: str | os.PathLike) -> list[Path]:
+    """The checkpoints under run_dir/checkpoints, oldest first."""
+    d = Path(run_dir) / CHECKPOINTS
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT_RE.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def read_latest_checkpoint(run_dir: str | os.PathLike) -> tuple[int, dict[str, Any]] | None:
+    """(update, state) of run_dir's latest checkpoint without opening the run (nothing written)."""
+    paths = checkpoint_paths(run_dir)
+    if not paths:
+        return None
+    ckpt = torch.load(paths[-1], map_location="cpu", weights_only=False)
+    return int(ckpt["update"]), ckpt["state"]
+
+
+def holds_run(run_dir: str | os.PathLike) -> list[str]:
+    """What of a run run_dir already holds (rollouts.jsonl, summary.json, checkpoints/)."""
+    d = Path(run_dir)
+    found = [n for n in (ROLLOUTS, SUMMARY) if (d / n).exists()]
+    return found + ([CHECKPOINTS] if checkpoint_paths(d) else [])
+
+
 class RunLog:
     """The run directory's logs: rollouts.jsonl, TensorBoard scalars, checkpoints, summary.json."""
 

@@ -33,7 +33,6 @@ import concurrent.futures
 import importlib
 import time
 
-import hydra
 import mujoco
 import numpy as np
 import torch
@@ -42,7 +41,8 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
-import benchmark.schemas  # noqa: F401,E402  (registers this command's schema)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.schemas import SpeedConfig  # noqa: E402,F401,E402  (registers this command's schema)
 from envs.config import ModelConfig, PhysicsConfig, task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
@@ -297,8 +297,10 @@ def print_table(result: dict) -> None:
             print(f"  {k:40s}{v['min']:8.2f}{v['median']:8.2f}{v['max']:8.2f}")
 
 
-@hydra.main(config_path="../configs", config_name="speed", version_base="1.3")
+@hydra_command("speed")
 def main(cfg: DictConfig) -> None:
+    check_command(cfg, SpeedConfig)
+    check_writable(output_path(cfg.out, "speed.json"))  # before any measurement
     result = run(cfg)
     out = write_json(output_path(cfg.out, "speed.json"), result)
     print_table(result)

@@ -39,6 +39,7 @@ from typing import Any
 
 from hydra import compose, initialize_config_dir
 
+from benchmark.cli import ConfigError, argparse_command, check_writable, one_line
 from benchmark import train
 from benchmark.common import code_version, machine
 from benchmark.contract import TrainSummary
@@ -120,6 +121,18 @@ def _failed_run(algo: str, seed: int, run_dir: Path, exc: Exception) -> dict[str
             "last_update_mean_rollout_duration": None, "algo_config": None, **timing}
 
 
+def compose_train(overrides: list[str]):
+    """configs/train.yaml with the overrides; a composition error (a typo'd key) is a ConfigError."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+            return compose("train", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(one_line(exc)) from exc
+
+
 def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[str, Any]:
     """One benchmark.train run (or the summary of a finished one in run_dir)."""
     summary_path = run_dir / "summary.json"
@@ -132,11 +145,11 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     if not summary_path.exists():
         if run_dir.exists():
             shutil.rmtree(run_dir)  # an unfinished run: start it again (its seeds make it identical)
-        with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
-            cfg = compose("train", overrides=[f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
-        run_dir.mkdir(parents=True)
+        cfg = compose_train([f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
         try:  # benchmark.train writes code.json (the commit and envs_sha256) into run_dir
             train.run_training(cfg, run_dir)
+        except ConfigError:
+            raise  # a config error fails the study at once (one line), not as a failed run
         except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
             return _failed_run(algo, seed, run_dir, exc)
         marker.write_text(json.dumps(overrides))
@@ -170,6 +183,7 @@ def table(study: dict[str, Any]) -> str:
     return head + "\n".join(rows) + "\n"
 
 
+@argparse_command
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--table"]:
@@ -193,6 +207,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if o.split("=")[0].lstrip("+~") in ("algo", "seed"):
             raise SystemExit(f"override {o!r}: set learners with --algos and seeds with --seeds")
 
+    check_writable(args.out, field="--out", suffixes=(".json",))  # before any run
+    # the overrides, checked once before any run (a typo fails the study at once, on one line)
+    cfg0, _ = train.resolve(compose_train([f"algo={args.algos[0]}", "seed=0", "progress=false", *overrides]))
+    train.check_train_config(cfg0)
     runs_dir = args.runs_dir or Path("outputs/study") / args.out.stem
     per_run_dir = args.out.parent / args.out.stem
     t0 = time.time()

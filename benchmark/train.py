@@ -20,6 +20,11 @@ Seeds are a function of (run seed, update, index) only (benchmark/seeds.py), and
 draws from its own generator seeded with `seed`. So `resume=true` (same hydra.run.dir) continues
 from the last checkpoint, after checking that the config is the checkpointed run's, and ends with
 the same rollouts.jsonl (up to wall_time) and the same summary.json as an uninterrupted run.
+Before anything is written (`preflight`): resume=true without a checkpoint in hydra.run.dir
+fails, saying where it looked; a refused resume lists the changed keys, old -> new; only
+`updates` may change, upwards, which extends a finished run (RESUME_MAY_CHANGE); a new run in a
+directory that holds one is refused. The command logs each update to the console and to
+<run dir>/train.log and ends with the run directory and `result_line(summary)`.
 
 Keys left null take the learner kind's defaults (the episodic learners: the thesis protocol,
 benchmark.trainers.EpisodicTrainer.defaults); a key a learner kind cannot honour
@@ -42,18 +47,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, get_type_hints
 
-import hydra
+import logging
+import sys
+
 import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 import algos
+from benchmark.cli import hydra_command
 from benchmark.contract import RunSpec, TrainConfigError, Trainer, TrainSummary
 import benchmark.schemas  # noqa: F401  (the noise, env and command schemas)
 from benchmark.runlog import RunLog
 from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (re-exported)
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")  # the package `configs` (pkg://configs)
+logger = logging.getLogger("benchmark.train")
 # tests: a simulated kill (os._exit) right after this update's checkpoint, or in the middle of the
 # update (its rollouts logged, no checkpoint yet)
 CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"
@@ -334,39 +343,101 @@ def _eval_record(update: int, d: np.ndarray, time_limit: float, state: dict[str,
             "success": bool((d >= at_cap).all())}
 
 
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out if out or not prefix else {prefix[:-1]: {}}
+    return {prefix[:-1]: d}
+
+
+#: fingerprint keys a resume may change: raising `updates` extends a finished (or killed) run
+RESUME_MAY_CHANGE = ("updates",)
+
+
+def changed_keys(old: dict[str, Any], new: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Dotted key -> (checkpointed value, new value) of every key that differs."""
+    a, b = _flat(old or {}), _flat(new or {})
+    missing = object()
+    return {k: (a.get(k, "<unset>"), b.get(k, "<unset>")) for k in sorted(set(a) | set(b))
+            if a.get(k, missing) != b.get(k, missing)}
+
+
+def preflight(run_dir: Path, tc: TrainConfig, fp: dict[str, Any]) -> Optional[tuple[int, dict[str, Any]]]:
+    """The run directory's checks, before anything is built or written: resume=true needs a
+    checkpoint whose config is this one (only `updates` may grow); resume=false needs a
+    directory that holds no run. Returns the checkpoint to resume from (or None)."""
+    from benchmark.runlog import holds_run, read_latest_checkpoint
+
+    if not tc.resume:
+        found = holds_run(run_dir)
+        if found:
+            raise TrainConfigError(f"hydra.run.dir = {str(run_dir)!r} already holds a run ({', '.join(found)}); "
+                                   "continue it with resume=true, or give another hydra.run.dir")
+        return None
+    ckpt = read_latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise TrainConfigError(
+            f"resume=true: no checkpoint in {str(run_dir / 'checkpoints')!r} (hydra.run.dir = {str(run_dir)!r}); "
+            "give the run's directory as hydra.run.dir=<run dir>, or start fresh without resume=true"
+            + (" in another hydra.run.dir (this one holds a run without checkpoints)" if holds_run(run_dir) else ""))
+    done, saved = ckpt
+    if "trainer" not in saved:
+        raise TrainConfigError(f"resume=true: the checkpoints in {str(run_dir)!r} were written before the one "
+                               "training contract (issue 10) and cannot be resumed; start the run again")
+    changed = changed_keys(saved.get("fingerprint"), fp)
+    refused = {k: v for k, v in changed.items() if k not in RESUME_MAY_CHANGE}
+    if refused:
+        listed = ", ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in refused.items())
+        raise TrainConfigError(f"resume=true: the config differs from the checkpointed run's in {listed}; "
+                               f"resume with the run's values (only {list(RESUME_MAY_CHANGE)} may change)")
+    if tc.updates < done:
+        raise TrainConfigError(f"resume=true: updates = {tc.updates} is below the {done} updates the run in "
+                               f"{str(run_dir)!r} has done; updates must be >= {done}")
+    return ckpt
+
+
 def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
     """Run (or resume) one training run of any registered learner into run_dir; returns the
-    summary (benchmark.contract.TrainSummary as a dict, also written to summary.json)."""
+    summary (benchmark.contract.TrainSummary as a dict, also written to summary.json).
+
+    Everything that can be checked is checked before run_dir is written: the config (one
+    TrainConfigError naming the key), the run directory (preflight) and the env's build."""
     from tqdm import tqdm
 
+    from benchmark.cli import as_config_error
     from benchmark.common import code_version
 
     t_start = time.time()
-    cfg, trainer_cls = resolve(cfg)
-    tc = check_train_config(cfg)
-    name, algo_kwargs = learner_fields(cfg, tc)
-    noise = noise_fields(cfg)
-    check_env_config(cfg)
+    run_dir = Path(run_dir)
+    with as_config_error():  # a learner config's __post_init__ and envs.config raise ValueError
+        cfg, trainer_cls = resolve(cfg)
+        tc = check_train_config(cfg)
+        name, algo_kwargs = learner_fields(cfg, tc)
+        noise = noise_fields(cfg)
+        check_env_config(cfg)
     fp = fingerprint(cfg)
     run = RunSpec(algo=name, algo_config=algo_kwargs, seed=tc.seed, updates=tc.updates,
                   eval_rollouts=tc.eval_rollouts, rollouts_per_update=tc.rollouts_per_update,
                   init=dataclasses.asdict(tc.init), out_of_bounds=tc.out_of_bounds, noise=noise,
                   env=OmegaConf.to_container(cfg.env, resolve=True))
-
-    with RunLog(run_dir, resume=tc.resume, keep_checkpoints=tc.keep_checkpoints) as log:
+    ckpt = preflight(run_dir, tc, fp)
+    with as_config_error(ValueError):  # env.physics, env.model.*, env.task.* are checked as the env is built
         trainer = trainer_cls(run)
+    logger.info("%s seed %d: %d updates into %s%s", name, tc.seed, tc.updates, run_dir,
+                f" (resumed after update {ckpt[0]})" if ckpt else "")
+    try:
+        log = RunLog(run_dir, resume=tc.resume, keep_checkpoints=tc.keep_checkpoints)
+    except BaseException:
+        trainer.close()
+        raise
+    with log:
         try:
             state = {"history": [], "rollouts_used": 0, "experience_seconds": 0.0, "wall_seconds": 0.0}
             start = 1
-            ckpt = log.load_checkpoint() if tc.resume else None
             if ckpt is not None:
                 done, saved = ckpt
-                if "trainer" not in saved:
-                    raise TrainConfigError(f"resume=true: the checkpoints in {run_dir} were written before the one "
-                                           "training contract (issue 10) and cannot be resumed; start the run again")
-                if saved.get("fingerprint") != fp:
-                    raise TrainConfigError(f"resume=true: the config differs from the checkpointed run's "
-                                           f"({saved.get('fingerprint')}); resume with the same config")
                 trainer.load_state_dict(saved["trainer"])
                 state = saved["counters"]
                 start = done + 1
@@ -380,6 +451,10 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                                      "eval/mean_policy_min_duration": ev["min_duration"],
                                      "eval/mean_policy_success_fraction": ev["success_fraction"],
                                      "eval/mean_policy_success": float(ev["success"])})
+                logger.info("update %d: mean policy %.2f s over %d evaluations (%d/%d at the %.0f s limit), "
+                            "%d learning rollouts so far", update, ev["mean_duration"], tc.eval_rollouts,
+                            round(ev["success_fraction"] * tc.eval_rollouts), tc.eval_rollouts,
+                            trainer.time_limit, state["rollouts_used"])
 
             if start == 1:
                 evaluate(0)
@@ -394,12 +469,14 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                 state["experience_seconds"] += res.experience_seconds
                 log.scalars(update, {**res.scalars, "charts/rollouts_used": state["rollouts_used"],
                                      "charts/experience_seconds": state["experience_seconds"]})
+                logger.info("update %d: %d learning rollouts, %s", update, res.rollouts,
+                            ", ".join(f"{k} {v}" for k, v in res.progress.items()))
                 if update % tc.eval_every == 0 or update == tc.updates:
                     evaluate(update)
                 state["wall_seconds"] += time.time() - t0
                 log.save_checkpoint(update, {"trainer": trainer.state_dict(), "counters": state, "fingerprint": fp})
                 bar.update(1)
-                bar.set_postfix(**res.progress, policy=f"{state['history'][-1]['mean_duration']:.2f}")
+                bar.set_postfix(**res.progress, eval_policy_s=f"{state['history'][-1]['mean_duration']:.2f}")
                 if os.environ.get(CRASH_ENV) == str(update):
                     os._exit(75)  # a simulated kill, right after this update's checkpoint
             bar.close()
@@ -411,7 +488,18 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                                        "wall_seconds_this_process": time.time() - t_start,
                                        "resumed_from_update": log.resumed_from,
                                        "num_threads": getattr(trainer, "num_threads", None)})
+    logger.info("run directory: %s", run_dir)
+    logger.info("result: %s", result_line(summary))
     return summary
+
+
+def result_line(s: dict[str, Any]) -> str:
+    """The one-line result of a run (benchmark.train prints it at the end)."""
+    n = s["eval_rollouts"]
+    ok = round((s["final_success_fraction"] or 0.0) * n)
+    return (f"final mean-policy duration {s['final_mean_duration']:.2f} s (update {s['updates']}, {n} evaluations), "
+            f"success {'yes' if s['final_success'] else 'no'} ({ok}/{n} at the {s['time_limit']:g} s limit), "
+            f"{s['rollouts_used']} learning rollouts ({s['experience_seconds']:.0f} s of experience)")
 
 
 def _summary(run: RunSpec, tc: TrainConfig, trainer: Trainer, state: dict[str, Any]) -> dict[str, Any]:
@@ -438,11 +526,18 @@ def _summary(run: RunSpec, tc: TrainConfig, trainer: Trainer, state: dict[str, A
     return to_jsonable(summary.to_dict())  # nan (e.g. no complete episode in an update) -> None
 
 
-@hydra.main(config_path=CONFIG_DIR, config_name="train", version_base="1.3")
+@hydra_command("train")
 def main(cfg: DictConfig) -> dict[str, Any]:
+    """The command: the run's log goes to the console and to <run dir>/train.log (Hydra's job
+    log); it ends with the run directory and the one-line result."""
     from hydra.core.hydra_config import HydraConfig
 
     run_dir = HydraConfig.get().runtime.output_dir
+    if cfg.get("progress", True) is True and sys.stderr.isatty():
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        with logging_redirect_tqdm():  # log lines above the progress bar, not through it
+            return run_training(cfg, run_dir)
     return run_training(cfg, run_dir)
 
 

@@ -99,7 +99,8 @@ class EpisodicTrainer(Trainer):
                    "charts/clipped_fraction": float(clipped.double().mean()),
                    **{f"learner/{k}": v for k, v in self.learner.diagnostics().items()}}
         return UpdateResult(rollouts=n, experience_seconds=float(durations.sum()), scalars=scalars,
-                            progress={"mean": f"{d.mean():.2f}", "at_limit": f"{(d >= at_cap).mean():.2f}"})
+                            progress={"learn_mean_s": f"{d.mean():.2f}",  # this update's learning rollouts
+                                      "learn_at_limit": f"{(d >= at_cap).mean():.0%}"})
 
     def evaluate(self, update: int) -> np.ndarray:
         res = self.env.evaluate(self._project(self.learner.mean), self.run.eval_rollouts,

@@ -33,6 +33,20 @@ from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
 OBS_KEYS = METRIC_KEYS  # duration, catches, peak_acc_g, torque_limit_fraction, clips
 
 
+def check_evaluate_args(rollouts, seed=0, duration=None) -> None:
+    """The arguments of JugglingEpisodicEnv.evaluate, checked with the messages benchmark.evaluate
+    prints for the same keys (one checker for the Python API and the command line)."""
+    import math
+
+    if isinstance(rollouts, bool) or not isinstance(rollouts, (int, np.integer)) or rollouts < 1:
+        raise ValueError(f"rollouts must be an int >= 1 (got {rollouts!r})")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0 (got {seed!r})")
+    if duration is not None and (isinstance(duration, bool) or not isinstance(duration, (int, float, np.floating))
+                                 or not math.isfinite(duration) or duration <= 0):
+        raise ValueError(f"duration must be a finite number of seconds > 0 (got {duration!r})")
+
+
 def set_episodic_specs(env: EnvBase, n: int) -> None:
     """The specs of every episodic juggling env (simulated or real): theta [n, 21] float64 in the
     parameter box; observations OBS_KEYS [n, 1] float64 and seed [n, 1] int64; reward [n, 1]."""
@@ -140,7 +154,9 @@ class JugglingEpisodicEnv(EnvBase):
         """Rollouts of one theta (the thesis evaluation: 30 rollouts of up to 120 s), any number.
 
         Returns numpy arrays of the per-rollout metrics. Does not advance the env's seed.
+        Bad arguments raise ValueError with benchmark.evaluate's messages (check_evaluate_args).
         """
+        check_evaluate_args(rollouts, seed, duration)
         th = np.asarray(theta.detach().cpu() if torch.is_tensor(theta) else theta, dtype=np.float64)
         thetas = validate_batch(np.tile(th.reshape(1, -1), (rollouts, 1)), self.sim.policy_cfg)
         seeds = [noise_seed(self.sim.task_cfg, s) for s in range(seed, seed + rollouts)]

@@ -47,8 +47,8 @@ def test_evaluate_saved_vector_and_default_output(tmp_path):
 
 
 @pytest.mark.parametrize("override, words", [
-    ("rollouts=0", "rollouts must be an integer >= 1"),
-    ("duration=-1", "duration must be a number of seconds > 0"),
+    ("rollouts=0", "rollouts must be an int >= 1 (got 0)"),  # envs.episodic.check_evaluate_args's messages
+    ("duration=-1", "duration must be a finite number of seconds > 0 (got -1.0)"),
     ("policy=nope", "policy must be one of"),
     ("noise=loud", "noise"),
 ])
