@@ -42,21 +42,14 @@ def sparse_node(cls: type, instance: Any = None) -> type:
     return dataclasses.make_dataclass(f"Sparse{cls.__name__}", fields)
 
 
-def _model_node() -> type:
-    from envs.config import ModelConfig
+def _sparse(name: str) -> type:
+    import envs.config
 
-    return sparse_node(ModelConfig)
-
-
-def _task_node() -> type:
-    from envs.config import TaskConfig
-
-    node = sparse_node(TaskConfig)
-    return node
+    return sparse_node(getattr(envs.config, name))
 
 
-ModelFields = _model_node()
-TaskFields = _task_node()
+ModelFields = _sparse("ModelConfig")
+TaskFields = _sparse("TaskConfig")
 
 
 @dataclass

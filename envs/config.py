@@ -330,6 +330,8 @@ class TaskConfig:
 # Each version is the full set of the fields that any version changes, as overrides of the
 # dataclass defaults: so a version reproduces its results bit for bit whatever the defaults
 # become. The dataclass defaults are the newest version. Every result names its version.
+# the launcher of v0, unchanged in v1 (calibration kept its release time)
+_RELEASE_V0 = {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}
 PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
     # the first model: contacts at the 2 ms step's limit (4 ms time constant), the reference
     # and the PD both at 2 ms; juggles only at this step (benchmark.convergence)
@@ -341,7 +343,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
             "floor": {"solref": (0.004, 1.0)},
             "physics": {"timestep": 0.002, "substeps": 1, "integrator": "Euler", "warmstart": False},
         },
-        "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
+        "task": {"release": _RELEASE_V0},
     },
     # converged and calibrated: contacts of 15 ms time constant at critical damping, rolling
     # friction 0.005 (results/calibration.json's chosen candidate, scored against [thesis]
@@ -355,7 +357,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
             "floor": {"solref": (0.015, 1.0)},
             "physics": {"timestep": 0.001, "substeps": 2, "integrator": "Euler", "warmstart": False},
         },
-        "task": {"release": {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}},
+        "task": {"release": _RELEASE_V0},
     },
 }
 DEFAULT_PHYSICS = "v1"  # the dataclass defaults above are this version's values
