@@ -33,6 +33,27 @@ or 0.0025 instead of 0.005 (a runner setting) - none reached a mean policy that 
 beyond the seed-to-seed spread (final mean-policy durations 1 to 9 s for every setting), so the
 default keeps the thesis epsilon 2 and the mildest remedy that never failed. The measured budget
 at which it does succeed is in results/train/.
+
+variant="lab" is eREPS as the group's public code implements it (hanyas/rl, rl/ereps/ereps.py;
+facts sheet, "eREPS as the group's public code implements it"). Its E-step is the thesis's (the
+same dual, the same eta), but the weights are not normalised (w_i = exp((R_i - max R)/eta), the
+best rollout has weight 1), and its M-step is a weighted MAP fit under a KL trust region:
+
+  mu(nu)    = (sum_i w_i theta_i + nu mu_old) / (sum_i w_i + nu)
+  Sigma(nu) = (sum_i w_i d_i d_i^T + nu Sigma_old + nu (mu(nu) - mu_old)(mu(nu) - mu_old)^T) / (sum_i w_i + nu),
+              d_i = theta_i - mu(nu),
+
+the maximiser of sum_i w_i log N(theta_i; mu, Sigma) - nu KL(pi_old || N(mu, Sigma)), with nu >= 0 the
+minimiser of the dual D(nu) = sum_i w_i log N(theta_i; mu(nu), Sigma(nu)) + nu (epsilon - KL(pi_old || pi(nu)))
+over [1e-8, 1e8] (the same epsilon as the E-step). The lab minimises D with SLSQP from nu = 1;
+here D'(nu) = epsilon - KL(pi_old || pi(nu)) (envelope theorem) and KL falls as nu grows, so the
+minimiser is nu = 1e-8 if the plain fit already satisfies the bound and otherwise the root of
+KL(pi_old || pi(nu)) = epsilon, found by Brent's method on log nu (the same point, to machine
+precision; tests/test_algos.py checks it against the lab's SLSQP). nu > 0 mixes the old
+covariance into the fit, which is what keeps a fit to 2 to 3 effective samples positive
+definite. Not ported: the lab loop's stop when the entropy falls below -300 (the protocol's
+budget ends long before: 21-D at std 0.005 starts at -81). `shrinkage`, `eig_floor`, `min_ess`
+and `tie_policy` are not used by this variant.
 """
 
 from __future__ import annotations
@@ -51,6 +72,10 @@ from algos.registry import register
 from algos.validation import check_choice, check_float, check_int
 
 
+VARIANTS = ("robust", "thesis", "lab")
+NU_BOUNDS = (1e-8, 1e8)  # the lab's bounds on the M-step multiplier
+
+
 @dataclass
 class ErepsConfig:
     """Config of eREPS; defaults follow the thesis (epsilon 2, 25 rollouts per update)."""
@@ -60,7 +85,8 @@ class ErepsConfig:
     popsize: int = 25
     """Rollouts per update (thesis: 25); >= 2."""
     variant: str = "robust"
-    """"robust": thesis formulas plus the remedies below; "thesis": plain formulas, no remedies."""
+    """"robust": thesis formulas plus the remedies below; "thesis": plain formulas, no remedies;
+    "lab": the group's public code (weighted-MAP M-step under the KL bound; module docstring)."""
     seed: int = 0
     """Seed of this learner's own torch.Generator."""
     eta_min: float = 1e-8
@@ -77,7 +103,7 @@ class ErepsConfig:
     def __post_init__(self) -> None:
         check_float(self, "epsilon", gt=0.0)
         check_int(self, "popsize", min=2)
-        check_choice(self, "variant", ("robust", "thesis"))
+        check_choice(self, "variant", VARIANTS)
         check_int(self, "seed", min=0)
         check_float(self, "eta_min", gt=0.0)
         check_choice(self, "tie_policy", ("keep", "uniform"))
@@ -159,6 +185,49 @@ def _raise_eta_for_ess(adv: np.ndarray, eta: float, min_ess: float) -> float:
     return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
 
 
+def weighted_fit(params: torch.Tensor, w: torch.Tensor, mean_old: torch.Tensor, cov_old: torch.Tensor,
+                 nu: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lab's wml(): the maximiser of sum_i w_i log N(theta_i; mu, Sigma) - nu KL(pi_old || N(mu, Sigma))."""
+    total = float(w.sum()) + nu
+    mean = (w @ params + nu * mean_old) / total
+    dev = params - mean
+    shift = (mean - mean_old)[:, None]
+    cov = ((w[:, None] * dev).T @ dev + nu * cov_old + nu * (shift @ shift.T)) / total
+    return mean, 0.5 * (cov + cov.T)
+
+
+def kl_old_new(mean_old: torch.Tensor, cov_old: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor) -> float:
+    """KL(N(mean_old, cov_old) || N(mean, cov)); inf if cov is not numerically positive definite."""
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if int(info) != 0:
+        return math.inf
+    d = mean.shape[0]
+    a = torch.cholesky_solve(cov_old, chol)  # cov^-1 cov_old
+    b = torch.linalg.solve_triangular(chol, (mean - mean_old)[:, None], upper=False)
+    logdet = 2 * torch.log(torch.diagonal(chol)).sum()
+    logdet_old = torch.linalg.slogdet(cov_old)[1]
+    return float(0.5 * (torch.trace(a) + (b * b).sum() - d + logdet - logdet_old))
+
+
+def wmap_m_step(params: torch.Tensor, w: torch.Tensor, mean_old: torch.Tensor, cov_old: torch.Tensor,
+                epsilon: float) -> tuple[float, float, torch.Tensor, torch.Tensor]:
+    """The lab's wmap(): nu minimising the M-step dual; returns (nu, KL(old || new), mean, cov)."""
+    lo, hi = (math.log(b) for b in NU_BOUNDS)
+
+    def gap(log_nu: float) -> float:  # = -D'(nu): KL(old || pi(nu)) - epsilon, falling in nu
+        mean, cov = weighted_fit(params, w, mean_old, cov_old, math.exp(log_nu))
+        return min(kl_old_new(mean_old, cov_old, mean, cov) - epsilon, 1e30)  # a singular fit: +1e30
+
+    if gap(lo) <= 0:
+        nu = NU_BOUNDS[0]  # the plain weighted fit is inside the trust region
+    elif gap(hi) >= 0:
+        nu = NU_BOUNDS[1]  # (not reached in practice: at nu = 1e8 the fit is the old distribution)
+    else:
+        nu = math.exp(scipy.optimize.brentq(gap, lo, hi, xtol=1e-12, rtol=1e-12, maxiter=500))
+    mean, cov = weighted_fit(params, w, mean_old, cov_old, nu)
+    return nu, kl_old_new(mean_old, cov_old, mean, cov), mean, cov
+
+
 @register("ereps", ErepsConfig)
 class EREPS(EpisodicLearner):
     """Episodic REPS with a full-covariance Gaussian search distribution N(mean, covariance)."""
@@ -186,6 +255,9 @@ class EREPS(EpisodicLearner):
 
     def _tell(self, params: torch.Tensor, returns: torch.Tensor) -> None:
         cfg = self.config
+        if cfg.variant == "lab":
+            self._tell_lab(params, returns)
+            return
         robust = cfg.variant == "robust"
         r = returns.numpy()
         n = r.shape[0]
@@ -234,6 +306,25 @@ class EREPS(EpisodicLearner):
             **base, "eta": float(eta), "kl_weights": weights_kl(w_np), "ess": ess,
             "entropy": gaussian_entropy(chol), "kl_gauss": gaussian_kl(mean, chol, self._mean, self._chol),
             "tied": float(tied), "shrinkage": float(beta), "eig_floored": float(floored), **info,
+        }
+        self._mean, self._cov, self._chol = mean, cov, chol
+
+    def _tell_lab(self, params: torch.Tensor, returns: torch.Tensor) -> None:
+        """variant="lab": the thesis E-step, unnormalised weights, the weighted-MAP M-step."""
+        cfg = self.config
+        r = returns.numpy()
+        eta, info = solve_dual(r, cfg.epsilon, cfg.eta_min)
+        adv = r - r.max()
+        w_np = np.exp(adv / eta)  # unnormalised: the best rollout has weight 1
+        w = torch.from_numpy(w_np)
+        nu, kl_m, mean, cov = wmap_m_step(params, w, self._mean, self._cov, cfg.epsilon)
+        cov, chol = self._robust_cholesky(0.5 * (cov + cov.T))
+        w_norm = w_np / w_np.sum()
+        self._diagnostics = {
+            "return_mean": float(r.mean()), "return_max": float(r.max()), "return_min": float(r.min()),
+            "eta": float(eta), "kl_weights": weights_kl(w_norm), "ess": 1.0 / float(w_norm @ w_norm),
+            "entropy": gaussian_entropy(chol), "kl_gauss": gaussian_kl(mean, chol, self._mean, self._chol),
+            "kl_m": kl_m, "nu": nu, "tied": float(r.max() == r.min()), **info,
         }
         self._mean, self._cov, self._chol = mean, cov, chol
 

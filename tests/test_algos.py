@@ -193,6 +193,93 @@ def test_ereps_thesis_variant_raises_clear_error_on_binary_returns():
     assert learner.diagnostics()["ess"] == pytest.approx(25.0)
 
 
+def _lab_reference_wmap(x, w, mu_old, cov_old, eps):
+    """The lab's Policy.wml / dual / klm / wmap (hanyas/rl, rl/ereps/ereps.py) in plain numpy:
+    SLSQP from nu = 1 on [1e-8, 1e8] (finite-difference gradient instead of autograd)."""
+    import scipy.optimize
+
+    d = mu_old.shape[0]
+
+    def wml(nu):
+        mu = (np.sum(w[:, None] * x, axis=0) + nu * mu_old) / (np.sum(w) + nu)
+        diff = x - mu
+        cov = (np.einsum("nk,n,nh->kh", diff, w, diff) + nu * cov_old
+               + nu * np.outer(mu - mu_old, mu - mu_old)) / (np.sum(w) + nu)
+        return mu, cov
+
+    def loglik(mu, cov):
+        diff = mu - x
+        return -0.5 * (np.einsum("nk,kh,nh->n", diff, np.linalg.inv(cov), diff)
+                       + np.log(np.linalg.det(cov)) + d * np.log(2 * np.pi))
+
+    def klm(mu, cov):  # KL(old || new)
+        diff = mu - mu_old
+        inv = np.linalg.inv(cov)
+        return 0.5 * (np.trace(inv @ cov_old) + diff @ inv @ diff - d
+                      + np.log(np.linalg.det(cov) / np.linalg.det(cov_old)))
+
+    def dual(nu):
+        mu, cov = wml(float(nu[0]))
+        return float(np.sum(w * loglik(mu, cov)) + nu[0] * (eps - klm(mu, cov)))
+
+    res = scipy.optimize.minimize(dual, np.array([1.0]), method="SLSQP", bounds=((1e-8, 1e8),))
+    return float(res.x[0]), dual
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ereps_lab_m_step_is_the_labs_dual_minimiser(seed):
+    from algos.ereps import kl_old_new, wmap_m_step
+
+    rng = np.random.default_rng(seed)
+    d, n, eps = 4, 40, 0.5
+    mu_old, cov_old = rng.normal(size=d), np.diag(rng.uniform(0.5, 2.0, size=d))
+    x = rng.multivariate_normal(mu_old, cov_old, size=n)
+    ret = -((x - 1.0) ** 2).sum(1)
+    w = np.exp((ret - ret.max()) / 2.0)  # unnormalised, the best has weight 1
+    t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    nu, kl_m, mean, cov = wmap_m_step(t(x), t(w), t(mu_old), t(cov_old), eps)
+    nu_ref, dual = _lab_reference_wmap(x, w, mu_old, cov_old, eps)
+    assert kl_m == pytest.approx(eps, rel=1e-9)  # the bound is active here: KL(old || new) = epsilon
+    assert kl_old_new(t(mu_old), t(cov_old), mean, cov) == pytest.approx(kl_m)
+    assert nu == pytest.approx(nu_ref, rel=1e-3)  # the lab's SLSQP finds the same multiplier
+    assert dual(np.array([nu])) <= dual(np.array([nu_ref])) + 1e-9  # ours is at least as low
+    for other in (0.9 * nu, 1.1 * nu):  # and it is the minimum of the (convex) dual
+        assert dual(np.array([nu])) < dual(np.array([other]))
+    # a loose bound: the plain weighted fit (nu at its lower bound 1e-8) is inside the trust region
+    nu_loose, _, mean_loose, _ = wmap_m_step(t(x), t(w), t(mu_old), t(cov_old), 1e6)
+    assert nu_loose == 1e-8
+    torch.testing.assert_close(mean_loose, t((w @ x) / w.sum()), rtol=0, atol=1e-6)
+
+
+def test_ereps_lab_variant_stays_positive_definite_where_thesis_collapses():
+    # 4 of 25 succeed: the thesis formulas leave a rank-4 fit (see the test above); the lab's
+    # M-step mixes the old covariance in (nu > 0), so the update is full rank and bounded in KL
+    returns = torch.zeros(25, dtype=torch.float64)
+    returns[:4] = 10.0
+    lab = algos.make("ereps", torch.zeros(D), 0.1, seed=0, variant="lab")
+    for _ in range(20):
+        lab.tell(lab.ask(), returns)
+        diag = lab.diagnostics()
+        assert diag["nu"] > 1e-8 and diag["kl_m"] == pytest.approx(2.0, rel=1e-6)
+        assert torch.linalg.eigvalsh(lab.covariance).min() > 0
+    state = lab.state_dict()
+    again = algos.make("ereps", torch.zeros(D), 0.1, seed=0, variant="lab")
+    again.load_state_dict(state)
+    assert torch.equal(again.ask(), lab.ask())
+
+
+def test_ereps_lab_variant_improves_a_noisy_quadratic():
+    rng = np.random.default_rng(0)
+    opt = rng.normal(size=D) * 0.05
+    learner = algos.make("ereps", torch.zeros(D), 0.02, seed=0, variant="lab")
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(10):
+        x = learner.ask()
+        r = -100 * ((x - torch.as_tensor(opt)) ** 2).sum(1) + 0.01 * torch.randn(25, generator=gen, dtype=torch.float64)
+        learner.tell(x, r)
+    assert float(((learner.mean.numpy() - opt) ** 2).sum()) < 0.5 * float((opt ** 2).sum())
+
+
 def test_ereps_robust_remedies_floor_and_shrink():
     learner = algos.make("ereps", torch.zeros(D), 0.1, seed=0, shrinkage=0.0, eig_floor=1e-2)
     params = learner.ask()
@@ -332,7 +419,7 @@ def test_unknown_config_key_lists_allowed_keys():
     ("ereps", "epsilon", -1.0, r"ErepsConfig.epsilon must be > 0.0"),
     ("ereps", "popsize", 1, r"ErepsConfig.popsize must be an int in \[2, inf\]"),
     ("ereps", "popsize", 2.5, r"ErepsConfig.popsize must be an int"),
-    ("ereps", "variant", "fancy", r"ErepsConfig.variant must be one of \['robust', 'thesis'\]"),
+    ("ereps", "variant", "fancy", r"ErepsConfig.variant must be one of \['robust', 'thesis', 'lab'\]"),
     ("ereps", "shrinkage", 1.0, r"ErepsConfig.shrinkage must be >= 0.0 and < 1.0"),
     ("ereps", "eta_min", float("nan"), r"ErepsConfig.eta_min must be a finite float"),
     ("cmaes", "popsize", 1, r"CmaesConfig.popsize must be an int in \[2, inf\]"),

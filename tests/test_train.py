@@ -98,7 +98,7 @@ def test_resume_with_a_different_config_fails(tmp_path):
 
 @pytest.mark.parametrize("override,message", [
     ("algo.epsilon=-1", r"ErepsConfig.epsilon must be > 0.0 \(got -1.0\)"),
-    ("algo.variant=fancy", r"ErepsConfig.variant must be one of \['robust', 'thesis'\]"),
+    ("algo.variant=fancy", r"ErepsConfig.variant must be one of \['robust', 'thesis', 'lab'\]"),
     ("rollouts_per_update=1", r"rollouts_per_update must be an int in \[2, 500\] \(got 1\)"),
     ("updates=0", r"updates must be an int in \[1, 9999\]"),
     ("init.std_rad=0", r"init.std_rad must be a finite float > 0"),

@@ -4,7 +4,7 @@ defaults:
   - _self_
 name: ereps
 epsilon: 2.0          # KL bound ([thesis]: 2)
-variant: robust       # robust (default remedies) | thesis (the plain formulas)
+variant: robust       # robust (default remedies) | thesis (the plain formulas) | lab (the group's code: weighted-MAP M-step)
 eta_min: 1.0e-8
 tie_policy: keep      # robust: all returns equal -> keep the distribution | uniform
 shrinkage: 0.8        # robust: Sigma' = (1 - b) Sigma_fit + b Sigma_old
