@@ -22,7 +22,11 @@ the per-run summaries (plus their wall clock) are copied next to the study JSON,
   wall clock per run.
 
 The JSON records the command, the overrides, and the machine (platform, CPU count, versions).
-An existing run with a summary.json is reused, not rerun (so a killed study continues).
+An existing run with a summary.json is reused, not rerun (so a killed study continues), and so is
+a committed per-run file made with the same overrides and the same envs/ (its `study_overrides`
+and `code.envs_sha256`), so a study continues from a clean checkout too. The study JSON is
+rewritten after every run (`complete: false` until the last), so a part of a long study can be
+committed and drawn.
 """
 
 from __future__ import annotations
@@ -151,7 +155,7 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
         except ConfigError:
             raise  # a config error fails the study at once (one line), not as a failed run
         except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
-            return _failed_run(algo, seed, run_dir, exc)
+            return {**_failed_run(algo, seed, run_dir, exc), "code": code_version()}
         marker.write_text(json.dumps(overrides))
     summary = TrainSummary.from_dict(json.loads(summary_path.read_text())).to_dict()  # the one schema
     timing = json.loads((run_dir / "timing.json").read_text())
@@ -162,6 +166,15 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     summary["num_threads"] = timing["num_threads"]
     summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
     return summary
+
+
+def reusable(path: Path, overrides: list[str]) -> dict[str, Any] | None:
+    """A committed per-run file made with these overrides on this envs/ (else None)."""
+    if not path.exists():
+        return None
+    s = json.loads(path.read_text())
+    same_code = (s.get("code") or {}).get("envs_sha256") == code_version()["envs_sha256"]
+    return s if s.get("study_overrides") == overrides and same_code else None
 
 
 def table(study: dict[str, Any]) -> str:
@@ -219,29 +232,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "overrides": overrides, "note": args.note, "machine": machine(), "code": code_version(),
         "protocol": None, "algos": {},
     }
-    for algo in args.algos:
+
+    def write(complete: bool) -> None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        study["study_wall_seconds"] = time.time() - t0
+        study["complete"] = complete
+        args.out.write_text(json.dumps(to_jsonable(study), indent=2) + "\n")
+
+    for ai, algo in enumerate(args.algos):
         runs = []
-        for seed in args.seeds:
-            s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
-            runs.append(s)
+        for si, seed in enumerate(args.seeds):
             dest = per_run_dir / algo / f"seed{seed}.json"
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+            s = reusable(dest, overrides)
+            if s is None:
+                s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
+                s["study_overrides"] = overrides
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+            runs.append(s)
+            good = [r for r in runs if not r.get("error")]
+            protocol = {k: good[0][k] for k in PROTOCOL} if good else None
+            study["algos"][algo] = {"config": good[0]["algo_config"] if good else None,
+                                    "kind": good[0]["kind"] if good else None, "protocol": protocol,
+                                    **aggregate(runs)}
+            if study["protocol"] is None:
+                study["protocol"] = protocol  # the first learner's (each learner's: algos.<name>.protocol)
+            write(complete=ai == len(args.algos) - 1 and si == len(args.seeds) - 1)  # after every run
             if s.get("error"):
                 print(f"{algo} seed {seed}: FAILED in update {s['failed_in_update']}: {s['error']}", flush=True)
                 continue
             print(f"{algo} seed {seed}: first_success_update {s['first_success_update']}, final mean "
                   f"{s['final_mean_duration']:.2f} s (success {s['final_success']}), last-update rollouts "
                   f"{s['last_update_mean_rollout_duration']:.2f} s, {s['wall_seconds']:.1f} s wall", flush=True)
-        good = [r for r in runs if not r.get("error")]
-        protocol = {k: good[0][k] for k in PROTOCOL} if good else None
-        study["algos"][algo] = {"config": good[0]["algo_config"] if good else None, "kind": good[0]["kind"] if good
-                                else None, "protocol": protocol, **aggregate(runs)}
-        if study["protocol"] is None:
-            study["protocol"] = protocol  # the first learner's (each learner's: algos.<name>.protocol)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        study["study_wall_seconds"] = time.time() - t0
-        args.out.write_text(json.dumps(to_jsonable(study), indent=2) + "\n")  # after every learner
     return study
 
 

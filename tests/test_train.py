@@ -199,6 +199,21 @@ def test_study_aggregates_runs(tmp_path):
     assert agg["final_success_fraction"] == sum(r["final_success"] for r in per_run) / 2
     assert result["machine"]["cpu_count"] >= 1 and "benchmark.study" in result["command"]
     assert result["protocol"]["updates"] == 2 and result["protocol"]["time_limit"] == 1.5
+    assert result["complete"] is True
+
+    # a clean checkout has the committed per-run files but no run directories: they are reused
+    import shutil
+    shutil.rmtree(tmp_path / "runs")
+    again = study.main(["--algos", "random", "--seeds", "0-2", "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
+                        "--", "rollouts_per_update=4", "updates=2", "eval_rollouts=2", "env.time_limit=1.5",
+                        "env.num_threads=1"])
+    assert sorted(p.name for p in (tmp_path / "runs" / "random").iterdir()) == ["seed2"]  # only the new seed ran
+    assert again["algos"]["random"]["final_mean_duration_per_seed"][:2] == agg["final_mean_duration_per_seed"]
+    # other overrides: the committed files are not reused
+    study.main(["--algos", "random", "--seeds", "0", "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
+                "--", "rollouts_per_update=4", "updates=1", "eval_rollouts=2", "env.time_limit=1.5",
+                "env.num_threads=1"])
+    assert (tmp_path / "runs" / "random" / "seed0").is_dir()
 
 
 def test_eval_every_evaluates_update_0_every_kth_and_the_last(tmp_path):
