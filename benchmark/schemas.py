@@ -126,6 +126,9 @@ class SpeedConfig:
     stepwise_repeats: int = 3
     stepwise_module: Optional[str] = "benchmark.speed_stepwise"
     out: str = "results/speed.json"
+    physics: str = "v1"  # the physics version; the batch is near that version's hand_tuned
+    model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
+    task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     noise: Any = None
 
 

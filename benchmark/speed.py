@@ -30,6 +30,7 @@ and `stepwise_bound` is b_counted/c.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import importlib
 import time
 
@@ -41,9 +42,9 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
-from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.cli import as_config_error, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import SpeedConfig  # noqa: E402,F401,E402  (registers this command's schema)
-from envs.config import ModelConfig, PhysicsConfig, task_config
+from envs.config import ModelConfig, env_configs, physics_version, resolve_task_config, task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
 from envs.policies import hand_tuned
@@ -51,9 +52,9 @@ from envs.policy import LOWER, UPPER, control_sequence
 from envs.simulate import Simulator
 
 
-def batch(population: int, perturbation: float, seed: int) -> np.ndarray:
+def batch(population: int, perturbation: float, seed: int, physics: str | None = None) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    x = hand_tuned().numpy()[None] + perturbation * rng.standard_normal((population, len(LOWER)))
+    x = hand_tuned(physics).numpy()[None] + perturbation * rng.standard_normal((population, len(LOWER)))
     return np.clip(x, LOWER, UPPER)
 
 
@@ -69,11 +70,11 @@ class EpisodicCase:
 
     KEYS = ("env", "env_full_length", "raw", "raw_counted")
 
-    def __init__(self, thetas, seeds, duration, noise, threads, model_cfg=None):
+    def __init__(self, thetas, seeds, duration, noise, threads, model_cfg=None, task_cfg=None):
         n = self.n = len(thetas)
         self.threads, self.duration = threads, duration
         self.env = env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads,
-                                             model_cfg=model_cfg)
+                                             model_cfg=model_cfg, task_cfg=task_cfg)
         sim = env.sim
         action = TensorDict({"action": torch.as_tensor(thetas)}, batch_size=[n])
 
@@ -87,7 +88,8 @@ class EpisodicCase:
         # raw: the same initial states and control sequences, precomputed outside the timing
         n_steps = int(round(duration / sim.dt))
         states = np.stack([sim.initial_state(int(s)) for s in seeds])
-        ctrl = np.stack([control_sequence(th, n_steps, sim.dt, sim.policy_cfg, warn=False)[0] for th in thetas])
+        ctrl = np.stack([control_sequence(th, n_steps, sim.dt, sim.policy_cfg, warn=False, substeps=sim.substeps)[0]
+                         for th in thetas])
         model = sim.model
         datas = [mujoco.MjData(model) for _ in range(threads)]
         self._runner = runner = mj_rollout.Rollout(nthread=threads) if threads > 1 else None
@@ -140,14 +142,17 @@ class EpisodicCase:
         return out
 
 
-def juggling_scaling(repeats: int, model_cfg=None, n: int = 24, seconds: float = 5.0) -> dict:
+def juggling_scaling(repeats: int, model_cfg=None, n: int = 24, seconds: float = 5.0, task_cfg=None,
+                     physics: str | None = None) -> dict:
     """The machine's own thread scaling of juggling steps: raw mujoco.rollout of `n` identical
     noise-free hand_tuned() rollouts (juggling all along, so every step has funnel contacts),
     perfectly balanced, on 1 and on 2 threads. No env can scale better than this."""
-    sim = Simulator(model_cfg, task_config(noise="none", time_limit=seconds), num_threads=1)
+    task = resolve_task_config(task_cfg or task_config(), "none", seconds)
+    sim = Simulator(model_cfg, task, num_threads=1)
     steps = int(round(seconds / sim.dt))
     states = np.tile(sim.initial_state(None), (n, 1))
-    ctrl = np.tile(control_sequence(hand_tuned().numpy(), steps, sim.dt, warn=False)[0][None], (n, 1, 1))
+    ctrl = np.tile(control_sequence(hand_tuned(physics).numpy(), steps, sim.dt, warn=False,
+                                    substeps=sim.substeps)[0][None], (n, 1, 1))
     datas = [mujoco.MjData(sim.model) for _ in range(2)]
     times = {"1": [], "2": []}
     with mj_rollout.Rollout(nthread=2) as two:
@@ -160,19 +165,20 @@ def juggling_scaling(repeats: int, model_cfg=None, n: int = 24, seconds: float =
             "speedup_2_vs_1": t1 / t2, "all_seconds": times}
 
 
-def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None) -> dict:
+def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None, task_cfg=None) -> dict:
     """(c): each rollout stepped one control step at a time through TorchRL's DMControlWrapper."""
     from torchrl.envs.libs.dm_control import DMControlWrapper
     from torchrl.envs.utils import step_mdp
 
-    dm = load(model_cfg, task_config(noise=noise, time_limit=duration))
+    dm = load(model_cfg, resolve_task_config(task_cfg or task_config(), noise, duration))
     env = DMControlWrapper(dm)
     dt = float(dm.physics.model.opt.timestep)
     n_steps = int(round(duration / dt))
+    substeps = (model_cfg or ModelConfig()).physics.substeps
     total_sim, durations = 0.0, []
     t0 = time.perf_counter()
     for th, seed in zip(thetas[:rollouts], seeds[:rollouts]):
-        ctrl, _ = control_sequence(th, n_steps, dt, warn=False)
+        ctrl, _ = control_sequence(th, n_steps, dt, warn=False, substeps=substeps)
         ctrl_t = torch.as_tensor(ctrl, dtype=env.action_spec.dtype)
         dm.task.episode_seed = int(seed)
         td = env.reset()
@@ -194,16 +200,27 @@ def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None) -> 
             "sim_s_per_s": total_sim / wall, "durations": durations}
 
 
-def run_once(cfg: DictConfig) -> dict:
-    noise, noise_name = noise_choice(cfg)
-    thetas = batch(cfg.population, cfg.perturbation, cfg.seed)
-    seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
-    result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
-              "machine": machine(), "noise": noise_name, "episodic": {}}
+def configs(cfg: DictConfig) -> tuple[ModelConfig, "TaskConfig", str]:
+    """The model and task of `physics` with the model.* / task.* fields and `warmstart` on top."""
     if not isinstance(cfg.warmstart, bool):
         raise ValueError(f"warmstart must be true or false, got {cfg.warmstart!r}")
-    model_cfg = ModelConfig(physics=PhysicsConfig(warmstart=cfg.warmstart))
-    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg) for t in cfg.threads}
+    with as_config_error():  # physics, model.* and task.* are checked by the env's configs
+        model_cfg, task_cfg = env_configs(cfg.physics, OmegaConf.to_container(cfg.model),
+                                          OmegaConf.to_container(cfg.task))
+        model_cfg = dataclasses.replace(model_cfg, physics=dataclasses.replace(model_cfg.physics,
+                                                                               warmstart=cfg.warmstart))
+    return model_cfg, task_cfg, physics_version(model_cfg, task_cfg, base=cfg.physics)
+
+
+def run_once(cfg: DictConfig) -> dict:
+    noise, noise_name = noise_choice(cfg)
+    model_cfg, task_cfg, version = configs(cfg)
+    thetas = batch(cfg.population, cfg.perturbation, cfg.seed, cfg.physics)
+    seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
+    result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
+              "machine": machine(), "noise": noise_name, "physics": version, "episodic": {}}
+    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg, task_cfg)
+             for t in cfg.threads}
     passes = []
     # every measurement once per repeat, interleaved across thread counts and kinds, so that a
     # busy neighbour slows all of them alike; the fastest of each is kept
@@ -211,9 +228,11 @@ def run_once(cfg: DictConfig) -> dict:
         for case in cases.values():
             case.measure()
         if cfg.stepwise_rollouts > 0 and rep < cfg.stepwise_repeats:
-            passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts, model_cfg))
+            passes.append(_stepwise_pass(thetas, seeds, cfg.duration, noise, cfg.stepwise_rollouts, model_cfg,
+                                         task_cfg))
     if 1 in cases and 2 in cases:
-        result["raw_juggling_scaling"] = juggling_scaling(cfg.repeats, model_cfg)
+        result["raw_juggling_scaling"] = juggling_scaling(cfg.repeats, model_cfg, task_cfg=task_cfg,
+                                                          physics=cfg.physics)
     stepwise = None
     if passes:
         stepwise = {**min(passes, key=lambda p: p["seconds"]), "all_seconds": [p["seconds"] for p in passes]}

@@ -97,3 +97,12 @@ def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
     assert len(r["runs"]) == 2 and r["runs"][-1]["2/ratio_vs_raw"] == r["episodic"]["2"]["ratio_vs_raw"]
     s = r["runs_summary"]["thread_speedup_2_vs_1"]
     assert s["min"] <= s["median"] <= s["max"]
+    assert r["physics"] == "v1"
+
+
+def test_speed_benchmark_runs_any_physics_version_and_field(tmp_path):
+    out = tmp_path / "speed.json"
+    run("benchmark.speed", "population=2", "duration=0.3", "threads=[1]", "repeats=1", "stepwise_rollouts=0",
+        "stepwise_module=null", "runs=1", "physics=v0", "model.ball.mass=0.06", f"out={out}", tmp_path=tmp_path)
+    r = json.loads(out.read_text())
+    assert r["physics"] == "v0+custom" and r["config"]["model"]["ball"]["mass"] == 0.06
