@@ -10,7 +10,10 @@
     python -m benchmark.figures curves --study results/train/study.json --out results/figures/curves.png
 
 fig6_1: the distribution over seeds of the final mean policy's mean juggling duration, one box per
-        batch size N (the thesis: N = 10, 25, 50 over 60 seeds), from `benchmark.study` JSONs.
+        batch size N (the thesis: N = 10, 25, 50 over 60 seeds) and learner variant (the algo
+        config's `variant`, side by side), and the share of seeds whose final mean policy juggles
+        the time limit with its Wilson 95 % interval, from `benchmark.study` JSONs (a partial
+        study, `complete: false`, is drawn with the seeds it has).
 fig6_2: every learning rollout's duration against its update (episode), from a run directory of
         `benchmark.train` (its rollouts.jsonl), with the per-update mean.
 fig6_3: the durations of repeated evaluations of policies (the thesis: 30 rollouts of up to
@@ -62,36 +65,88 @@ def _read_json(path: Path, what: str) -> dict:
         raise SystemExit(f"{what}: {path} is not JSON ({e})") from None
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a binomial share successes / n."""
+    if n <= 0:
+        raise ValueError(f"n must be >= 1, got {n}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def _study_physics(path: Path, algo: str, seeds: list[int]) -> str | None:
+    """The physics of a study's runs (from its per-run files; legacy runs without the key are v0)."""
+    names = set()
+    for seed in seeds:
+        run = path.parent / path.stem / algo / f"seed{seed}.json"
+        if run.is_file():
+            names.add(json.loads(run.read_text()).get("physics", "v0"))
+    if len(names) > 1:
+        raise SystemExit(f"--studies: {path} mixes physics versions {sorted(names)}")
+    return names.pop() if names else None
+
+
 def fig6_1(studies: list[Path], algo: str) -> tuple[plt.Figure, dict]:
     groups = []
     for path in studies:
         s = _read_json(path, "--studies")
         if algo not in s.get("algos", {}):
             raise SystemExit(f"--studies: {path} has no learner {algo!r} (has {sorted(s.get('algos', {}))})")
-        a, protocol = s["algos"][algo], s["protocol"]
-        d = np.asarray(a["final_mean_duration_per_seed"], dtype=float)
+        a = s["algos"][algo]
+        protocol = a.get("protocol") or s["protocol"]
+        d = np.asarray([x for x in a["final_mean_duration_per_seed"] if x is not None], dtype=float)
         limit = float(protocol["time_limit"])
-        groups.append({"study": str(path), "rollouts_per_update": int(protocol["rollouts_per_update"]),
+        n_seeds = int(a["n_seeds"])
+        successes = int(round(a["final_success_fraction"] * n_seeds))
+        variant = (a.get("config") or {}).get("variant", "")
+        groups.append({"study": str(path), "variant": variant, "physics": _study_physics(path, algo, a["seeds"]),
+                       "complete": s.get("complete", True),
+                       "rollouts_per_update": int(protocol["rollouts_per_update"]),
                        "updates": int(protocol["updates"]), "seeds": a["seeds"], "time_limit": limit,
-                       "final_mean_durations": d.tolist(), "median": float(np.median(d)),
-                       "mean": float(d.mean()),
-                       "seeds_at_limit": int((d >= limit - 1e-9).sum()),
-                       "seeds_over_9s": int((d > 9.0).sum()), "n_seeds": int(d.size)})
-    groups.sort(key=lambda g: g["rollouts_per_update"])
-    fig, ax = plt.subplots(figsize=(6, 4))
-    data = [g["final_mean_durations"] for g in groups]
-    ax.boxplot(data, widths=0.5, showfliers=False)
+                       "final_mean_durations": d.tolist(), "median": float(np.median(d)) if d.size else None,
+                       "mean": float(d.mean()) if d.size else None, "failed_runs": len(a.get("failed_runs", [])),
+                       "seeds_at_limit": successes, "success_share": successes / n_seeds,
+                       "success_share_wilson95": list(wilson_interval(successes, n_seeds)),
+                       "seeds_over_9s": int((d > 9.0).sum()), "n_seeds": n_seeds})
+    physics = sorted({str(g["physics"]) for g in groups})
+    if len(physics) > 1:
+        raise SystemExit(f"--studies: the studies ran different physics versions {physics}; draw one at a time")
+    groups.sort(key=lambda g: (g["rollouts_per_update"], g["variant"]))
+    variants = sorted({g["variant"] for g in groups}, key=lambda v: (v != "robust", v))
+    sizes = sorted({g["rollouts_per_update"] for g in groups})
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 2]})
+    width = 0.8 / len(variants)
     rng = np.random.default_rng(0)
-    for i, d in enumerate(data, start=1):
-        ax.scatter(i + rng.uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.6, color="C0")
-    ax.set_xticks(range(1, len(groups) + 1),
-                  [f"N = {g['rollouts_per_update']}\n{g['seeds_at_limit']}/{g['n_seeds']} at {g['time_limit']:g} s"
-                   for g in groups])
+    for k, v in enumerate(variants):
+        color = f"C{k}"
+        for i, n in enumerate(sizes):
+            g = next((g for g in groups if g["variant"] == v and g["rollouts_per_update"] == n), None)
+            if g is None:
+                continue
+            x = i + 1 + (k - (len(variants) - 1) / 2) * width
+            d = g["final_mean_durations"]
+            ax.boxplot([d], positions=[x], widths=width * 0.8, showfliers=False,
+                       medianprops={"color": color}, boxprops={"color": color})
+            ax.scatter(x + rng.uniform(-0.25, 0.25, len(d)) * width, d, s=8, alpha=0.5, color=color)
+            lo, hi = g["success_share_wilson95"]
+            bx.errorbar(x, g["success_share"], yerr=[[g["success_share"] - lo], [hi - g["success_share"]]],
+                        fmt="o", color=color, capsize=3, label=(v or algo) if i == 0 else None)
+    labels = [f"N = {n}\n" + ", ".join(f"{g['seeds_at_limit']}/{g['n_seeds']}" for v in variants for g in groups
+                                       if g["variant"] == v and g["rollouts_per_update"] == n) for n in sizes]
+    for a_ in (ax, bx):
+        a_.set_xticks(range(1, len(sizes) + 1), labels)
+        a_.set_xlim(0.4, len(sizes) + 0.6)
+    limit = max(g["time_limit"] for g in groups)
     ax.set_ylabel("final mean policy: mean duration (s)")
-    ax.set_ylim(0, max(g["time_limit"] for g in groups) * 1.05)
-    ax.set_title(f"{algo}: final policies after {groups[0]['updates']} updates of N rollouts")
+    ax.set_ylim(0, limit * 1.05)
+    ax.set_title(f"{algo} ({', '.join(v or 'default' for v in variants)}): {groups[0]['updates']} updates of N "
+                 f"rollouts, physics {physics[0]}", fontsize=9)
+    bx.set_ylabel(f"seeds whose final mean policy juggles {limit:g} s\n(share, Wilson 95 % interval)")
+    bx.set_ylim(0, 1)
+    bx.legend(fontsize=8)
     fig.tight_layout()
-    return fig, {"algo": algo, "groups": groups}
+    return fig, {"algo": algo, "physics": physics[0], "variants": variants, "groups": groups}
 
 
 def _rollouts(run: Path) -> list[dict]:

@@ -30,6 +30,10 @@ def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
     assert all(g["n_seeds"] == 2 and len(g["final_mean_durations"]) == 2 for g in side["groups"])
     assert all(0 < d <= 0.6 for g in side["groups"] for d in g["final_mean_durations"])
     assert side["command"].startswith("python -m benchmark.figures fig6_1") and r["figure"] == "fig6_1"
+    for g in side["groups"]:
+        assert g["physics"] == "v1" and g["complete"] is True
+        lo, hi = g["success_share_wilson95"]
+        assert lo <= g["success_share"] <= hi and (lo, hi) == figures.wilson_interval(g["seeds_at_limit"], 2)
 
     figures.main(["curves", "--study", str(outs[0]), "--out", str(tmp_path / "c.png")])
     _png(tmp_path / "c.png")
@@ -50,6 +54,41 @@ def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
     lines = [json.loads(x) for x in (run / "rollouts.jsonl").read_text().splitlines()]
     assert panel["mean_duration_per_update"][0] == pytest.approx(
         sum(x["duration"] for x in lines if x["update"] == 1) / 4)
+
+
+def test_wilson_interval_known_values():
+    assert figures.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert figures.wilson_interval(0, 60) == pytest.approx((0.0, 0.0602), abs=1e-4)
+    assert figures.wilson_interval(60, 60)[1] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        figures.wilson_interval(0, 0)
+
+
+def test_fig6_1_draws_variants_side_by_side_and_refuses_mixed_physics(tmp_path):
+    def fake(name, variant, n, durations, physics="v1"):
+        out = tmp_path / f"{name}.json"
+        seeds = list(range(len(durations)))
+        out.write_text(json.dumps({"protocol": {"time_limit": 10.0, "rollouts_per_update": n, "updates": 20},
+                                   "algos": {"ereps": {"config": {"variant": variant}, "seeds": seeds,
+                                                       "n_seeds": len(seeds), "final_mean_duration_per_seed": durations,
+                                                       "final_success_fraction": sum(d == 10.0 for d in durations)
+                                                       / len(durations)}}}))
+        for s_ in seeds:
+            run = tmp_path / name / "ereps" / f"seed{s_}.json"
+            run.parent.mkdir(parents=True, exist_ok=True)
+            run.write_text(json.dumps({"physics": physics}))
+        return str(out)
+
+    studies = [fake("r10", "robust", 10, [10.0, 3.0]), fake("l10", "lab", 10, [2.0, 2.5]),
+               fake("r25", "robust", 25, [10.0, 10.0])]
+    r = figures.main(["fig6_1", "--studies", *studies, "--out", str(tmp_path / "f.png")])
+    _png(tmp_path / "f.png")
+    assert r["variants"] == ["robust", "lab"] and r["physics"] == "v1"
+    cells = {(g["variant"], g["rollouts_per_update"]): g["seeds_at_limit"] for g in r["groups"]}
+    assert cells == {("robust", 10): 1, ("lab", 10): 0, ("robust", 25): 2}
+    with pytest.raises(SystemExit, match=r"different physics versions \['v0', 'v1'\]"):
+        figures.main(["fig6_1", "--studies", *studies, fake("old", "robust", 50, [1.0], physics="v0"),
+                      "--out", str(tmp_path / "g.png")])
 
 
 def test_fig6_3_and_clear_errors(tmp_path):
@@ -87,4 +126,7 @@ def test_committed_figures_are_redrawn_from_the_committed_results(name, args, tm
     new = figures.main([figure, *args, "--out", str(tmp_path / "f.png")])
     old = json.loads((repo / "results" / "figures" / f"{name}.json").read_text())
     key = "lines" if figure == "curves" else "groups"
-    assert json.loads(json.dumps(new[key])) == old[key]
+    new = json.loads(json.dumps(new[key]))
+    assert [{k: n[k] for k in o} for n, o in zip(new, old[key])] == old[key]  # (new keys added since)
+    if figure == "fig6_1":
+        assert {n["physics"] for n in new} == {"v0"}  # committed before v1: legacy files are v0
