@@ -27,7 +27,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import ConvergenceConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
@@ -141,9 +141,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     from envs.simulate import Simulator
 
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 2):
-        raise ValueError(f"rollouts must be an integer >= 2, got {cfg.rollouts!r}")
+        raise ConfigError(f"rollouts must be an integer >= 2, got {cfg.rollouts!r}")
     if not cfg.duration > 0:
-        raise ValueError(f"duration must be > 0 s, got {cfg.duration!r}")
+        raise ConfigError(f"duration must be > 0 s, got {cfg.duration!r}")
     families = OmegaConf.to_container(cfg.families, resolve=True)
     steps = [(float(dt), int(sub)) for dt, sub in cfg.steps]
     integrators = list(cfg.integrators)
@@ -153,7 +153,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     only = list(cfg.only) if cfg.get("only") else list(families)
     unknown = [f for f in only if f not in families]
     if unknown:
-        raise ValueError(f"only: unknown families {unknown}; allowed {list(families)}")
+        raise ConfigError(f"only: unknown families {unknown}; allowed {list(families)}")
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     out = Path(hydra.utils.to_absolute_path(cfg.out))
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import RobustnessConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, output_path, resolve_theta, write_json
 
@@ -54,7 +54,7 @@ def shifted(model_cfg, task_cfg, name: str, shift: float):
     if name == "task.release.height":
         rel = task_cfg.release
         return model_cfg, dataclasses.replace(task_cfg, release=dataclasses.replace(rel, height=rel.height * f))
-    raise ValueError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
+    raise ConfigError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
 
 
 def figure(result: dict, path: Path) -> None:
@@ -86,13 +86,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     theta, name = resolve_theta(cfg.policy, cfg.params)
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
-        raise ValueError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
+        raise ConfigError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
     unknown = [p for p in cfg.parameters if p not in PARAMETERS]
     if unknown:
-        raise ValueError(f"parameters: unknown {unknown}; allowed {list(PARAMETERS)}")
+        raise ConfigError(f"parameters: unknown {unknown}; allowed {list(PARAMETERS)}")
     shifts = [float(s) for s in cfg.shifts]
     if any(not -0.5 < s < 0.5 for s in shifts):
-        raise ValueError(f"shifts must lie in (-0.5, 0.5), got {shifts}")
+        raise ConfigError(f"shifts must lie in (-0.5, 0.5), got {shifts}")
     physics = cfg.physics or DEFAULT_PHYSICS
     model_cfg, task_cfg = physics_configs(physics)
     noise = OmegaConf.to_container(cfg.noise, resolve=True)

@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
-from benchmark.cli import as_config_error, check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.cli import ConfigError, as_config_error, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import SpeedConfig  # noqa: E402,F401,E402  (registers this command's schema)
 from envs.config import ModelConfig, env_configs, physics_version, resolve_task_config, task_config
 from envs.episodic import JugglingEpisodicEnv
@@ -203,7 +203,7 @@ def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None, tas
 def configs(cfg: DictConfig) -> tuple[ModelConfig, "TaskConfig", str]:
     """The model and task of `physics` with the model.* / task.* fields and `warmstart` on top."""
     if not isinstance(cfg.warmstart, bool):
-        raise ValueError(f"warmstart must be true or false, got {cfg.warmstart!r}")
+        raise ConfigError(f"warmstart must be true or false, got {cfg.warmstart!r}")
     with as_config_error():  # physics, model.* and task.* are checked by the env's configs
         model_cfg, task_cfg = env_configs(cfg.physics, OmegaConf.to_container(cfg.model),
                                           OmegaConf.to_container(cfg.task))
@@ -266,7 +266,7 @@ def run(cfg: DictConfig) -> dict:
     """`runs` whole measurements one after the other (the host's load drifts between them): the
     last one in full, and every run's ratios with their min / median / max."""
     if not (isinstance(cfg.runs, int) and cfg.runs >= 1):
-        raise ValueError(f"runs must be an integer >= 1, got {cfg.runs!r}")
+        raise ConfigError(f"runs must be an integer >= 1, got {cfg.runs!r}")
     runs = [run_once(cfg) for _ in range(cfg.runs)]
     result = runs[-1]
     per_run = []

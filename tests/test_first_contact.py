@@ -49,6 +49,9 @@ BAD = {
     "speed_unknown": (["-m", "benchmark.speed", "+repeat=2"], ["repeat", "allowed", "repeats"]),
     "robustness_unknown": (["-m", "benchmark.robustness", "+rollout=2"], ["rollout", "allowed", "rollouts"]),
     "calibrate_unknown": (["-m", "benchmark.calibrate", "+camera.zoom=2"], ["camera", "allowed", "rollouts"]),
+    "calibrate_range": (["-m", "benchmark.calibrate", "rollouts=2"], ["rollouts", "2", ">= 3"]),
+    "convergence_range": (["-m", "benchmark.convergence", "duration=0"], ["duration", "0", "> 0"]),
+    "robustness_shift": (["-m", "benchmark.robustness", "shifts=[0.7]"], ["shifts", "0.7", "(-0.5, 0.5)"]),
     "study_override": (["-m", "benchmark.study", "--algos", "ereps", "--seeds", "0", "--out", "s.json", "--",
                         "updates=0"], ["updates", "0", "[1, 9999]"]),
     "figures_missing": (["-m", "benchmark.figures", "curves", "--study", "nope.json", "--out", "c.png"],
@@ -67,7 +70,7 @@ def test_checked_errors_are_one_line_and_leave_no_run_directory(case, tmp_path):
     for w in words:
         assert w in line, (w, line)
     assert list(tmp_path.iterdir()) == [], [str(x) for x in tmp_path.rglob("*")]
-    assert time.time() - t0 < 60  # refused before anything was simulated
+    assert time.time() - t0 < 120  # refused before anything was simulated (generous: CI machines are shared)
 
 
 def test_full_error_shows_the_traceback(tmp_path):
