@@ -161,6 +161,11 @@ class TrainSummary:
 
 TrainSummary.KEYS = tuple(f.name for f in dataclasses.fields(TrainSummary))
 
+# the TrainSummary fields that make two runs comparable: a study records them per learner, and
+# benchmark.report refuses to compare runs that differ in them (unless told to)
+PROTOCOL = ("updates", "rollouts_per_update", "eval_rollouts", "eval_every", "init", "time_limit", "init_policy",
+            "noise")
+
 
 def _legacy(d: dict[str, Any]) -> dict[str, Any]:
     """A summary from before the one contract: an episodic run, or benchmark.train_ppo's."""

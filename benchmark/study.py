@@ -42,12 +42,10 @@ from hydra import compose, initialize_config_dir
 from benchmark.cli import ConfigError, argparse_command, check_writable, one_line
 from benchmark import train
 from benchmark.common import code_version, machine
-from benchmark.contract import TrainSummary
+from benchmark.contract import PROTOCOL, TrainSummary  # noqa: F401  (PROTOCOL: the study's protocol keys)
 from benchmark.runlog import to_jsonable
 
 
-PROTOCOL = ("updates", "rollouts_per_update", "eval_rollouts", "eval_every", "init", "time_limit", "init_policy",
-            "noise")
 
 
 def parse_seeds(text: str) -> list[int]:

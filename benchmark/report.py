@@ -1,0 +1,693 @@
+"""The comparison report: learners compared with honest uncertainty, built on rliable.
+
+    python -m benchmark.report results/train/v1/study.json results/train/v1/study_more.json \
+        --out results/report [--readme README.md]
+    python -m benchmark.report ppo_residual=outputs/study/residual results/train/v1/study ...
+
+Inputs: study JSONs of `benchmark.study` (their per-run summaries are read from <dir>/<stem>/),
+directories (every per-run summary below them: a study's <algo>/seed<N>.json, or run
+directories' summary.json), or single summary JSONs. A learner is named by its `algo`;
+`NAME=PATH` names every run of PATH (which must hold one learner). Runs of the same name from
+several inputs are one learner (they must share its config). Every run is read through the one
+summary schema (benchmark.contract.TrainSummary), so episodic learners and PPO are read alike.
+
+Per learner, over its seeds (rliable; one task, so the stratified bootstrap resamples seeds):
+- IQM (the 25 % trimmed mean) of the final mean-policy duration, with a stratified bootstrap
+  95 % interval (rliable.library.get_interval_estimates, percentile method);
+- success rate: the share of seeds whose final mean policy reached the time limit in every one
+  of its evaluations (`final_success`), with a Wilson 95 % interval and rliable's bootstrap one;
+- the performance profile: the share of seeds whose final mean-policy duration is >= tau, for
+  tau from 0 to the time limit (at tau = the limit it is the success rate), with bootstrap bands;
+- the probability of improvement P(X > Y) of every pair (Mann-Whitney U / (n m): ties count
+  half), with bootstrap intervals;
+- sample-efficiency curves: the IQM of the mean-policy duration with 95 % intervals against
+  learning rollouts and against experience seconds (simulated robot time of the learning
+  rollouts). Where the runs were not all evaluated at the same points (experience seconds
+  always differ between seeds; a step-based learner's episodes per update vary) each run's
+  curve is interpolated linearly onto a common grid, and a learner's curve stops where its
+  shortest run ends (never extrapolated); report.json and README.md say which axis was
+  interpolated.
+
+Refused, each on one line (exit 2), unless a flag allows it: runs of different physics
+versions (`physics`; a summary without it ran v0; --allow-mixed-physics), of different
+protocols (benchmark.contract.PROTOCOL: budget, evaluations, time limit, init, noise;
+--allow-mixed-protocols), a learner with fewer than 2 completed seeds (intervals need at least
+2 seeds; --allow-single-seed draws it with a visible warning). A run that failed (a study's
+per-run file with `error`) counts as not successful and has no duration; it is listed.
+
+Writes <out>/README.md (tables, the figures, the command and machine), <out>/report.json (every
+number) and the figures as PNG. `--readme FILE` rewrites the block between
+`<!-- report:begin -->` and `<!-- report:end -->` in FILE with the comparison table (generated,
+never typed); everything outside the block is left as it is, and a second run changes nothing
+(the bootstrap is seeded: --seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import shlex
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from benchmark.cli import ConfigError, argparse_command, check_writable
+
+BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
+Z95 = 1.959963984540054  # the normal quantile of 0.975
+FIGURES = {
+    "aggregates": "aggregates.png",
+    "performance_profile": "performance_profile.png",
+    "probability_of_improvement": "probability_of_improvement.png",
+    "sample_efficiency_rollouts": "sample_efficiency_rollouts.png",
+    "sample_efficiency_experience": "sample_efficiency_experience.png",
+}
+DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO"}
+GRID_POINTS = 61  # the common grid of an interpolated sample-efficiency axis
+PROFILE_POINTS = 101
+
+
+# --- reading the runs -------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    learner: str
+    seed: int
+    path: str  # the per-run summary it was read from
+    source: str  # the input it came from
+    summary: Any  # TrainSummary, None for a failed run
+    error: Optional[str] = None
+
+
+def _read(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot be read as JSON ({exc})") from None
+
+
+def _is_summary(d: Any) -> bool:
+    return isinstance(d, dict) and "algo" in d and "seed" in d and (
+        "final_mean_duration" in d or "error" in d)
+
+
+def _summary_files(path: Path) -> list[Path]:
+    """The per-run summaries of one input (a study JSON, a directory, a summary JSON)."""
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*.json") if _is_summary(_read(p)))
+        if not files:
+            raise ConfigError(f"{path}: no run summaries below it (a study's <algo>/seed<N>.json or a run's summary.json)")
+        return files
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist")
+    d = _read(path)
+    if _is_summary(d):
+        return [path]
+    if isinstance(d, dict) and isinstance(d.get("algos"), dict):  # a benchmark.study JSON
+        runs_dir = path.parent / path.stem
+        files = []
+        for algo, agg in d["algos"].items():
+            for seed in agg.get("seeds", []):
+                f = runs_dir / algo / f"seed{seed}.json"
+                if not f.is_file():
+                    raise ConfigError(f"{path}: its per-run summary {f} does not exist")
+                files.append(f)
+        return files
+    raise ConfigError(f"{path}: neither a study JSON (benchmark.study), a run summary nor a directory of them")
+
+
+def _split_name(arg: str) -> tuple[Optional[str], str]:
+    m = re.match(r"^([A-Za-z][\w.+-]*)=(.+)$", arg)
+    if m and not Path(arg).exists():
+        return m.group(1), m.group(2)
+    return None, arg
+
+
+def _config_key(s: Any) -> str:
+    cfg = {k: v for k, v in (s.algo_config or {}).items() if k != "seed"}
+    return json.dumps(cfg, sort_keys=True, default=str)
+
+
+def _diff(a: dict, b: dict) -> str:
+    keys = sorted(set(a) | set(b), key=str)
+    return ", ".join(f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys if a.get(k) != b.get(k))
+
+
+def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, Any]]]:
+    """Every run of every input, grouped by learner name; and what each input was."""
+    from benchmark.contract import TrainSummary
+
+    learners: dict[str, list[Run]] = {}
+    sources = []
+    for arg in inputs:
+        name, p = _split_name(arg)
+        path = Path(p)
+        files = _summary_files(path)
+        raws = [(f, _read(f)) for f in files]
+        algos_here = sorted({r["algo"] for _, r in raws})
+        if name is not None and len(algos_here) > 1:
+            raise ConfigError(f"{arg}: {p} holds several learners ({', '.join(algos_here)}); NAME=PATH names one")
+        src: dict[str, Any] = {"input": arg, "path": p, "runs": len(files)}
+        if path.is_file() and not _is_summary(_read(path)):
+            st = _read(path)
+            src.update({"command": st.get("command"), "note": st.get("note"), "machine": st.get("machine"),
+                        "code": st.get("code")})
+        sources.append(src)
+        for f, raw in raws:
+            learner = name or raw["algo"]
+            if raw.get("error"):
+                run = Run(learner, int(raw["seed"]), str(f), arg, None, str(raw["error"]))
+            else:
+                run = Run(learner, int(raw["seed"]), str(f), arg, TrainSummary.from_dict(raw))
+            learners.setdefault(learner, []).append(run)
+        src["learners"] = sorted({name or r["algo"] for _, r in raws})
+    for learner, runs in learners.items():
+        seen: dict[int, Run] = {}
+        for r in runs:
+            if r.seed in seen:
+                raise ConfigError(f"learner {learner}: seed {r.seed} twice ({seen[r.seed].path} and {r.path}); "
+                                  "give each run once")
+            seen[r.seed] = r
+        runs.sort(key=lambda r: r.seed)
+        done = [r for r in runs if r.summary is not None]
+        for r in done[1:]:
+            if _config_key(r.summary) != _config_key(done[0].summary):
+                a, b = json.loads(_config_key(done[0].summary)), json.loads(_config_key(r.summary))
+                raise ConfigError(f"learner {learner}: {done[0].path} and {r.path} ran different configs ({_diff(a, b)}); "
+                                  "name them apart with NAME=PATH")
+    return learners, sources
+
+
+def protocol_of(s: Any) -> dict[str, Any]:
+    from benchmark.contract import PROTOCOL
+
+    return {k: getattr(s, k) for k in PROTOCOL}
+
+
+def check_runs(learners: dict[str, list[Run]], allow_mixed_physics: bool, allow_mixed_protocols: bool,
+               allow_single_seed: bool) -> list[str]:
+    """The refusals of the module docstring (ConfigError, one line); the warnings it draws anyway."""
+    warns = []
+    physics: dict[str, list[str]] = {}
+    for learner, runs in learners.items():
+        for r in runs:
+            if r.summary is not None:
+                physics.setdefault(r.summary.physics or "v0", [])
+                if learner not in physics[r.summary.physics or "v0"]:
+                    physics[r.summary.physics or "v0"].append(learner)
+    if len(physics) > 1:
+        what = "; ".join(f"{v}: {', '.join(ls)}" for v, ls in sorted(physics.items()))
+        msg = f"the runs mix physics versions ({what})"
+        if not allow_mixed_physics:
+            raise ConfigError(f"{msg}; a report compares one physics version (--allow-mixed-physics draws them anyway)")
+        warns.append(msg + ": the learners did not solve the same task")
+    first: Optional[tuple[Run, dict]] = None
+    for learner, runs in learners.items():
+        for r in runs:
+            if r.summary is None:
+                continue
+            p = protocol_of(r.summary)
+            if first is None:
+                first = (r, p)
+            elif p != first[1]:
+                msg = (f"the runs mix protocols ({first[0].learner} {first[0].path} vs {learner} {r.path}: "
+                       f"{_diff(first[1], p)})")
+                if not allow_mixed_protocols:
+                    raise ConfigError(msg + "; --allow-mixed-protocols compares them anyway")
+                if not any(w.startswith("the runs mix protocols") for w in warns):
+                    warns.append(msg)
+    if first is None:
+        raise ConfigError("no completed run to report on (every run failed)")
+    for learner, runs in learners.items():
+        n = sum(r.summary is not None for r in runs)
+        if n < 2:
+            msg = (f"learner {learner} has {n} completed seed{'s' if n != 1 else ''} "
+                   f"({', '.join(sorted({r.source for r in runs}))}): intervals need at least 2 seeds")
+            if n == 0 or not allow_single_seed:
+                raise ConfigError(msg + ("" if n == 0 else "; run more seeds, or --allow-single-seed draws it with a warning"))
+            warns.append(msg + ": its intervals are a single point, not an uncertainty")
+    return warns
+
+
+# --- the statistics ---------------------------------------------------------------------------
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a proportion k/n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _rs(seed: int):
+    return np.random.RandomState(seed)
+
+
+def _estimates(scores: np.ndarray, func, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """rliable's stratified bootstrap of func on one learner's scores (a fresh seeded state per
+    call: a learner's intervals do not depend on which other learners are in the report)."""
+    from rliable import library as rly
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")  # arch: RandomState deprecated
+        warnings.filterwarnings("ignore", category=RuntimeWarning)  # a constant sample: bca/percentile edge cases
+        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rs(seed))
+    return np.asarray(point["x"], dtype=float), np.asarray(ci["x"], dtype=float)
+
+
+def iqm_columns(scores: np.ndarray) -> np.ndarray:
+    """rliable.metrics.aggregate_iqm of each column of scores [runs, 1, points] (vectorised)."""
+    from scipy.stats import trim_mean
+
+    return np.atleast_1d(trim_mean(scores.reshape(scores.shape[0] * scores.shape[1], -1), 0.25, axis=0))
+
+
+def _curve(runs: list[Run], axis: str, grid: Optional[np.ndarray]) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """[runs, points] mean-policy durations on grid (None: exact shared points), the x values used."""
+    xs, ys = [], []
+    for r in runs:
+        x = getattr(r.summary, axis)
+        if x is None:
+            return None
+        xs.append(np.asarray(x, dtype=float))
+        ys.append(np.asarray(r.summary.mean_policy_duration_per_update, dtype=float))
+    if grid is None:
+        return xs[0], np.stack(ys)
+    end = min(x[-1] for x in xs)
+    g = grid[grid <= end + 1e-9]
+    return g, np.stack([np.interp(g, x, y) for x, y in zip(xs, ys)])
+
+
+def sample_efficiency(learners: dict[str, list[Run]], axis: str, reps: int, seed: int) -> dict[str, Any]:
+    done = {k: [r for r in v if r.summary is not None] for k, v in learners.items()}
+    have = {k: v for k, v in done.items() if all(getattr(r.summary, axis) is not None for r in v)}
+    missing = sorted(set(done) - set(have))
+    if not have:
+        return {"axis": axis, "learners": {}, "missing": missing, "interpolated": False, "grid": []}
+    points = {tuple(getattr(r.summary, axis)) for v in have.values() for r in v}
+    interpolated = len(points) > 1
+    grid = None
+    if interpolated:
+        xmax = max(getattr(r.summary, axis)[-1] for v in have.values() for r in v)
+        grid = np.linspace(0.0, float(xmax), GRID_POINTS)
+    out: dict[str, Any] = {}
+    for learner, runs in have.items():
+        x, y = _curve(runs, axis, grid)
+        point, ci = _estimates(y[:, None, :], iqm_columns, reps, seed)
+        out[learner] = {"x": x.tolist(), "iqm": point.tolist(), "ci_low": ci[0].tolist(), "ci_high": ci[1].tolist(),
+                        "n_seeds": len(runs)}
+    return {"axis": axis, "interpolated": interpolated, "grid_points": None if grid is None else GRID_POINTS,
+            "learners": out, "missing": missing}
+
+
+def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, Any]:
+    from rliable import metrics
+
+    per: dict[str, Any] = {}
+    for learner, runs in learners.items():
+        done = [r for r in runs if r.summary is not None]
+        final = np.asarray([r.summary.final_mean_duration for r in done], dtype=float)
+        success = np.asarray([r.summary is not None and bool(r.summary.final_success) for r in runs])  # failed: no
+        iqm, iqm_ci = _estimates(final[:, None], lambda s: np.array([metrics.aggregate_iqm(s)]), reps, seed)
+        rate, rate_ci = _estimates(success.astype(float)[:, None], lambda s: np.array([metrics.aggregate_mean(s)]),
+                                   reps, seed)
+        k, n = int(success.sum()), len(runs)
+        ever = [r.summary.rollouts_to_first_success for r in done if r.summary.first_success_update is not None]
+        s0 = done[0].summary
+        per[learner] = {
+            "display": DISPLAY.get(learner, learner),
+            "algo": s0.algo, "kind": s0.kind, "physics": s0.physics or "v0", "protocol": protocol_of(s0),
+            "algo_config": {k2: v for k2, v in (s0.algo_config or {}).items() if k2 != "seed"},
+            "sources": sorted({r.source for r in runs}),
+            "seeds": [r.seed for r in runs], "n_seeds": n, "n_completed": len(done),
+            "failed_runs": [{"seed": r.seed, "error": r.error, "path": r.path} for r in runs if r.summary is None],
+            "completed_seeds": [r.seed for r in done],
+            "final_mean_duration_per_seed": final.tolist(),  # of completed_seeds
+            "final_success_per_seed": success.tolist(),  # of seeds
+            "iqm_final_mean_duration": {"point": float(iqm[0]), "ci_low": float(iqm_ci[0, 0]),
+                                        "ci_high": float(iqm_ci[1, 0])},
+            "median_final_mean_duration": float(np.median(final)),
+            "mean_final_mean_duration": float(final.mean()),
+            "success_rate": {"successes": k, "n": n, "point": k / n,
+                             "wilson_ci": list(wilson(k, n)),
+                             "bootstrap_point": float(rate[0]),
+                             "bootstrap_ci": [float(rate_ci[0, 0]), float(rate_ci[1, 0])]},
+            "ever_success": {"seeds": len(ever), "n": n,
+                             "median_rollouts_to_first_success": None if not ever or any(e is None for e in ever)
+                             else float(np.median(ever))},
+            "rollouts_used": sorted({int(r.summary.rollouts_used) for r in done}),
+            "experience_seconds_mean": float(np.mean([r.summary.experience_seconds for r in done])),
+            "time_limit": float(s0.time_limit),
+        }
+    order = sorted(per, key=lambda k: -per[k]["iqm_final_mean_duration"]["point"])
+    limit = max(p["time_limit"] for p in per.values())
+    taus = np.linspace(0.0, limit, PROFILE_POINTS)
+    profile = {}
+    for learner in order:
+        final = np.asarray(per[learner]["final_mean_duration_per_seed"])[:, None]
+        pt, ci = _estimates(final, lambda s: np.array([np.mean(s >= t - 1e-9) for t in taus]), reps, seed)
+        profile[learner] = {"fraction": pt.tolist(), "ci_low": ci[0].tolist(), "ci_high": ci[1].tolist()}
+    poi = []
+    for i, x in enumerate(order):
+        for y in order[i + 1:]:
+            fx = np.asarray(per[x]["final_mean_duration_per_seed"])[:, None]
+            fy = np.asarray(per[y]["final_mean_duration_per_seed"])[:, None]
+            from rliable import library as rly
+
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+                p, c = rly.get_interval_estimates({"p": (fx, fy)}, metrics.probability_of_improvement, reps=reps,
+                                                  random_state=_rs(seed))
+            poi.append({"x": x, "y": y, "p": float(np.asarray(p["p"]).ravel()[0]),
+                        "ci_low": float(np.asarray(c["p"]).ravel()[0]), "ci_high": float(np.asarray(c["p"]).ravel()[1])})
+    return {
+        "order": order, "learners": per,
+        "performance_profile": {"tau": taus.tolist(), "score": "final mean-policy duration (s) >= tau",
+                                "learners": profile},
+        "probability_of_improvement": poi,
+        "sample_efficiency": {"rollouts": sample_efficiency(learners, "rollouts_used_per_evaluated_update", reps, seed),
+                              "experience_seconds": sample_efficiency(
+                                  learners, "experience_seconds_per_evaluated_update", reps, seed)},
+    }
+
+
+# --- the figures ------------------------------------------------------------------------------
+
+
+def _warn_title(ax, warns: list[str]) -> None:
+    if warns:
+        ax.figure.suptitle("WARNING: " + " | ".join(warns), color="red", fontsize=7, wrap=True)
+
+
+def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+    from rliable import plot_utils
+
+    order = rep["order"]
+    per = rep["learners"]
+    names = {k: per[k]["display"] + ("  (1 seed!)" if per[k]["n_completed"] < 2 else "") for k in order}
+    palette = dict(zip(order, sns.color_palette("colorblind", n_colors=max(len(order), 1))))
+    colors = {names[k]: palette[k] for k in order}
+    written = {}
+
+    point = {names[k]: np.array([per[k]["iqm_final_mean_duration"]["point"], per[k]["success_rate"]["bootstrap_point"]])
+             for k in order}
+    interval = {names[k]: np.array([[per[k]["iqm_final_mean_duration"]["ci_low"], per[k]["success_rate"]["bootstrap_ci"][0]],
+                                    [per[k]["iqm_final_mean_duration"]["ci_high"], per[k]["success_rate"]["bootstrap_ci"][1]]])
+                for k in order}
+    fig, axes = plot_utils.plot_interval_estimates(
+        point, interval, metric_names=["IQM final duration (s)", "success rate"], algorithms=[names[k] for k in order],
+        colors=colors, xlabel="final mean policy over seeds: point, 95 % bootstrap interval", subfigure_width=4.0,
+        row_height=0.75, xlabel_y_coordinate=-0.45 / max(len(order), 1) - 0.12)
+    limit = max(per[k]["time_limit"] for k in order)
+    axes[0].set_xlim(0, limit * 1.02)
+    axes[1].set_xlim(-0.02, 1.02)
+    _warn_title(axes[0], warns)
+    written["aggregates"] = _save(fig, out / FIGURES["aggregates"])
+
+    pp = rep["performance_profile"]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plot_utils.plot_performance_profiles(
+        {names[k]: np.asarray(pp["learners"][k]["fraction"]) for k in order}, np.asarray(pp["tau"]),
+        performance_profile_cis={names[k]: (np.asarray(pp["learners"][k]["ci_low"]), np.asarray(pp["learners"][k]["ci_high"]))
+                                 for k in order},
+        colors=colors, xlabel=r"final mean-policy duration $\tau$ (s)", ylabel=r"fraction of seeds $\geq \tau$",
+        ax=ax, labelsize="large", ticklabelsize="large")
+    ax.legend(loc="lower left", fontsize=9)
+    _warn_title(ax, warns)
+    written["performance_profile"] = _save(fig, out / FIGURES["performance_profile"])
+
+    poi = rep["probability_of_improvement"]
+    if poi:
+        fig, ax = plt.subplots(figsize=(5, 0.6 * len(poi) + 1.2))
+        plot_utils.plot_probability_of_improvement(
+            {f"{per[p['x']]['display']};{per[p['y']]['display']}": p["p"] for p in poi},
+            {f"{per[p['x']]['display']};{per[p['y']]['display']}": np.array([p["ci_low"], p["ci_high"]]) for p in poi},
+            pair_separator=";", ax=ax, xticks=[0.0, 0.25, 0.5, 0.75, 1.0])
+        _warn_title(ax, warns)
+        written["probability_of_improvement"] = _save(fig, out / FIGURES["probability_of_improvement"])
+
+    for key, axis, xlabel in (("sample_efficiency_rollouts", "rollouts", "learning rollouts"),
+                              ("sample_efficiency_experience", "experience_seconds", "experience (s of simulated robot time)")):
+        se = rep["sample_efficiency"][axis]
+        ls = [k for k in order if k in se["learners"]]
+        if not ls:
+            continue
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for k in ls:
+            c = se["learners"][k]
+            ax.plot(c["x"], c["iqm"], color=palette[k], lw=2, marker=None if se["interpolated"] else "o", ms=3,
+                    label=names[k])
+            ax.fill_between(c["x"], c["ci_low"], c["ci_high"], color=palette[k], alpha=0.2)
+        limit = max(per[k]["time_limit"] for k in order)
+        ax.axhline(limit, color="k", lw=0.8, ls=":")
+        ax.set_ylim(0, limit * 1.05)
+        ax.set_xlabel(xlabel + (" (interpolated onto a common grid)" if se["interpolated"] else ""))
+        ax.set_ylabel("mean policy: IQM duration (s)")
+        ax.set_title("IQM over seeds, 95 % stratified bootstrap intervals", fontsize=10)
+        ax.legend(fontsize=9, loc="upper left")
+        ax.grid(alpha=0.25)
+        _warn_title(ax, warns)
+        written[key] = _save(fig, out / FIGURES[key])
+    return written
+
+
+def _save(fig, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path.name
+
+
+# --- the text ---------------------------------------------------------------------------------
+
+
+def _ci(lo: float, hi: float, f: str = "{:.2f}") -> str:
+    return f"[{f.format(lo)}, {f.format(hi)}]"
+
+
+def _pct(lo: float, hi: float) -> str:
+    return f"[{lo:.0%}, {hi:.0%}]"
+
+
+def _budget(p: dict[str, Any]) -> str:
+    if p["kind"] == "episodic" and len(p["rollouts_used"]) == 1:
+        return f"{p['rollouts_used'][0]} rollouts"
+    return f"{p['experience_seconds_mean']:,.0f} s of experience"
+
+
+def comparison_table(rep: dict[str, Any]) -> str:
+    """The one table (results/report/README.md and the --readme block)."""
+    per = rep["learners"]
+    limit = max(p["time_limit"] for p in per.values())
+    n_eval = {p["protocol"]["eval_rollouts"] for p in per.values()}
+    ev = f"{n_eval.pop()} " if len(n_eval) == 1 else ""
+    lines = [f"| learner | budget | seeds | final mean-policy duration, IQM [95 % CI] (s) | median (s) | "
+             f"final mean policy at {limit:g} s in all {ev}evals: seeds, rate [Wilson 95 %] [bootstrap 95 %] | "
+             "seeds that ever did (median rollouts to the first) |",
+             "|---|---|---|---|---|---|---|"]
+    for k in rep["order"]:
+        p = per[k]
+        iqm, sr, ever = p["iqm_final_mean_duration"], p["success_rate"], p["ever_success"]
+        med = ever["median_rollouts_to_first_success"]
+        seeds = f"{p['n_seeds']}" + (f" ({p['n_seeds'] - p['n_completed']} failed)" if p["n_completed"] < p["n_seeds"] else "")
+        warn = " (**1 seed: no interval**)" if p["n_completed"] < 2 else ""
+        lines.append(
+            f"| {p['display']}{warn} | {_budget(p)} | {seeds} | {iqm['point']:.2f} {_ci(iqm['ci_low'], iqm['ci_high'])} | "
+            f"{p['median_final_mean_duration']:.2f} | {sr['successes']}/{sr['n']}, {sr['point']:.0%} "
+            f"{_pct(*sr['wilson_ci'])} {_pct(*sr['bootstrap_ci'])} | "
+            f"{ever['seeds']}/{ever['n']}" + ("" if med is None else f" ({med:.0f})") + " |")
+    return "\n".join(lines) + "\n"
+
+
+def readme_block(rep: dict[str, Any]) -> str:
+    """What --readme writes between the markers: the table, what it is, and the command."""
+    phys = sorted({p["physics"] for p in rep["learners"].values()})
+    s = rep["settings"]
+    return (f"Physics {', '.join(phys)}; generated by `{rep['command']}` from "
+            f"{', '.join(f'`{x}`' for x in rep['inputs'])} (every number, the figures and the machine: "
+            f"`{rep['out']}/README.md`, `{rep['out']}/report.json`). IQM: the interquartile mean over seeds "
+            f"(rliable, stratified bootstrap, {s['reps']} resamples, percentile 95 % intervals).\n\n"
+            + comparison_table(rep)
+            + ("\n" + "\n".join(f"**Warning:** {w}." for w in rep["warnings"]) + "\n" if rep["warnings"] else ""))
+
+
+def rewrite_readme(path: Path, block: str) -> bool:
+    """Replace the block between BEGIN and END in path; True if the file changed."""
+    text = path.read_text()
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        raise ConfigError(f"--readme {path}: needs exactly one {BEGIN} ... {END} block (the generated table goes there)")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    new = f"{head}{BEGIN}\n{block.rstrip()}\n{END}{tail}"
+    if new != text:
+        path.write_text(new)
+    return new != text
+
+
+def report_readme(rep: dict[str, Any]) -> str:
+    per, s = rep["learners"], rep["settings"]
+    out = ["# Learners compared (benchmark.report)", ""]
+    for w in rep["warnings"]:
+        out.append(f"> **WARNING:** {w}.")
+        out.append("")
+    out += ["Generated by", "", "```bash", rep["command"], "```", "",
+            f"Machine: {rep['machine']['platform']}, {rep['machine']['cpu']}, {rep['machine']['cpu_count']} CPUs; "
+            f"Python {rep['machine']['python']}; " + ", ".join(f"{k} {v}" for k, v in rep["versions"].items()) + ".",
+            "", "## Inputs", "", "| input | learners | runs | physics | made by | on |", "|---|---|---|---|---|---|"]
+    for src in rep["sources"]:
+        ph = sorted({per[k]["physics"] for k in src["learners"]})
+        made = f"`{src['command']}`" if src.get("command") else "run summaries"
+        m = src.get("machine") or {}
+        on = (f"{m.get('cpu_count')} CPUs, Python {m.get('python')}, mujoco {m.get('mujoco')}, torch {m.get('torch')}"
+              + (f", commit {src['code']['commit'][:7]}" if (src.get("code") or {}).get("commit") else "")) if m else "n/a"
+        out.append(f"| `{src['input']}` | {', '.join(per[k]['display'] for k in src['learners'])} | {src['runs']} | "
+                   f"{', '.join(ph)} | {made} | {on} |")
+    protos = {json.dumps(per[k]["protocol"], sort_keys=True) for k in rep["order"]}
+    out += [""]
+    if len(protos) == 1:
+        p = per[rep["order"][0]]["protocol"]
+        out.append(f"Protocol (every run): {p['updates']} updates"
+                   + (f" of {p['rollouts_per_update']} rollouts" if p["rollouts_per_update"] else "")
+                   + f", mean policy evaluated {p['eval_rollouts']} times every {p['eval_every']} update(s), "
+                   f"{p['time_limit']:g} s time limit, from {p['init_policy']}, noise {p['noise']}.")
+    else:
+        out.append("Protocols differ between learners (--allow-mixed-protocols):")
+        out.append("")
+        for k in rep["order"]:
+            out.append(f"- {per[k]['display']}: `{json.dumps(per[k]['protocol'], sort_keys=True)}`")
+    failed = [(k, f) for k in rep["order"] for f in per[k]["failed_runs"]]
+    if failed:
+        out += ["", "Failed runs (counted as not successful, no duration): "
+                + "; ".join(f"{per[k]['display']} seed {f['seed']}: {f['error']}" for k, f in failed) + "."]
+    out += ["", "## Final performance", "", comparison_table(rep),
+            "The final mean policy is the learner's mean after its last update, evaluated "
+            "`eval_rollouts` times; its duration is the mean of those evaluations, and it succeeds when every one "
+            "reached the time limit. IQM: the mean of the middle 50 % of seeds (25 % trimmed mean, "
+            "`rliable.metrics.aggregate_iqm`); intervals: `rliable.library.get_interval_estimates`, "
+            f"{s['reps']} bootstrap resamples of the seeds (one task: the stratified bootstrap resamples seeds), "
+            f"percentile 95 %, seeded ({s['seed']}). The success rate's Wilson interval is the binomial one for "
+            "k of n seeds; its bootstrap interval collapses to a point when all or none of the seeds succeed, "
+            "the Wilson interval does not.", "",
+            f"![IQM and success rate]({FIGURES['aggregates']})", "",
+            "## Performance profiles", "",
+            "The share of seeds whose final mean-policy duration is at least tau (rliable's score distribution, "
+            "with >= so that its right end is the success rate), with 95 % bootstrap bands.", "",
+            f"![performance profiles]({FIGURES['performance_profile']})", ""]
+    if rep["probability_of_improvement"]:
+        out += ["## Probability of improvement", "",
+                "P(X > Y): the probability that a seed of X ends with a longer final mean-policy duration than a "
+                "seed of Y (Mann-Whitney U / (n m), ties count half; `rliable.metrics.probability_of_improvement`), "
+                "with 95 % bootstrap intervals (seeds of X and Y resampled independently). P(Y > X) = 1 - P(X > Y).",
+                "", "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
+        for p in rep["probability_of_improvement"]:
+            out.append(f"| {per[p['x']]['display']} | {per[p['y']]['display']} | {p['p']:.2f} "
+                       f"{_ci(p['ci_low'], p['ci_high'])} |")
+        out += ["", f"![probability of improvement]({FIGURES['probability_of_improvement']})", ""]
+    out += ["## Sample efficiency", ""]
+    for axis, key, what in (("rollouts", "sample_efficiency_rollouts", "learning rollouts"),
+                            ("experience_seconds", "sample_efficiency_experience", "experience seconds")):
+        se = rep["sample_efficiency"][axis]
+        if not se["learners"]:
+            out += [f"Against {what}: no learner records it.", ""]
+            continue
+        how = (f"each run's curve interpolated linearly onto a common grid of {se['grid_points']} points (the runs "
+               "were not all evaluated at the same values); a learner's curve stops where its shortest run ends"
+               if se["interpolated"] else "every run evaluated at the same points (no interpolation)")
+        miss = f" Not drawn (they do not record it): {', '.join(se['missing'])}." if se["missing"] else ""
+        out += [f"The mean policy's IQM duration against {what}, 95 % stratified bootstrap intervals; {how}.{miss}", "",
+                f"![sample efficiency: {what}]({FIGURES[key]})", ""]
+    out += ["## Files", "", "`report.json`: every number above (per-seed values, intervals, curves, the inputs, "
+            "the command and the machine); the PNGs: the figures."]
+    return "\n".join(out).rstrip() + "\n"
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+@argparse_command
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("inputs", nargs="+", help="study JSONs, directories of run summaries, summary JSONs; NAME=PATH names a learner")
+    p.add_argument("--out", type=Path, default=Path("results/report"), help="the report's directory")
+    p.add_argument("--readme", type=Path, default=None,
+                   help=f"rewrite the {BEGIN} ... {END} block of this file with the comparison table")
+    p.add_argument("--reps", type=int, default=10000, help="bootstrap resamples (rliable's default: 50000)")
+    p.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
+    p.add_argument("--allow-single-seed", action="store_true", help="draw a learner with one seed (with a warning)")
+    p.add_argument("--allow-mixed-physics", action="store_true", help="compare runs of different physics versions")
+    p.add_argument("--allow-mixed-protocols", action="store_true", help="compare runs of different protocols")
+    args = p.parse_args(argv)
+    if args.reps < 100:
+        raise ConfigError(f"--reps must be an int >= 100 (got {args.reps})")
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out = {str(args.out)!r} is a file; give a directory")
+    for name in ("README.md", "report.json", *FIGURES.values()):
+        check_writable(args.out / name, field="--out")
+    if args.readme is not None:
+        if not args.readme.is_file():
+            raise ConfigError(f"--readme {args.readme} does not exist")
+        rewrite_readme_check = args.readme.read_text()
+        if rewrite_readme_check.count(BEGIN) != 1 or rewrite_readme_check.count(END) != 1:
+            raise ConfigError(f"--readme {args.readme}: needs exactly one {BEGIN} ... {END} block "
+                              "(the generated table goes there)")
+        check_writable(args.readme, field="--readme")
+
+    learners, sources = load_runs(args.inputs)
+    warns = check_runs(learners, args.allow_mixed_physics, args.allow_mixed_protocols, args.allow_single_seed)
+    for w in warns:
+        print(f"WARNING: {w}", file=sys.stderr, flush=True)
+
+    import arch
+    import scipy
+
+    from benchmark.common import machine
+
+    rep = compute(learners, args.reps, args.seed)
+    rep = {"command": "python -m benchmark.report " + shlex.join(argv), "inputs": args.inputs, "out": str(args.out),
+           "sources": sources, "warnings": warns,
+           "settings": {"reps": args.reps, "seed": args.seed, "confidence": 0.95, "bootstrap": "percentile",
+                        "iqm": "25 % trimmed mean over seeds (rliable.metrics.aggregate_iqm)",
+                        "success": "final_success: the final mean policy reached the time limit in every evaluation",
+                        "wilson_z": Z95},
+           "versions": {"rliable": _dist_version("rliable"),
+                        "arch": arch.__version__, "numpy": np.__version__, "scipy": scipy.__version__},
+           "machine": machine(), **rep}
+    rep["figures"] = draw(rep, args.out, warns)
+    (args.out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    (args.out / "README.md").write_text(report_readme(rep))
+    print(comparison_table(rep))
+    print(f"wrote {args.out}/README.md, {args.out}/report.json and {len(rep['figures'])} figures")
+    if args.readme is not None:
+        changed = rewrite_readme(args.readme, readme_block(rep))
+        print(f"{args.readme}: the report block {'rewritten' if changed else 'unchanged'}")
+    return rep
+
+
+def _dist_version(name: str) -> str:
+    from importlib.metadata import version
+
+    return version(name)
+
+
+if __name__ == "__main__":
+    main()
