@@ -62,5 +62,7 @@ def test_wheel_installs_and_its_commands_run_outside_the_repository(tmp_path):
     assert "mean duration" in ev.stdout and json.loads((work / "e.json").read_text())["theta"] == summary["final_mean"]
     bad = run(venv / "bin" / "juggling-evaluate", "rollouts=0", cwd=work, check=False)
     assert bad.returncode == 2 and bad.stderr.strip() == "error: rollouts must be an int >= 1 (got 0)"
-    for script in ("juggling-render", "juggling-speed", "juggling-study", "juggling-figures"):
+    rep = run(venv / "bin" / "juggling-report", "nothing.json", cwd=work, check=False)
+    assert rep.returncode == 2 and rep.stderr.strip() == "error: nothing.json does not exist", rep.stderr
+    for script in ("juggling-render", "juggling-speed", "juggling-study", "juggling-figures", "juggling-report"):
         assert (venv / "bin" / script).exists(), script

@@ -7,7 +7,8 @@ the README cannot go stale.
   Lines in RUN run in full with tiny budgets appended (Hydra: the last value of a key wins);
   every other Hydra command is composed with `--cfg job` (every key, group and value type
   checked, nothing simulated); argparse commands run with their arguments up to `--out`
-  redirected; lines of SKIP are not run, each with its reason.
+  redirected (benchmark.report: --out and --readme into the test's directory, 200 resamples);
+  lines of SKIP are not run, each with its reason.
 - The plug-in block (a learner and its config outside the repository) runs in full, in a
   temporary directory, with the example learner copied from examples/.
 """
@@ -111,6 +112,12 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
         i = argv.index("--out")
         argv[i + 1] = str(tmp_path / Path(argv[i + 1]).name)
         return [a if not a.startswith("results/") else str(REPO / a) for a in argv]
+    if cmd == "report":  # on the committed studies, into tmp_path (and a copy of the README), few resamples
+        argv[argv.index("--out") + 1] = str(tmp_path / "report")
+        if "--readme" in argv:
+            shutil.copy(REPO / "README.md", tmp_path / "README.md")
+            argv[argv.index("--readme") + 1] = str(tmp_path / "README.md")
+        return [a if not a.startswith("results/") else str(REPO / a) for a in argv] + ["--reps", "200"]
     raise AssertionError(f"a README command this test does not know how to run: {line}")
 
 
