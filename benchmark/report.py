@@ -250,19 +250,28 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
 
 
-def _rs(seed: int):
-    return np.random.RandomState(seed)
+def _bootstrap(scores: dict, func, reps: int, seed: int) -> tuple[dict, dict]:
+    """rliable.library.get_interval_estimates, seeded. rliable 1.2's bootstraps draw their
+    indices from numpy's global generator (np.random.choice; the random_state it passes to arch
+    is not used for them), so the global generator is seeded here, freshly for every call (a
+    learner's intervals do not depend on which other learners are in the report), and the
+    caller's state is put back afterwards."""
+    from rliable import library as rly
+
+    state = np.random.get_state()
+    try:
+        np.random.seed(seed)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning, module="arch")  # arch: RandomState deprecated
+            warnings.filterwarnings("ignore", category=RuntimeWarning)  # a constant sample's edge cases
+            return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(state)
 
 
 def _estimates(scores: np.ndarray, func, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """rliable's stratified bootstrap of func on one learner's scores (a fresh seeded state per
-    call: a learner's intervals do not depend on which other learners are in the report)."""
-    from rliable import library as rly
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")  # arch: RandomState deprecated
-        warnings.filterwarnings("ignore", category=RuntimeWarning)  # a constant sample: bca/percentile edge cases
-        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, random_state=_rs(seed))
+    """The bootstrap of func on one learner's scores: the point estimate and [2, ...] interval."""
+    point, ci = _bootstrap({"x": scores}, func, reps, seed)
     return np.asarray(point["x"], dtype=float), np.asarray(ci["x"], dtype=float)
 
 
@@ -363,12 +372,7 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
         for y in order[i + 1:]:
             fx = np.asarray(per[x]["final_mean_duration_per_seed"])[:, None]
             fy = np.asarray(per[y]["final_mean_duration_per_seed"])[:, None]
-            from rliable import library as rly
-
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-                p, c = rly.get_interval_estimates({"p": (fx, fy)}, metrics.probability_of_improvement, reps=reps,
-                                                  random_state=_rs(seed))
+            p, c = _bootstrap({"p": (fx, fy)}, metrics.probability_of_improvement, reps, seed)
             poi.append({"x": x, "y": y, "p": float(np.asarray(p["p"]).ravel()[0]),
                         "ci_low": float(np.asarray(c["p"]).ravel()[0]), "ci_high": float(np.asarray(c["p"]).ravel()[1])})
     return {

@@ -90,6 +90,22 @@ def test_the_report_of_a_tiny_study_has_every_figure_and_the_intervals(tiny_stud
     assert "interpolated linearly onto a common grid" in text
 
 
+def test_the_bootstrap_is_seeded():
+    """rliable 1.2 draws from numpy's global generator: the report seeds it, and puts it back."""
+    import numpy as np
+    from rliable import metrics
+
+    x = np.random.default_rng(3).uniform(0, 10, size=(10, 1))
+    iqm = lambda s: np.array([metrics.aggregate_iqm(s)])  # noqa: E731
+    np.random.seed(7)
+    before = np.random.get_state()[1].copy()
+    a = report._estimates(x, iqm, 300, seed=0)
+    assert (np.random.get_state()[1] == before).all()
+    b = report._estimates(x, iqm, 300, seed=0)
+    c = report._estimates(x, iqm, 300, seed=1)
+    assert (a[1] == b[1]).all() and not (a[1] == c[1]).all()
+
+
 def test_wilson_interval():
     assert report.wilson(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
     assert report.wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
