@@ -24,9 +24,10 @@ Per learner, over its seeds (rliable; one task, so the stratified bootstrap resa
   learning rollouts and against experience seconds (simulated robot time of the learning
   rollouts). Where the runs were not all evaluated at the same points (experience seconds
   always differ between seeds; a step-based learner's episodes per update vary) each run's
-  curve is interpolated linearly onto a common grid, and a learner's curve stops where its
-  shortest run ends (never extrapolated); report.json and README.md say which axis was
-  interpolated.
+  curve is interpolated linearly onto a common grid (GRID_POINTS even steps up to each
+  learner's end, merged, so that a short budget beside a long one still gets its points), and a
+  learner's curve stops where its shortest run ends (never extrapolated); report.json and
+  README.md say which axis was interpolated.
 
 Refused, each on one line (exit 2), unless a flag allows it: runs of different physics
 versions (`physics`; a summary without it ran v0; --allow-mixed-physics), of different
@@ -69,7 +70,7 @@ FIGURES = {
     "sample_efficiency_experience": "sample_efficiency_experience.png",
 }
 DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO"}
-GRID_POINTS = 61  # the common grid of an interpolated sample-efficiency axis
+GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
 
@@ -169,6 +170,12 @@ def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, A
             learners.setdefault(learner, []).append(run)
         src["learners"] = sorted({name or r["algo"] for _, r in raws})
     for learner, runs in learners.items():
+        done = [r for r in runs if r.summary is not None]
+        for r in done[1:]:  # first: two configs under one name are two learners
+            if _config_key(r.summary) != _config_key(done[0].summary):
+                a, b = json.loads(_config_key(done[0].summary)), json.loads(_config_key(r.summary))
+                raise ConfigError(f"learner {learner}: {done[0].path} and {r.path} ran different configs ({_diff(a, b)}); "
+                                  "name them apart with NAME=PATH")
         seen: dict[int, Run] = {}
         for r in runs:
             if r.seed in seen:
@@ -176,12 +183,6 @@ def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, A
                                   "give each run once")
             seen[r.seed] = r
         runs.sort(key=lambda r: r.seed)
-        done = [r for r in runs if r.summary is not None]
-        for r in done[1:]:
-            if _config_key(r.summary) != _config_key(done[0].summary):
-                a, b = json.loads(_config_key(done[0].summary)), json.loads(_config_key(r.summary))
-                raise ConfigError(f"learner {learner}: {done[0].path} and {r.path} ran different configs ({_diff(a, b)}); "
-                                  "name them apart with NAME=PATH")
     return learners, sources
 
 
@@ -303,20 +304,20 @@ def sample_efficiency(learners: dict[str, list[Run]], axis: str, reps: int, seed
     have = {k: v for k, v in done.items() if all(getattr(r.summary, axis) is not None for r in v)}
     missing = sorted(set(done) - set(have))
     if not have:
-        return {"axis": axis, "learners": {}, "missing": missing, "interpolated": False, "grid": []}
+        return {"axis": axis, "learners": {}, "missing": missing, "interpolated": False, "grid": None}
     points = {tuple(getattr(r.summary, axis)) for v in have.values() for r in v}
     interpolated = len(points) > 1
     grid = None
     if interpolated:
-        xmax = max(getattr(r.summary, axis)[-1] for v in have.values() for r in v)
-        grid = np.linspace(0.0, float(xmax), GRID_POINTS)
+        ends = [min(float(getattr(r.summary, axis)[-1]) for r in v) for v in have.values()]
+        grid = np.unique(np.concatenate([np.linspace(0.0, e, GRID_POINTS) for e in ends]))
     out: dict[str, Any] = {}
     for learner, runs in have.items():
         x, y = _curve(runs, axis, grid)
         point, ci = _estimates(y[:, None, :], iqm_columns, reps, seed)
         out[learner] = {"x": x.tolist(), "iqm": point.tolist(), "ci_low": ci[0].tolist(), "ci_high": ci[1].tolist(),
                         "n_seeds": len(runs)}
-    return {"axis": axis, "interpolated": interpolated, "grid_points": None if grid is None else GRID_POINTS,
+    return {"axis": axis, "interpolated": interpolated, "grid": None if grid is None else grid.tolist(),
             "learners": out, "missing": missing}
 
 
@@ -390,8 +391,10 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
 
 
 def _warn_title(ax, warns: list[str]) -> None:
+    """The warnings, short (up to their details in parentheses), in red above the figure."""
     if warns:
-        ax.figure.suptitle("WARNING: " + " | ".join(warns), color="red", fontsize=7, wrap=True)
+        short = [w.split(" (")[0] for w in warns]
+        ax.figure.suptitle("WARNING: " + "; ".join(short), color="red", fontsize=9, y=1.06)
 
 
 def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
@@ -461,7 +464,13 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
         limit = max(per[k]["time_limit"] for k in order)
         ax.axhline(limit, color="k", lw=0.8, ls=":")
         ax.set_ylim(0, limit * 1.05)
-        ax.set_xlabel(xlabel + (" (interpolated onto a common grid)" if se["interpolated"] else ""))
+        ends = [se["learners"][k]["x"][-1] for k in ls]
+        wide = min(ends) > 0 and max(ends) / min(ends) > 20  # e.g. PPO beside an episodic learner
+        if wide:
+            ax.set_xscale("symlog", linthresh=min(ends) / 5)
+            ax.set_xlim(0, max(ends) * 1.1)
+        ax.set_xlabel(xlabel + (" (interpolated onto a common grid)" if se["interpolated"] else "")
+                      + ("; symlog axis" if wide else ""))
         ax.set_ylabel("mean policy: IQM duration (s)")
         ax.set_title("IQM over seeds, 95 % stratified bootstrap intervals", fontsize=10)
         ax.legend(fontsize=9, loc="upper left")
@@ -582,9 +591,9 @@ def report_readme(rep: dict[str, Any]) -> str:
         out += ["", "Failed runs (counted as not successful, no duration): "
                 + "; ".join(f"{per[k]['display']} seed {f['seed']}: {f['error']}" for k, f in failed) + "."]
     out += ["", "## Final performance", "", comparison_table(rep),
-            "The final mean policy is the learner's mean after its last update, evaluated "
-            "`eval_rollouts` times; its duration is the mean of those evaluations, and it succeeds when every one "
-            "reached the time limit. IQM: the mean of the middle 50 % of seeds (25 % trimmed mean, "
+            "The final mean policy is the learner's policy after its last update (an episodic learner's mean, "
+            "PPO's policy network), evaluated `eval_rollouts` times and not told to the learner; its duration is "
+            "the mean of those evaluations, and it succeeds when every one reached the time limit. IQM: the mean of the middle 50 % of seeds (25 % trimmed mean, "
             "`rliable.metrics.aggregate_iqm`); intervals: `rliable.library.get_interval_estimates`, "
             f"{s['reps']} bootstrap resamples of the seeds (one task: the stratified bootstrap resamples seeds), "
             f"percentile 95 %, seeded ({s['seed']}). The success rate's Wilson interval is the binomial one for "
@@ -612,8 +621,9 @@ def report_readme(rep: dict[str, Any]) -> str:
         if not se["learners"]:
             out += [f"Against {what}: no learner records it.", ""]
             continue
-        how = (f"each run's curve interpolated linearly onto a common grid of {se['grid_points']} points (the runs "
-               "were not all evaluated at the same values); a learner's curve stops where its shortest run ends"
+        how = (f"each run's curve interpolated linearly onto a common grid ({len(se['grid'])} points: "
+               f"{GRID_POINTS} even steps up to each learner's end, merged), because the runs were not all evaluated "
+               "at the same values; a learner's curve stops where its shortest run ends (never extrapolated)"
                if se["interpolated"] else "every run evaluated at the same points (no interpolation)")
         miss = f" Not drawn (they do not record it): {', '.join(se['missing'])}." if se["missing"] else ""
         out += [f"The mean policy's IQM duration against {what}, 95 % stratified bootstrap intervals; {how}.{miss}", "",

@@ -166,6 +166,20 @@ def test_mixed_physics_and_protocols_are_refused(tiny_study, tmp_path):
     assert p.returncode == 2 and "seed 0 twice" in p.stderr
 
 
+def test_ppo_summaries_are_read_alike_and_v0_is_not_compared_with_v1(tmp_path):
+    """The committed PPO runs (v0, written before the one summary schema) through the same report."""
+    ppo = [f"ppo_residual={REPO}/results/ppo/summaries/residual_seed{k}.json" for k in range(3)]
+    rep = report.main([*ppo, "--out", str(tmp_path / "r"), "--reps", "100"])
+    a = rep["learners"]["ppo_residual"]
+    assert a["kind"] == "stepwise" and a["physics"] == "v0" and a["n_seeds"] == 3
+    assert rep["sample_efficiency"]["rollouts"]["missing"] == ["ppo_residual"]  # not recorded by those runs
+    assert rep["sample_efficiency"]["experience_seconds"]["learners"]["ppo_residual"]["x"][-1] == 33600.0
+    assert rep["probability_of_improvement"] == []  # one learner: no pair
+    assert set(rep["figures"]) == set(report.FIGURES) - {"sample_efficiency_rollouts", "probability_of_improvement"}
+    with pytest.raises(SystemExit):
+        report.main([f"{REPO}/results/train/v1/study.json", *ppo, "--out", str(tmp_path / "r2"), "--reps", "100"])
+
+
 def test_the_readme_block_is_generated_and_its_rewrite_idempotent(tiny_study, tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"# title\n\nbefore\n\n{report.BEGIN}\nhand-typed, stale\n{report.END}\n\nafter\n")
