@@ -34,7 +34,8 @@ versions (`physics`; a summary without it ran v0; --allow-mixed-physics), of dif
 protocols (benchmark.contract.PROTOCOL: budget, evaluations, time limit, init, noise;
 --allow-mixed-protocols), a learner with fewer than 2 completed seeds (intervals need at least
 2 seeds; --allow-single-seed draws it with a visible warning). A run that failed (a study's
-per-run file with `error`) counts as not successful and has no duration; it is listed.
+per-run file with `error`) counts as not successful and has no duration; it is listed. A study
+JSON still being written (`complete: false`) is reported with the runs it has, with a warning.
 
 Writes <out>/README.md (tables, the figures, the command and machine), <out>/report.json (every
 number) and the figures as PNG. `--readme FILE` rewrites the block between
@@ -159,7 +160,7 @@ def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, A
         if path.is_file() and not _is_summary(_read(path)):
             st = _read(path)
             src.update({"command": st.get("command"), "note": st.get("note"), "machine": st.get("machine"),
-                        "code": st.get("code")})
+                        "code": st.get("code"), "complete": st.get("complete")})  # complete: False while it runs
         sources.append(src)
         for f, raw in raws:
             learner = name or raw["algo"]
@@ -668,6 +669,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     learners, sources = load_runs(args.inputs)
     warns = check_runs(learners, args.allow_mixed_physics, args.allow_mixed_protocols, args.allow_single_seed)
+    warns += [f"the study {src['path']} is not complete (complete: false): its runs so far" for src in sources
+              if src.get("complete") is False]
     for w in warns:
         print(f"WARNING: {w}", file=sys.stderr, flush=True)
 

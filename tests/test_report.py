@@ -142,6 +142,14 @@ def test_a_learner_with_one_seed_is_refused_or_drawn_with_a_warning(tiny_study, 
     assert iqm["ci_low"] == iqm["point"] == iqm["ci_high"]  # what the warning says
 
 
+def test_a_study_still_running_is_reported_with_a_warning(tiny_study, tmp_path):
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps({**json.loads(tiny_study.read_text()), "complete": False}))
+    _copy_runs(tiny_study, tmp_path / "partial")
+    rep = report.main([str(partial), "--out", str(tmp_path / "r"), *REPS])
+    assert rep["warnings"] == [f"the study {partial} is not complete (complete: false): its runs so far"]
+
+
 def test_mixed_physics_and_protocols_are_refused(tiny_study, tmp_path):
     def legacy(d):  # a summary from before physics versions: v0
         d.pop("physics")
