@@ -43,7 +43,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmark.cli import argparse_command, check_writable
-from benchmark.common import machine, write_json  # noqa: E402
+from benchmark.common import machine, wilson_interval, write_json  # noqa: E402
 from benchmark.contract import TrainSummary  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
 from envs.durable import read_lines  # noqa: E402
@@ -63,16 +63,6 @@ def _read_json(path: Path, what: str) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise SystemExit(f"{what}: {path} is not JSON ({e})") from None
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval (95 % by default) of a binomial share successes / n."""
-    if n <= 0:
-        raise ValueError(f"n must be >= 1, got {n}")
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
 def _study_physics(path: Path, algo: str, seeds: list[int]) -> str | None:

@@ -60,6 +60,7 @@ from typing import Any, Optional
 import numpy as np
 
 from benchmark.cli import ConfigError, argparse_command, check_writable
+from benchmark.common import wilson_interval as wilson
 
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 Z95 = 1.959963984540054  # the normal quantile of 0.975
@@ -239,17 +240,6 @@ def check_runs(learners: dict[str, list[Run]], allow_mixed_physics: bool, allow_
 
 
 # --- the statistics ---------------------------------------------------------------------------
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """The Wilson score interval of a proportion k/n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
 
 
 def _bootstrap(scores: dict, func, reps: int, seed: int) -> tuple[dict, dict]:

@@ -59,9 +59,7 @@ def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
 def test_wilson_interval_known_values():
     assert figures.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
     assert figures.wilson_interval(0, 60) == pytest.approx((0.0, 0.0602), abs=1e-4)
-    assert figures.wilson_interval(60, 60)[1] == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="n must be >= 1"):
-        figures.wilson_interval(0, 0)
+    assert figures.wilson_interval(60, 60)[1] == 1.0
 
 
 def test_fig6_1_draws_variants_side_by_side_and_refuses_mixed_physics(tmp_path):
