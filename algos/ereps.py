@@ -54,13 +54,58 @@ covariance into the fit, which is what keeps a fit to 2 to 3 effective samples p
 definite. Not ported: the lab loop's stop when the entropy falls below -300 (the protocol's
 budget ends long before: 21-D at std 0.005 starts at -81). `shrinkage`, `eig_floor`, `min_ess`
 and `tie_policy` are not used by this variant.
+
+Remedies (issue 14), each a config field, off by default (then the update above is bit-identical),
+usable with variant="robust" and variant="lab" (variant="thesis" refuses them: it is the plain
+formulas):
+
+  (1) an adaptive entropy floor, `entropy_floor` = "step" | "schedule" with `entropy_budget` = b nats:
+      "step" keeps H(pi') >= H(pi_old) - b (the bounded entropy loss per update of MORE, Abdolmaleki
+      et al. 2015), "schedule" keeps H(pi') >= H(pi_0) - t b after the t-th update. If the fit falls
+      below the floor, the eigenvalues lambda_i of A = L_old^-1 Sigma' L_old^-T (Sigma' in the old
+      distribution's whitened coordinates; L_old L_old^T = Sigma_old) are raised to max(lambda_i, c),
+      with the one c (closed form, water-filling) that puts the entropy exactly on the floor: only
+      the directions that shrank most grow, the directions the fit kept are untouched. MORE itself
+      solves for the entropy bound's multiplier omega, which scales the whole new covariance; a
+      scalar scale cannot repair the rank-2 to 3 fits of the robust variant without shrinkage (it
+      would inflate the kept directions by orders of magnitude), hence the water-filling. With
+      c <= 1 (always in "step" mode, the floor is below H(pi_old)) every raised lambda_i moves towards
+      1 and Sigma' only grows, so KL(pi_old || pi') falls: the lab's trust region still holds. With
+      variant="robust" the floor replaces the fixed shrinkage for that run (beta = 0: the plain
+      weighted fit, the eigenvalue floor, then the entropy floor).
+  (2) importance reuse, `reuse_updates` = K >= 1: the update pools this batch with the last K
+      batches, each sample weighted by the self-normalised importance weight
+      q_i = (pi(theta_i) / pi_b(theta_i)) / sum_j (pi(theta_j) / pi_b(theta_j)), pi the current search
+      distribution (the one this batch came from). `reuse_weights` = "own": pi_b is the distribution
+      that sampled theta_i (this batch's q_i are then equal). On a 21-D quadratic at epsilon 2 the
+      entropy falls by several nats per update, so an old sample near the new mean has a ratio of
+      e^3 and more, one old sample takes nearly all the weight and the importance weights' ESS is
+      about 1. "mixture" (the default) is the balance heuristic of multiple importance sampling
+      (Veach and Guibas 1995): pi_b is the batch-size-weighted mixture of the pooled batches'
+      distributions, which contains pi, so every ratio is <= K + 1. Each batch is stored with the
+      mean and Cholesky factor it was sampled from. The E-step is REPS with base
+      weights q: g(eta) = eta epsilon + eta log sum_i q_i exp((R_i - max R)/eta) + max R, whose
+      minimiser gives w_i ~ q_i exp((R_i - max R)/eta) with KL(w || q) = epsilon; the M-step (robust
+      or lab) fits the pooled samples with these weights (lab: n_pool w, which is the lab's
+      unnormalised weights when q is uniform). kl_weights is KL(w || q), ess is 1 / sum w_i^2 over
+      the pooled samples, ess_is = 1 / sum q_i^2. The buffer is part of state_dict().
+  (3) a KL bound schedule, `epsilon_final` (None: off) with `epsilon_schedule` = "linear" |
+      "geometric" over `epsilon_updates` updates: the t-th update (t = 0, 1, ...) uses
+      epsilon_t = epsilon + (epsilon_final - epsilon) f or epsilon (epsilon_final / epsilon)^f,
+      f = min(t / (epsilon_updates - 1), 1), so update epsilon_updates - 1 and all later ones use
+      epsilon_final (the lab uses epsilon_t in both its E- and M-step).
+
+Diagnostics of every update: eta, kl_weights (sample KL), ess, entropy, kl_gauss (KL(new || old)),
+and per remedy that is on: entropy_floor_target, entropy_fit (before the floor), entropy_floored
+(0/1), entropy_floor_c; reused_samples (old samples in the pool), pooled_samples, ess_is;
+epsilon_now.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import scipy.optimize
@@ -69,10 +114,11 @@ import torch
 
 from algos.base import DTYPE, CovarianceCollapseError, EpisodicLearner, gaussian_entropy, gaussian_kl
 from algos.registry import register
-from algos.validation import check_choice, check_float, check_int
+from algos.validation import ConfigError, check_choice, check_float, check_int
 
 
 VARIANTS = ("robust", "thesis", "lab")
+ENTROPY_FLOORS = ("off", "step", "schedule")
 NU_BOUNDS = (1e-8, 1e8)  # the lab's bounds on the M-step multiplier
 
 
@@ -99,6 +145,23 @@ class ErepsConfig:
     """Robust only. Floor of the covariance's eigenvalues in units of sigma0^2 (1e-4: std >= 1% of sigma0); >= 0."""
     min_ess: float = 0.0
     """Robust only. Raise eta until the weights' effective sample size is >= min_ess (0: off); >= 0."""
+    entropy_floor: str = "off"
+    """Robust and lab. "off", "step" (H(pi') >= H(pi_old) - entropy_budget) or "schedule"
+    (H(pi') >= H(pi_0) - t * entropy_budget after update t); robust: replaces the shrinkage."""
+    entropy_budget: float = 1.0
+    """Robust and lab, with entropy_floor on: entropy loss allowed per update, in nats; > 0."""
+    reuse_updates: int = 0
+    """Robust and lab. Pool the last K updates' rollouts with self-normalised importance weights
+    (0: off); >= 0."""
+    reuse_weights: str = "mixture"
+    """With reuse_updates > 0: behaviour density of a pooled sample, "mixture" (all pooled batches'
+    distributions, weights <= the number of batches) or "own" (the one that sampled it)."""
+    epsilon_final: Optional[float] = None
+    """Robust and lab. KL bound reached after epsilon_updates updates (None: epsilon throughout); > 0."""
+    epsilon_schedule: str = "linear"
+    """With epsilon_final set: "linear" or "geometric" decay from epsilon to epsilon_final."""
+    epsilon_updates: int = 20
+    """With epsilon_final set: update epsilon_updates - 1 (counting from 0) uses epsilon_final; >= 1."""
 
     def __post_init__(self) -> None:
         check_float(self, "epsilon", gt=0.0)
@@ -110,6 +173,33 @@ class ErepsConfig:
         check_float(self, "shrinkage", ge=0.0, lt=1.0)
         check_float(self, "eig_floor", ge=0.0)
         check_float(self, "min_ess", ge=0.0)
+        check_choice(self, "entropy_floor", ENTROPY_FLOORS)
+        check_float(self, "entropy_budget", gt=0.0)
+        check_int(self, "reuse_updates", min=0)
+        check_choice(self, "reuse_weights", ("mixture", "own"))
+        check_float(self, "epsilon_final", gt=0.0, allow_none=True)
+        check_choice(self, "epsilon_schedule", ("linear", "geometric"))
+        check_int(self, "epsilon_updates", min=1)
+        if self.variant == "thesis":
+            for name, off in (("entropy_floor", "off"), ("reuse_updates", 0), ("epsilon_final", None)):
+                if getattr(self, name) != off:
+                    raise ConfigError(f"{type(self).__name__}.{name} must be {off!r} with variant='thesis' "
+                                      f"(got {getattr(self, name)!r}): the thesis variant is the plain "
+                                      "formulas; use variant='robust' or 'lab' for the remedies")
+
+    @property
+    def remedies(self) -> bool:
+        """Whether any of the issue-14 remedies is on."""
+        return self.entropy_floor != "off" or self.reuse_updates > 0 or self.epsilon_final is not None
+
+    def epsilon_at(self, t: int) -> float:
+        """The KL bound of the t-th update (t = 0 for the first)."""
+        if self.epsilon_final is None:
+            return self.epsilon
+        f = min(t / max(self.epsilon_updates - 1, 1), 1.0)
+        if self.epsilon_schedule == "linear":
+            return self.epsilon + (self.epsilon_final - self.epsilon) * f
+        return self.epsilon * (self.epsilon_final / self.epsilon) ** f
 
 
 def _weights(adv: np.ndarray, eta: float) -> np.ndarray:
@@ -185,6 +275,119 @@ def _raise_eta_for_ess(adv: np.ndarray, eta: float, min_ess: float) -> float:
     return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
 
 
+# --- remedies (issue 14): importance-weighted E-step, entropy floor ------------------------------
+
+
+def weights_kl_to(w: np.ndarray, log_q: np.ndarray) -> float:
+    """KL(w || q) = sum_i w_i (log w_i - log q_i), with 0 log 0 = 0."""
+    nz = w > 0
+    return float(np.sum(w[nz] * (np.log(w[nz]) - log_q[nz])))
+
+
+def _weights_q(adv: np.ndarray, eta: float, log_q: np.ndarray) -> np.ndarray:
+    """Normalised weights q_i exp(adv_i / eta)."""
+    return scipy.special.softmax(adv / eta + log_q)
+
+
+def solve_dual_q(returns: np.ndarray, log_q: np.ndarray, epsilon: float,
+                 eta_min: float) -> tuple[float, dict[str, float]]:
+    """solve_dual with base weights q (log q normalised: logsumexp(log_q) = 0) instead of uniform:
+    g(eta) = eta epsilon + eta log sum_i q_i exp((R_i - max R)/eta) + max R, g' = epsilon - KL(w || q)."""
+    r_max = float(returns.max())
+    adv = returns - r_max
+    spread = float(-adv.min())
+    if spread == 0.0:
+        return eta_min, {"dual_iterations": 0.0, "dual_polished": 0.0}
+
+    def dual(log_eta: np.ndarray) -> tuple[float, np.ndarray]:
+        eta = math.exp(float(log_eta[0]))
+        z = adv / eta
+        lse = float(scipy.special.logsumexp(z + log_q))
+        w = np.exp(z + log_q - lse)
+        g = eta * epsilon + eta * lse + r_max
+        return g, np.array([eta * (epsilon + lse - float(w @ z))])
+
+    x_min = math.log(eta_min)
+    x0 = max(math.log(spread), x_min)
+    res = scipy.optimize.minimize(dual, np.array([x0]), jac=True, method="L-BFGS-B",
+                                  bounds=[(x_min, None)],
+                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 200})
+    log_eta = float(res.x[0])
+    info = {"dual_iterations": float(res.nit), "dual_polished": 0.0}
+
+    def kl_gap(x: float) -> float:
+        return weights_kl_to(_weights_q(adv, math.exp(x), log_q), log_q) - epsilon
+
+    if kl_gap(x_min) > 0 and abs(kl_gap(log_eta)) > 1e-9:
+        lo, hi = x_min, max(log_eta, x0)
+        while kl_gap(hi) > 0:
+            hi += 2.0
+        log_eta = scipy.optimize.brentq(kl_gap, lo, hi, xtol=1e-14, rtol=1e-14, maxiter=500)
+        info["dual_polished"] = 1.0
+    elif kl_gap(x_min) <= 0:
+        log_eta = x_min
+    return math.exp(log_eta), info
+
+
+def _raise_eta_for_ess_q(adv: np.ndarray, eta: float, min_ess: float, log_q: np.ndarray) -> float:
+    """_raise_eta_for_ess with base weights q: ESS grows to 1 / sum q_i^2 as eta grows."""
+    q = np.exp(log_q)
+    if min_ess >= 1.0 / float(q @ q):
+        return math.inf  # only w = q reaches the importance weights' own ESS
+
+    def ess_gap(x: float) -> float:
+        w = _weights_q(adv, math.exp(x), log_q)
+        return 1.0 / float(w @ w) - min_ess
+
+    lo = math.log(eta)
+    if ess_gap(lo) >= 0:
+        return eta
+    hi = lo + 2.0
+    while ess_gap(hi) < 0:
+        hi += 2.0
+    return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
+
+
+def gaussian_logpdf(x: torch.Tensor, mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """log N(x_i; mean, L L^T) for the rows of x [N, d]."""
+    d = mean.shape[0]
+    z = torch.linalg.solve_triangular(chol, (x - mean).T, upper=False)  # [d, N]
+    return -0.5 * (z * z).sum(0) - torch.log(torch.diagonal(chol)).sum() - 0.5 * d * math.log(2 * math.pi)
+
+
+def entropy_floor_projection(cov: torch.Tensor, chol_old: torch.Tensor,
+                             target: float) -> tuple[torch.Tensor, float, float]:
+    """Raise the eigenvalues lambda_i of A = L_old^-1 cov L_old^-T to max(lambda_i, c) with the c that
+    makes the entropy equal `target` (if it is below). Returns (cov', entropy of cov before, c or 0)."""
+    d = cov.shape[0]
+    h_old = gaussian_entropy(chol_old)
+    a = torch.linalg.solve_triangular(chol_old, cov, upper=False)
+    a = torch.linalg.solve_triangular(chol_old, a.T, upper=False)  # L^-1 cov L^-T (cov symmetric)
+    lam, vecs = torch.linalg.eigh(0.5 * (a + a.T))
+    h_fit = h_old + 0.5 * float(torch.log(lam).sum()) if float(lam.min()) > 0 else -math.inf
+    if h_fit >= target:
+        return cov, h_fit, 0.0
+    s = 2.0 * (target - h_old)  # the required sum_i log max(lambda_i, c)
+    lam_sorted = torch.sort(lam).values.tolist()
+    start = max(1, sum(1 for v in lam_sorted if v <= 0))
+    c = None
+    for k in range(start, d + 1):  # floor the k smallest; the rest keep their values
+        rest = lam_sorted[k:]
+        log_c = (s - sum(math.log(v) for v in rest)) / k
+        c_k = math.exp(log_c)
+        if c_k >= lam_sorted[k - 1] * (1 - 1e-12) and (k == d or c_k <= lam_sorted[k] * (1 + 1e-12)):
+            c = c_k
+            break
+    if c is None:  # rounding at a boundary: bisection on log c
+        def gap(x: float) -> float:
+            return float(torch.log(torch.clamp(lam, min=math.exp(x))).sum()) - s
+        c = math.exp(scipy.optimize.brentq(gap, -700.0, 700.0, xtol=1e-14, maxiter=500))
+    lam_new = torch.clamp(lam, min=c)
+    a_new = (vecs * lam_new) @ vecs.T
+    out = chol_old @ a_new @ chol_old.T
+    return 0.5 * (out + out.T), h_fit, c
+
+
 def weighted_fit(params: torch.Tensor, w: torch.Tensor, mean_old: torch.Tensor, cov_old: torch.Tensor,
                  nu: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The lab's wml(): the maximiser of sum_i w_i log N(theta_i; mu, Sigma) - nu KL(pi_old || N(mu, Sigma))."""
@@ -240,6 +443,7 @@ class EREPS(EpisodicLearner):
         self._mean = self.x0.clone()
         self._cov = torch.diag(self.sigma0**2)
         self._chol = torch.diag(self.sigma0.clone())
+        self._reuse: list[dict[str, torch.Tensor]] = []  # reuse_updates > 0: the last batches told
 
     @property
     def mean(self) -> torch.Tensor:
@@ -255,9 +459,63 @@ class EREPS(EpisodicLearner):
 
     def _tell(self, params: torch.Tensor, returns: torch.Tensor) -> None:
         cfg = self.config
+        eps = cfg.epsilon_at(self.num_updates)
+        extra: dict[str, float] = {}
+        if cfg.epsilon_final is not None:
+            extra["epsilon_now"] = eps
+        log_q = None
+        batch = None
+        if cfg.reuse_updates > 0:  # this batch and the distribution that sampled it, for later updates
+            batch = {"params": params.clone(), "returns": returns.clone(), "mean": self._mean.clone(),
+                     "chol": self._chol.clone()}
+            params_all, returns_all, log_q = self._pool(params, returns)
+            extra.update({"reused_samples": float(params_all.shape[0] - params.shape[0]),
+                          "pooled_samples": float(params_all.shape[0]),
+                          "ess_is": 1.0 / float(np.exp(2 * log_q).sum())})
+            params, returns = params_all, returns_all
         if cfg.variant == "lab":
-            self._tell_lab(params, returns)
-            return
+            self._tell_lab(params, returns, eps, log_q, extra)
+        else:
+            self._tell_robust_or_thesis(params, returns, eps, log_q, extra)
+        if batch is not None:
+            self._reuse = (self._reuse + [batch])[-cfg.reuse_updates:]
+
+    def _pool(self, params: torch.Tensor, returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """The last reuse_updates batches and this one (last), with normalised log importance weights
+        log q_i = log pi(theta_i) - log pi_b(theta_i) - log sum_j (...): pi_b is the distribution that
+        sampled theta_i ("own") or the batch-size-weighted mixture of all pooled batches' ("mixture")."""
+        batches = self._reuse + [{"params": params, "returns": returns, "mean": self._mean, "chol": self._chol}]
+        p_all = torch.cat([b["params"] for b in batches])
+        r_all = torch.cat([b["returns"] for b in batches])
+        log_pi = gaussian_logpdf(p_all, self._mean, self._chol)
+        if self.config.reuse_weights == "own":
+            log_b = torch.cat([gaussian_logpdf(b["params"], b["mean"], b["chol"]) for b in batches])
+        else:  # the balance heuristic: every pooled sample under the mixture of the behaviour distributions
+            sizes = torch.tensor([float(b["params"].shape[0]) for b in batches], dtype=DTYPE)
+            comp = torch.stack([gaussian_logpdf(p_all, b["mean"], b["chol"]) for b in batches])  # [M, N]
+            log_b = torch.logsumexp(comp + torch.log(sizes / sizes.sum())[:, None], dim=0)
+        log_ratio = (log_pi - log_b).numpy()
+        return p_all, r_all, log_ratio - float(scipy.special.logsumexp(log_ratio))
+
+    def _entropy_target(self) -> float:
+        """The entropy floor of the update now being made (num_updates before it)."""
+        cfg = self.config
+        if cfg.entropy_floor == "step":
+            return gaussian_entropy(self._chol) - cfg.entropy_budget
+        return gaussian_entropy(torch.diag(self.sigma0)) - (self.num_updates + 1) * cfg.entropy_budget
+
+    def _apply_entropy_floor(self, cov: torch.Tensor, extra: dict[str, float]) -> torch.Tensor:
+        if self.config.entropy_floor == "off":
+            return cov
+        target = self._entropy_target()
+        cov, h_fit, c = entropy_floor_projection(cov, self._chol, target)
+        extra.update({"entropy_floor_target": target, "entropy_fit": h_fit,
+                      "entropy_floored": float(c > 0), "entropy_floor_c": c})
+        return cov
+
+    def _tell_robust_or_thesis(self, params: torch.Tensor, returns: torch.Tensor, epsilon: float,
+                               log_q: np.ndarray | None, extra: dict[str, float]) -> None:
+        cfg = self.config
         robust = cfg.variant == "robust"
         r = returns.numpy()
         n = r.shape[0]
@@ -267,17 +525,26 @@ class EREPS(EpisodicLearner):
 
         if tied and robust and cfg.tie_policy == "keep":
             # no information in the returns: keep N(mean, cov); the dual would put eta at its bound
-            self._diagnostics = {**base, "eta": cfg.eta_min, "kl_weights": 0.0, "ess": float(n),
+            ess = float(n) if log_q is None else 1.0 / float(np.exp(2 * log_q).sum())
+            self._diagnostics = {**base, "eta": cfg.eta_min, "kl_weights": 0.0, "ess": ess,
                                  "entropy": gaussian_entropy(self._chol), "kl_gauss": 0.0,
                                  "tied": 1.0, "shrinkage": 1.0, "eig_floored": 0.0,
-                                 "dual_iterations": 0.0, "dual_polished": 0.0}
+                                 "dual_iterations": 0.0, "dual_polished": 0.0, **extra}
             return
 
-        eta, info = solve_dual(r, cfg.epsilon, cfg.eta_min)
         adv = r - r.max()
-        if robust and cfg.min_ess > 0:
-            eta = _raise_eta_for_ess(adv, eta, cfg.min_ess)
-        w_np = np.full(n, 1.0 / n) if math.isinf(eta) else _weights(adv, eta)
+        if log_q is None:
+            eta, info = solve_dual(r, epsilon, cfg.eta_min)
+            if robust and cfg.min_ess > 0:
+                eta = _raise_eta_for_ess(adv, eta, cfg.min_ess)
+            w_np = np.full(n, 1.0 / n) if math.isinf(eta) else _weights(adv, eta)
+            kl_w = weights_kl(w_np)
+        else:
+            eta, info = solve_dual_q(r, log_q, epsilon, cfg.eta_min)
+            if robust and cfg.min_ess > 0:
+                eta = _raise_eta_for_ess_q(adv, eta, cfg.min_ess, log_q)
+            w_np = np.exp(log_q) if math.isinf(eta) else _weights_q(adv, eta, log_q)
+            kl_w = weights_kl_to(w_np, log_q)
         w = torch.from_numpy(w_np)
         sum_w2 = float(w @ w)
         ess = 1.0 / sum_w2
@@ -288,9 +555,10 @@ class EREPS(EpisodicLearner):
         denom = 1.0 - sum_w2  # 0 when one sample carries all the weight
         if robust:
             cov_fit = scatter / denom if denom > 1e-12 else torch.zeros_like(scatter)
-            beta = cfg.shrinkage
+            beta = 0.0 if cfg.entropy_floor != "off" else cfg.shrinkage  # the floor replaces the shrinkage
             cov = (1.0 - beta) * cov_fit + beta * self._cov
             cov, floored = self._floor_eigenvalues(0.5 * (cov + cov.T))
+            cov = self._apply_entropy_floor(cov, extra)
             cov, chol = self._robust_cholesky(cov)
         else:
             if denom <= 1e-12:
@@ -303,30 +571,51 @@ class EREPS(EpisodicLearner):
             beta, floored = 0.0, 0
 
         self._diagnostics = {
-            **base, "eta": float(eta), "kl_weights": weights_kl(w_np), "ess": ess,
+            **base, "eta": float(eta), "kl_weights": kl_w, "ess": ess,
             "entropy": gaussian_entropy(chol), "kl_gauss": gaussian_kl(mean, chol, self._mean, self._chol),
-            "tied": float(tied), "shrinkage": float(beta), "eig_floored": float(floored), **info,
+            "tied": float(tied), "shrinkage": float(beta), "eig_floored": float(floored), **info, **extra,
         }
         self._mean, self._cov, self._chol = mean, cov, chol
 
-    def _tell_lab(self, params: torch.Tensor, returns: torch.Tensor) -> None:
+    def _tell_lab(self, params: torch.Tensor, returns: torch.Tensor, epsilon: float,
+                  log_q: np.ndarray | None, extra: dict[str, float]) -> None:
         """variant="lab": the thesis E-step, unnormalised weights, the weighted-MAP M-step."""
         cfg = self.config
         r = returns.numpy()
-        eta, info = solve_dual(r, cfg.epsilon, cfg.eta_min)
         adv = r - r.max()
-        w_np = np.exp(adv / eta)  # unnormalised: the best rollout has weight 1
+        if log_q is None:
+            eta, info = solve_dual(r, epsilon, cfg.eta_min)
+            w_np = np.exp(adv / eta)  # unnormalised: the best rollout has weight 1
+        else:
+            eta, info = solve_dual_q(r, log_q, epsilon, cfg.eta_min)
+            w_np = np.exp(adv / eta + log_q + math.log(r.shape[0]))  # n q_i exp(adv_i / eta)
         w = torch.from_numpy(w_np)
-        nu, kl_m, mean, cov = wmap_m_step(params, w, self._mean, self._cov, cfg.epsilon)
+        nu, kl_m, mean, cov = wmap_m_step(params, w, self._mean, self._cov, epsilon)
+        if cfg.entropy_floor != "off":
+            cov = self._apply_entropy_floor(0.5 * (cov + cov.T), extra)
+            if extra["entropy_floored"]:
+                extra["kl_m_floored"] = kl_old_new(self._mean, self._cov, mean, cov)
         cov, chol = self._robust_cholesky(0.5 * (cov + cov.T))
         w_norm = w_np / w_np.sum()
+        kl_w = weights_kl(w_norm) if log_q is None else weights_kl_to(w_norm, log_q)
         self._diagnostics = {
             "return_mean": float(r.mean()), "return_max": float(r.max()), "return_min": float(r.min()),
-            "eta": float(eta), "kl_weights": weights_kl(w_norm), "ess": 1.0 / float(w_norm @ w_norm),
+            "eta": float(eta), "kl_weights": kl_w, "ess": 1.0 / float(w_norm @ w_norm),
             "entropy": gaussian_entropy(chol), "kl_gauss": gaussian_kl(mean, chol, self._mean, self._chol),
-            "kl_m": kl_m, "nu": nu, "tied": float(r.max() == r.min()), **info,
+            "kl_m": kl_m, "nu": nu, "tied": float(r.max() == r.min()), **info, **extra,
         }
         self._mean, self._cov, self._chol = mean, cov, chol
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        if self.config.reuse_updates > 0:  # only then, so that a default checkpoint is unchanged
+            state["reuse_buffer"] = [{k: v.clone() for k, v in b.items()} for b in self._reuse]
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self.config.reuse_updates > 0:
+            self._reuse = [{k: v.clone() for k, v in b.items()} for b in state["reuse_buffer"]]
 
     def _floor_eigenvalues(self, cov: torch.Tensor) -> tuple[torch.Tensor, int]:
         """Keep the eigenvalues of diag(sigma0)^-1 cov diag(sigma0)^-1 >= eig_floor."""
