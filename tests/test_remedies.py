@@ -243,3 +243,139 @@ def test_ereps_remedy_config_errors_name_the_field_and_range(key, value, message
 def test_thesis_variant_refuses_the_remedies(key, value):
     with pytest.raises(ValueError, match=rf"ErepsConfig.{key} must be .* with variant='thesis'"):
         algos.make("ereps", np.zeros(3), 0.1, variant="thesis", **{key: value})
+
+
+# --- CMA-ES: noise handling and IPOP restarts ------------------------------------------------------
+
+CMAES_OPTIONS = {
+    "noise_handling": {"noise_handling": True},
+    # tolfun 3: a returns range below 3 (the noise alone spans about 1.2 of a batch) fires pycma's stop
+    # within the budget, so restarts do happen here (1 to 3 by update 8)
+    "restarts": {"restarts": 3, "options": {"tolfun": 3.0}},
+    "both": {"noise_handling": True, "noise_reevals": 4, "restarts": 2, "incpopsize": 1.5,
+             "options": {"tolfun": 3.0}},
+}
+
+
+@pytest.mark.parametrize("option", sorted(CMAES_OPTIONS))
+def test_cmaes_option_improves_a_noisy_21d_quadratic(option):
+    for seed in (0, 1):
+        opt, f = noisy_quadratic(seed)
+        learner = algos.make("cmaes", torch.zeros(D), 0.02, seed=seed, popsize=25, **CMAES_OPTIONS[option])
+        diags = run(learner, f, updates=12)  # 300 rollouts
+        assert learner.popsize == 25  # still 25 rollouts per update
+        assert float(((learner.mean - opt) ** 2).sum()) < 0.5 * float((opt ** 2).sum())
+        if option != "noise_handling":
+            assert diags[-1]["restarts"] >= 1
+
+
+def test_cmaes_options_off_or_idle_are_the_default_learner():
+    """restarts that never fire: the same samples as the default wrapper (m = 1, no re-evaluations)."""
+    _, f = noisy_quadratic(0)
+    _, g = noisy_quadratic(0)
+    plain = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=12)
+    idle = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=12, restarts=2, options={"tolfun": 1e-300})
+    for _ in range(4):
+        a, b = plain.ask(), idle.ask()
+        assert torch.equal(a, b)
+        plain.tell(a, f(a))
+        idle.tell(b, g(b))
+    assert torch.equal(plain.mean, idle.mean) and idle.diagnostics()["restarts"] == 0
+    assert "generation" not in plain.state_dict() and "generation" in idle.state_dict()
+
+
+def test_cmaes_restart_fires_on_the_stop_criterion_and_grows_the_population():
+    opt = torch.full((D,), 0.01, dtype=torch.float64)
+    learner = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=10, restarts=2, incpopsize=2.0,
+                         options={"tolfun": 1e-2})  # the returns' range (about 0.01) trips it at once
+    seen = []
+    for _ in range(12):
+        x = learner.ask()
+        assert x.shape == (10, D)  # the trainer's rollouts_per_update never changes
+        learner.tell(x, -((x - opt) ** 2).sum(1))
+        d = learner.diagnostics()
+        seen.append((d["restarts"], d["generation_rows"], d["popsize_pycma"], d["restarted"]))
+    assert seen[0] == (1.0, 20.0, 20.0, 1.0)  # pycma's tolfun fired after generation 1: popsize 10 -> 20
+    assert max(s[0] for s in seen) == 2 and (2.0, 40.0, 40.0, 1.0) in seen  # and again: 20 -> 40
+    assert learner.diagnostics()["restarts"] == 2 and learner.generation_rows == 40  # restarts=2: no third
+    assert learner.popsize == 10
+
+
+def test_cmaes_restart_starts_from_the_current_mean_with_sigma0():
+    opt = torch.full((D,), 0.01, dtype=torch.float64)
+    learner = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=10, restarts=1, options={"tolfun": 1e-2})
+    x = learner.ask()
+    es_before = learner.es
+    learner.tell(x, -((x - opt) ** 2).sum(1))
+    assert learner.es is not es_before and learner.diagnostics()["restarted"] == 1.0
+    assert np.allclose(learner.mean.numpy(), es_before.result.xfavorite) and learner.es.sigma == 1.0
+    assert np.allclose(learner.covariance.diagonal().numpy(), 0.02**2, rtol=1e-3)  # CMA_stds = sigma0 again
+
+
+def test_cmaes_noise_handling_re_evaluates_and_raises_sigma_under_noise():
+    # pure noise: rank changes between the two evaluations are large, so noiseS > 0 and sigma grows
+    learner = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=20, noise_handling=True)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        x = learner.ask()
+        assert torch.equal(x[-3:], x[:3])  # r = int(2 + 20 / 20) = 3 re-evaluations of the first 3
+        sigma = learner.es.sigma
+        learner.tell(x, torch.randn(20, generator=gen, dtype=torch.float64))
+        d = learner.diagnostics()
+        assert d["popsize_pycma"] == 17 and d["noise_reevals"] == 3
+        if d["noise_s"] > 0:
+            assert d["noise_sigma_factor"] == pytest.approx(1 + 2 / (D + 10))
+    assert learner.nh.noiseS > 0
+    # noise-free: the re-evaluations repeat the first values exactly, noiseS falls below 0
+    quiet = algos.make("cmaes", torch.zeros(D), 0.02, seed=0, popsize=20, noise_handling=True)
+    for _ in range(3):
+        x = quiet.ask()
+        quiet.tell(x, -((x - 0.01) ** 2).sum(1))
+    assert quiet.nh.noiseS < 0 and quiet.diagnostics()["noise_sigma_factor"] == 1.0
+
+
+@pytest.mark.parametrize("config", [
+    {"noise_handling": True},
+    {"restarts": 2, "options": {"tolfun": 1.0}},
+    {"noise_handling": True, "restarts": 2, "incpopsize": 3.0, "options": {"tolfun": 1.0}},
+])
+@pytest.mark.parametrize("name", ["cmaes", "sepcmaes"])  # the same wrapper
+def test_cmaes_option_state_round_trips_mid_generation(config, name):
+    opt = torch.full((6,), 0.3, dtype=torch.float64)
+
+    def f(x):
+        return -((x - opt) ** 2).sum(1) + 0.01 * torch.sin(1e3 * x.sum(1))  # deterministic, rugged
+
+    original = algos.make(name, torch.zeros(6), 0.2, seed=5, popsize=8, **config)
+    for _ in range(10):  # to a checkpoint inside a generation (and, with restarts, after one)
+        run(original, f, updates=1)
+        if (original._plan is not None or "restarts" not in config) and original.diagnostics()["restarts"] >= (
+                "restarts" in config):
+            break
+    assert original.diagnostics()["restarts"] >= ("restarts" in config)
+    assert "restarts" not in config or len(round_trip(original)["generation"]["returns"]) >= 1  # mid-generation
+    restored = algos.make(name, torch.zeros(6), 0.2, seed=5, popsize=8, **config)
+    restored.load_state_dict(round_trip(original))
+    assert restored.diagnostics() == original.diagnostics()
+    for _ in range(5):
+        a, b = original.ask(), restored.ask()
+        assert torch.equal(a, b)
+        original.tell(a, f(a))
+        restored.tell(b, f(b))
+        assert torch.equal(original.mean, restored.mean) and original.diagnostics() == restored.diagnostics()
+
+
+@pytest.mark.parametrize("key,value,message", [
+    ("noise_handling", 1, r"CmaesConfig.noise_handling must be True or False"),
+    ("noise_reevals", 0, r"CmaesConfig.noise_reevals must be an int in \[1, inf\]"),
+    ("restarts", -1, r"CmaesConfig.restarts must be an int in \[0, inf\]"),
+    ("incpopsize", 0.5, r"CmaesConfig.incpopsize must be >= 1.0"),
+])
+def test_cmaes_option_config_errors_name_the_field(key, value, message):
+    with pytest.raises(ValueError, match=message):
+        algos.make("cmaes", np.zeros(3), 0.1, **{key: value})
+
+
+def test_cmaes_noise_reevals_must_leave_two_samples():
+    with pytest.raises(ValueError, match=r"CmaesConfig.noise_reevals must be <= popsize - 2 = 4"):
+        algos.make("cmaes", np.zeros(3), 0.1, popsize=6, noise_handling=True, noise_reevals=5)

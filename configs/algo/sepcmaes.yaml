@@ -6,3 +6,7 @@ name: sepcmaes
 lower: null           # optional bounds (a list of 21, or of 1 for all)
 upper: null
 options: null         # further cma.CMAOptions
+noise_handling: false # pycma's uncertainty handling (cma.NoiseHandler; re-evaluations are rows of the batch)
+noise_reevals: null   # re-evaluations per generation (null: int(2 + rows / 20))
+restarts: 0           # IPOP restarts when pycma's stop fires (its termination criteria are on only then)
+incpopsize: 2.0       # population factor per restart (rounded up to whole batches of rollouts_per_update)
