@@ -3,6 +3,7 @@ and the same rollouts as before the contract (tests/data/train_reference, made o
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -58,6 +59,12 @@ def test_episodic_runs_are_those_of_the_code_before_the_contract(name, tmp_path)
     assert rollouts(tmp_path / "rollouts.jsonl") == rollouts(REFERENCE / name / "rollouts.jsonl")
     old = json.loads((REFERENCE / name / "summary.json").read_text())
     new = json.loads((tmp_path / "summary.json").read_text())
+    # algo_config: the old fields keep their values; fields added since (e.g. issue 14's remedies,
+    # off by default) must be at their defaults, the values that leave the update as it was
+    added = {k: v for k, v in new["algo_config"].items() if k not in old["algo_config"]}
+    defaults = dataclasses.asdict(algos.config_class(name)())
+    assert added == {k: defaults[k] for k in added}
+    new["algo_config"] = {k: v for k, v in new["algo_config"].items() if k in old["algo_config"]}
     assert {k: new.get(k) for k in old} == old
     assert list(new) == sorted(TrainSummary.KEYS)  # written with sorted keys
     if name == "random":
