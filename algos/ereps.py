@@ -232,6 +232,14 @@ def solve_dual(returns: np.ndarray, epsilon: float, eta_min: float) -> tuple[flo
         dg_deta = epsilon + lse - float(w @ z)  # = epsilon - KL(w || uniform)
         return g, np.array([eta * dg_deta])  # chain rule for d/d(log eta)
 
+    def kl_gap(x: float) -> float:
+        return weights_kl(_weights(adv, math.exp(x))) - epsilon
+
+    return _minimise_dual(dual, kl_gap, spread, eta_min)
+
+
+def _minimise_dual(dual, kl_gap, spread: float, eta_min: float) -> tuple[float, dict[str, float]]:
+    """L-BFGS-B on log eta from eta = the return spread, then Brent's method on the KL gap."""
     x_min = math.log(eta_min)
     x0 = max(math.log(spread), x_min)  # eta ~ return spread is within a few e-folds of the optimum
     res = scipy.optimize.minimize(dual, np.array([x0]), jac=True, method="L-BFGS-B",
@@ -242,9 +250,6 @@ def solve_dual(returns: np.ndarray, epsilon: float, eta_min: float) -> tuple[flo
 
     # The constraint is active iff KL at eta_min exceeds epsilon; then the optimum solves
     # KL(w(eta)) = epsilon, which Brent's method finds to machine precision if L-BFGS-B stopped short.
-    def kl_gap(x: float) -> float:
-        return weights_kl(_weights(adv, math.exp(x))) - epsilon
-
     if kl_gap(x_min) > 0 and abs(kl_gap(log_eta)) > 1e-9:
         lo, hi = x_min, max(log_eta, x0)
         while kl_gap(hi) > 0:  # KL decreases to 0 as eta grows, so this ends
@@ -266,11 +271,16 @@ def _raise_eta_for_ess(adv: np.ndarray, eta: float, min_ess: float) -> float:
         w = _weights(adv, math.exp(x))
         return 1.0 / float(w @ w) - min_ess
 
+    return _raise_until(ess_gap, eta)
+
+
+def _raise_until(ess_gap, eta: float) -> float:
+    """The smallest eta' >= eta with ess_gap(log eta') >= 0 (ESS grows with eta)."""
     lo = math.log(eta)
     if ess_gap(lo) >= 0:
         return eta
     hi = lo + 2.0
-    while ess_gap(hi) < 0:  # ESS grows to N as eta grows
+    while ess_gap(hi) < 0:  # ESS grows to its maximum as eta grows
         hi += 2.0
     return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
 
@@ -307,26 +317,10 @@ def solve_dual_q(returns: np.ndarray, log_q: np.ndarray, epsilon: float,
         g = eta * epsilon + eta * lse + r_max
         return g, np.array([eta * (epsilon + lse - float(w @ z))])
 
-    x_min = math.log(eta_min)
-    x0 = max(math.log(spread), x_min)
-    res = scipy.optimize.minimize(dual, np.array([x0]), jac=True, method="L-BFGS-B",
-                                  bounds=[(x_min, None)],
-                                  options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 200})
-    log_eta = float(res.x[0])
-    info = {"dual_iterations": float(res.nit), "dual_polished": 0.0}
-
     def kl_gap(x: float) -> float:
         return weights_kl_to(_weights_q(adv, math.exp(x), log_q), log_q) - epsilon
 
-    if kl_gap(x_min) > 0 and abs(kl_gap(log_eta)) > 1e-9:
-        lo, hi = x_min, max(log_eta, x0)
-        while kl_gap(hi) > 0:
-            hi += 2.0
-        log_eta = scipy.optimize.brentq(kl_gap, lo, hi, xtol=1e-14, rtol=1e-14, maxiter=500)
-        info["dual_polished"] = 1.0
-    elif kl_gap(x_min) <= 0:
-        log_eta = x_min
-    return math.exp(log_eta), info
+    return _minimise_dual(dual, kl_gap, spread, eta_min)
 
 
 def _raise_eta_for_ess_q(adv: np.ndarray, eta: float, min_ess: float, log_q: np.ndarray) -> float:
@@ -339,13 +333,7 @@ def _raise_eta_for_ess_q(adv: np.ndarray, eta: float, min_ess: float, log_q: np.
         w = _weights_q(adv, math.exp(x), log_q)
         return 1.0 / float(w @ w) - min_ess
 
-    lo = math.log(eta)
-    if ess_gap(lo) >= 0:
-        return eta
-    hi = lo + 2.0
-    while ess_gap(hi) < 0:
-        hi += 2.0
-    return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
+    return _raise_until(ess_gap, eta)
 
 
 def gaussian_logpdf(x: torch.Tensor, mean: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
