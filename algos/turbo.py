@@ -1,0 +1,385 @@
+"""TuRBO-1: Bayesian optimisation in a trust region, on BoTorch (Eriksson et al., NeurIPS 2019).
+
+For a robot-learning user every rollout costs robot time, so the learner models the returns
+with a Gaussian process over the d = 21 parameters and spends each batch where the model
+expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
+
+- Inputs are scaled to the unit cube of the box x0 +- box_sigmas * sigma0 (per coordinate);
+  outputs are standardised over the GP's training set. The GP is a SingleTaskGP with an ARD
+  Matern-5/2 kernel (lengthscales in [0.005, 4] of the box, the tutorial's) and a Gaussian
+  likelihood whose noise is learned (in [1e-4, 1] of the return variance: the returns are noisy,
+  unlike the tutorial's noise-free Ackley), fitted by L-BFGS-B on the marginal likelihood.
+- One update asks one population: `acquisition="ts"` (default) Thompson-samples popsize
+  distinct points out of n_candidates Sobol candidates in the trust region (each coordinate
+  perturbed from the centre with probability min(1, 20 / d)); `acquisition="ei"` maximises
+  batch qLogEI (BoTorch's numerically sound qEI) over the trust region with optimize_acqf,
+  which costs far more per update.
+- The trust region is a box around the centre with side `length` (in units of the box),
+  shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
+  A batch is a success when the best posterior mean among its points exceeds the posterior
+  mean at the previous centre by 1e-3 return standard deviations; after success_tolerance
+  successes in a row the length doubles (at most length_max), after failure_tolerance
+  failures in a row it halves, and below length_min the region restarts: length_init again,
+  around the incumbent, with the data of the old region dropped (as TuRBO does: its GP has
+  collapsed onto the old region) and a fresh Sobol design whose first row is the incumbent.
+- The first batch (and the first after a restart) is that Sobol design around the centre;
+  it does not count as a success or a failure.
+
+`mean` (the policy the runner evaluates) and the trust-region centre are the incumbent: the
+point, among those the GP was fitted to, with the highest posterior mean. Returns are noisy
+(a rollout's juggling duration varies with the release noise), so the best single observation
+is biased upwards (the maximum of many noisy draws is mostly luck) and would make a lucky
+sample the policy; the posterior mean pools the neighbouring rollouts and the learned noise.
+Observed points only (not the maximiser of the posterior mean over the whole region): the GP
+is trusted where it has data, and a maximiser off the data is an extrapolation.
+
+Cost: the GP's training set is capped at max_train points (the best quarter by return plus the
+most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, warm-started from
+the previous fit's hyperparameters. `python -m benchmark.learner_cost` measures the share of
+ask + tell in an update's wall time (results/learner_cost.json).
+
+Randomness: BoTorch and GPyTorch draw from torch's global generator. Every ask and tell draws
+a seed from this learner's own torch.Generator and runs BoTorch inside
+torch.random.fork_rng() seeded with it, so the global RNG is left as it was and a run is
+bit-identical for the same seed. The state (data, hyperparameters, trust region, generator)
+is in state_dict(), and ask() rebuilds the GP from it, so a restored learner asks the same.
+
+BoTorch is imported when a TuRBO learner is made, not by `import algos`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any, Iterator, Optional
+
+import torch
+
+from algos.base import DTYPE, EpisodicLearner
+from algos.registry import register
+from algos.validation import ConfigError, check_choice, check_float, check_int
+
+#: a batch succeeds when it beats the centre's posterior mean by this many return stds
+SUCCESS_MARGIN = 1e-3
+
+
+@dataclass
+class TurboConfig:
+    """Config of TuRBO-1 (BoTorch): a GP, batch Thompson sampling or qLogEI, one trust region."""
+
+    popsize: int = 25
+    """Samples per update (the batch size q); >= 1."""
+    seed: int = 0
+    """Seed of this learner's own torch.Generator (BoTorch runs under a fork of the global RNG seeded from it)."""
+    box_sigmas: float = 6.0
+    """The GP's domain: x0 +- box_sigmas * sigma0 per coordinate, scaled to [0, 1]^d; > 0."""
+    length_init: float = 0.1
+    """Initial (and after a restart) trust-region side, in units of the box (0.1 of a 6-sigma0 box:
+    +-0.6 sigma0; on the synthetic juggling-like returns of benchmark.learner_cost 0.4 and 0.2 did
+    worse); in [length_min, length_max]."""
+    length_min: float = 0.0078125
+    """A region with a side below this restarts (TuRBO: 0.5**7); > 0."""
+    length_max: float = 1.6
+    """Largest trust-region side (TuRBO: 1.6; the region is clipped to the box); >= length_init."""
+    success_tolerance: int = 3
+    """Successes in a row that double the side (the TuRBO paper: 3); >= 1."""
+    failure_tolerance: Optional[int] = None
+    """Failures in a row that halve the side; None: TuRBO's ceil(max(4, d) / popsize); >= 1."""
+    acquisition: str = "ts"
+    """ts: Thompson sampling on Sobol candidates | ei: batch qLogEI by optimize_acqf (costlier)."""
+    n_candidates: int = 500
+    """Sobol candidates per Thompson-sampling batch (a joint posterior sample over all of them); >= popsize."""
+    max_train: int = 100
+    """Most points the GP is fitted to (best quarter by return, the most recent, the incumbent); >= 2."""
+    fit_maxiter: int = 30
+    """L-BFGS-B iterations per GP fit (warm-started from the last fit); >= 1."""
+    ei_restarts: int = 2
+    """acquisition=ei: optimize_acqf num_restarts; >= 1."""
+    ei_raw_samples: int = 128
+    """acquisition=ei: optimize_acqf raw_samples; >= ei_restarts."""
+
+    def __post_init__(self) -> None:
+        check_int(self, "popsize", min=1)
+        check_int(self, "seed", min=0)
+        check_float(self, "box_sigmas", gt=0.0)
+        check_float(self, "length_min", gt=0.0)
+        check_float(self, "length_max", gt=0.0)
+        check_float(self, "length_init", ge=self.length_min, le=self.length_max)
+        check_int(self, "success_tolerance", min=1)
+        check_int(self, "failure_tolerance", min=1, allow_none=True)
+        check_choice(self, "acquisition", ("ts", "ei"))
+        check_int(self, "n_candidates", min=self.popsize)
+        check_int(self, "max_train", min=2)
+        check_int(self, "fit_maxiter", min=1)
+        check_int(self, "ei_restarts", min=1)
+        check_int(self, "ei_raw_samples", min=self.ei_restarts)
+        if self.length_max < self.length_min:
+            raise ConfigError(f"{type(self).__name__}.length_max must be >= length_min = {self.length_min} "
+                              f"(got {self.length_max})")
+
+
+@contextlib.contextmanager
+def _botorch_rng(seed: int) -> Iterator[None]:
+    """Run BoTorch / GPyTorch with the global RNG seeded from `seed` and one torch thread,
+    restoring both afterwards.
+
+    One thread: the GP's matrices are at most max_train x max_train, too small to gain from
+    threads, and on a loaded 2-core machine torch's second thread made a fit 30x slower
+    (0.16 s against 4.5 s for 50 points); it also makes the arithmetic independent of the
+    thread count.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # InputDataWarning, BadInitialCandidatesWarning, ...
+                yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@register("turbo", TurboConfig)
+class Turbo(EpisodicLearner):
+    """TuRBO-1 on BoTorch; `mean` is the incumbent (the data point with the best posterior mean)."""
+
+    state_attributes = ("_X", "_Y", "_hypers", "_length", "_successes", "_failures", "_restarts",
+                        "_centre", "_centre_index", "_centre_value", "_best_return", "_told")
+
+    def __init__(self, x0: Any, sigma0: Any, config: TurboConfig | None = None):
+        super().__init__(x0, sigma0, config)
+        import botorch  # noqa: F401  (fail at construction, not at the first ask, if it is missing)
+
+        cfg = self.config
+        self.failure_tolerance = (cfg.failure_tolerance if cfg.failure_tolerance is not None
+                                  else math.ceil(max(4.0, float(self.dim)) / cfg.popsize))
+        self._lo = self.x0 - cfg.box_sigmas * self.sigma0
+        self._width = 2.0 * cfg.box_sigmas * self.sigma0
+        self._X = torch.empty(0, self.dim, dtype=DTYPE)  # this region's data, parameter space
+        self._Y = torch.empty(0, dtype=DTYPE)             # and its returns
+        self._hypers: Optional[dict[str, torch.Tensor]] = None  # the last GP fit
+        self._length = float(cfg.length_init)
+        self._successes = 0
+        self._failures = 0
+        self._restarts = 0
+        self._centre = self.x0.clone()
+        self._centre_index: Optional[int] = None  # row of _X that is the centre (None: x0, not told)
+        self._centre_value = -math.inf             # its posterior mean, return units
+        self._best_return = -math.inf              # best single observation (diagnostics only)
+        self._told = 0
+
+    # --- the interface --------------------------------------------------------------------
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """The incumbent, which is the trust-region centre (x0 before the first tell)."""
+        return self._centre.clone()
+
+    def _ask(self) -> torch.Tensor:
+        seed = self._draw_seed()
+        centre = self._to_unit(self._centre)
+        q = self.popsize
+        with _botorch_rng(seed):
+            if self._X.shape[0] == 0:  # the initial design of a (re)started region
+                lb, ub = self._region(centre, None)
+                sobol = torch.quasirandom.SobolEngine(self.dim, scramble=True, seed=seed % (2**31))
+                u = lb + (ub - lb) * sobol.draw(q).to(DTYPE)
+                u[0] = centre
+            else:
+                u = self._acquire(centre, seed)
+        return self._from_unit(u)
+
+    def _tell(self, params: torch.Tensor, returns: torch.Tensor) -> None:
+        seed = self._draw_seed()
+        first = self._X.shape[0] == 0
+        n_old = self._X.shape[0]
+        self._X = torch.cat([self._X, params])
+        self._Y = torch.cat([self._Y, returns])
+        self._told += params.shape[0]
+        self._best_return = max(self._best_return, float(returns.max()))
+        idx = self._train_indices()
+        with _botorch_rng(seed):
+            model, y_mean, y_std = self._fit(idx)
+            with torch.no_grad():
+                mu = model.posterior(self._to_unit(self._X[idx])).mean.reshape(-1)
+                old = model.posterior(self._to_unit(self._centre)[None]).mean.reshape(())
+        new = idx >= n_old
+        best_new = float(mu[new].max()) if bool(new.any()) else -math.inf
+        success = (not first) and best_new > float(old) + SUCCESS_MARGIN
+        k = int(torch.argmax(mu))
+        self._centre_index = int(idx[k])
+        self._centre = self._X[self._centre_index].clone()
+        self._centre_value = float(mu[k]) * y_std + y_mean
+        self._hypers = {k_: v.detach().clone() for k_, v in model.state_dict().items()}
+        lengthscale = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+        noise = float(model.likelihood.noise.detach().reshape(-1)[0])
+        restarted = False
+        if not first:
+            self._update_region(success)
+            if self._length < self.config.length_min:
+                restarted = True
+                self._restart()
+        self._diagnostics = {
+            "length": self._length,
+            "success": float(success),
+            "successes": float(self._successes),
+            "failures": float(self._failures),
+            "restarted": float(restarted),
+            "restarts": float(self._restarts),
+            "n_train": float(idx.numel()),
+            "incumbent_mean": self._centre_value,
+            "noise_std": math.sqrt(noise) * y_std,
+            "lengthscale_median": float(lengthscale.median()),
+            "lengthscale_min": float(lengthscale.min()),
+            "return_mean": float(returns.mean()),
+            "return_max": float(returns.max()),
+            "return_min": float(returns.min()),
+            "best_return": self._best_return,
+        }
+
+    # --- TuRBO ----------------------------------------------------------------------------
+
+    def _update_region(self, success: bool) -> None:
+        if success:
+            self._successes += 1
+            self._failures = 0
+        else:
+            self._successes = 0
+            self._failures += 1
+        if self._successes == self.config.success_tolerance:
+            self._length = min(2.0 * self._length, self.config.length_max)
+            self._successes = 0
+        elif self._failures == self.failure_tolerance:
+            self._length /= 2.0
+            self._failures = 0
+
+    def _restart(self) -> None:
+        """A fresh region of side length_init around the incumbent, without the old data."""
+        self._restarts += 1
+        self._length = float(self.config.length_init)
+        self._successes = self._failures = 0
+        self._X = torch.empty(0, self.dim, dtype=DTYPE)
+        self._Y = torch.empty(0, dtype=DTYPE)
+        self._hypers = None
+        self._centre_index = None
+
+    def _train_indices(self) -> torch.Tensor:
+        """Rows of _X the GP is fitted to: all if at most max_train, else the best quarter by
+        return, the incumbent, and the most recent to fill max_train; sorted."""
+        n, m = self._X.shape[0], self.config.max_train
+        if n <= m:
+            return torch.arange(n)
+        keep = torch.zeros(n, dtype=torch.bool)
+        order = torch.argsort(self._Y, descending=True, stable=True)
+        keep[order[: m // 4]] = True
+        if self._centre_index is not None:
+            keep[self._centre_index] = True
+        for i in range(n - 1, -1, -1):
+            if int(keep.sum()) >= m:
+                break
+            keep[i] = True
+        return torch.nonzero(keep).reshape(-1)
+
+    def _model(self, idx: torch.Tensor):
+        """The GP on rows idx (unit inputs, standardised returns) and the standardisation."""
+        from botorch.models import SingleTaskGP
+        from gpytorch.constraints import Interval
+        from gpytorch.kernels import MaternKernel, ScaleKernel
+        from gpytorch.likelihoods import GaussianLikelihood
+
+        x = self._to_unit(self._X[idx])
+        y = self._Y[idx]
+        y_mean = float(y.mean())
+        y_std = float(y.std()) if y.numel() > 1 else 0.0
+        if not y_std > 1e-12:  # all returns equal (or one point): nothing to scale
+            y_std = 1.0
+        covar = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=self.dim,
+                                         lengthscale_constraint=Interval(0.005, 4.0)))
+        likelihood = GaussianLikelihood(noise_constraint=Interval(1e-4, 1.0))
+        model = SingleTaskGP(x, ((y - y_mean) / y_std)[:, None], covar_module=covar, likelihood=likelihood,
+                             outcome_transform=None).to(DTYPE)
+        return model, y_mean, y_std
+
+    def _fit(self, idx: torch.Tensor):
+        from botorch.exceptions import ModelFittingError
+        from botorch.fit import fit_gpytorch_mll
+        from gpytorch.mlls import ExactMarginalLogLikelihood
+
+        model, y_mean, y_std = self._model(idx)
+        if self._hypers is not None:
+            model.load_state_dict(self._hypers)  # warm start
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        try:
+            fit_gpytorch_mll(mll, optimizer_kwargs={"options": {"maxiter": self.config.fit_maxiter}})
+        except ModelFittingError:  # keep the starting hyperparameters; the GP is still usable
+            pass
+        model.eval()
+        return model, y_mean, y_std
+
+    def _region(self, centre: torch.Tensor, lengthscale: Optional[torch.Tensor]):
+        """Trust-region bounds in unit coordinates, shaped by the lengthscales, clipped to [0, 1]."""
+        if lengthscale is None:
+            w = torch.ones(self.dim, dtype=DTYPE)
+        else:
+            w = lengthscale / lengthscale.mean()
+            w = w / torch.prod(w.pow(1.0 / len(w)))
+        half = w * self._length / 2.0
+        return torch.clamp(centre - half, 0.0, 1.0), torch.clamp(centre + half, 0.0, 1.0)
+
+    def _acquire(self, centre: torch.Tensor, seed: int) -> torch.Tensor:
+        import gpytorch
+
+        idx = self._train_indices()
+        model, _, _ = self._model(idx)
+        model.load_state_dict(self._hypers)
+        model.eval()
+        lengthscale = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+        lb, ub = self._region(centre, lengthscale)
+        q = self.popsize
+        with gpytorch.settings.max_cholesky_size(float("inf")):
+            if self.config.acquisition == "ts":
+                from botorch.generation import MaxPosteriorSampling
+
+                n = self.config.n_candidates
+                sobol = torch.quasirandom.SobolEngine(self.dim, scramble=True, seed=seed % (2**31))
+                pert = lb + (ub - lb) * sobol.draw(n).to(DTYPE)
+                prob = min(20.0 / self.dim, 1.0)
+                mask = torch.rand(n, self.dim, dtype=DTYPE) <= prob
+                empty = torch.nonzero(mask.sum(dim=1) == 0).reshape(-1)
+                mask[empty, torch.randint(0, self.dim, (len(empty),))] = True
+                cand = centre.expand(n, self.dim).clone()
+                cand[mask] = pert[mask]
+                with torch.no_grad():
+                    u = MaxPosteriorSampling(model=model, replacement=False)(cand, num_samples=q)
+            else:
+                from botorch.acquisition import qLogExpectedImprovement
+                from botorch.optim import optimize_acqf
+
+                with torch.no_grad():
+                    best_f = model.posterior(self._to_unit(self._X[idx])).mean.max()
+                acqf = qLogExpectedImprovement(model, best_f=best_f)
+                u, _ = optimize_acqf(acqf, bounds=torch.stack([lb, ub]), q=q,
+                                     num_restarts=self.config.ei_restarts,
+                                     raw_samples=self.config.ei_raw_samples)
+        return u.detach().to(DTYPE).reshape(q, self.dim)
+
+    # --- helpers --------------------------------------------------------------------------
+
+    def _draw_seed(self) -> int:
+        return int(torch.randint(0, 2**62, (1,), generator=self.generator))
+
+    def _to_unit(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self._lo) / self._width
+
+    def _from_unit(self, u: torch.Tensor) -> torch.Tensor:
+        return (self._lo + u * self._width).to(DTYPE)
+
+    @property
+    def trust_region(self) -> dict[str, Any]:
+        """The region's side (units of the box), counters and restarts, for inspection."""
+        return {"length": self._length, "successes": self._successes, "failures": self._failures,
+                "restarts": self._restarts, "failure_tolerance": self.failure_tolerance,
+                "points": int(self._X.shape[0])}
