@@ -6,7 +6,8 @@ expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
 
 - Inputs are scaled to the unit cube of the box x0 +- box_sigmas * sigma0 (per coordinate);
   outputs are standardised over the GP's training set. The GP is a SingleTaskGP with an ARD
-  Matern-5/2 kernel (lengthscales in [0.005, 4] of the box, the tutorial's) and a Gaussian
+  Matern-5/2 kernel (lengthscales in [0.005, 4] of the box, the tutorial's, starting from
+  lengthscale_init since a region's data fill a small part of the box) and a Gaussian
   likelihood whose noise is learned (in [1e-4, 1] of the return variance: the returns are noisy,
   unlike the tutorial's noise-free Ackley), fitted by L-BFGS-B on the marginal likelihood.
 - One update asks one population: `acquisition="ts"` (default) Thompson-samples popsize
@@ -91,6 +92,12 @@ class TurboConfig:
     """ts: Thompson sampling on Sobol candidates | ei: batch qLogEI by optimize_acqf (costlier)."""
     n_candidates: int = 500
     """Sobol candidates per Thompson-sampling batch (a joint posterior sample over all of them); >= popsize."""
+    lengthscale_init: float = 0.3
+    """The GP's lengthscales before the first fit of a region, in units of the box; in [0.005, 4].
+    GPyTorch's default (2.0 here) suits data spread over the whole box, as in the tutorial; here
+    a region's first batch fills 0.1 of it, and from 2.0 the fit stayed near-linear (on the noisy
+    21-D quadratic of tests/test_turbo.py the mean after 8 updates of 10 ended 0.86-0.97 from the
+    optimum over 6 seeds, from 0.3 0.61-1.0)."""
     max_train: int = 100
     """Most points the GP is fitted to (best quarter by return, the most recent, the incumbent); >= 2."""
     fit_maxiter: int = 30
@@ -99,6 +106,8 @@ class TurboConfig:
     """acquisition=ei: optimize_acqf num_restarts; >= 1."""
     ei_raw_samples: int = 128
     """acquisition=ei: optimize_acqf raw_samples; >= ei_restarts."""
+    ei_maxiter: int = 20
+    """acquisition=ei: L-BFGS-B iterations of optimize_acqf over the popsize x d batch; >= 1."""
 
     def __post_init__(self) -> None:
         check_int(self, "popsize", min=1)
@@ -111,10 +120,12 @@ class TurboConfig:
         check_int(self, "failure_tolerance", min=1, allow_none=True)
         check_choice(self, "acquisition", ("ts", "ei"))
         check_int(self, "n_candidates", min=self.popsize)
+        check_float(self, "lengthscale_init", ge=0.005, le=4.0)
         check_int(self, "max_train", min=2)
         check_int(self, "fit_maxiter", min=1)
         check_int(self, "ei_restarts", min=1)
         check_int(self, "ei_raw_samples", min=self.ei_restarts)
+        check_int(self, "ei_maxiter", min=1)
         if self.length_max < self.length_min:
             raise ConfigError(f"{type(self).__name__}.length_max must be >= length_min = {self.length_min} "
                               f"(got {self.length_max})")
@@ -299,6 +310,7 @@ class Turbo(EpisodicLearner):
         covar = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=self.dim,
                                          lengthscale_constraint=Interval(0.005, 4.0)))
         likelihood = GaussianLikelihood(noise_constraint=Interval(1e-4, 1.0))
+        covar.base_kernel.lengthscale = self.config.lengthscale_init  # the fit starts here (or warm)
         model = SingleTaskGP(x, ((y - y_mean) / y_std)[:, None], covar_module=covar, likelihood=likelihood,
                              outcome_transform=None).to(DTYPE)
         return model, y_mean, y_std
@@ -363,7 +375,8 @@ class Turbo(EpisodicLearner):
                 acqf = qLogExpectedImprovement(model, best_f=best_f)
                 u, _ = optimize_acqf(acqf, bounds=torch.stack([lb, ub]), q=q,
                                      num_restarts=self.config.ei_restarts,
-                                     raw_samples=self.config.ei_raw_samples)
+                                     raw_samples=self.config.ei_raw_samples,
+                                     options={"maxiter": self.config.ei_maxiter})
         return u.detach().to(DTYPE).reshape(q, self.dim)
 
     # --- helpers --------------------------------------------------------------------------
