@@ -90,18 +90,20 @@ class TurboConfig:
     """Failures in a row that halve the side; None: TuRBO's ceil(max(4, d) / popsize); >= 1."""
     acquisition: str = "ts"
     """ts: Thompson sampling on Sobol candidates | ei: batch qLogEI by optimize_acqf (costlier)."""
-    n_candidates: int = 500
+    n_candidates: int = 300
     """Sobol candidates per Thompson-sampling batch (a joint posterior sample over all of them); >= popsize."""
     lengthscale_init: float = 0.3
     """The GP's lengthscales before the first fit of a region, in units of the box; in [0.005, 4].
     GPyTorch's default (2.0 here) suits data spread over the whole box, as in the tutorial; here
     a region's first batch fills 0.1 of it, and from 2.0 the fit stayed near-linear (on the noisy
-    21-D quadratic of tests/test_turbo.py the mean after 8 updates of 10 ended 0.86-0.97 from the
-    optimum over 6 seeds, from 0.3 0.61-1.0)."""
+    21-D quadratic of tests/test_turbo.py the mean after 8 updates of 10 ended 0.80-0.97 from the
+    optimum, 1.0 at the start, over 6 seeds; from 0.3 0.57-0.84)."""
     max_train: int = 100
     """Most points the GP is fitted to (best quarter by return, the most recent, the incumbent); >= 2."""
-    fit_maxiter: int = 30
-    """L-BFGS-B iterations per GP fit (warm-started from the last fit); >= 1."""
+    fit_maxiter: int = 10
+    """L-BFGS-B iterations per GP fit; >= 1. Each fit starts from the last one's hyperparameters,
+    so they keep converging over the updates; 10 (about 13 likelihood evaluations) keeps ask +
+    tell near 0.1 s (benchmark.learner_cost), and 30 did no better on its synthetic returns."""
     ei_restarts: int = 2
     """acquisition=ei: optimize_acqf num_restarts; >= 1."""
     ei_raw_samples: int = 128
@@ -214,9 +216,10 @@ class Turbo(EpisodicLearner):
         idx = self._train_indices()
         with _botorch_rng(seed):
             model, y_mean, y_std = self._fit(idx)
-            with torch.no_grad():
-                mu = model.posterior(self._to_unit(self._X[idx])).mean.reshape(-1)
-                old = model.posterior(self._to_unit(self._centre)[None]).mean.reshape(())
+            with torch.no_grad():  # the training points and the old centre, in one posterior
+                both = torch.cat([self._X[idx], self._centre[None]])
+                mu_all = model.posterior(self._to_unit(both)).mean.reshape(-1)
+        mu, old = mu_all[:-1], mu_all[-1]
         new = idx >= n_old
         best_new = float(mu[new].max()) if bool(new.any()) else -math.inf
         success = (not first) and best_new > float(old) + SUCCESS_MARGIN

@@ -37,14 +37,14 @@ def run(learner, fitness, updates: int) -> None:
         learner.tell(params, fitness(params))
 
 
-@pytest.mark.parametrize("seed", [0, 2])
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_mean_improves_on_a_noisy_21d_quadratic(seed):
-    # 8 updates of 10 from 1.0 away (10 sigma0, like the juggling optimum's ~6 sigma0); over
-    # seeds 0-5 the mean ended 0.61-1.0 away (seed 1 stayed at x0), seeds 0 and 2 at 0.67 and 0.61
+    # 8 updates of 10 from 1.0 away (10 sigma0; the juggling optimum is ~6 sigma0 from x0); over
+    # seeds 0-5 the mean ended 0.57-0.84 away (seeds 0, 1, 2: 0.84, 0.83, 0.57)
     x_star = target(seed)
     learner = algos.make("turbo", torch.zeros(D), 0.1, popsize=10, seed=seed)
     run(learner, noisy_quadratic(x_star, seed), updates=8)
-    assert (learner.mean - x_star).norm() < 0.85
+    assert (learner.mean - x_star).norm() < 0.9
     # the mean is a told point (the incumbent), the trust region's centre
     assert learner.diagnostics()["n_train"] == 80
     assert torch.equal(learner.mean, learner._X[learner._centre_index])

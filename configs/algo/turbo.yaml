@@ -11,10 +11,10 @@ length_max: 1.6
 success_tolerance: 3    # successes in a row that double the side (the TuRBO paper)
 failure_tolerance: null # failures in a row that halve it; null: ceil(max(4, d) / popsize) (1 at 25)
 acquisition: ts         # ts: Thompson sampling on Sobol candidates | ei: batch qLogEI (costlier)
-n_candidates: 500       # Thompson-sampling candidates per batch
+n_candidates: 300       # Thompson-sampling candidates per batch
 lengthscale_init: 0.3   # the GP's lengthscales before a region's first fit, units of the box
 max_train: 100          # most points the GP is fitted to (best quarter, the incumbent, the most recent)
-fit_maxiter: 30         # L-BFGS-B iterations per fit, warm-started
+fit_maxiter: 10         # L-BFGS-B iterations per fit, warm-started
 ei_restarts: 2          # acquisition=ei: optimize_acqf num_restarts
 ei_raw_samples: 128     # acquisition=ei: optimize_acqf raw_samples
 ei_maxiter: 20          # acquisition=ei: L-BFGS-B iterations over the 25 x 21 batch
