@@ -45,6 +45,7 @@ SKIP = {
     "benchmark.figures fig6_2": "reads run directories of a study under outputs/",
     "benchmark.figures curves": "reads the study of the block before",
     "benchmark.speed_stepwise": "a 20 s measurement (tests/test_stepwise.py)",
+    "benchmark.learner_cost": "a measurement of about a minute (tests/test_turbo.py runs it tiny)",
     "envs.hardware": "the robot server and its twin (tests/test_hardware*.py)",
     "env=wam": "needs the robot server (tests/test_hardware.py)",
     "<the run's dir>": "a placeholder: resume is tested in tests/test_first_contact.py",

@@ -235,3 +235,18 @@ def test_the_hydra_config_composes_with_its_schema():
     fields = {k: v for k, v in OmegaConf.to_container(cfg.algo).items() if k not in ("name", "module")}
     assert TurboConfig(**fields) == TurboConfig(length_init=0.2)
     assert isinstance(algos.make("turbo", torch.zeros(D), 0.1, **fields), Turbo)
+
+
+def test_learner_cost_writes_its_json(tmp_path):
+    from benchmark import learner_cost
+
+    out = tmp_path / "cost.json"
+    result = learner_cost.main(["--algos", "turbo:n_candidates=20", "random", "--updates", "2", "--popsize", "4",
+                                "--time-limit", "0.5", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert [r["algo"] for r in result["learners"]] == ["turbo:n_candidates=20", "random"]
+    assert all(len(r["ask_seconds"]) == 2 and r["mean_update_seconds"] > 0 for r in result["learners"])
+    assert [b["rollouts"] for b in result["batches"]] == [4, 4]
+    assert set(result["share_of_batch_wall"]) == {"turbo:n_candidates=20", "random"}
+    with pytest.raises(SystemExit):
+        learner_cost.main(["--algos", "turbo:lenght_init=0.2", "--out", str(out)])
