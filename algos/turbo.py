@@ -17,8 +17,12 @@ expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
   which costs far more per update.
 - The trust region is a box around the centre with side `length` (in units of the box),
   shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
-  A batch is a success when the best posterior mean among its points exceeds the posterior
-  mean at the previous centre by 1e-3 return standard deviations; after success_tolerance
+  After each batch the GP is refitted; the point with the best posterior mean replaces the
+  centre if it beats the centre's own posterior mean by success_margin return standard
+  deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
+  on noise-free values would count the tiny differences between the posterior means of the
+  batch's points near the centre as successes: in a thesis run the region kept doubling while
+  the batches dropped the balls after 1.3 s); after success_tolerance
   successes in a row the length doubles (at most length_max), after failure_tolerance
   failures in a row it halves, and below length_min the region restarts: length_init again,
   around the incumbent, with the data of the old region dropped (as TuRBO does: its GP has
@@ -62,10 +66,6 @@ from algos.base import DTYPE, EpisodicLearner
 from algos.registry import register
 from algos.validation import ConfigError, check_choice, check_float, check_int
 
-#: a batch succeeds when it beats the centre's posterior mean by this many return stds
-SUCCESS_MARGIN = 1e-3
-
-
 @dataclass
 class TurboConfig:
     """Config of TuRBO-1 (BoTorch): a GP, batch Thompson sampling or qLogEI, one trust region."""
@@ -86,6 +86,9 @@ class TurboConfig:
     """Largest trust-region side (TuRBO: 1.6; the region is clipped to the box); >= length_init."""
     success_tolerance: int = 3
     """Successes in a row that double the side (the TuRBO paper: 3); >= 1."""
+    success_margin: float = 0.1
+    """A point replaces the centre (the incumbent) when its posterior mean beats the centre's by this
+    many standard deviations of the returns, and that is a success if it is new; >= 0."""
     failure_tolerance: Optional[int] = None
     """Failures in a row that halve the side; None: TuRBO's ceil(max(4, d) / popsize); >= 1."""
     acquisition: str = "ts"
@@ -120,6 +123,7 @@ class TurboConfig:
         check_float(self, "length_init", ge=self.length_min, le=self.length_max)
         check_int(self, "success_tolerance", min=1)
         check_int(self, "failure_tolerance", min=1, allow_none=True)
+        check_float(self, "success_margin", ge=0.0)
         check_choice(self, "acquisition", ("ts", "ei"))
         check_int(self, "n_candidates", min=self.popsize)
         check_float(self, "lengthscale_init", ge=0.005, le=4.0)
@@ -220,13 +224,16 @@ class Turbo(EpisodicLearner):
                 both = torch.cat([self._X[idx], self._centre[None]])
                 mu_all = model.posterior(self._to_unit(both)).mean.reshape(-1)
         mu, old = mu_all[:-1], mu_all[-1]
-        new = idx >= n_old
-        best_new = float(mu[new].max()) if bool(new.any()) else -math.inf
-        success = (not first) and best_new > float(old) + SUCCESS_MARGIN
         k = int(torch.argmax(mu))
-        self._centre_index = int(idx[k])
-        self._centre = self._X[self._centre_index].clone()
-        self._centre_value = float(mu[k]) * y_std + y_mean
+        # the centre moves only to a point that beats it by success_margin (return stds): the
+        # batch's points near the centre share its posterior mean, and the largest of their tiny
+        # differences would otherwise move it, and count as a success, at every update
+        moved = first or float(mu[k]) > float(old) + self.config.success_margin
+        success = (not first) and moved and bool(idx[k] >= n_old)
+        if moved:
+            self._centre_index = int(idx[k])
+            self._centre = self._X[self._centre_index].clone()
+        self._centre_value = (float(mu[k]) if moved else float(old)) * y_std + y_mean
         self._hypers = {k_: v.detach().clone() for k_, v in model.state_dict().items()}
         lengthscale = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
         noise = float(model.likelihood.noise.detach().reshape(-1)[0])
