@@ -17,9 +17,9 @@ expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
   which costs far more per update.
 - The trust region is a box around the centre with side `length` (in units of the box),
   shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
-  After each batch the GP is refitted; the point with the best posterior mean replaces the
-  centre if it beats the centre's own posterior mean by success_margin return standard
-  deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
+  After each batch the GP is refitted; the point with the best score (below: the posterior
+  mean less one posterior std) replaces the centre if it beats the centre's own score by
+  success_margin return standard deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
   on noise-free values would count the tiny differences between the posterior means of the
   batch's points near the centre as successes: in a thesis run the region kept doubling while
   the batches dropped the balls after 1.3 s); after success_tolerance
@@ -31,12 +31,18 @@ expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
   it does not count as a success or a failure.
 
 `mean` (the policy the runner evaluates) and the trust-region centre are the incumbent: the
-point, among those the GP was fitted to, with the highest posterior mean. Returns are noisy
-(a rollout's juggling duration varies with the release noise), so the best single observation
-is biased upwards (the maximum of many noisy draws is mostly luck) and would make a lucky
-sample the policy; the posterior mean pools the neighbouring rollouts and the learned noise.
-Observed points only (not the maximiser of the posterior mean over the whole region): the GP
-is trusted where it has data, and a maximiser off the data is an extrapolation.
+point, among those the GP was fitted to, with the highest lower confidence bound, posterior
+mean - incumbent_lcb (1) x posterior std of the latent return, kept until another beats it by
+success_margin (so that the evaluated policy does not hop between near-equal neighbours; x0
+before the first tell). Why not the best observation: returns are noisy (a rollout's juggling
+duration varies with the release noise, and is nearly bimodal: a drop within a few seconds or
+the full 10 s), so the best single observation is biased upwards (the maximum of many noisy
+draws is mostly luck). The posterior mean pools the neighbouring rollouts and the learned
+noise, and the bound also discounts a point that is good only through its own one return
+(with the posterior mean alone, a thesis run's mean policy fell from 10 s in 10 of 10
+evaluations at update 13 to 3.3 s at update 20 while its batches juggled 5.7 s on average).
+Observed points only (not the maximiser over the whole region): the GP is trusted where it
+has data, and a maximiser off the data is an extrapolation.
 
 Cost: the GP's training set is capped at max_train points (the best quarter by return plus the
 most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, warm-started from
@@ -86,6 +92,9 @@ class TurboConfig:
     """Largest trust-region side (TuRBO: 1.6; the region is clipped to the box); >= length_init."""
     success_tolerance: int = 3
     """Successes in a row that double the side (the TuRBO paper: 3); >= 1."""
+    incumbent_lcb: float = 1.0
+    """The incumbent maximises posterior mean - incumbent_lcb * posterior std (of the latent
+    return, standardised) over the GP's points; 0: the posterior mean alone; >= 0."""
     success_margin: float = 0.1
     """A point replaces the centre (the incumbent) when its posterior mean beats the centre's by this
     many standard deviations of the returns, and that is a success if it is new; >= 0."""
@@ -124,6 +133,7 @@ class TurboConfig:
         check_int(self, "success_tolerance", min=1)
         check_int(self, "failure_tolerance", min=1, allow_none=True)
         check_float(self, "success_margin", ge=0.0)
+        check_float(self, "incumbent_lcb", ge=0.0)
         check_choice(self, "acquisition", ("ts", "ei"))
         check_int(self, "n_candidates", min=self.popsize)
         check_float(self, "lengthscale_init", ge=0.005, le=4.0)
@@ -161,7 +171,7 @@ def _botorch_rng(seed: int) -> Iterator[None]:
 
 @register("turbo", TurboConfig)
 class Turbo(EpisodicLearner):
-    """TuRBO-1 on BoTorch; `mean` is the incumbent (the data point with the best posterior mean)."""
+    """TuRBO-1 on BoTorch; `mean` is the incumbent (a told point with the best posterior mean)."""
 
     state_attributes = ("_X", "_Y", "_hypers", "_length", "_successes", "_failures", "_restarts",
                         "_centre", "_centre_index", "_centre_value", "_best_return", "_told")
@@ -184,7 +194,7 @@ class Turbo(EpisodicLearner):
         self._restarts = 0
         self._centre = self.x0.clone()
         self._centre_index: Optional[int] = None  # row of _X that is the centre (None: x0, not told)
-        self._centre_value = -math.inf             # its posterior mean, return units
+        self._centre_value = -math.inf             # its lower confidence bound, return units
         self._best_return = -math.inf              # best single observation (diagnostics only)
         self._told = 0
 
@@ -222,8 +232,12 @@ class Turbo(EpisodicLearner):
             model, y_mean, y_std = self._fit(idx)
             with torch.no_grad():  # the training points and the old centre, in one posterior
                 both = torch.cat([self._X[idx], self._centre[None]])
-                mu_all = model.posterior(self._to_unit(both)).mean.reshape(-1)
-        mu, old = mu_all[:-1], mu_all[-1]
+                post = model.posterior(self._to_unit(both))
+                # a lower confidence bound of the return: a point's one lucky return scores less
+                # than a neighbourhood of consistent ones
+                score = (post.mean.reshape(-1)
+                         - self.config.incumbent_lcb * post.variance.clamp_min(0).sqrt().reshape(-1))
+        mu, old = score[:-1], score[-1]
         k = int(torch.argmax(mu))
         # the centre moves only to a point that beats it by success_margin (return stds): the
         # batch's points near the centre share its posterior mean, and the largest of their tiny
@@ -251,7 +265,7 @@ class Turbo(EpisodicLearner):
             "restarted": float(restarted),
             "restarts": float(self._restarts),
             "n_train": float(idx.numel()),
-            "incumbent_mean": self._centre_value,
+            "incumbent_bound": self._centre_value,  # its lower confidence bound, return units
             "noise_std": math.sqrt(noise) * y_std,
             "lengthscale_median": float(lengthscale.median()),
             "lengthscale_min": float(lengthscale.min()),

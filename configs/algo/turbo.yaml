@@ -9,7 +9,8 @@ length_init: 0.1        # trust-region side in units of that box (+-0.6 sigma0),
 length_min: 0.0078125   # below this the region restarts around the incumbent (TuRBO: 0.5**7)
 length_max: 1.6
 success_tolerance: 3    # successes in a row that double the side (the TuRBO paper)
-success_margin: 0.1     # a point replaces the centre if its posterior mean beats the centre's by this (return stds)
+incumbent_lcb: 1.0      # the incumbent (mean) maximises posterior mean - this x posterior std over the GP's points
+success_margin: 0.1     # a point replaces the centre if its bound beats the centre's by this (return stds)
 failure_tolerance: null # failures in a row that halve it; null: ceil(max(4, d) / popsize) (1 at 25)
 acquisition: ts         # ts: Thompson sampling on Sobol candidates | ei: batch qLogEI (costlier)
 n_candidates: 300       # Thompson-sampling candidates per batch
