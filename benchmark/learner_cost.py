@@ -142,6 +142,7 @@ def main(argv=None) -> dict:
 
     from benchmark.trainers import EpisodicTrainer, initial_distribution
 
+    torch.set_num_threads(1)  # as benchmark.trainers.EpisodicTrainer runs the learners
     d = EpisodicTrainer.defaults
     x0, sigma0 = initial_distribution({"policy": d["init.policy"], "std_rad": d["init.std_rad"],
                                        "std_s": d["init.std_s"]})

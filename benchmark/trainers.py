@@ -54,6 +54,11 @@ class EpisodicTrainer(Trainer):
 
         self.run = run
         self.init = dict(run.init)
+        # one torch thread: the learners' algebra is 21-D, where intra-op threads are pure overhead
+        # (a 21 x 21 Cholesky: 6 us on one thread, 2-16 ms on two on this busy 2-core machine, which
+        # made an eREPS update cost 5.6 % of its rollouts' wall time); MuJoCo's C threads do the
+        # parallel work. The results are the same bits (tests/test_contract.py's fixtures).
+        torch.set_num_threads(1)
         x0, sigma0 = initial_distribution(self.init)
         self.learner = algos.make(run.algo, x0, sigma0, **run.algo_config)
         n = run.rollouts_per_update
