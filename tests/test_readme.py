@@ -119,6 +119,8 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
             shutil.copy(REPO / "README.md", tmp_path / "README.md")
             argv[argv.index("--readme") + 1] = str(tmp_path / "README.md")
         return [a if not a.startswith("results/") else str(REPO / a) for a in argv] + ["--reps", "200"]
+    if cmd == "controller_model":  # two short rollouts per policy and model, into tmp_path
+        return [*argv, "--rollouts", "2", "--duration", "0.3", "--out", str(tmp_path / "controller_model.json")]
     raise AssertionError(f"a README command this test does not know how to run: {line}")
 
 
