@@ -133,8 +133,24 @@ def _split_name(arg: str) -> tuple[Optional[str], str]:
     return None, arg
 
 
+def _config_defaults(algo: str) -> dict[str, Any]:
+    """The learner config's defaults (empty for a learner this install does not know)."""
+    import dataclasses
+
+    import algos
+
+    cls = algos.REGISTRY.get(algo, (None, None))[1] or algos.REGISTRY_STEPWISE.get(algo, (None,))[0]
+    try:
+        return dataclasses.asdict(cls()) if cls is not None else {}
+    except (TypeError, ValueError):
+        return {}
+
+
 def _config_key(s: Any) -> str:
-    cfg = {k: v for k, v in (s.algo_config or {}).items() if k != "seed"}
+    """The learner config without its seed; a field a run's summary lacks (added to the learner
+    after it ran) counts as its default, which is what the run did."""
+    cfg = {**_config_defaults(s.algo), **(s.algo_config or {})}
+    cfg = {k: v for k, v in cfg.items() if k != "seed"}
     return json.dumps(cfg, sort_keys=True, default=str)
 
 

@@ -216,3 +216,14 @@ def test_the_repository_readme_table_is_the_committed_report():
                                                                       "random": 10}
     for name in rep["figures"].values():
         assert (REPO / "results/report" / name).is_file()
+
+
+def test_a_config_field_added_after_a_run_counts_as_its_default():
+    from types import SimpleNamespace
+
+    old = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "seed": 3})
+    new = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "seed": 4,
+                                                     "entropy_floor": "off", "reuse_updates": 0})
+    other = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "reuse_updates": 2})
+    assert report._config_key(old) == report._config_key(new)
+    assert report._config_key(old) != report._config_key(other)
