@@ -19,7 +19,8 @@ This command measures what that choice costs, on the same noisy set-ups (seeds 0
                physics step; it changes by a fraction of a per cent of itself within 2 ms), and
                the joint torque limits clip the sum as before.
 For each policy: mean duration and mean catches with bootstrap 95 % intervals, and whether the
-two models agree within them (the convergence study's verdict, benchmark.convergence).
+two models agree within them (the convergence study's verdict, benchmark.convergence.agrees:
+the intervals overlap, the durations' widened by one 2 ms tick).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import numpy as np
 
 from benchmark.cli import argparse_command, check_writable
 from benchmark.common import machine, resolve_theta, write_json
-from benchmark.convergence import bootstrap_ci
+from benchmark import convergence
 from envs.config import DEFAULT_PHYSICS, physics_configs, resolve_task_config
 from envs.physics_loop import ChunkRunner, MetricAccumulator, RolloutCursor
 from envs.policy import PolicyConfig, control_sequence
@@ -55,6 +56,9 @@ def zoh_model(model: mujoco.MjModel) -> mujoco.MjModel:
         if name.startswith("p"):
             zoh.actuator_gainprm[i, 0] = 1.0  # force = ctrl
     return zoh
+
+
+RESAMPLES = 2000  # bootstrap resamples (benchmark.convergence's default)
 
 
 def pd_torque(ctrl_tick: np.ndarray, q: np.ndarray, qd: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
@@ -97,16 +101,12 @@ def zoh_rollouts(sim: Simulator, theta: np.ndarray, seeds: list[int], duration: 
     return {"duration": durations, **metrics.result()}
 
 
-def summarise(durations: np.ndarray, catches: np.ndarray, seed: int) -> dict[str, Any]:
-    d_lo, d_hi = bootstrap_ci(durations, seed=seed)
-    c_lo, c_hi = bootstrap_ci(catches.astype(float), seed=seed)
-    return {"mean_duration": float(durations.mean()), "duration_ci95": [d_lo, d_hi],
-            "mean_catches": float(catches.mean()), "catches_ci95": [c_lo, c_hi],
-            "durations": durations.tolist(), "catches": catches.astype(int).tolist()}
-
-
-def overlap(a: list[float], b: list[float]) -> bool:
-    return a[0] <= b[1] and b[0] <= a[1]
+def summarise(durations: np.ndarray, catches: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(this command's record, benchmark.convergence's cell): the same bootstrap intervals."""
+    cell = convergence.summarise(durations, catches.astype(float), RESAMPLES)
+    return {"mean_duration": cell["mean_duration"], "duration_ci95": list(cell["ci_duration"]),
+            "mean_catches": cell["mean_catches"], "catches_ci95": list(cell["ci_catches"]),
+            "durations": durations.tolist(), "catches": catches.astype(int).tolist()}, cell
 
 
 @argparse_command
@@ -145,10 +145,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             t1 = time.perf_counter()
             b = zoh_rollouts(sim, theta, seeds, args.duration)
             t2 = time.perf_counter()
-            pd = summarise(a.duration, a.catches, 0)
-            zoh = summarise(b["duration"], b["catches"], 0)
-            agree = overlap(pd["duration_ci95"], zoh["duration_ci95"]) and overlap(pd["catches_ci95"],
-                                                                                   zoh["catches_ci95"])
+            pd, pd_cell = summarise(a.duration, a.catches)
+            zoh, zoh_cell = summarise(b["duration"], b["catches"])
+            agree = convergence.agrees(pd_cell, zoh_cell)  # the convergence study's verdict
             rows.append({"policy": name, "pd_in_step": pd, "torque_zoh": zoh, "agree_within_ci95": agree,
                          "wall_seconds": {"pd_in_step": t1 - t0, "torque_zoh": t2 - t1}})
             print(f"{name}: PD in step {pd['mean_duration']:.2f} s {pd['mean_catches']:.2f} catches | torque ZOH "
