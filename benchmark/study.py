@@ -166,12 +166,12 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     return summary
 
 
-def reusable(path: Path, overrides: list[str]) -> dict[str, Any] | None:
-    """A committed per-run file made with these overrides on this envs/ (else None)."""
+def reusable(path: Path, overrides: list[str], envs_sha256: str) -> dict[str, Any] | None:
+    """A committed per-run file made with these overrides on this envs/ (its hash) (else None)."""
     if not path.exists():
         return None
     s = json.loads(path.read_text())
-    same_code = (s.get("code") or {}).get("envs_sha256") == code_version()["envs_sha256"]
+    same_code = (s.get("code") or {}).get("envs_sha256") == envs_sha256
     return s if s.get("study_overrides") == overrides and same_code else None
 
 
@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         runs = []
         for si, seed in enumerate(args.seeds):
             dest = per_run_dir / algo / f"seed{seed}.json"
-            s = reusable(dest, overrides)
+            s = reusable(dest, overrides, study["code"]["envs_sha256"])  # hashed once, at the start
             if s is None:
                 s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
                 s["study_overrides"] = overrides
