@@ -66,12 +66,13 @@ def _read_json(path: Path, what: str) -> dict:
 
 
 def _study_physics(path: Path, algo: str, seeds: list[int]) -> str | None:
-    """The physics of a study's runs (from its per-run files; legacy runs without the key are v0)."""
+    """The physics of a study's runs (from its per-run files, read by the one summary schema, which
+    reads files written before physics versions as v0)."""
     names = set()
     for seed in seeds:
         run = path.parent / path.stem / algo / f"seed{seed}.json"
         if run.is_file():
-            names.add(json.loads(run.read_text()).get("physics", "v0"))
+            names.add(TrainSummary.from_dict(json.loads(run.read_text())).physics)
     if len(names) > 1:
         raise SystemExit(f"--studies: {path} mixes physics versions {sorted(names)}")
     return names.pop() if names else None
