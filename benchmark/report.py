@@ -139,10 +139,9 @@ def _config_defaults(algo: str) -> dict[str, Any]:
 
     import algos
 
-    cls = algos.REGISTRY.get(algo, (None, None))[1] or algos.REGISTRY_STEPWISE.get(algo, (None,))[0]
     try:
-        return dataclasses.asdict(cls()) if cls is not None else {}
-    except (TypeError, ValueError):
+        return dataclasses.asdict(algos.config_class(algo)())
+    except (TypeError, ValueError):  # not registered here, or no defaults
         return {}
 
 
