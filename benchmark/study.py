@@ -3,6 +3,7 @@
     python -m benchmark.study --algos ereps cmaes random ppo --seeds 0-9 \
         --out results/train/study.json [-- extra Hydra overrides, e.g. updates=40 env.num_threads=2]
     python -m benchmark.study --table results/train/study.json     # markdown, one line per learner
+    python -m benchmark.study --stamp results/train/v1/study.json   # add the physics fingerprint (see below)
 
 Any registered learner, episodic or step-based: the study reads only the one summary schema
 (benchmark.contract.TrainSummary). Each run is `benchmark.train` with `algo=<name> seed=<s>` plus
@@ -23,8 +24,13 @@ the per-run summaries (plus their wall clock) are copied next to the study JSON,
 
 The JSON records the command, the overrides, and the machine (platform, CPU count, versions).
 An existing run with a summary.json is reused, not rerun (so a killed study continues), and so is
-a committed per-run file made with the same overrides and the same envs/ (its `study_overrides`
-and `code.envs_sha256`), so a study continues from a clean checkout too. The study JSON is
+a committed per-run file made with the same overrides on the same physics, so a study continues
+from a clean checkout too. "The same physics" is its `physics_fingerprint`: a hash of the exact
+outcomes of a few reference rollouts (episodic and step-based) on the study's env config, so that
+an edit of envs/ that leaves every simulated outcome bit for bit (a new option off by default)
+keeps committed runs, and one that changes a single bit reruns them. A per-run file from before
+the fingerprint is reused if its `code.envs_sha256` equals today's; `--stamp` adds the
+fingerprint to such files (run it before editing envs/). The study JSON is
 rewritten after every run (`complete: false` until the last), so a part of a long study can be
 committed and drawn.
 """
@@ -166,13 +172,94 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     return summary
 
 
-def reusable(path: Path, overrides: list[str], envs_sha256: str) -> dict[str, Any] | None:
-    """A committed per-run file made with these overrides on this envs/ (its hash) (else None)."""
+FINGERPRINT_VERSION = 1  # bump when physics_fingerprint's reference rollouts change
+
+
+def physics_fingerprint(cfg) -> dict[str, Any] | None:
+    """{"version", "sha256"}: a hash of the bit-exact outcomes of reference rollouts on cfg's
+    simulated env (None for an env that is not the simulation, e.g. the robot).
+
+    Episodic: expert_init and the physics' hand_tuned, 3 noise seeds each, through the training
+    path (envs.JugglingEpisodicEnv with cfg's physics, model, task, time limit and noise group):
+    every metric's float64 bytes. Step-based: 2 sub-envs of the step env for up to 1 s of fixed
+    pseudo-random residual actions: rewards, terminations and observations. The task is chaotic,
+    so any change of the simulated dynamics, set-up noise, seeds or drop test changes the hash."""
+    import hashlib
+
+    import numpy as np
+    from omegaconf import OmegaConf
+
+    from benchmark.common import resolve_theta
+
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    if env.get("_target_") not in ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv"):
+        return None
+    from envs import JugglingEpisodicEnv
+    from envs.stepwise import StepCore
+
+    noise = train.noise_fields(cfg)
+    common = dict(noise=noise, time_limit=env.get("time_limit"), reward_threshold=env.get("reward_threshold"),
+                  num_threads=1, physics=env.get("physics"), model=env.get("model") or None,
+                  task=env.get("task") or None)
+    h = hashlib.sha256(f"physics_fingerprint v{FINGERPRINT_VERSION}".encode())
+    ep = JugglingEpisodicEnv(3, **common)
+    try:
+        for policy in ("expert_init", "hand_tuned"):
+            theta, _ = resolve_theta(policy, None, env.get("physics"))  # the base version's hand_tuned
+            res = ep.evaluate(theta, rollouts=3, seed=0)
+            for k in sorted(res):
+                h.update(k.encode() + np.ascontiguousarray(res[k], dtype=np.float64).tobytes())
+    finally:
+        ep.close()
+    core = StepCore(2, **common)
+    try:
+        core.reset()
+        rng = np.random.default_rng(0)
+        for _ in range(50):  # up to 1 s at the default 50 Hz, until an episode ends
+            out = core.step(rng.uniform(-1.0, 1.0, size=(2, 4)))
+            for a in (*out, core.observation()):
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            if np.any(out[1]) or np.any(out[2]):
+                break
+    finally:
+        core.close()
+    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest()}
+
+
+def reusable(path: Path, overrides: list[str], fingerprint: dict[str, Any] | None,
+             envs_sha256: str) -> dict[str, Any] | None:
+    """A committed per-run file made with these overrides on this physics (else None): the same
+    physics_fingerprint, or (a file from before the fingerprint) the same envs/ hash."""
     if not path.exists():
         return None
     s = json.loads(path.read_text())
-    same_code = (s.get("code") or {}).get("envs_sha256") == envs_sha256
-    return s if s.get("study_overrides") == overrides and same_code else None
+    if s.get("study_overrides") != overrides:
+        return None
+    if s.get("physics_fingerprint") is not None:
+        return s if fingerprint is not None and s["physics_fingerprint"] == fingerprint else None
+    return s if (s.get("code") or {}).get("envs_sha256") == envs_sha256 else None
+
+
+def stamp(study_paths: list[Path]) -> int:
+    """Add today's physics_fingerprint to the committed per-run files of these studies that were
+    made on today's envs/ (same envs_sha256) and have none; returns how many were stamped."""
+    envs_sha = code_version()["envs_sha256"]
+    n = 0
+    for sp in study_paths:
+        st = json.loads(sp.read_text())
+        overrides = st["overrides"]
+        cfg0, _ = train.resolve(compose_train([f"algo={next(iter(st['algos']))}", "seed=0", "progress=false",
+                                               *overrides]))
+        fp = physics_fingerprint(cfg0)
+        for f in sorted((sp.parent / sp.stem).glob("*/seed*.json")):
+            s = json.loads(f.read_text())
+            if (s.get("physics_fingerprint") is None and s.get("study_overrides") == overrides
+                    and (s.get("code") or {}).get("envs_sha256") == envs_sha and fp is not None):
+                s["physics_fingerprint"] = fp
+                f.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+                n += 1
+        print(f"{sp}: fingerprint {fp['sha256'][:12] if fp else None}", flush=True)
+    return n
 
 
 def table(study: dict[str, Any]) -> str:
@@ -201,6 +288,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for path in argv[1:]:
             print(table(json.loads(Path(path).read_text())))
         return {}
+    if argv[:1] == ["--stamp"]:
+        print(f"stamped {stamp([Path(p) for p in argv[1:]])} per-run files")
+        return {}
     if "--" in argv:
         i = argv.index("--")
         argv, overrides = argv[:i], argv[i + 1:]
@@ -228,7 +318,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     study: dict[str, Any] = {
         "command": "python -m benchmark.study " + shlex.join([*argv, *(["--", *overrides] if overrides else [])]),
         "overrides": overrides, "note": args.note, "machine": machine(), "code": code_version(),
-        "protocol": None, "algos": {},
+        "physics_fingerprint": physics_fingerprint(cfg0), "protocol": None, "algos": {},
     }
 
     def write(complete: bool) -> None:
@@ -241,10 +331,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         runs = []
         for si, seed in enumerate(args.seeds):
             dest = per_run_dir / algo / f"seed{seed}.json"
-            s = reusable(dest, overrides, study["code"]["envs_sha256"])  # hashed once, at the start
+            s = reusable(dest, overrides, study["physics_fingerprint"], study["code"]["envs_sha256"])
             if s is None:
                 s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
                 s["study_overrides"] = overrides
+                s["physics_fingerprint"] = study["physics_fingerprint"]
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
             runs.append(s)

@@ -216,6 +216,30 @@ def test_study_aggregates_runs(tmp_path):
     assert (tmp_path / "runs" / "random" / "seed0").is_dir()
 
 
+def test_study_reuses_by_physics_fingerprint_not_by_file_hash(tmp_path):
+    """A committed run is reused on the same physics (fingerprint) whatever envs/'s file hash, and
+    rerun when one simulated bit differs; a file from before the fingerprint goes by the hash."""
+    from benchmark import study
+
+    base = ["algo=random", "seed=0", "progress=false", "env.time_limit=1.0"]
+    fp = study.physics_fingerprint(train.resolve(study.compose_train(base))[0])
+    assert fp == study.physics_fingerprint(train.resolve(study.compose_train(base))[0])  # deterministic
+    assert fp["version"] == study.FINGERPRINT_VERSION and len(fp["sha256"]) == 64
+    heavier = study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.model.ball.mass=0.0571"]))[0])
+    v0 = study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.physics=v0"]))[0])
+    assert len({fp["sha256"], heavier["sha256"], v0["sha256"]}) == 3
+    assert study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.num_threads=2"]))[0]) == fp
+
+    ov = ["updates=1"]
+    f = tmp_path / "seed0.json"
+    f.write_text(json.dumps({"study_overrides": ov, "physics_fingerprint": fp, "code": {"envs_sha256": "old"}}))
+    assert study.reusable(f, ov, fp, "new") is not None            # same physics, other files: reused
+    assert study.reusable(f, ov, heavier, "old") is None           # other physics: rerun
+    assert study.reusable(f, ["updates=2"], fp, "old") is None     # other overrides: rerun
+    f.write_text(json.dumps({"study_overrides": ov, "code": {"envs_sha256": "old"}}))  # before the fingerprint
+    assert study.reusable(f, ov, fp, "old") is not None and study.reusable(f, ov, fp, "new") is None
+
+
 def test_eval_every_evaluates_update_0_every_kth_and_the_last(tmp_path):
     summary = train.run_training(config("algo=random", "seed=2", "rollouts_per_update=4", "updates=5",
                                         "eval_rollouts=2", "eval_every=2", "env.time_limit=1.0",
