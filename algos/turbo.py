@@ -17,7 +17,8 @@ expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
   which costs far more per update.
 - The trust region is a box around the centre with side `length` (in units of the box),
   shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
-  After each batch the GP is refitted; the point with the best score (below: the posterior
+  After each batch the GP is conditioned on it (its hyperparameters refitted at every
+  refit_every-th batch); the point with the best score (below: the posterior
   mean less one posterior std) replaces the centre if it beats the centre's own score by
   success_margin return standard deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
   on noise-free values would count the tiny differences between the posterior means of the
@@ -46,8 +47,11 @@ has data, and a maximiser off the data is an extrapolation.
 
 Cost: the GP's training set is capped at max_train points (the best quarter by return plus the
 most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, warm-started from
-the previous fit's hyperparameters. `python -m benchmark.learner_cost` measures the share of
-ask + tell in an update's wall time (results/learner_cost.json).
+the previous fit's hyperparameters, at every refit_every-th tell only, on a marginal likelihood
+written out in torch (mll="direct": GPyTorch's value and gradient at about half the cost). The
+next ask reuses the tell's GP (and its prediction caches) when its training rows are the same,
+which gives the same asks as rebuilding it from the state. `python -m benchmark.learner_cost`
+measures the share of ask + tell in an update's wall time (results/learner_cost.json).
 
 Randomness: BoTorch and GPyTorch draw from torch's global generator. Every ask and tell draws
 a seed from this learner's own torch.Generator and runs BoTorch inside
@@ -114,8 +118,19 @@ class TurboConfig:
     """Most points the GP is fitted to (best quarter by return, the most recent, the incumbent); >= 2."""
     fit_maxiter: int = 10
     """L-BFGS-B iterations per GP fit; >= 1. Each fit starts from the last one's hyperparameters,
-    so they keep converging over the updates; 10 (about 13 likelihood evaluations) keeps ask +
-    tell near 0.1 s (benchmark.learner_cost), and 30 did no better on its synthetic returns."""
+    so they keep converging over the updates; 10 is about 13 likelihood evaluations, and 30 did
+    no better on the synthetic returns of benchmark.learner_cost."""
+    mll: str = "direct"
+    """The loss L-BFGS-B minimises in a fit (both this GP's exact marginal log likelihood, through
+    botorch.fit.fit_gpytorch_mll): direct: written out in torch for this GP (Matern-5/2 ARD,
+    constant mean, Gaussian noise; values and gradients equal GPyTorch's to ~1e-13, at about half
+    the cost) | gpytorch: gpytorch.mlls.ExactMarginalLogLikelihood through linear_operator."""
+    refit_every: int = 2
+    """The hyperparameters are fitted at every refit_every-th tell (and at a region's first); at
+    the others the GP is only conditioned on the new data with the last fit's hyperparameters (no
+    L-BFGS-B), the fit being most of an update's cost; 1: fit at every tell (before issue 14's
+    cost work). On the synthetic returns of benchmark.learner_cost (10 seeds) 2, 3 and 4 did
+    as well as 1 within the seeds' spread, at about half the cost of an update; >= 1."""
     ei_restarts: int = 2
     """acquisition=ei: optimize_acqf num_restarts; >= 1."""
     ei_raw_samples: int = 128
@@ -139,6 +154,8 @@ class TurboConfig:
         check_float(self, "lengthscale_init", ge=0.005, le=4.0)
         check_int(self, "max_train", min=2)
         check_int(self, "fit_maxiter", min=1)
+        check_int(self, "refit_every", min=1)
+        check_choice(self, "mll", ("direct", "gpytorch"))
         check_int(self, "ei_restarts", min=1)
         check_int(self, "ei_raw_samples", min=self.ei_restarts)
         check_int(self, "ei_maxiter", min=1)
@@ -169,12 +186,47 @@ def _botorch_rng(seed: int) -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+def _direct_mll_closure(mll):
+    """A BoTorch forward-backward closure of -mll for Turbo's GP, written out in torch.
+
+    ExactMarginalLogLikelihood divided by n, as GPyTorch computes it for a SingleTaskGP with a
+    ScaleKernel(MaternKernel(nu=2.5, ARD)), a ConstantMean and a GaussianLikelihood, none with a
+    prior (tests/test_turbo.py checks the value and the gradients against GPyTorch's). It skips
+    GPyTorch's lazy kernels and linear operators, about half the cost of a likelihood evaluation
+    at 100 points. The parameters (raw, through their constraints) are the model's own, in the
+    order fit_gpytorch_mll_scipy passes them to the optimiser.
+    """
+    from botorch.optim.closures import ForwardBackwardClosure
+    from botorch.optim.utils import get_parameters
+    from linear_operator.utils.cholesky import psd_safe_cholesky
+
+    model = mll.model
+    kernel = model.covar_module
+    x, y = model.train_inputs[0], model.train_targets
+    n = y.shape[-1]
+    eye = torch.eye(n, dtype=x.dtype)
+    root5 = math.sqrt(5.0)
+
+    def forward() -> torch.Tensor:
+        z = (x - x.mean(0)) / kernel.base_kernel.lengthscale.reshape(-1)  # centred, as GPyTorch
+        zz = z.pow(2).sum(-1)
+        sq = (zz[:, None] + zz[None, :] - 2.0 * z @ z.T).clamp_min(1e-30)
+        r = sq.sqrt()
+        k = kernel.outputscale * ((1.0 + root5 * r + (5.0 / 3.0) * sq) * torch.exp(-root5 * r))
+        chol = psd_safe_cholesky(k + model.likelihood.noise * eye)
+        a = torch.linalg.solve_triangular(chol, (y - model.mean_module.constant)[:, None], upper=False)
+        log_lik = -0.5 * (a.pow(2).sum() + n * math.log(2.0 * math.pi)) - chol.diagonal().log().sum()
+        return -log_lik / n
+
+    return ForwardBackwardClosure(forward, get_parameters(mll, requires_grad=True))
+
+
 @register("turbo", TurboConfig)
 class Turbo(EpisodicLearner):
     """TuRBO-1 on BoTorch; `mean` is the incumbent (a told point with the best posterior mean)."""
 
     state_attributes = ("_X", "_Y", "_hypers", "_length", "_successes", "_failures", "_restarts",
-                        "_centre", "_centre_index", "_centre_value", "_best_return", "_told")
+                        "_centre", "_centre_index", "_centre_value", "_best_return", "_told", "_unfitted")
 
     def __init__(self, x0: Any, sigma0: Any, config: TurboConfig | None = None):
         super().__init__(x0, sigma0, config)
@@ -197,6 +249,10 @@ class Turbo(EpisodicLearner):
         self._centre_value = -math.inf             # its lower confidence bound, return units
         self._best_return = -math.inf              # best single observation (diagnostics only)
         self._told = 0
+        self._unfitted = 0  # tells since the hyperparameters were last fitted
+        # the last tell's GP and its rows of _X, for the next ask (not state: ask rebuilds the same
+        # GP from the state when it is missing, or when the centre's move changed the rows)
+        self._last_model: Optional[tuple[torch.Tensor, Any]] = None
 
     # --- the interface --------------------------------------------------------------------
 
@@ -228,8 +284,10 @@ class Turbo(EpisodicLearner):
         self._told += params.shape[0]
         self._best_return = max(self._best_return, float(returns.max()))
         idx = self._train_indices()
+        refit = self._hypers is None or self._unfitted + 1 >= self.config.refit_every
+        self._unfitted = 0 if refit else self._unfitted + 1
         with _botorch_rng(seed):
-            model, y_mean, y_std = self._fit(idx)
+            model, y_mean, y_std = self._fit(idx, refit)
             with torch.no_grad():  # the training points and the old centre, in one posterior
                 both = torch.cat([self._X[idx], self._centre[None]])
                 post = model.posterior(self._to_unit(both))
@@ -251,6 +309,7 @@ class Turbo(EpisodicLearner):
         self._hypers = {k_: v.detach().clone() for k_, v in model.state_dict().items()}
         lengthscale = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
         noise = float(model.likelihood.noise.detach().reshape(-1)[0])
+        self._last_model = (idx, model)
         restarted = False
         if not first:
             self._update_region(success)
@@ -265,6 +324,7 @@ class Turbo(EpisodicLearner):
             "restarted": float(restarted),
             "restarts": float(self._restarts),
             "n_train": float(idx.numel()),
+            "refit": float(refit),
             "incumbent_bound": self._centre_value,  # its lower confidence bound, return units
             "noise_std": math.sqrt(noise) * y_std,
             "lengthscale_median": float(lengthscale.median()),
@@ -274,6 +334,10 @@ class Turbo(EpisodicLearner):
             "return_min": float(returns.min()),
             "best_return": self._best_return,
         }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self._last_model = None
 
     # --- TuRBO ----------------------------------------------------------------------------
 
@@ -299,6 +363,8 @@ class Turbo(EpisodicLearner):
         self._X = torch.empty(0, self.dim, dtype=DTYPE)
         self._Y = torch.empty(0, dtype=DTYPE)
         self._hypers = None
+        self._unfitted = 0
+        self._last_model = None
         self._centre_index = None
 
     def _train_indices(self) -> torch.Tensor:
@@ -339,7 +405,8 @@ class Turbo(EpisodicLearner):
                              outcome_transform=None).to(DTYPE)
         return model, y_mean, y_std
 
-    def _fit(self, idx: torch.Tensor):
+    def _fit(self, idx: torch.Tensor, refit: bool = True):
+        """The GP on rows idx, its hyperparameters fitted (warm) if refit, else the last fit's."""
         from botorch.exceptions import ModelFittingError
         from botorch.fit import fit_gpytorch_mll
         from gpytorch.mlls import ExactMarginalLogLikelihood
@@ -347,9 +414,14 @@ class Turbo(EpisodicLearner):
         model, y_mean, y_std = self._model(idx)
         if self._hypers is not None:
             model.load_state_dict(self._hypers)  # warm start
+        if not refit:
+            model.eval()
+            return model, y_mean, y_std
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        closure = _direct_mll_closure(mll) if self.config.mll == "direct" else None
         try:
-            fit_gpytorch_mll(mll, optimizer_kwargs={"options": {"maxiter": self.config.fit_maxiter}})
+            fit_gpytorch_mll(mll, closure=closure,
+                             optimizer_kwargs={"options": {"maxiter": self.config.fit_maxiter}})
         except ModelFittingError:  # keep the starting hyperparameters; the GP is still usable
             pass
         model.eval()
@@ -369,9 +441,12 @@ class Turbo(EpisodicLearner):
         import gpytorch
 
         idx = self._train_indices()
-        model, _, _ = self._model(idx)
-        model.load_state_dict(self._hypers)
-        model.eval()
+        if self._last_model is not None and torch.equal(self._last_model[0], idx):
+            model = self._last_model[1]  # the same GP, with its prediction caches already computed
+        else:
+            model, _, _ = self._model(idx)
+            model.load_state_dict(self._hypers)
+            model.eval()
         lengthscale = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
         lb, ub = self._region(centre, lengthscale)
         q = self.popsize

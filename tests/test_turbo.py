@@ -40,8 +40,10 @@ def run(learner, fitness, updates: int) -> None:
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_the_mean_improves_on_a_noisy_21d_quadratic(seed):
     # 8 updates of 10 from 1.0 away (10 sigma0; the juggling optimum is ~6 sigma0 from x0); over
-    # seeds 0-5 the mean ended 0.57-0.81 away (seeds 1, 2, 3: 0.81, 0.57, 0.77), but for seed 0,
-    # whose mean stays at x0: x0's one lucky return keeps the best posterior mean for 8 updates
+    # seeds 0-5 the mean ended 0.69-0.93 away (seeds 1, 2, 3: 0.79, 0.69, 0.84); fitting the
+    # hyperparameters at every tell (refit_every=1, mll=gpytorch, before issue 14's cost work)
+    # 0.57-0.81 (0.81, 0.57, 0.77), but for seed 0, whose mean stayed at x0 (1.00): x0's one
+    # lucky return kept the best posterior mean for 8 updates
     x_star = target(seed)
     learner = algos.make("turbo", torch.zeros(D), 0.1, popsize=10, seed=seed)
     run(learner, noisy_quadratic(x_star, seed), updates=8)
@@ -64,6 +66,8 @@ def test_the_mean_improves_on_a_noisy_21d_quadratic(seed):
     ("lengthscale_init", 5.0, r"TurboConfig.lengthscale_init must be >= 0.005 and <= 4.0"),
     ("max_train", 1, r"TurboConfig.max_train must be an int in \[2, inf\]"),
     ("fit_maxiter", 0.5, r"TurboConfig.fit_maxiter must be an int"),
+    ("refit_every", 0, r"TurboConfig.refit_every must be an int in \[1, inf\]"),
+    ("mll", "exact", r"TurboConfig.mll must be one of \['direct', 'gpytorch'\]"),
     ("ei_raw_samples", 1, r"TurboConfig.ei_raw_samples must be an int in \[2, inf\]"),
     ("ei_maxiter", 0, r"TurboConfig.ei_maxiter must be an int in \[1, inf\]"),
     ("seed", -1, r"TurboConfig.seed must be an int in \[0, inf\]"),
@@ -71,6 +75,47 @@ def test_the_mean_improves_on_a_noisy_21d_quadratic(seed):
 def test_config_errors_name_the_field_and_its_range(key, value, message):
     with pytest.raises(algos.ConfigError, match=message):
         algos.make("turbo", torch.zeros(3), 0.1, **{key: value})
+
+
+def test_the_direct_likelihood_equals_gpytorchs_in_value_and_gradient():
+    from botorch.optim.closures import get_loss_closure_with_grads
+    from botorch.optim.utils import get_parameters
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    from algos.turbo import _direct_mll_closure
+
+    learner = algos.make("turbo", torch.zeros(D), 0.1, popsize=10, seed=0)
+    run(learner, noisy_quadratic(target(0), 0), updates=3)
+    model, _, _ = learner._model(learner._train_indices())
+    model.load_state_dict(learner._hypers)  # fitted hyperparameters, not the initial ones
+    with torch.no_grad():  # and off a fit's optimum, so that the gradients are not ~0
+        model.covar_module.base_kernel.raw_lengthscale.add_(0.3 * torch.randn(D, generator=torch.Generator().manual_seed(0),
+                                                                             dtype=torch.float64))
+        model.likelihood.noise_covar.raw_noise.add_(0.5)
+    mll = ExactMarginalLogLikelihood(model.likelihood, model).train()
+    reference = get_loss_closure_with_grads(mll, get_parameters(mll, requires_grad=True))
+    value, grads = reference()
+    value, grads = float(value.detach()), [g.clone() for g in grads]
+    direct_value, direct_grads = _direct_mll_closure(mll)()
+    assert abs(float(direct_value) - value) < 1e-12 * max(1.0, abs(value))
+    for g, h in zip(grads, direct_grads):
+        assert torch.allclose(h, g, rtol=1e-9, atol=1e-12)
+        assert g.abs().max() > 1e-6
+
+
+def test_refit_every_fits_the_hyperparameters_every_kth_tell_and_conditions_between():
+    learner = algos.make("turbo", torch.zeros(D), 0.1, popsize=10, seed=0, refit_every=3)
+    f = noisy_quadratic(target(0), 0)
+    refits, hypers = [], []
+    for _ in range(7):
+        params = learner.ask()
+        learner.tell(params, f(params))
+        refits.append(learner.diagnostics()["refit"])
+        hypers.append(learner._hypers["covar_module.base_kernel.raw_lengthscale"].clone())
+    assert refits == [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]  # a region's first tell, then every 3rd
+    assert torch.equal(hypers[1], hypers[0]) and torch.equal(hypers[2], hypers[0])
+    assert not torch.equal(hypers[3], hypers[2])
+    assert learner.diagnostics()["n_train"] == 70  # conditioned on all the data all the same
 
 
 def test_length_max_below_length_min_is_refused():

@@ -17,6 +17,8 @@ n_candidates: 300       # Thompson-sampling candidates per batch
 lengthscale_init: 0.3   # the GP's lengthscales before a region's first fit, units of the box
 max_train: 100          # most points the GP is fitted to (best quarter, the incumbent, the most recent)
 fit_maxiter: 10         # L-BFGS-B iterations per fit, warm-started
+refit_every: 2          # fit the hyperparameters at every 2nd tell (and a region's first); else only condition the GP
+mll: direct             # the fit's loss: direct (the exact marginal likelihood in torch) | gpytorch (ExactMarginalLogLikelihood)
 ei_restarts: 2          # acquisition=ei: optimize_acqf num_restarts
 ei_raw_samples: 128     # acquisition=ei: optimize_acqf raw_samples
 ei_maxiter: 20          # acquisition=ei: L-BFGS-B iterations over the 25 x 21 batch
