@@ -178,7 +178,9 @@ def _botorch_rng(seed: int) -> Iterator[None]:
     torch.set_num_threads(1)
     try:
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+            # the CPU generator, as torch.manual_seed does (which also seeds the accelerators,
+            # none used here, at ~1 ms a call)
+            torch.default_generator.manual_seed(seed)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # InputDataWarning, BadInitialCandidatesWarning, ...
                 yield
