@@ -97,7 +97,7 @@ def test_the_direct_likelihood_equals_gpytorchs_in_value_and_gradient():
     value, grads = reference()
     value, grads = float(value.detach()), [g.clone() for g in grads]
     direct_value, direct_grads = _direct_mll_closure(mll)()
-    assert abs(float(direct_value) - value) < 1e-12 * max(1.0, abs(value))
+    assert abs(float(direct_value.detach()) - value) < 1e-12 * max(1.0, abs(value))
     for g, h in zip(grads, direct_grads):
         assert torch.allclose(h, g, rtol=1e-9, atol=1e-12)
         assert g.abs().max() > 1e-6
