@@ -62,6 +62,59 @@ def code_version() -> dict:
             "envs_sha256": envs_sha256()}
 
 
+FINGERPRINT_VERSION = 1  # bump when physics_fingerprint's reference rollouts change
+
+
+def physics_fingerprint(env: dict, noise: dict) -> dict | None:
+    """{"version", "sha256"}: a hash of the bit-exact outcomes of reference rollouts on a run's
+    simulated env (`env`: the env group as a dict; `noise`: the noise group's fields), None for
+    an env that is not the simulation (e.g. the robot). benchmark.study reuses committed runs by it.
+
+    Episodic: expert_init and the physics' hand_tuned, 3 noise seeds each, through the training
+    path (envs.JugglingEpisodicEnv with cfg's physics, model, task, time limit and noise group):
+    every metric's float64 bytes. Step-based: 2 sub-envs of the step env for up to 1 s of fixed
+    pseudo-random residual actions: rewards, terminations and observations. The task is chaotic,
+    so any change of the simulated dynamics, set-up noise, seeds or drop test changes the hash."""
+    import hashlib
+
+    if env.get("_target_") not in ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv"):
+        return None
+    from envs import JugglingEpisodicEnv
+    from envs.stepwise import StepCore
+
+    import inspect
+
+    # every key of the env group (physics, model, task, time limit, ...) but its thread count
+    kwargs = {k: v for k, v in env.items() if not k.startswith("_") and k not in ("num_threads", "population", "seed")}
+    kwargs.update(noise=noise, num_threads=1)
+    for k in ("model", "task"):
+        kwargs[k] = kwargs.get(k) or None
+    h = hashlib.sha256(f"physics_fingerprint v{FINGERPRINT_VERSION}".encode())
+    ep = JugglingEpisodicEnv(3, **kwargs)
+    try:
+        for policy in ("expert_init", "hand_tuned"):
+            theta, _ = resolve_theta(policy, None, env.get("physics"))  # the base version's hand_tuned
+            res = ep.evaluate(theta, rollouts=3, seed=0)
+            for k in sorted(res):
+                h.update(k.encode() + np.ascontiguousarray(res[k], dtype=np.float64).tobytes())
+    finally:
+        ep.close()
+    step_args = inspect.signature(StepCore.__init__).parameters
+    core = StepCore(2, **{k: v for k, v in kwargs.items() if k in step_args})
+    try:
+        core.reset()
+        rng = np.random.default_rng(0)
+        for _ in range(50):  # up to 1 s at the default 50 Hz, until an episode ends
+            out = core.step(rng.uniform(-1.0, 1.0, size=(2, 4)))
+            for a in (*out, core.observation()):
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            if np.any(out[1]) or np.any(out[2]):
+                break
+    finally:
+        core.close()
+    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest()}
+
+
 PARAMS_FORMATS = ("a vector file (.json list, .npy, .pt tensor)", "a .json with 'theta', 'mean' or 'final_mean' "
                   "(summary.json, evaluate.json, a study's per-run file)", "a training checkpoint "
                   "(checkpoints/update_NNNNNN.pt: its learner's mean)", "a run directory (its summary.json, "

@@ -140,9 +140,10 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--algos {spec!r}: {exc}") from None
     out = check_writable(args.out, "--out", (".json",))
 
-    from benchmark.trainers import EpisodicTrainer, initial_distribution
+    from benchmark.trainers import EpisodicTrainer, initial_distribution, one_blas_thread
 
     torch.set_num_threads(1)  # as benchmark.trainers.EpisodicTrainer runs the learners
+    one_blas_thread()
     d = EpisodicTrainer.defaults
     x0, sigma0 = initial_distribution({"policy": d["init.policy"], "std_rad": d["init.std_rad"],
                                        "std_s": d["init.std_s"]})

@@ -172,58 +172,13 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     return summary
 
 
-FINGERPRINT_VERSION = 1  # bump when physics_fingerprint's reference rollouts change
-
-
 def physics_fingerprint(cfg) -> dict[str, Any] | None:
-    """{"version", "sha256"}: a hash of the bit-exact outcomes of reference rollouts on cfg's
-    simulated env (None for an env that is not the simulation, e.g. the robot).
-
-    Episodic: expert_init and the physics' hand_tuned, 3 noise seeds each, through the training
-    path (envs.JugglingEpisodicEnv with cfg's physics, model, task, time limit and noise group):
-    every metric's float64 bytes. Step-based: 2 sub-envs of the step env for up to 1 s of fixed
-    pseudo-random residual actions: rewards, terminations and observations. The task is chaotic,
-    so any change of the simulated dynamics, set-up noise, seeds or drop test changes the hash."""
-    import hashlib
-
-    import numpy as np
+    """benchmark.common.physics_fingerprint of a composed train config's env and noise group."""
     from omegaconf import OmegaConf
 
-    from benchmark.common import resolve_theta
+    from benchmark.common import physics_fingerprint as fingerprint
 
-    env = OmegaConf.to_container(cfg.env, resolve=True)
-    if env.get("_target_") not in ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv"):
-        return None
-    from envs import JugglingEpisodicEnv
-    from envs.stepwise import StepCore
-
-    noise = train.noise_fields(cfg)
-    common = dict(noise=noise, time_limit=env.get("time_limit"), reward_threshold=env.get("reward_threshold"),
-                  num_threads=1, physics=env.get("physics"), model=env.get("model") or None,
-                  task=env.get("task") or None)
-    h = hashlib.sha256(f"physics_fingerprint v{FINGERPRINT_VERSION}".encode())
-    ep = JugglingEpisodicEnv(3, **common)
-    try:
-        for policy in ("expert_init", "hand_tuned"):
-            theta, _ = resolve_theta(policy, None, env.get("physics"))  # the base version's hand_tuned
-            res = ep.evaluate(theta, rollouts=3, seed=0)
-            for k in sorted(res):
-                h.update(k.encode() + np.ascontiguousarray(res[k], dtype=np.float64).tobytes())
-    finally:
-        ep.close()
-    core = StepCore(2, **common)
-    try:
-        core.reset()
-        rng = np.random.default_rng(0)
-        for _ in range(50):  # up to 1 s at the default 50 Hz, until an episode ends
-            out = core.step(rng.uniform(-1.0, 1.0, size=(2, 4)))
-            for a in (*out, core.observation()):
-                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-            if np.any(out[1]) or np.any(out[2]):
-                break
-    finally:
-        core.close()
-    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest()}
+    return fingerprint(OmegaConf.to_container(cfg.env, resolve=True), train.noise_fields(cfg))
 
 
 def reusable(path: Path, overrides: list[str], fingerprint: dict[str, Any] | None,

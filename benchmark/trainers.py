@@ -41,6 +41,14 @@ def initial_distribution(init: dict[str, Any]) -> tuple[torch.Tensor, torch.Tens
     return x0, sigma0
 
 
+def one_blas_thread() -> None:
+    """Limit numpy's and scipy's BLAS (OpenBLAS, MKL) to one thread for the rest of the process
+    (threadpoolctl); MuJoCo's C threads are not BLAS and keep theirs."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 class EpisodicTrainer(Trainer):
     """ask -> one batch of whole rollouts -> tell, for every learner in algos.REGISTRY."""
 
@@ -59,6 +67,10 @@ class EpisodicTrainer(Trainer):
         # made an eREPS update cost 5.6 % of its rollouts' wall time); MuJoCo's C threads do the
         # parallel work. The results are the same bits (tests/test_contract.py's fixtures).
         torch.set_num_threads(1)
+        # and one BLAS thread for numpy/scipy: scipy's L-BFGS-B (the eREPS dual, 1-D) woke
+        # OpenBLAS's threads at every iteration, 11 ms a call on this loaded machine (an eREPS
+        # update 0.32 s, 16 % of the first batch; 0.07 s on one thread). Same bits.
+        one_blas_thread()
         x0, sigma0 = initial_distribution(self.init)
         self.learner = algos.make(run.algo, x0, sigma0, **run.algo_config)
         n = run.rollouts_per_update

@@ -219,12 +219,12 @@ def test_study_aggregates_runs(tmp_path):
 def test_study_reuses_by_physics_fingerprint_not_by_file_hash(tmp_path):
     """A committed run is reused on the same physics (fingerprint) whatever envs/'s file hash, and
     rerun when one simulated bit differs; a file from before the fingerprint goes by the hash."""
-    from benchmark import study
+    from benchmark import common, study
 
     base = ["algo=random", "seed=0", "progress=false", "env.time_limit=1.0"]
     fp = study.physics_fingerprint(train.resolve(study.compose_train(base))[0])
     assert fp == study.physics_fingerprint(train.resolve(study.compose_train(base))[0])  # deterministic
-    assert fp["version"] == study.FINGERPRINT_VERSION and len(fp["sha256"]) == 64
+    assert fp["version"] == common.FINGERPRINT_VERSION and len(fp["sha256"]) == 64
     heavier = study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.model.ball.mass=0.0571"]))[0])
     v0 = study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.physics=v0"]))[0])
     assert len({fp["sha256"], heavier["sha256"], v0["sha256"]}) == 3
