@@ -73,9 +73,14 @@ def _ball_rest_offset(model_cfg: ModelConfig, stroke_q0: tuple) -> tuple[np.ndar
 
 
 def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,
-                  policy_cfg: PolicyConfig, seed: int | None, ix: Indices | None = None) -> np.ndarray:
+                  policy_cfg: PolicyConfig, seed: int | None, ix: Indices | None = None,
+                  ball_radius_delta: float = 0.0) -> np.ndarray:
     """The full physics state at t = 0 (mjSTATE_FULLPHYSICS); `seed` draws the set-up noise
     (None: the noise-free set-up; see `noise_seed`).
+
+    ball_radius_delta: a model drawn with a ball radius that differs from model_cfg's by this
+    (envs.model_noise): ball 1 starts where such a ball touches the funnel wall, its rest spot
+    moved along the funnel's axis by ball_radius_delta / sin(half angle).
 
     The arm stands at stroke via-point 0 (plus joint noise) holding ball 1 where it settles in
     the funnel; ball 2 was released from the launcher at `release.time` <= 0 (plus noise) and is
@@ -95,6 +100,10 @@ def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelCo
     data.qpos[ix.arm_qpos] = np.asarray(policy_cfg.stroke_q0) + dq
     mujoco.mj_kinematics(model, data)
     rel, rel_quat = _ball_rest_offset(model_cfg, tuple(policy_cfg.stroke_q0))
+    if ball_radius_delta != 0.0:
+        import math
+
+        rel = rel + np.array([0.0, 0.0, ball_radius_delta / math.sin(math.radians(model_cfg.funnel.half_angle_deg))])
     site_mat = data.site_xmat[ix.funnel_site].reshape(3, 3)
     b1 = ix.ball_qpos[0]
     data.qpos[b1:b1 + 3] = data.site_xpos[ix.funnel_site] + site_mat @ rel
@@ -115,11 +124,16 @@ def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelCo
     return state
 
 
-def control_times(first_step: int, n: int, dt: float, substeps: int) -> np.ndarray:
+def control_times(first_step: int, n: int, dt: float, substeps: int, delay_steps: int = 0) -> np.ndarray:
     """The times (s) at which the reference is sampled for physics steps first_step ..
     first_step + n - 1: the start of each step's control tick (a zero-order hold of the
-    set-point over the `substeps` physics steps of a control step; substeps 1: t = k dt)."""
+    set-point over the `substeps` physics steps of a control step; substeps 1: t = k dt).
+
+    delay_steps: a command transport delay (envs.model_noise latency): step k receives the
+    set-point of step k - delay_steps (before the start, step 0's: the start set-point)."""
     k = first_step + np.arange(n)
+    if delay_steps:
+        k = np.maximum(k - delay_steps, 0)
     return (k // substeps) * (dt * substeps)  # tick index x control period (substeps 1: k dt)
 
 
@@ -237,14 +251,15 @@ class ChunkRunner:
             self._runner = None
 
     def step(self, data: mujoco.MjData, state: np.ndarray, warm: np.ndarray,
-             ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             ctrl: np.ndarray, model: mujoco.MjModel | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Simulate len(ctrl) steps from `state` [1, nstate] with warm start `warm` [1, nv];
         both are updated in place to the chunk's end. ctrl [1, m, nu]. Returns views (valid
         until the next call) of the states [m, nstate] and sensor data [m, nsensordata] after
-        each step."""
+        each step. `model`: this rollout's model (envs.model_noise: a copy of the runner's
+        with other parameters, the same sizes); None: the runner's."""
         m = ctrl.shape[1]
         st, sd = self._st[:, :m], self._sd[:, :m]
-        self._runner.rollout([self.model], [data], state, ctrl, skip_checks=True, nstep=m,
+        self._runner.rollout([self.model if model is None else model], [data], state, ctrl, skip_checks=True, nstep=m,
                              initial_warmstart=warm, state=st, sensordata=sd)
         warm[0] = data.qacc_warmstart
         state[0] = st[0, m - 1]
@@ -287,10 +302,12 @@ class RolloutCursor:
     def going_on(self) -> bool:
         return self.start < self.n_steps and (self.end < 0 or not self.early_stop)
 
-    def advance(self, runner: ChunkRunner, data: mujoco.MjData, ctrl: np.ndarray) -> Chunk:
-        """Simulate the next len(ctrl) steps (ctrl [1, m, nu], m <= the steps left)."""
+    def advance(self, runner: ChunkRunner, data: mujoco.MjData, ctrl: np.ndarray,
+                model: mujoco.MjModel | None = None) -> Chunk:
+        """Simulate the next len(ctrl) steps (ctrl [1, m, nu], m <= the steps left) on `model`
+        (None: the runner's)."""
         start = self.start
-        st, sd = runner.step(data, self.state, self.warm, ctrl)
+        st, sd = runner.step(data, self.state, self.warm, ctrl, model)
         m = st.shape[0]
         self.start += m
         counted = 0

@@ -21,6 +21,7 @@ import numpy as np
 
 from envs.config import ModelConfig, TaskConfig
 from envs.model import Indices, build_model
+from envs.model_noise import ModelDraw, ModelNoiseConfig, ModelPool, check_against_model, draw, resolve_model_noise, stack_records
 from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, RolloutCursor, control_times,
                                initial_state, noise_seed)
 from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
@@ -50,6 +51,9 @@ class RolloutResult:
     simulated_steps: np.ndarray | None = None  # steps MuJoCo simulated (early stop: up to a chunk more)
     state: np.ndarray | None = None  # [N, n_steps, nstate] when record=True (after each step)
     sensordata: np.ndarray | None = None
+    # envs.model_noise: each rollout's drawn model (None: every rollout ran the nominal model)
+    model: dict[str, np.ndarray] | None = None  # record key -> [N, width] (envs.model_noise.RECORD_WIDTHS)
+    draws: list[ModelDraw | None] | None = None
 
     def metrics(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k) for k in METRIC_KEYS}
@@ -68,7 +72,7 @@ class Simulator:
 
     def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
                  policy_cfg: PolicyConfig | None = None, num_threads: int | None = None,
-                 chunk_seconds: float = DEFAULT_CHUNK_SECONDS):
+                 chunk_seconds: float = DEFAULT_CHUNK_SECONDS, model_noise=None):
         self.model_cfg = model_cfg or ModelConfig()
         self.task_cfg = task_cfg or TaskConfig()
         self.policy_cfg = policy_cfg or PolicyConfig()
@@ -82,6 +86,9 @@ class Simulator:
             raise ValueError(f"release.time must be <= 0 (released at or before the start), "
                              f"got {self.task_cfg.release.time}")
         self.num_threads = num_threads
+        # envs.model_noise: a preset name, a dict or a ModelNoiseConfig (None / 'none': nominal)
+        self.model_noise: ModelNoiseConfig = resolve_model_noise(model_noise)
+        check_against_model(self.model_noise, self.model_cfg)
         self.model = build_model(self.model_cfg)
         self.ix = Indices(self.model)
         self.dt = float(self.model.opt.timestep)  # the physics step
@@ -91,15 +98,27 @@ class Simulator:
         self._datas = [mujoco.MjData(self.model) for _ in range(num_threads)]
         self.control_block_steps = self.chunk_steps * max(1, _CONTROL_BLOCK_STEPS // self.chunk_steps)
         # one worker thread per MjData; each runs MuJoCo with the GIL released (see _Batch)
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=num_threads, thread_name_prefix="mujoco-rollout")
+        self._threads = concurrent.futures.ThreadPoolExecutor(max_workers=num_threads, thread_name_prefix="mujoco-rollout")
         self._scratch = mujoco.MjData(self.model)
+        self._model_pool = None if self.model_noise.is_none else ModelPool(self.model)
+
+    @property
+    def randomised(self) -> bool:
+        """True when rollouts with a seed run on drawn models (envs.model_noise)."""
+        return self._model_pool is not None
+
+    def draw_model(self, seed: int | None) -> ModelDraw | None:
+        """The model of the rollout with this seed (None: no seed or no model noise: nominal)."""
+        if self._model_pool is None or seed is None:
+            return None
+        return draw(self.model_noise, int(seed), self.model_cfg, self.task_cfg)
 
     def close(self, wait: bool = True) -> None:
         """Stop the worker threads (`wait`: and join them)."""
-        pool = getattr(self, "_pool", None)
+        pool = getattr(self, "_threads", None)
         if pool is not None:
             pool.shutdown(wait=wait)
-            self._pool = None
+            self._threads = None
 
     def __del__(self):
         # never join threads here: the garbage collector may run this inside threading's own
@@ -120,7 +139,9 @@ class Simulator:
         """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
 
         seeds: one int per rollout (noise draws), or None for the noise-free set-up; a task
-            without noise ignores them (`envs.physics_loop.noise_seed`).
+            without noise ignores them for the set-up (`envs.physics_loop.noise_seed`). With
+            model noise each rollout with a seed runs on the model drawn from it (`draw_model`),
+            whether or not the task has set-up noise.
         record: keep the full state and sensor trajectories (for rendering and tests).
         """
         thetas = validate_batch(thetas, self.policy_cfg)
@@ -134,13 +155,20 @@ class Simulator:
         elif len(seeds) != n:
             raise ValueError(f"seeds must have one entry per rollout ({n}), got {len(seeds)}")
         vps = [to_viapoints(th, self.policy_cfg, warn=False) for th in thetas]
-        if initial_states is None:
+        draws = models = delays = None
+        if self._model_pool is not None:
+            draws = [self.draw_model(s) for s in seeds]
+            models = [self.model if d is None else self._model_pool.apply(i, d) for i, d in enumerate(draws)]
+            delays = [0 if d is None else d.factors["latency_steps"] for d in draws]
+        if initial_states is not None:
+            states = np.array(initial_states, dtype=np.float64, copy=True)
+        elif draws is None:
             states = np.stack([self.initial_state(noise_seed(self.task_cfg, s)) for s in seeds])
         else:
-            states = np.array(initial_states, dtype=np.float64, copy=True)
-        batch = _Batch(self, vps, states, n_steps, early_stop, record)
+            states = np.stack([self._drawn_initial_state(noise_seed(self.task_cfg, s), d) for s, d in zip(seeds, draws)])
+        batch = _Batch(self, vps, states, n_steps, early_stop, record, models, delays)
         metrics = MetricAccumulator(n, self.ix, self.model_cfg, self.task_cfg)
-        chunks = batch.run(self._pool, self._datas)
+        chunks = batch.run(self._threads, self._datas)
         try:
             for i, sd in chunks:
                 metrics.update(np.array([i]), sd[None], np.ones((1, len(sd)), dtype=bool))
@@ -148,8 +176,22 @@ class Simulator:
             chunks.close()  # stops and joins the workers now, also when the loop above raises
         k_end = np.where(batch.end >= 0, batch.end, n_steps)
         clips = np.array([len(vp.clipped) for vp in vps])
+        model = None if draws is None else stack_records(draws, self.model_cfg, self.task_cfg)
         return RolloutResult(duration=k_end * self.dt, clips=clips, state=batch.rec_state,
-                             sensordata=batch.rec_sens, simulated_steps=batch.simulated, **metrics.result())
+                             sensordata=batch.rec_sens, simulated_steps=batch.simulated, model=model, draws=draws,
+                             **metrics.result())
+
+    def _drawn_initial_state(self, seed: int | None, d: ModelDraw | None) -> np.ndarray:
+        """The set-up of a rollout on a drawn model: the same set-up noise, the drawn release
+        height, ball 1 where a ball of the drawn radius rests."""
+        if d is None:
+            return self.initial_state(seed)
+        import dataclasses
+
+        tc = self.task_cfg
+        tc = dataclasses.replace(tc, release=dataclasses.replace(tc.release, height=d.release_height))
+        return initial_state(self.model, self._scratch, self.model_cfg, tc, self.policy_cfg, seed, self.ix,
+                             ball_radius_delta=d.ball_radius - self.model_cfg.ball.radius)
 
 
 class _Batch:
@@ -166,9 +208,13 @@ class _Batch:
 
     _DONE = object()
 
-    def __init__(self, sim: Simulator, vps, states: np.ndarray, n_steps: int, early_stop: bool, record: bool):
+    def __init__(self, sim: Simulator, vps, states: np.ndarray, n_steps: int, early_stop: bool, record: bool,
+                 models=None, delays=None):
         self.sim, self.vps, self.n_steps, self.early_stop = sim, vps, n_steps, early_stop
         n = len(vps)
+        # per rollout: its model (None: the simulator's) and its command delay in physics steps
+        self.models = models if models is not None else [None] * n
+        self.delays = delays if delays is not None else [0] * n
         self.n = n
         thr = sim.task_cfg.reward_threshold
         self.cursors = [RolloutCursor(states[i], sim.model.nv, n_steps, thr, sim.ix.state, early_stop)
@@ -221,7 +267,7 @@ class _Batch:
         if blk is None or start + m > blk[0] + blk[1].shape[1]:
             sim = self.sim
             length = min(sim.control_block_steps, self.n_steps - start)
-            q, qd = reference(self.vps[i], control_times(start, length, sim.dt, sim.substeps))
+            q, qd = reference(self.vps[i], control_times(start, length, sim.dt, sim.substeps, self.delays[i]))
             blk = self.ctrl[i] = (start, np.concatenate([q, qd], axis=1)[None])
         return blk[1][:, start - blk[0]:start - blk[0] + m]
 
@@ -243,7 +289,7 @@ class _Batch:
         cur = self.cursors[i]
         start = cur.start
         m = min(self.sim.chunk_steps, self.n_steps - start)
-        ch = cur.advance(runner, data, self._controls(i, start, m))
+        ch = cur.advance(runner, data, self._controls(i, start, m), self.models[i])
         if self.rec_state is not None:
             self.rec_state[i, start:start + m] = ch.states
             self.rec_sens[i, start:start + m] = ch.sensordata
