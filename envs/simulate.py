@@ -135,7 +135,8 @@ class Simulator:
 
     # ----------------------------------------------------------------- rollouts
     def rollout(self, thetas, seeds=None, duration: float | None = None, record: bool = False,
-                initial_states: np.ndarray | None = None, early_stop: bool = True) -> RolloutResult:
+                initial_states: np.ndarray | None = None, early_stop: bool = True,
+                nominal_model: bool = False) -> RolloutResult:
         """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
 
         seeds: one int per rollout (noise draws), or None for the noise-free set-up; a task
@@ -143,6 +144,7 @@ class Simulator:
             model noise each rollout with a seed runs on the model drawn from it (`draw_model`),
             whether or not the task has set-up noise.
         record: keep the full state and sensor trajectories (for rendering and tests).
+        nominal_model: run every rollout on the nominal model, model noise or not (evaluations).
         """
         thetas = validate_batch(thetas, self.policy_cfg)
         n = thetas.shape[0]
@@ -156,7 +158,7 @@ class Simulator:
             raise ValueError(f"seeds must have one entry per rollout ({n}), got {len(seeds)}")
         vps = [to_viapoints(th, self.policy_cfg, warn=False) for th in thetas]
         draws = models = delays = None
-        if self._model_pool is not None:
+        if self._model_pool is not None and not nominal_model:
             draws = [self.draw_model(s) for s in seeds]
             models = [self.model if d is None else self._model_pool.apply(i, d) for i, d in enumerate(draws)]
             delays = [0 if d is None else d.factors["latency_steps"] for d in draws]
