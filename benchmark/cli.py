@@ -168,12 +168,30 @@ def hydra_command(config_name: str) -> Callable[[Callable], Callable[[], Any]]:
         @functools.wraps(task)
         def entry() -> Any:
             _install_reporter()
+            sys.argv[1:] = preset_shorthand(sys.argv[1:])
             return hydra_main()
 
         entry.task = task  # the undecorated function, for in-process callers
         return entry
 
     return deco
+
+
+#: config nodes that take a preset name as their value: `<key>=<name>` is `<key>.preset=<name>`
+PRESET_NODES = ("model_noise",)
+
+
+def preset_shorthand(args: list[str]) -> list[str]:
+    """`env.model_noise=small` (or `model_noise=small,large` in a sweep) is short for
+    `env.model_noise.preset=small`: the node is a schema (typos in its fields fail at compose),
+    and a schema node cannot be replaced by a string."""
+    import re
+
+    out = []
+    for a in args:
+        m = re.fullmatch(r"((?:[\w.]+\.)?(?:%s))=([A-Za-z_][\w,]*)" % "|".join(PRESET_NODES), a)
+        out.append(f"{m.group(1)}.preset={m.group(2)}" if m else a)
+    return out
 
 
 def argparse_command(main: Callable[..., Any]) -> Callable[..., Any]:

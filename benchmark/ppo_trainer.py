@@ -125,6 +125,11 @@ class PPOTrainer(Trainer):
         if target not in SIM_TARGETS:
             raise TrainConfigError(f"env._target_ = {target!r}: algo=ppo runs on the simulation only (env=sim, "
                                    f"_target_ one of {list(SIM_TARGETS)})")
+        from benchmark.schemas import model_noise_is_none
+
+        if not model_noise_is_none(run.env.get("model_noise")):
+            raise TrainConfigError("env.model_noise: algo=ppo's step-based env runs the nominal model only; "
+                                   "leave env.model_noise at none (the episodic learners draw models per rollout)")
         self.run = run
         self.pcfg = pcfg = PPOConfig(**run.algo_config)
         torch.manual_seed(pcfg.seed)

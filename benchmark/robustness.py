@@ -18,7 +18,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.cli import ConfigError, as_config_error, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import RobustnessConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, output_path, resolve_theta, write_json
 
@@ -57,6 +57,35 @@ def shifted(model_cfg, task_cfg, name: str, shift: float):
     raise ConfigError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
 
 
+def shifted_evaluation(theta: np.ndarray, model_cfg, task_cfg, parameters, shifts, seeds, num_threads=None,
+                       model_noise=None, report=None) -> dict[str, Any]:
+    """Mean duration of `theta` over `seeds` on the nominal model and on every (parameter,
+    shift) model of `shifted`; rows per parameter with the fraction of the nominal mean kept.
+    Every shifted model is built (and refused if out of range) before any simulation. The
+    rollouts are cut at task_cfg.time_limit; model_noise (envs.model_noise) draws around each."""
+    from envs.simulate import Simulator
+
+    models = {(p, s): shifted(model_cfg, task_cfg, p, s) for p in parameters for s in shifts}
+    thetas = np.tile(np.asarray(theta, dtype=np.float64).reshape(1, -1), (len(seeds), 1))
+
+    def mean_duration(mc, tc) -> float:
+        sim = Simulator(mc, tc, num_threads=num_threads, model_noise=model_noise)
+        try:
+            return float(sim.rollout(thetas, seeds=list(seeds)).duration.mean())
+        finally:
+            sim.close()
+
+    nominal = mean_duration(model_cfg, task_cfg)
+    rows: dict[str, list] = {}
+    for (p, s), (mc, tc) in models.items():
+        m = mean_duration(mc, tc)
+        rows.setdefault(p, []).append({"shift": s, "mean_duration": m, "kept": m / nominal if nominal > 0 else float("nan")})
+        if report is not None:
+            report(p, s, rows[p][-1])
+    return {"nominal_mean_duration": nominal, "shifts": rows,
+            "worst_kept": min(r["kept"] for rs in rows.values() for r in rs)}
+
+
 def figure(result: dict, path: Path) -> None:
     import matplotlib
 
@@ -82,7 +111,6 @@ def figure(result: dict, path: Path) -> None:
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     from envs.config import DEFAULT_PHYSICS, physics_configs, task_config
-    from envs.simulate import Simulator
 
     theta, name = resolve_theta(cfg.policy, cfg.params)
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
@@ -97,31 +125,31 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     model_cfg, task_cfg = physics_configs(physics)
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     task_cfg = dataclasses.replace(task_cfg, noise=task_config(noise=noise).noise, time_limit=float(cfg.duration))
-    # every shifted model is built (and refused if out of range) before any simulation
-    models = {(p, s): shifted(model_cfg, task_cfg, p, s) for p in cfg.parameters for s in shifts}
     out = output_path(cfg.out, "robustness.json")
     seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
-    thetas = np.tile(theta, (len(seeds), 1))
+    with as_config_error():  # model_noise: envs.model_noise's checks
+        from envs.model_noise import check_against_model, resolve_model_noise
 
-    def mean_duration(mc, tc) -> float:
-        sim = Simulator(mc, tc, num_threads=cfg.num_threads)
-        try:
-            return float(sim.rollout(thetas, seeds=seeds).duration.mean())
-        finally:
-            sim.close()
+        model_noise = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
+        check_against_model(model_noise, model_cfg)
 
-    nominal = mean_duration(model_cfg, task_cfg)
-    rows: dict[str, list] = {}
-    for (p, s), (mc, tc) in models.items():
-        m = mean_duration(mc, tc)
-        rows.setdefault(p, []).append({"shift": s, "mean_duration": m, "kept": m / nominal if nominal > 0 else float("nan")})
-        print(f"{p:22s} {s * 100:+5.1f} %: mean {m:6.2f} s, kept {rows[p][-1]['kept']:.2f}", flush=True)
+    def report(p, s, row):
+        print(f"{p:22s} {s * 100:+5.1f} %: mean {row['mean_duration']:6.2f} s, kept {row['kept']:.2f}", flush=True)
+
+    with as_config_error():  # every shifted model is built (and refused if out of range) before any simulation
+        for p in cfg.parameters:
+            for s in shifts:
+                check_against_model(model_noise, shifted(model_cfg, task_cfg, p, s)[0])
+    ev = shifted_evaluation(theta, model_cfg, task_cfg, list(cfg.parameters), shifts, seeds, cfg.num_threads,
+                            model_noise, report)
+    nominal, rows = ev["nominal_mean_duration"], ev["shifts"]
     result = {"what": "mean duration kept under one-parameter model shifts (benchmark.robustness)",
               "command": "python -m benchmark.robustness " + " ".join(sys.argv[1:]), "machine": machine(),
               "policy": name, "theta": theta.tolist(), "physics": physics, "noise": noise,
+              **({} if model_noise.is_none else {"model_noise": dataclasses.asdict(model_noise)}),
               "rollouts": int(cfg.rollouts), "duration": float(cfg.duration), "seed": int(cfg.seed),
               "nominal_mean_duration": nominal, "shifts": rows,
-              "worst_kept": min(r["kept"] for rs in rows.values() for r in rs)}
+              "worst_kept": ev["worst_kept"]}
     write_json(out, result)
     figure(result, Path(hydra.utils.to_absolute_path(cfg.figure)) if cfg.figure else out.with_suffix(".png"))
     print(f"nominal {nominal:.2f} s; worst kept {result['worst_kept']:.2f}; wrote {out}")

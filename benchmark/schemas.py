@@ -53,6 +53,42 @@ TaskFields = _sparse("TaskConfig")
 
 
 @dataclass
+class DistNode:
+    """One envs.model_noise parameter: std (a normal factor, truncated at +-2 std) or low, high
+    (uniform; latency_ms in ms); null keeps the preset's."""
+
+    kind: Optional[str] = None  # normal | uniform (null: from the keys given, else the preset's)
+    std: Optional[float] = None
+    low: Optional[float] = None
+    high: Optional[float] = None
+
+
+def model_noise_node() -> type:
+    """envs.model_noise's spec as a schema: `preset` and one DistNode per parameter, so that
+    env.model_noise.ball_mass.std=0.03 sets one field and a typo fails at compose.
+    `env.model_noise=small` is short for env.model_noise.preset=small (benchmark.cli)."""
+    from envs.model_noise import FIELDS
+
+    fields = [("preset", str, field(default="none"))]
+    fields += [(name, DistNode, field(default_factory=DistNode)) for name in FIELDS]
+    return dataclasses.make_dataclass("ModelNoiseNode", fields)
+
+
+ModelNoiseNode = model_noise_node()
+
+
+def model_noise_is_none(spec: Any) -> bool:
+    """True for the schema's default (preset none, no field set): the nominal model."""
+    if spec is None or spec == "none":
+        return True
+    if not isinstance(spec, dict):
+        return False
+    rest = {k: v for k, v in spec.items() if k != "preset"}
+    return spec.get("preset", "none") in (None, "none") and all(
+        v is None or (isinstance(v, dict) and all(x is None for x in v.values())) for v in rest.values())
+
+
+@dataclass
 class SimEnvConfig:
     """configs/env/sim.yaml: envs.JugglingEpisodicEnv (the runner adds population, noise, seed)."""
 
@@ -63,6 +99,8 @@ class SimEnvConfig:
     physics: str = "v1"  # the physics version (envs.config.PHYSICS_VERSIONS)
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields, e.g. env.model.ball.mass=0.057
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
+    # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball_mass.std=0.03
+    model_noise: Any = field(default_factory=ModelNoiseNode)
 
 
 @dataclass
@@ -79,6 +117,7 @@ class EvaluateConfig:
     physics: str = "v1"  # the physics version; hand_tuned is that version's
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
+    model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
     noise: Any = None  # the noise group
 
 
@@ -129,6 +168,7 @@ class SpeedConfig:
     physics: str = "v1"  # the physics version; the batch is near that version's hand_tuned
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
+    model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
     noise: Any = None
 
 
@@ -207,6 +247,7 @@ class RobustnessConfig:
     num_threads: Optional[int] = None
     out: Optional[str] = None
     figure: Optional[str] = None
+    model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
     noise: Any = None
 
 

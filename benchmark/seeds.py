@@ -6,6 +6,8 @@ rollouts of the suite share a seed:
 - learning rollout `index` of update `update` (1-based) of an episodic learner:
   `(seed * 10000 + update) * 1000 + index` (index < 500, the largest batch);
 - evaluation j after update u (u = 0: the initial policy), every learner: the same base + 500 + j;
+- rollout j of the end-of-run robustness evaluation (train's `robustness`): the learning slots
+  of update 0, which has no learning rollouts: rollout_seed(seed, 0, j), j < 500;
 - learning episode `index` (in start order) of update u of a step-based learner:
   10^12 + seed * 10^9 + u * 10^5 + index, past every seed above (an update may start up to
   10^5 episodes).
@@ -22,6 +24,11 @@ _STEP_STRIDE_UPDATE = 10**5
 def rollout_seed(seed: int, update: int, index: int) -> int:
     """Seed of learning rollout `index` of update `update` (1-based) in run `seed` (episodic)."""
     return (int(seed) * 10_000 + int(update)) * 1_000 + int(index)
+
+
+def robustness_seed(seed: int, index: int) -> int:
+    """Seed of rollout `index` of the end-of-run robustness evaluation (update 0's unused slots)."""
+    return rollout_seed(seed, 0, index)
 
 
 def eval_seed(seed: int, update: int) -> int:

@@ -86,6 +86,18 @@ class InitConfig:
 
 
 @dataclass
+class RobustnessEvalConfig:
+    """`robustness`: at the end of the run, the final mean policy on the nominal model and on
+    benchmark.robustness's shifted models (one parameter scaled by 1 + shift), written to
+    <run dir>/robustness.json. Episodic learners on the simulation only."""
+
+    rollouts: int = 30  # rollouts per model, seeds benchmark.seeds.robustness_seed(seed, 0..rollouts-1)
+    duration: Optional[float] = None  # s per rollout (null: env.time_limit)
+    shifts: list[float] = field(default_factory=lambda: [-0.05, 0.05])  # the issue's +-5 %
+    parameters: Optional[list[str]] = None  # null: every benchmark.robustness.PARAMETERS
+
+
+@dataclass
 class TrainConfig:
     """Top-level keys of configs/train.yaml (the algo, env and noise groups are checked apart)."""
 
@@ -99,6 +111,7 @@ class TrainConfig:
     resume: bool = False  # continue the run in hydra.run.dir from its last checkpoint
     keep_checkpoints: Optional[int] = None  # null: keep one checkpoint per update; k: only the last k
     progress: bool = True  # tqdm progress bar
+    robustness: Optional[RobustnessEvalConfig] = None  # null: none (+experiment=robust sets it)
 
 
 @dataclass
@@ -180,7 +193,10 @@ def _get(top: dict[str, Any], key: str) -> Any:
 def check_train_config(cfg: DictConfig) -> TrainConfig:
     """The top-level keys as a TrainConfig; unknown keys and bad values raise TrainConfigError."""
     top = _top(cfg)
-    tc = TrainConfig(**{k: v for k, v in top.items() if k != "init"}, init=InitConfig(**(top.get("init") or {})))
+    tc = TrainConfig(**{k: v for k, v in top.items() if k not in ("init", "robustness")},
+                     init=InitConfig(**(top.get("init") or {})))
+    if top.get("robustness") is not None:
+        tc.robustness = check_robustness_config(top["robustness"])
     tc.seed = _int_in("seed", tc.seed, 0, 10**11)
     tc.rollouts_per_update = _int_in("rollouts_per_update", tc.rollouts_per_update, 2, MAX_BATCH, allow_none=True)
     tc.updates = _int_in("updates", tc.updates, 1, _MAX_UPDATES)
@@ -207,6 +223,30 @@ def check_train_config(cfg: DictConfig) -> TrainConfig:
             raise TrainConfigError(f"init.std must be null or a list of {N_PARAMS} stds (got {len(std)} entries)")
         tc.init.std = [_positive(f"init.std[{i}]", v) for i, v in enumerate(std)]
     return tc
+
+
+def check_robustness_config(rc: dict[str, Any]) -> RobustnessEvalConfig:
+    from benchmark.robustness import PARAMETERS
+
+    allowed = [f.name for f in dataclasses.fields(RobustnessEvalConfig)]
+    unknown = sorted(k for k in rc if k not in allowed)
+    if unknown:
+        raise TrainConfigError(f"unknown config key(s) {['robustness.' + k for k in unknown]}; allowed: "
+                               f"{['robustness.' + k for k in allowed]}")
+    out = RobustnessEvalConfig(**rc)
+    out.rollouts = _int_in("robustness.rollouts", out.rollouts, 1, MAX_BATCH)
+    if out.duration is not None:
+        out.duration = _positive("robustness.duration", out.duration)
+    shifts = list(out.shifts or [])
+    if not shifts or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not -0.5 < x < 0.5 for x in shifts):
+        raise TrainConfigError(f"robustness.shifts must be a non-empty list of numbers in (-0.5, 0.5) (got {shifts!r})")
+    out.shifts = [float(x) for x in shifts]
+    params = list(PARAMETERS) if out.parameters is None else list(out.parameters)
+    bad = [p for p in params if p not in PARAMETERS]
+    if bad or not params:
+        raise TrainConfigError(f"robustness.parameters: unknown {bad}; allowed a non-empty list of {list(PARAMETERS)}")
+    out.parameters = params
+    return out
 
 
 def load_algo_module(algo_cfg: DictConfig | dict) -> None:
@@ -279,6 +319,10 @@ def check_env_config(cfg: DictConfig) -> None:
     tl = cfg.env.get("time_limit")
     if tl is not None:
         _positive("env.time_limit", tl)
+    if "model_noise" in cfg.env:  # the spec alone (the checks that need the model: as the env is built)
+        from envs.model_noise import resolve_model_noise
+
+        resolve_model_noise(OmegaConf.to_container(cfg.env.model_noise, resolve=True))
 
 
 def trainer_class(name: str) -> type[Trainer]:
@@ -327,6 +371,14 @@ def fingerprint(cfg: DictConfig) -> dict[str, Any]:
     for k in ("resume", "progress", "keep_checkpoints"):
         c.pop(k, None)
     c.get("env", {}).pop("num_threads", None)  # results do not depend on the thread count
+    from benchmark.schemas import model_noise_is_none
+
+    # the keys added by model noise (issue 15), left at their defaults, are not in the fingerprint:
+    # so the runs checkpointed before them resume (and their fingerprints stay the same)
+    if "model_noise" in c.get("env", {}) and model_noise_is_none(c["env"]["model_noise"]):
+        c["env"].pop("model_noise")
+    if c.get("robustness", 0) is None:
+        c.pop("robustness")
     if c.get("algo", {}).get("module", "") is None:
         c["algo"].pop("module")  # the schema's empty plug-in slot
     return c
@@ -423,7 +475,10 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                   init=dataclasses.asdict(tc.init), out_of_bounds=tc.out_of_bounds, noise=noise,
                   env=OmegaConf.to_container(cfg.env, resolve=True))
     ckpt = preflight(run_dir, tc, fp)
-    with as_config_error(ValueError):  # env.physics, env.model.*, env.task.* are checked as the env is built
+    if tc.robustness is not None and not hasattr(trainer_cls, "robustness"):
+        raise TrainConfigError(f"robustness is set, but algo={name}'s trainer has no robustness evaluation "
+                               f"(episodic learners only); leave robustness unset (null)")
+    with as_config_error(ValueError):  # env.physics, env.model.*, env.task.*, env.model_noise: as the env is built
         trainer = trainer_cls(run)
     logger.info("%s seed %d: %d updates into %s%s", name, tc.seed, tc.updates, run_dir,
                 f" (resumed after update {ckpt[0]})" if ckpt else "")
@@ -481,9 +536,20 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                     os._exit(75)  # a simulated kill, right after this update's checkpoint
             bar.close()
             summary = _summary(run, tc, trainer, state)
+            robust = None
+            if tc.robustness is not None:
+                logger.info("robustness: the final mean policy on the nominal and %d shifted models, %d rollouts each",
+                            len(tc.robustness.parameters) * len(tc.robustness.shifts), tc.robustness.rollouts)
+                robust = trainer.robustness(tc.robustness)
         finally:
             trainer.close()
         log.write_summary(summary)
+        if robust is not None:
+            from benchmark.runlog import to_jsonable
+
+            log.write_json("robustness.json", to_jsonable(robust))
+            logger.info("robustness: nominal %.2f s, worst kept %.2f (%s)", robust["nominal_mean_duration"],
+                        robust["worst_kept"], run_dir / "robustness.json")
         log.write_json("timing.json", {"wall_seconds_updates": state["wall_seconds"],
                                        "wall_seconds_this_process": time.time() - t_start,
                                        "resumed_from_update": log.resumed_from,

@@ -27,6 +27,16 @@ from benchmark.seeds import eval_seed, rollout_seed
 
 
 
+def model_records(out, n: int) -> list[dict[str, Any]] | None:
+    """Each rollout's drawn model from an episodic step's output (its ("model", name) keys, present
+    with env.model_noise only), as JSON-ready dicts for rollouts.jsonl; None without them."""
+    if "model" not in out.keys():
+        return None
+    model = out["model"]
+    cols = {k: model[k].reshape(n, -1).tolist() for k in model.keys()}
+    return [{k: (v[i] if len(v[i]) > 1 else v[i][0]) for k, v in cols.items()} for i in range(n)]
+
+
 def initial_distribution(init: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     """x0 = the named initial policy, sigma0 = per-parameter std (rad for angles, s for times)."""
     from envs.policies import named
@@ -90,10 +100,12 @@ class EpisodicTrainer(Trainer):
         durations = out["duration"].reshape(n).to(torch.float64)
         catches = out["catches"].reshape(n)
         seeds = out["seed"].reshape(n)
+        models = model_records(out, n)
         wall = time.time()
         log.rollouts([{"update": update, "index": i, "theta": executed[i].tolist(),
                        "duration": float(durations[i]), "catches": int(catches[i]),
                        "seed": int(seeds[i]), "clipped": bool(clipped[i]),
+                       **({} if models is None else {"model": models[i]}),
                        "wall_time": round(wall, 3)} for i in range(n)])
         self.learner.tell(asked, durations)
         self.clipped_samples += int(clipped.sum())
@@ -108,9 +120,38 @@ class EpisodicTrainer(Trainer):
                                       "learn_at_limit": f"{(d >= at_cap).mean():.0%}"})
 
     def evaluate(self, update: int) -> np.ndarray:
+        # the mean policy's evaluations run on the nominal model, also when the learning rollouts
+        # draw their models (env.model_noise): they measure the policy on the model it is for
+        nominal = {"nominal_model": True} if getattr(self.env, "randomised", False) else {}
         res = self.env.evaluate(self._project(self.learner.mean), self.run.eval_rollouts,
-                                seed=eval_seed(self.run.seed, update))
+                                seed=eval_seed(self.run.seed, update), **nominal)
         return np.asarray(res["duration"], dtype=np.float64).reshape(-1)
+
+    def robustness(self, rc) -> dict[str, Any]:
+        """The final mean policy on the nominal model and on benchmark.robustness's shifted
+        models (train's `robustness`, a benchmark.train.RobustnessEvalConfig), with the env's
+        set-up noise and no model noise; seeds benchmark.seeds.robustness_seed."""
+        import dataclasses
+
+        from benchmark.robustness import shifted_evaluation
+        from benchmark.seeds import robustness_seed
+
+        sim = getattr(self.env, "sim", None)
+        if sim is None:
+            raise TrainConfigError("robustness needs the simulated env (env=sim): the shifted models are simulations")
+        task_cfg = sim.task_cfg
+        duration = float(rc.duration if rc.duration is not None else task_cfg.time_limit)
+        task_cfg = dataclasses.replace(task_cfg, time_limit=duration)
+        theta = self._project(self.learner.mean).detach().cpu().numpy()
+        seeds = [robustness_seed(self.run.seed, j) for j in range(rc.rollouts)]
+        ev = shifted_evaluation(theta, sim.model_cfg, task_cfg, rc.parameters, rc.shifts, seeds,
+                                num_threads=sim.num_threads)
+        return {"what": "the final mean policy on the nominal model and on one-parameter shifted models "
+                        "(benchmark.train robustness; benchmark.robustness.shifted)",
+                "algo": self.run.algo, "seed": self.run.seed, "theta": theta.tolist(),
+                "physics": getattr(self.env, "physics", None), "trained_model_noise": dataclasses.asdict(sim.model_noise),
+                "noise": self.run.noise, "rollouts": rc.rollouts, "duration": duration, "seeds": seeds,
+                "parameters": list(rc.parameters), **ev}
 
     def state_dict(self) -> dict[str, Any]:
         return {"learner": self.learner.state_dict(), "clipped_samples": self.clipped_samples}

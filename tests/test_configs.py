@@ -57,6 +57,13 @@ def expected(path: str) -> dict:
         tc = defaults_of(train.TrainConfig)
         return {"rollouts_per_update": EpisodicTrainer.defaults["rollouts_per_update"], "updates": tc["updates"],
                 "eval_rollouts": tc["eval_rollouts"], "env": {"time_limit": defaults_of(schemas.SimEnvConfig)["time_limit"]}}
+    if path == "experiment/robust.yaml":  # the thesis protocol under model noise, with the end-of-run robustness
+        tc = defaults_of(train.TrainConfig)
+        rc = defaults_of(train.RobustnessEvalConfig)
+        return {"rollouts_per_update": EpisodicTrainer.defaults["rollouts_per_update"], "updates": tc["updates"],
+                "eval_rollouts": tc["eval_rollouts"],
+                "env": {"time_limit": defaults_of(schemas.SimEnvConfig)["time_limit"], "model_noise": {"preset": "small"}},
+                "robustness": rc}
     raise AssertionError(f"configs/{path} has no dataclass in this test: add it (or to OTHERS, saying why)")
 
 
@@ -67,9 +74,12 @@ ALL = sorted(str(p.relative_to(CONFIGS)) for p in CONFIGS.rglob("*.yaml"))
 def test_every_yaml_equals_its_dataclass_defaults(path):
     exp = expected(path)
     # the sparse model/task field schemas (every envs.config field, None) live in the schema only
-    for key in ("model", "task"):
+    for key in ("model", "task", "model_noise"):
         if isinstance(exp.get(key), dict) and key not in values(path):
-            assert not _leaves(exp.pop(key)), f"{path}: {key} has set fields in its schema"
+            sub = exp.pop(key)
+            if key == "model_noise":  # envs.model_noise's spec: preset none, every field unset
+                assert sub.pop("preset") == "none", f"{path}: model_noise's preset is not none"
+            assert not _leaves(sub), f"{path}: {key} has set fields in its schema"
     assert values(path) == exp
 
 

@@ -10,3 +10,7 @@ num_threads: null         # C threads per batch (null: every CPU this process ma
 physics: v1               # the physics version: v1 (converged, calibrated) | v0 (the first model)
 # env.model.<field> / env.task.<field>: any envs.config ModelConfig / TaskConfig field on top of
 # the version, e.g. env.model.ball.mass=0.057 (the schema lists them all; unset fields keep the version's)
+# env.model_noise: per-rollout model draws (envs/model_noise.py; README "Model uncertainty"): the
+# preset none (default: the nominal model, bit for bit) | small | large, e.g. env.model_noise=small
+# (short for env.model_noise.preset=small), and per field env.model_noise.ball_mass.std=0.03 or
+# env.model_noise.latency_ms.high=2 (a YAML file writes model_noise: {preset: small})
