@@ -25,6 +25,15 @@ rollouts per second (what a learner waits for); `ratio_vs_raw_full_length` is a_
 simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds per second;
 `ratio_vs_raw_counted` is a/b_counted (the cost of early stopping and of the env's Python work)
 and `stepwise_bound` is b_counted/c.
+
+  (model noise)  with model_noise=<preset> (envs.model_noise): the same batch on models drawn
+                 per rollout, timed in the same interleaved repeats as (a) and (a_full) on the
+                 nominal model: `model_noise.full_length_ratio` = a_full(drawn) / a_full(nominal)
+                 wall seconds (the same simulated seconds: the cost of drawing and running one
+                 model per rollout), `wall_ratio` = a(drawn) / a(nominal) (early stop: the drawn
+                 models drop at other times, so this also counts the changed durations) and
+                 `per_sim_second_ratio` (a's wall seconds per simulated second, drawn / nominal).
+    python -m benchmark.speed model_noise=small threads=[1,2] stepwise_rollouts=0 out=results/speed_model_noise.json
 """
 
 from __future__ import annotations
@@ -70,7 +79,7 @@ class EpisodicCase:
 
     KEYS = ("env", "env_full_length", "raw", "raw_counted")
 
-    def __init__(self, thetas, seeds, duration, noise, threads, model_cfg=None, task_cfg=None):
+    def __init__(self, thetas, seeds, duration, noise, threads, model_cfg=None, task_cfg=None, model_noise=None):
         n = self.n = len(thetas)
         self.threads, self.duration = threads, duration
         self.env = env = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration, num_threads=threads,
@@ -115,7 +124,31 @@ class EpisodicCase:
             list(pool.map(run_counted_on, range(threads)))
 
         self.fns = dict(zip(self.KEYS, (run_env, run_full, run_raw, run_counted)))
-        self.times = {k: [] for k in self.KEYS}
+        self.env_mn = None
+        if model_noise is not None:  # the same batch on drawn models (envs.model_noise)
+            self.env_mn = env_mn = JugglingEpisodicEnv(population=n, noise=noise, time_limit=duration,
+                                                       num_threads=threads, model_cfg=model_cfg, task_cfg=task_cfg,
+                                                       model_noise=model_noise)
+
+            def run_env_mn():
+                env_mn.set_seed(int(seeds[0]))
+                return env_mn.step(action.clone())
+
+            def run_full_mn():
+                return env_mn.sim.rollout(thetas, seeds=list(seeds), early_stop=False)
+
+            out_mn = run_env_mn()  # warm-up (builds the per-rollout model copies)
+            self.durations_mn = out_mn["next", "reward"].squeeze(-1).numpy()
+            # interleaved with the nominal kinds: nominal a, drawn a, nominal a_full, drawn a_full, ...
+            fns = {}
+            for k, fn in self.fns.items():
+                fns[k] = fn
+                if k == "env":
+                    fns["env_model_noise"] = run_env_mn
+                if k == "env_full_length":
+                    fns["env_full_length_model_noise"] = run_full_mn
+            self.fns = fns
+        self.times = {k: [] for k in self.fns}
 
     def measure(self) -> None:
         for k, fn in self.fns.items():
@@ -128,6 +161,8 @@ class EpisodicCase:
             r.close()
         self._pool.shutdown()
         self.env.close()
+        if self.env_mn is not None:
+            self.env_mn.close()
 
     def result(self) -> dict:
         n, t = self.n, {k: min(v) for k, v in self.times.items()}
@@ -139,6 +174,24 @@ class EpisodicCase:
                       "all_seconds": self.times[k]}
         out.update(ratio_vs_raw=t["raw"] / t["env"], ratio_vs_raw_counted=t["raw_counted"] / t["env"],
                    ratio_vs_raw_full_length=t["raw"] / t["env_full_length"], durations=self.durations.tolist())
+        if self.env_mn is not None:
+            sim_mn = float(self.durations_mn.sum())
+            out["model_noise"] = {
+                "env": {"seconds": t["env_model_noise"], "rollouts_per_s": n / t["env_model_noise"],
+                        "sim_s_per_s": sim_mn / t["env_model_noise"], "all_seconds": self.times["env_model_noise"]},
+                "env_full_length": {"seconds": t["env_full_length_model_noise"],
+                                    "rollouts_per_s": n / t["env_full_length_model_noise"],
+                                    "sim_s_per_s": n * self.duration / t["env_full_length_model_noise"],
+                                    "all_seconds": self.times["env_full_length_model_noise"]},
+                "full_length_ratio": t["env_full_length_model_noise"] / t["env_full_length"],
+                "wall_ratio": t["env_model_noise"] / t["env"],
+                "per_sim_second_ratio": (t["env_model_noise"] / sim_mn) / (t["env"] / sim_env),
+                # per repeat (the same moment of the machine's load): drawn / nominal
+                "full_length_ratio_per_repeat": [a / b for a, b in zip(self.times["env_full_length_model_noise"],
+                                                                       self.times["env_full_length"])],
+                "wall_ratio_per_repeat": [a / b for a, b in zip(self.times["env_model_noise"], self.times["env"])],
+                "mean_duration": float(self.durations_mn.mean()), "durations": self.durations_mn.tolist(),
+            }
         return out
 
 
@@ -212,14 +265,27 @@ def configs(cfg: DictConfig) -> tuple[ModelConfig, "TaskConfig", str]:
     return model_cfg, task_cfg, physics_version(model_cfg, task_cfg, base=cfg.physics)
 
 
+def model_noise_choice(cfg: DictConfig, model_cfg):
+    """The model_noise option as an envs.model_noise.ModelNoiseConfig, or None for none."""
+    from envs.model_noise import check_against_model, resolve_model_noise
+
+    with as_config_error():
+        mn = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
+        check_against_model(mn, model_cfg)
+    return None if mn.is_none else mn
+
+
 def run_once(cfg: DictConfig) -> dict:
     noise, noise_name = noise_choice(cfg)
     model_cfg, task_cfg, version = configs(cfg)
+    model_noise = model_noise_choice(cfg, model_cfg)
     thetas = batch(cfg.population, cfg.perturbation, cfg.seed, cfg.physics)
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
     result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "physics": version, "episodic": {}}
-    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg, task_cfg)
+    if model_noise is not None:
+        result["model_noise"] = dataclasses.asdict(model_noise)
+    cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg, task_cfg, model_noise)
              for t in cfg.threads}
     passes = []
     # every measurement once per repeat, interleaved across thread counts and kinds, so that a
@@ -258,6 +324,7 @@ def run_once(cfg: DictConfig) -> dict:
 
 
 RATIOS = ("ratio_vs_raw", "ratio_vs_raw_full_length", "ratio_vs_raw_counted", "ratio_vs_stepwise", "stepwise_bound")
+MODEL_NOISE_RATIOS = ("full_length_ratio", "wall_ratio", "per_sim_second_ratio")
 SPEEDUPS = ("thread_speedup_2_vs_1", "thread_speedup_2_vs_1_full_length", "raw_thread_speedup_2_vs_1",
             "raw_counted_thread_speedup_2_vs_1", "raw_juggling_thread_speedup_2_vs_1")
 
@@ -274,6 +341,8 @@ def run(cfg: DictConfig) -> dict:
         row = {k: r[k] for k in SPEEDUPS if k in r}
         for t, e in r["episodic"].items():
             row.update({f"{t}/{k}": e[k] for k in RATIOS if k in e})
+            if "model_noise" in e:
+                row.update({f"{t}/model_noise_{k}": e["model_noise"][k] for k in MODEL_NOISE_RATIOS})
         row["dmcontrol_sim_s_per_s"] = r["dmcontrol_stepwise"]["sim_s_per_s"] if r["dmcontrol_stepwise"] else None
         per_run.append(row)
     result["runs"] = per_run
@@ -302,6 +371,12 @@ def print_table(result: dict) -> None:
         if "ratio_vs_stepwise" in r:
             line += f", a/c {r['ratio_vs_stepwise']:.1f} (sim s/s; b_counted/c {r['stepwise_bound']:.1f})"
         print(line)
+    for t, r in result["episodic"].items():
+        m = r.get("model_noise")
+        if m:
+            print(f"model noise, {t} thread(s): no early stop {m['full_length_ratio']:.3f} x nominal wall time "
+                  f"(per repeat {min(m['full_length_ratio_per_repeat']):.3f}-{max(m['full_length_ratio_per_repeat']):.3f}); "
+                  f"early stop {m['wall_ratio']:.3f} x, per simulated second {m['per_sim_second_ratio']:.3f} x")
     s = result.get("dmcontrol_stepwise")
     if s:
         print(f"{'(c) DMControlWrapper':26s}{'1':>8s}{s['seconds']:9.3f}{s['rollouts_per_s']:12.2f}{s['sim_s_per_s']:10.1f}")
