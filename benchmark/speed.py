@@ -346,6 +346,9 @@ def run(cfg: DictConfig) -> dict:
         row["dmcontrol_sim_s_per_s"] = r["dmcontrol_stepwise"]["sim_s_per_s"] if r["dmcontrol_stepwise"] else None
         per_run.append(row)
     result["runs"] = per_run
+    import os
+
+    result["load_average_at_end"] = list(os.getloadavg())  # machine() has the one at the start
     result["runs_summary"] = {k: {"min": min(x[k] for x in per_run), "median": float(np.median([x[k] for x in per_run])),
                                   "max": max(x[k] for x in per_run)}
                               for k in per_run[0] if per_run[0][k] is not None}
