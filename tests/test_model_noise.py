@@ -1,0 +1,345 @@
+"""Model uncertainty (issue 15): envs.model_noise's per-rollout model draws, through the simulator,
+the episodic env, training (rollouts.jsonl, +experiment=robust) and the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mujoco import rollout as mj_rollout
+from tensordict import TensorDict
+
+from envs import JugglingEpisodicEnv
+from envs.config import physics_configs, task_config
+from envs.model_noise import (FACTOR_RANGE, FIELDS, LATENCY_RANGE_MS, MODEL_NOISE_PRESETS, TRUNCATE,
+                              ModelNoiseConfig, ModelNoiseError, check_model_noise, draw, resolve_model_noise)
+from envs.physics_loop import control_times
+from envs.policies import named
+from envs.policy import control_sequence
+from envs.simulate import Simulator
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = REPO / "tests" / "data" / "train_reference"
+
+
+def configs(physics="v1", time_limit=1.5):
+    mc, tc = physics_configs(physics)
+    return mc, dataclasses.replace(tc, noise=task_config(noise="default").noise, time_limit=time_limit)
+
+
+def batch(n_each=4, physics="v1"):
+    return np.stack([named("expert_init", physics).numpy()] * n_each + [named("hand_tuned", physics).numpy()] * n_each)
+
+
+def run(model_noise, seeds, threads=1, thetas=None, physics="v1", time_limit=1.5, **kw):
+    mc, tc = configs(physics, time_limit)
+    sim = Simulator(mc, tc, num_threads=threads, model_noise=model_noise)
+    try:
+        return sim.rollout(batch(physics=physics) if thetas is None else thetas, seeds=seeds, **kw)
+    finally:
+        sim.close()
+
+
+def same_bits(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+# --- none is the nominal model, bit for bit ---------------------------------------------------
+
+
+def test_model_noise_none_is_the_nominal_model_bit_for_bit():
+    seeds = list(range(40, 48))
+    ref = run(None, seeds, threads=2, record=True)
+    assert ref.model is None and ref.draws is None
+    for spec in ("none", {"preset": "none"}, {"preset": "none", "kp": {"std": 0.0}, "latency_ms": {"low": 0, "high": 0}},
+                 MODEL_NOISE_PRESETS["none"]):
+        res = run(spec, seeds, threads=2, record=True)
+        assert res.model is None
+        for k in ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "steps", "state", "sensordata"):
+            assert same_bits(getattr(res, k), getattr(ref, k)), (spec, k)
+
+
+def test_the_nominal_outcomes_are_those_before_model_noise():
+    """Pinned on main before issue 15 (d9003f6): v1, set-up noise default, 3 s, seeds 40..47."""
+    mc, tc = configs("v1", 3.0)
+    sim = Simulator(mc, tc, num_threads=2, model_noise="none")
+    try:
+        r = sim.rollout(batch(), seeds=list(range(40, 48)))
+    finally:
+        sim.close()
+    assert r.duration.tolist() == [2.321, 1.665, 1.6640000000000001, 1.682, 3.0, 3.0, 3.0, 3.0]
+    assert r.catches.tolist() == [2, 2, 2, 2, 6, 6, 6, 6]
+    assert r.peak_acc_g.tolist() == [6.9144638489861725, 6.723389679337213, 6.726771220923213, 6.749027263966168,
+                                     6.602756532927634, 6.68902053986262, 6.4828821205505305, 6.693962484044965]
+
+
+def test_a_reference_training_run_with_model_noise_none_is_the_committed_one(tmp_path):
+    """tests/data/train_reference/cmaes, with env.model_noise=none spelled out: the same rollouts."""
+    from hydra import compose, initialize_config_dir
+
+    from benchmark import train
+
+    args = ["algo=cmaes", "seed=1", "rollouts_per_update=6", "updates=2", "eval_rollouts=2", "env.time_limit=2.0",
+            "env.num_threads=1", "env.physics=v0", "progress=false", "env.model_noise.preset=none"]
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=args)
+    train.run_training(cfg, tmp_path)
+
+    def rollouts(p):
+        return [{k: v for k, v in json.loads(x).items() if k != "wall_time"} for x in p.read_text().splitlines()]
+
+    assert rollouts(tmp_path / "rollouts.jsonl") == rollouts(REFERENCE / "cmaes" / "rollouts.jsonl")
+    # the fingerprint of a run at model_noise none has no model_noise (checkpoints from before resume)
+    assert "model_noise" not in train.fingerprint(cfg)["env"] and "robustness" not in train.fingerprint(cfg)
+
+
+# --- a rollout's model is a function of its seed --------------------------------------------------
+
+
+def test_the_same_seed_gives_the_same_model_and_rollout_with_1_and_2_threads():
+    seeds = list(range(100, 108))
+    one, two = run("small", seeds, threads=1), run("small", seeds, threads=2)
+    for k in one.model:
+        assert same_bits(one.model[k], two.model[k]), k
+    for k in ("duration", "catches", "peak_acc_g", "torque_limit_fraction", "steps"):
+        assert same_bits(getattr(one, k), getattr(two, k)), k
+    # and whatever the batch: rollout seed 103 alone, first in a batch of one, runs the same model
+    th = batch()[3:4]
+    alone = run("small", [103], threads=2, thetas=th)
+    assert alone.draws[0] == one.draws[3]
+    assert same_bits(alone.duration, one.duration[3:4]) and same_bits(alone.peak_acc_g, one.peak_acc_g[3:4])
+
+
+def test_the_model_draw_does_not_change_the_set_up_draws():
+    mc, tc = configs()
+    nominal = Simulator(mc, tc, num_threads=1)
+    noisy = Simulator(mc, tc, num_threads=1, model_noise={"preset": "none", "kp": {"std": 0.05}})
+    try:
+        for s in (0, 7, 12345):
+            assert same_bits(nominal.initial_state(s), noisy._drawn_initial_state(s, noisy.draw_model(s)))
+    finally:
+        nominal.close()
+        noisy.close()
+
+
+def test_different_seeds_draw_different_models_within_their_supports():
+    mc, tc = configs()
+    cfg = resolve_model_noise("large")
+    draws = [draw(cfg, s, mc, tc) for s in range(200)]
+    assert len({d.ball_mass for d in draws}) == 200 and len({d.kp for d in draws}) == 200
+    assert {d.latency_ms for d in draws} == {0.0, 1.0, 2.0}
+    for d in draws:
+        assert 0.05 <= d.ball_mass <= 0.05 * 1.34
+        assert all(abs(k / k0 - 1) <= TRUNCATE * cfg.kp.std + 1e-12 for k, k0 in zip(d.kp, mc.controller.kp))
+    assert draw(cfg, 5, mc, tc) == draw(cfg, 5, mc, tc)
+
+
+def test_latency_is_a_command_transport_delay_of_the_reference():
+    """A model with only a 2 ms latency runs exactly the nominal model on the reference schedule
+    shifted by 2 physics steps (the start set-point held before t = 0)."""
+    assert control_times(0, 5, 0.001, 2, delay_steps=1).tolist() == [0.0, 0.0, 0.0, 0.002, 0.002]
+    assert control_times(3, 3, 0.001, 2).tolist() == control_times(5, 3, 0.001, 2, delay_steps=2).tolist()
+    mc, tc = configs(time_limit=0.6)
+    tc = dataclasses.replace(tc, noise=task_config(noise="none").noise)
+    th = named("hand_tuned").numpy()
+    sim = Simulator(mc, tc, num_threads=1, model_noise={"latency_ms": {"low": 2, "high": 2}})
+    try:
+        res = sim.rollout(th[None], seeds=[3], record=True, early_stop=False)
+        assert res.model["latency_ms"].tolist() == [[2.0]]
+        n = res.state.shape[1]
+        ctrl, _ = control_sequence(th, n + 2, sim.dt, sim.policy_cfg, warn=False, substeps=sim.substeps)
+        shifted = np.concatenate([ctrl[:1], ctrl[:1], ctrl[:n - 2]])[None]
+        st, _ = mj_rollout.rollout(sim.model, mujoco.MjData(sim.model), sim.initial_state(None)[None], shifted)
+        # the drawn model is a copy of the nominal one with its arrays reset (mj_setConst run again)
+        assert np.array_equal(res.state[0], st[0])
+    finally:
+        sim.close()
+
+
+def test_a_drawn_model_sets_the_parameters_it_records():
+    mc, tc = configs()
+    sim = Simulator(mc, tc, num_threads=1, model_noise="large")
+    try:
+        d = sim.draw_model(11)
+        m = sim._model_pool.apply(0, d)
+        ball = m.geom("ball1").id
+        assert m.actuator_gainprm[:4, 0].tolist() == list(d.kp) and m.actuator_biasprm[4:8, 2].tolist() == [-k for k in d.kd]
+        assert m.geom_size[ball, 0] == d.ball_radius == m.geom_rbound[ball]
+        assert m.body_mass[m.body("ball2").id] == d.ball_mass
+        assert m.geom_solref[ball, 0] == d.contact_timeconst
+        assert m.geom_friction[m.geom("funnel_panel3").id, 0] == d.funnel_friction
+        assert m.geom_friction[ball, 2] == d.rolling_friction
+        # reused for another draw: every randomised array starts from the nominal model again
+        sim._model_pool.apply(0, sim.draw_model(12))
+        again = sim._model_pool.apply(0, d)
+        fresh = type(sim._model_pool)(sim.model).apply(0, d)
+        for name in ("actuator_gainprm", "actuator_biasprm", "geom_friction", "geom_size", "geom_solref", "body_mass",
+                     "body_inertia", "body_subtreemass", "body_invweight0", "dof_invweight0"):
+            assert same_bits(getattr(again, name), getattr(fresh, name)), name
+        assert sim.model.geom_size[ball, 0] == mc.ball.radius  # the nominal model is never touched
+    finally:
+        sim.close()
+
+
+# --- the draws are recorded --------------------------------------------------------------------
+
+
+def test_the_env_outputs_each_rollouts_model():
+    env = JugglingEpisodicEnv(population=3, time_limit=0.5, model_noise="small", num_threads=1, seed=20)
+    try:
+        out = env.step(TensorDict({"action": named("hand_tuned").expand(3, -1).clone()}, batch_size=[3]))["next"]
+        assert out["model", "kp"].shape == (3, 4) and out["model", "ball_mass"].shape == (3, 1)
+        mc, tc = env.model_cfg, env.task_cfg
+        for i in range(3):
+            d = draw(env.model_noise, 20 + i, mc, tc)
+            assert out["model", "ball_mass"][i, 0].item() == d.ball_mass
+            assert out["model", "kd"][i].tolist() == list(d.kd)
+        assert len(set(out["model", "release_height"].reshape(-1).tolist())) == 3
+        ev = env.evaluate(named("hand_tuned"), 2, seed=5)
+        assert ev["model"]["latency_ms"].shape == (2, 1)
+        assert "model" not in env.evaluate(named("hand_tuned"), 2, seed=5, nominal_model=True)
+    finally:
+        env.close()
+    nominal = JugglingEpisodicEnv(population=2, time_limit=0.5, num_threads=1)
+    try:
+        assert "model" not in nominal.reset().keys() and "model" not in nominal.observation_spec.keys()
+    finally:
+        nominal.close()
+
+
+def test_a_robust_run_logs_the_draws_evaluates_nominal_and_on_shifted_models(tmp_path, monkeypatch):
+    from hydra import compose, initialize_config_dir
+
+    from benchmark import train
+
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[
+            "+experiment=robust", "algo=cmaes", "updates=1", "rollouts_per_update=3", "env.time_limit=1",
+            "eval_rollouts=2", "env.num_threads=1", "progress=false", "robustness.rollouts=2",
+            "robustness.parameters=[ball.mass,controller.kp]"])
+    assert cfg.env.model_noise.preset == "small" and cfg.robustness.shifts == [-0.05, 0.05]
+    calls = []
+    real = JugglingEpisodicEnv.evaluate
+
+    def spy(self, *a, **kw):
+        calls.append(kw.get("nominal_model"))
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(JugglingEpisodicEnv, "evaluate", spy)
+    summary = train.run_training(cfg, tmp_path)
+    assert calls == [True, True]  # the mean-policy evaluations after updates 0 and 1: on the nominal model
+    assert summary["evaluated_updates"] == [0, 1] and len(summary["mean_policy_duration_per_update"]) == 2
+    recs = [json.loads(x) for x in (tmp_path / "rollouts.jsonl").read_text().splitlines()]
+    assert len(recs) == 3 and all(set(r["model"]) == set(FIELDS) for r in recs)
+    assert len({r["model"]["ball_mass"] for r in recs}) == 3 and len(recs[0]["model"]["kp"]) == 4
+    mc, tc = physics_configs("v1")
+    d = draw(resolve_model_noise("small"), recs[1]["seed"], mc, tc)
+    assert recs[1]["model"] == json.loads(json.dumps(d.record()))
+    rob = json.loads((tmp_path / "robustness.json").read_text())
+    assert set(rob["shifts"]) == {"ball.mass", "controller.kp"}
+    assert [r["shift"] for r in rob["shifts"]["ball.mass"]] == [-0.05, 0.05]
+    assert rob["rollouts"] == 2 and rob["nominal_mean_duration"] > 0 and "worst_kept" in rob
+    assert rob["trained_model_noise"]["kp"]["std"] == 0.02
+
+
+# --- refused before any simulation ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("spec, field", [
+    ({"ball_mass": {"std": -0.01}}, "model_noise.ball_mass.std"),
+    ({"ball_mass": {"std": 0.6}}, "model_noise.ball_mass.std"),  # 1 - 2 std < 0: a negative mass
+    ({"ball_radius": {"low": 0.0, "high": 1.1}}, "model_noise.ball_radius.low"),
+    ({"funnel_friction": {"low": 1.2, "high": 1.1}}, "model_noise.funnel_friction"),
+    ({"contact_timeconst": {"std": float("nan")}}, "model_noise.contact_timeconst.std"),
+    ({"latency_ms": {"low": 0, "high": 3}}, "model_noise.latency_ms.high"),
+    ({"latency_ms": {"low": -1, "high": 1}}, "model_noise.latency_ms.low"),
+    ({"latency_ms": {"std": 1}}, "model_noise.latency_ms"),
+    ({"kp": {"std": 0.1, "low": 0.9}}, "model_noise.kp"),
+    ({"ball_mas": {"std": 0.1}}, "model_noise.ball_mas"),
+    ({"preset": "medium"}, "model_noise.preset"),
+])
+def test_out_of_range_specs_are_refused_naming_the_field(spec, field, monkeypatch):
+    def no_simulation(*a, **kw):
+        raise AssertionError("simulated")
+
+    monkeypatch.setattr(Simulator, "rollout", no_simulation)
+    with pytest.raises(ModelNoiseError, match=field.replace(".", r"\.")):
+        resolve_model_noise(spec)
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        JugglingEpisodicEnv(population=2, model_noise=spec)
+
+
+def test_specs_the_model_cannot_represent_are_refused():
+    mc0, _ = physics_configs("v0")  # 2 ms steps and 4 ms contacts, at MuJoCo's limit of 2 steps
+    with pytest.raises(ValueError, match=r"model_noise\.contact_timeconst"):
+        Simulator(mc0, model_noise="small")
+    with pytest.raises(ValueError, match=r"model_noise\.latency_ms\.high = 1 ms is not a multiple"):
+        Simulator(mc0, model_noise={"latency_ms": {"low": 0, "high": 1}})
+
+
+def test_the_command_line_refuses_a_bad_spec_in_one_line(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "benchmark.train", "env.model_noise.ball_mass.std=-1",
+                           "updates=1", f"hydra.run.dir={run_dir}"], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: model_noise.ball_mass.std = -1.0 is out of range"), lines
+    assert not run_dir.exists()
+    # the preset shorthand and a typo in a field (the schema)
+    proc = subprocess.run([sys.executable, "-m", "benchmark.evaluate", "model_noise=small", "model_noise.ball_mas.std=1",
+                           f"hydra.run.dir={tmp_path / 'ev'}"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "ball_mas" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_preset_shorthand():
+    from benchmark.cli import preset_shorthand
+
+    assert preset_shorthand(["env.model_noise=small", "model_noise=none,large", "env.model_noise.kp.std=0.1", "a=b"]) == [
+        "env.model_noise.preset=small", "model_noise.preset=none,large", "env.model_noise.kp.std=0.1", "a=b"]
+
+
+# --- the spec parser, fuzzed -----------------------------------------------------------------------
+
+_num = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), st.integers(-5, 5), st.none(),
+                 st.booleans(), st.text(max_size=3))
+_dist = st.one_of(st.none(), st.text(max_size=3), st.dictionaries(
+    st.sampled_from(["std", "low", "high", "kind", "sd"]), st.one_of(_num, st.sampled_from(["normal", "uniform", "x"])),
+    max_size=4))
+_spec = st.one_of(st.sampled_from(["none", "small", "large", "huge"]), st.none(),
+                  st.dictionaries(st.sampled_from(list(FIELDS) + ["preset", "mass"]),
+                                  st.one_of(_dist, st.sampled_from(["none", "small", "large"])), max_size=5))
+
+
+@settings(max_examples=30, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
+@given(_spec)
+def test_fuzzed_specs_are_refused_with_a_named_field_or_draw_within_range(spec):
+    try:
+        cfg = resolve_model_noise(spec)
+    except ModelNoiseError as exc:
+        assert str(exc).startswith(("model_noise", "unknown key")) and "\n" not in str(exc)
+        return
+    assert isinstance(cfg, ModelNoiseConfig) and check_model_noise(cfg) is cfg
+    for name in FIELDS:
+        lo, hi = getattr(cfg, name).support
+        rng = LATENCY_RANGE_MS if name == "latency_ms" else FACTOR_RANGE
+        assert rng[0] <= lo <= hi <= rng[1], (name, lo, hi)
+    mc, tc = physics_configs("v1")
+    d = draw(cfg, 3, mc, tc)
+    assert 0.025 <= d.ball_mass <= 0.1 and d.latency_ms in (0.0, 1.0, 2.0)
+
+
+def test_every_preset_is_valid_and_none_is_nominal():
+    assert MODEL_NOISE_PRESETS["none"].is_none
+    for name, cfg in MODEL_NOISE_PRESETS.items():
+        assert check_model_noise(cfg) is cfg, name
+    assert not MODEL_NOISE_PRESETS["small"].is_none and not MODEL_NOISE_PRESETS["large"].is_none
