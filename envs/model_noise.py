@@ -45,6 +45,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any
@@ -173,6 +174,8 @@ def _dist(name: str, base: Dist, spec: Any) -> Dist:
         return base
     if isinstance(spec, Dist):
         return spec
+    if isinstance(spec, Mapping):
+        spec = dict(spec)
     if not isinstance(spec, dict):
         raise ModelNoiseError(f"model_noise.{name} must be a mapping with std (normal) or low and high "
                               f"(uniform), got {spec!r}")
@@ -244,6 +247,8 @@ def resolve_model_noise(spec: Any) -> ModelNoiseConfig:
         return check_model_noise(spec)
     if isinstance(spec, str):
         spec = {"preset": spec}
+    if isinstance(spec, Mapping):  # e.g. an OmegaConf DictConfig
+        spec = dict(spec)
     if not isinstance(spec, dict):
         raise ModelNoiseError(f"model_noise must be a preset name {sorted(MODEL_NOISE_PRESETS)} or a mapping "
                               f"{{preset, <field>: {{std | low, high}}}}, got {spec!r}")

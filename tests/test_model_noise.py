@@ -295,10 +295,25 @@ def test_the_command_line_refuses_a_bad_spec_in_one_line(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: model_noise.ball_mass.std = -1.0 is out of range"), lines
     assert not run_dir.exists()
-    # the preset shorthand and a typo in a field (the schema)
-    proc = subprocess.run([sys.executable, "-m", "benchmark.evaluate", "model_noise=small", "model_noise.ball_mas.std=1",
-                           f"hydra.run.dir={tmp_path / 'ev'}"], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2 and "ball_mas" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_commands_take_the_preset_shorthand_and_refuse_a_typo_at_compose():
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+
+    import benchmark.train  # noqa: F401  (registers the train and learner schemas)
+    from benchmark.cli import preset_shorthand
+    from benchmark.robustness import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        for name in ("evaluate", "speed", "robustness"):
+            cfg = compose(name, overrides=preset_shorthand(["model_noise=small", "model_noise.ball_mass.std=0.03"]))
+            spec = resolve_model_noise(dict(cfg.model_noise))
+            assert spec.ball_mass.std == 0.03 and spec.kp == MODEL_NOISE_PRESETS["small"].kp
+            with pytest.raises(ConfigCompositionException, match="ball_mas"):
+                compose(name, overrides=["model_noise.ball_mas.std=1"])
+        cfg = compose("train", overrides=preset_shorthand(["env.model_noise=large"]))
+        assert resolve_model_noise(dict(cfg.env.model_noise)) == MODEL_NOISE_PRESETS["large"]
 
 
 def test_the_preset_shorthand():
