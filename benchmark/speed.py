@@ -137,6 +137,14 @@ class EpisodicCase:
             def run_full_mn():
                 return env_mn.sim.rollout(thetas, seeds=list(seeds), early_stop=False)
 
+            model_pool = env_mn.sim._model_pool
+
+            def build_models():  # what a batch adds: one draw and one model update per rollout
+                for i, sd in enumerate(seeds):
+                    model_pool.apply(i, env_mn.sim.draw_model(int(sd)))
+
+            self._build_models = build_models
+            self.build_times = []
             out_mn = run_env_mn()  # warm-up (builds the per-rollout model copies)
             self.durations_mn = out_mn["next", "reward"].squeeze(-1).numpy()
             # interleaved with the nominal kinds: nominal a, drawn a, nominal a_full, drawn a_full, ...
@@ -153,6 +161,8 @@ class EpisodicCase:
     def measure(self) -> None:
         for k, fn in self.fns.items():
             self.times[k].append(timed(fn)[0])
+        if self.env_mn is not None:
+            self.build_times.append(timed(self._build_models)[0])
 
     def close(self) -> None:
         if self._runner is not None:
@@ -191,6 +201,9 @@ class EpisodicCase:
                                                                        self.times["env_full_length"])],
                 "wall_ratio_per_repeat": [a / b for a, b in zip(self.times["env_model_noise"], self.times["env"])],
                 "mean_duration": float(self.durations_mn.mean()), "durations": self.durations_mn.tolist(),
+                # the per-batch work model noise adds (draws, array updates, mj_setConst), timed alone
+                "model_build_seconds": min(self.build_times), "model_build_us_per_rollout": 1e6 * min(self.build_times) / n,
+                "model_build_fraction_of_nominal_batch": min(self.build_times) / t["env"],
             }
         return out
 
@@ -379,7 +392,9 @@ def print_table(result: dict) -> None:
         if m:
             print(f"model noise, {t} thread(s): no early stop {m['full_length_ratio']:.3f} x nominal wall time "
                   f"(per repeat {min(m['full_length_ratio_per_repeat']):.3f}-{max(m['full_length_ratio_per_repeat']):.3f}); "
-                  f"early stop {m['wall_ratio']:.3f} x, per simulated second {m['per_sim_second_ratio']:.3f} x")
+                  f"early stop {m['wall_ratio']:.3f} x, per simulated second {m['per_sim_second_ratio']:.3f} x; "
+                  f"building the models {m['model_build_us_per_rollout']:.0f} us per rollout "
+                  f"({100 * m['model_build_fraction_of_nominal_batch']:.3f} % of the nominal batch)")
     s = result.get("dmcontrol_stepwise")
     if s:
         print(f"{'(c) DMControlWrapper':26s}{'1':>8s}{s['seconds']:9.3f}{s['rollouts_per_s']:12.2f}{s['sim_s_per_s']:10.1f}")
