@@ -40,14 +40,17 @@ SIM_TARGETS = ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv")
 _NOT_INIT = "PPO starts from mean action 0 around algo.reference (residual mode); its exploration is algo.init_std"
 
 
-def make_env(pcfg: PPOConfig, run: RunSpec, batch: int) -> JugglingStepEnv:
+def make_env(pcfg: PPOConfig, run: RunSpec, batch: int, nominal_model: bool = False) -> JugglingStepEnv:
+    """The step-based env of the run's env group; nominal_model: without env.model_noise (the
+    evaluations run on the nominal model, as the episodic learners' do)."""
     env = run.env
     num_threads = pcfg.num_threads if pcfg.num_threads is not None else env.get("num_threads")
     return JugglingStepEnv(batch, control_hz=pcfg.control_hz, mode=pcfg.mode, reference=pcfg.reference,
                            residual_scale=pcfg.residual_scale, noise=run.noise, time_limit=env.get("time_limit"),
                            reward_threshold=env.get("reward_threshold"), num_threads=num_threads,
                            seed=episode_seed(pcfg.seed, 0, 0), physics=env.get("physics"),
-                           model=env.get("model") or None, task=env.get("task") or None)
+                           model=env.get("model") or None, task=env.get("task") or None,
+                           model_noise=None if nominal_model else env.get("model_noise"))
 
 
 def evaluate_policy(agent: PPOAgent, env: JugglingStepEnv, episodes: int, seed: int) -> np.ndarray:
@@ -96,6 +99,8 @@ def _episode_records(batch, update: int, first_episode: int, exp0: float, period
     steps = np.rint(nxt["observation"][..., OBS_LAYOUT["time"].start].double().numpy() * max_steps).astype(np.int64)
     durations = nxt["duration"][..., 0].numpy()
     seeds = nxt["seed"][..., 0].numpy()
+    # env.model_noise: the episode's drawn model ("model" keys [B, T, width]; absent without it)
+    model = {k: nxt["model", k].numpy() for k in nxt["model"].keys()} if "model" in nxt.keys() else None
     b_idx, j_idx = np.nonzero(done)
     order = np.lexsort((b_idx, j_idx))
     n_envs = done.shape[0]
@@ -107,6 +112,8 @@ def _episode_records(batch, update: int, first_episode: int, exp0: float, period
         records.append({"update": update, "episode": first_episode + i, "index": i, "env": b,
                         "seed": int(seeds[b, j]), "duration": float(durations[b, j]), "steps": int(steps[b, j]),
                         "complete": complete, "terminated": bool(terminated[b, j]),
+                        **({} if model is None else {"model": {
+                            k: (v[b, j].tolist() if v.shape[-1] > 1 else float(v[b, j, 0])) for k, v in model.items()}}),
                         "experience_seconds": exp0 + (j + 1) * n_envs * period})
     return records
 
@@ -125,11 +132,6 @@ class PPOTrainer(Trainer):
         if target not in SIM_TARGETS:
             raise TrainConfigError(f"env._target_ = {target!r}: algo=ppo runs on the simulation only (env=sim, "
                                    f"_target_ one of {list(SIM_TARGETS)})")
-        from benchmark.schemas import model_noise_is_none
-
-        if not model_noise_is_none(run.env.get("model_noise")):
-            raise TrainConfigError("env.model_noise: algo=ppo's step-based env runs the nominal model only; "
-                                   "leave env.model_noise at none (the episodic learners draw models per rollout)")
         self.run = run
         self.pcfg = pcfg = PPOConfig(**run.algo_config)
         torch.manual_seed(pcfg.seed)
@@ -137,7 +139,7 @@ class PPOTrainer(Trainer):
         # intra-op threads competing with them made a PPO update 8x slower on this 2-core machine
         torch.set_num_threads(1)
         self.env = make_env(pcfg, run, pcfg.num_envs)
-        self.eval_env = make_env(pcfg, run, run.eval_rollouts)
+        self.eval_env = make_env(pcfg, run, run.eval_rollouts, nominal_model=True)
         self.agent = PPOAgent(self.env.observation_spec, self.env.action_spec_unbatched, pcfg)
         self.time_limit = float(self.env.task_cfg.time_limit)
         self.num_threads = self.env.core.num_threads

@@ -27,7 +27,11 @@ Observation ("observation", float32 [B, 23]; `OBS_LAYOUT` names the slices):
     8-13  ball 1 and ball 2 positions (m)     14-19  ball 1 and ball 2 linear velocities (m/s)
     20    t / time_limit                      21-22  sin, cos of 2 pi t / period (cyclic phase)
 Also "duration" (float64 [B, 1], juggling seconds so far) and "seed" (int64 [B, 1], the set-up
-noise seed of the episode). Episode k of the env's life (counting every reset of every sub-env,
+noise seed of the episode). With model noise (`model_noise`, envs.model_noise) each episode runs
+on the model drawn from its seed, as the episodic env's rollout with that seed does (the
+command latency delays the whole set-point, reference and residual or absolute target, by whole
+physics steps; before the episode's start the start set-point of the reference is held), and
+("model", <name>) (float64 [B, width]) carries the episode's draw. Episode k of the env's life (counting every reset of every sub-env,
 in batch order) gets seed `seed + k`, as rollout k of the episodic env does: so sub-env i of the
 first reset has seed `seed + i`, like rollout i of the episodic env's first step.
 
@@ -49,6 +53,7 @@ from torchrl.envs import EnvBase
 
 from envs.config import DEFAULT_PHYSICS, ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
 from envs.model import N_JOINTS
+from envs.model_noise import RECORD_WIDTHS, stack_records
 from envs.physics_loop import ChunkRunner, control_times, first_drop, noise_seed
 from envs.policy import PolicyConfig, to_viapoints, validate
 from envs.policy import reference as spline_reference
@@ -91,7 +96,7 @@ class StepCore:
                  reward_threshold: float | None = None, num_threads: int | None = None,
                  model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
                  policy_cfg: PolicyConfig | None = None, seed: int = 0, physics: str | None = None,
-                 model: dict | None = None, task: dict | None = None):
+                 model: dict | None = None, task: dict | None = None, model_noise=None):
         if not isinstance(batch, (int, np.integer)) or isinstance(batch, bool) or batch < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch!r}")
         if mode not in MODES:
@@ -102,7 +107,7 @@ class StepCore:
         model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         base = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         # the simulator gives the model, the initial states and the configs; stepping is ours
-        self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=1)
+        self.sim = Simulator(model_cfg, base, policy_cfg, num_threads=1, model_noise=model_noise)
         self.model = self.sim.model
         if self.sim.model_cfg.physics.warmstart:
             # the batch runs in C threads that share MjData, so no rollout's warm start can be carried
@@ -159,6 +164,15 @@ class StepCore:
         self._ctrl = np.empty((self.batch, self.nstep, 2 * N_JOINTS))
         self._out_state = np.empty((self.batch, self.nstep, nstate))
         self._out_sens = np.empty((self.batch, self.nstep, self.model.nsensordata))
+        # model noise: each sub-env's episode model (a pooled copy) and its command delay in physics
+        # steps, with the last `hist` set-points sent (the delay line)
+        self.randomised = self.sim.randomised
+        self.draws = [None] * self.batch
+        if self.randomised:
+            self.delay = np.zeros(self.batch, dtype=np.int64)
+            self.hist_len = max(1, int(round(2e-3 / self.dt)))  # the largest latency, 2 ms
+            self._start_setpoint = np.concatenate([self.ref_q[0], self.ref_qd[0]])
+            self._hist = np.tile(self._start_setpoint, (self.batch, self.hist_len, 1))
 
     # ------------------------------------------------------------------ api
     def close(self) -> None:
@@ -173,7 +187,14 @@ class StepCore:
         for i in rows:
             seed = self.next_seed
             self.next_seed += 1
-            self.states[i] = self.sim.initial_state(noise_seed(self.sim.task_cfg, seed))
+            if self.randomised:
+                d = self.draws[i] = self.sim.draw_model(seed)
+                self._models[i] = self.sim._model_pool.apply(i, d)
+                self.delay[i] = d.factors["latency_steps"]
+                self._hist[i] = self._start_setpoint
+                self.states[i] = self.sim._drawn_initial_state(noise_seed(self.sim.task_cfg, seed), d)
+            else:
+                self.states[i] = self.sim.initial_state(noise_seed(self.sim.task_cfg, seed))
             self.seeds[i] = seed
             self.k[i] = 0
             self.juggled[i] = 0
@@ -213,6 +234,12 @@ class StepCore:
         else:
             ctrl[:, :, :N_JOINTS] = (self.q_centre + self.q_half * a)[:, None, :]
             ctrl[:, :, N_JOINTS:] = 0.0
+        if self.randomised:  # the command transport delay: step k applies the set-point of step k - delay
+            full = np.concatenate([self._hist, ctrl], axis=1)  # [B, hist + n, 8]
+            h = self.hist_len
+            idx = (h - self.delay)[:, None] + np.arange(n)[None, :]
+            ctrl = np.take_along_axis(full, idx[:, :, None], axis=1)
+            self._hist = full[:, -h:].copy()
         self._runner.step_batch(self._models, self._datas, self.states, ctrl, self._out_state, self._out_sens)
         st = self._out_state
         first = first_drop(self.layout.ball_heights(st), self.threshold)
@@ -235,6 +262,10 @@ class StepCore:
         obs[:, 21] = np.sin(w)
         obs[:, 22] = np.cos(w)
         return obs
+
+    def model_records(self) -> dict[str, np.ndarray]:
+        """[B, width] per envs.model_noise record key: each sub-env's current episode's model."""
+        return stack_records(self.draws, self.sim.model_cfg, self.sim.task_cfg)
 
     def duration(self) -> np.ndarray:
         """Juggling seconds so far in each sub-env's episode (steps * dt, as the episodic env)."""
@@ -259,6 +290,7 @@ class JugglingStepEnv(EnvBase):
         model_cfg, task_cfg, policy_cfg: the full configs (instead of the version's).
         seed: the first episode seed; episode k of the env's life gets seed + k.
         action_dtype: torch.float32 (default) or torch.float64.
+        model_noise: per-episode model draws (envs.model_noise; default none: the nominal model).
 
     Keys: action float [B, 4]; observation float32 [B, 23], duration float64 [B, 1], seed int64
     [B, 1]; reward float32 [B, 1]; done, terminated, truncated bool [B, 1]. Partial resets via
@@ -271,7 +303,8 @@ class JugglingStepEnv(EnvBase):
                  num_threads: int | None = None, model_cfg: ModelConfig | None = None,
                  task_cfg: TaskConfig | None = None, policy_cfg: PolicyConfig | None = None,
                  seed: int = 0, action_dtype: torch.dtype = torch.float32, device: str = "cpu",
-                 physics: str | None = None, model: dict | None = None, task: dict | None = None):
+                 physics: str | None = None, model: dict | None = None, task: dict | None = None,
+                 model_noise=None):
         if isinstance(batch_size, (torch.Size, tuple, list)):
             if len(batch_size) != 1:
                 raise ValueError(f"batch_size must have one dimension, got {tuple(batch_size)}")
@@ -282,7 +315,7 @@ class JugglingStepEnv(EnvBase):
                              residual_scale=residual_scale, noise=noise, time_limit=time_limit,
                              reward_threshold=reward_threshold, num_threads=num_threads, model_cfg=model_cfg,
                              task_cfg=task_cfg, policy_cfg=policy_cfg, seed=seed, physics=physics, model=model,
-                             task=task)
+                             task=task, model_noise=model_noise)
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
         n = batch_size
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, ACTION_DIM), dtype=action_dtype)
@@ -291,6 +324,9 @@ class JugglingStepEnv(EnvBase):
             duration=Unbounded(shape=(n, 1), dtype=torch.float64),
             seed=Unbounded(shape=(n, 1), dtype=torch.int64),
             shape=(n,))
+        if self.core.randomised:
+            self.observation_spec["model"] = Composite(
+                {k: Unbounded(shape=(n, w), dtype=torch.float64) for k, w in RECORD_WIDTHS.items()}, shape=(n,))
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
         self.done_spec = Composite(
             done=Categorical(2, shape=(n, 1), dtype=torch.bool),
@@ -309,6 +345,11 @@ class JugglingStepEnv(EnvBase):
         return physics_version(self.core.sim.model_cfg, self.core.sim.task_cfg, self.core.physics_base)
 
     @property
+    def model_noise(self):
+        """The envs.model_noise.ModelNoiseConfig episodes draw their models from."""
+        return self.core.sim.model_noise
+
+    @property
     def control_hz(self) -> int:
         return self.core.control_hz
 
@@ -319,9 +360,12 @@ class JugglingStepEnv(EnvBase):
     def _obs(self) -> dict:
         c = self.core
         n = c.batch
-        return {"observation": torch.from_numpy(c.observation().astype(np.float32)),
-                "duration": torch.from_numpy(c.duration()).reshape(n, 1),
-                "seed": torch.from_numpy(c.seeds.copy()).reshape(n, 1)}
+        out = {"observation": torch.from_numpy(c.observation().astype(np.float32)),
+               "duration": torch.from_numpy(c.duration()).reshape(n, 1),
+               "seed": torch.from_numpy(c.seeds.copy()).reshape(n, 1)}
+        if c.randomised:
+            out["model"] = TensorDict({k: torch.from_numpy(v) for k, v in c.model_records().items()}, batch_size=[n])
+        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -379,7 +423,11 @@ class JugglingStepGymEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
 
     def _info(self) -> dict:
-        return {"duration": float(self.core.duration()[0]), "seed": int(self.core.seeds[0])}
+        info = {"duration": float(self.core.duration()[0]), "seed": int(self.core.seeds[0])}
+        if self.core.randomised:
+            info["model"] = {k: (v[0].tolist() if v.shape[1] > 1 else float(v[0, 0]))
+                             for k, v in self.core.model_records().items()}
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -358,3 +358,53 @@ def test_every_preset_is_valid_and_none_is_nominal():
     for name, cfg in MODEL_NOISE_PRESETS.items():
         assert check_model_noise(cfg) is cfg, name
     assert not MODEL_NOISE_PRESETS["small"].is_none and not MODEL_NOISE_PRESETS["large"].is_none
+
+
+# --- the step-based env shares the draws ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("model_noise", ["none", "large"])
+def test_the_step_env_with_zero_residual_runs_the_episodic_env_rollouts_on_the_same_models(model_noise):
+    """Episode seed s of the step env runs the model (latency included) of the episodic env's
+    rollout seed s: with a zero residual, the same durations, bit for bit."""
+    from envs.stepwise import StepCore
+
+    n = 4
+    ep = JugglingEpisodicEnv(population=n, time_limit=2.0, model_noise=model_noise, num_threads=1, seed=30)
+    core = StepCore(n, control_hz=50, reference="hand_tuned", time_limit=2.0, model_noise=model_noise, seed=30,
+                    num_threads=2)
+    try:
+        out = ep.step(TensorDict({"action": named("hand_tuned").expand(n, -1).clone()}, batch_size=[n]))["next"]
+        core.reset()
+        if model_noise != "none":
+            rec = core.model_records()
+            for k in rec:
+                assert same_bits(rec[k], out["model", k].numpy()), k
+            assert rec["latency_ms"].ravel().tolist() != [0.0] * n  # the latency path is exercised
+        done, dur = np.zeros(n, bool), np.zeros(n)
+        while not done.all():
+            _, term, trunc = core.step(np.zeros((n, 4)))
+            dur = np.where(done, dur, core.duration())
+            done |= term | trunc
+            if (term | trunc).any() and not done.all():
+                core.reset(term | trunc)  # finished sub-envs start new episodes (their durations are kept)
+        assert same_bits(dur, out["duration"].reshape(-1).numpy())
+    finally:
+        ep.close()
+        core.close()
+
+
+def test_the_step_env_outputs_each_episodes_model():
+    from torchrl.envs.utils import check_env_specs
+
+    from envs.stepwise import JugglingStepEnv
+
+    env = JugglingStepEnv(2, time_limit=0.2, model_noise="small", num_threads=1, seed=9)
+    try:
+        check_env_specs(env)
+        env.set_seed(9)
+        td = env.reset()
+        mc, tc = physics_configs("v1")
+        assert td["model", "ball_mass"][1, 0].item() == draw(resolve_model_noise("small"), 10, mc, tc).ball_mass
+    finally:
+        env.close()
