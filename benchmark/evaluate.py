@@ -41,13 +41,20 @@ def evaluate(cfg: DictConfig) -> dict:
     with as_config_error():  # physics, model.* and task.* are checked by the env's configs
         env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
                                   num_threads=cfg.num_threads, physics=cfg.physics,
-                                  model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task))
+                                  model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),
+                                  model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
     try:
         physics = env.physics
         m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
     finally:
         env.close()
     d = m["duration"]
+    drawn = {}  # with model_noise only: the spec and each rollout's drawn model (none: the keys of before)
+    if "model" in m:
+        import dataclasses
+
+        drawn = {"model_noise": dataclasses.asdict(env.model_noise),
+                 "models": {k: v.reshape(len(d), -1).tolist() for k, v in m["model"].items()}}
     return {
         "policy": name, "theta": theta.tolist(), "physics": physics,
         "model_overrides": OmegaConf.to_container(cfg.model), "task_overrides": OmegaConf.to_container(cfg.task),
@@ -61,6 +68,7 @@ def evaluate(cfg: DictConfig) -> dict:
         "full_length": int((d >= float(cfg.duration) - 1e-9).sum()),
         "over_90s": int((d > 90.0).sum()),
         "command": "python -m benchmark.evaluate " + " ".join(_overrides()), "machine": machine(),
+        **drawn,
     }
 
 

@@ -147,10 +147,10 @@ def test_bash_commands_run(tmp_path):
         ran.append(line)
     # the composed-only lines, in one process: Hydra checks every key, group and type
     code = ("import sys, json\nfrom hydra import compose, initialize_config_dir\nfrom benchmark import train\n"
-            "import benchmark.schemas\n"
+            "import benchmark.schemas\nfrom benchmark.cli import preset_shorthand\n"
             "for line, name, ov in json.loads(sys.argv[1]):\n"
             "    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base='1.3'):\n"
-            "        try:\n            compose(name, overrides=ov)\n"
+            "        try:\n            compose(name, overrides=preset_shorthand(ov))  # as benchmark.cli's commands\n"
             "        except Exception as e:\n            sys.exit(f'README: {line}: {e}')\n")
     p = subprocess.run([PY, "-c", code, json.dumps(compose)], cwd=tmp_path, capture_output=True, text=True,
                        env=env(), timeout=300)
