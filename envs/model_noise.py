@@ -387,10 +387,6 @@ class ModelPool:
         return m
 
 
-def ball_radius_delta(d: ModelDraw, model_cfg) -> float:
-    return d.ball_radius - model_cfg.ball.radius
-
-
 def stack_records(draws: list[ModelDraw | None], model_cfg, task_cfg) -> dict[str, np.ndarray]:
     """[N, width] float64 per record key; a rollout without a draw (no seed) has the nominal values."""
     nominal = nominal_draw(model_cfg, task_cfg)
