@@ -62,6 +62,10 @@ def code_version() -> dict:
             "envs_sha256": envs_sha256()}
 
 
+def _jsonable(x):
+    return x.tolist() if hasattr(x, "tolist") else str(x)
+
+
 FINGERPRINT_VERSION = 1  # bump when physics_fingerprint's reference rollouts change
 
 
@@ -95,8 +99,10 @@ def physics_fingerprint(env: dict, noise: dict) -> dict | None:
         for policy in ("expert_init", "hand_tuned"):
             theta, _ = resolve_theta(policy, None, env.get("physics"))  # the base version's hand_tuned
             res = ep.evaluate(theta, rollouts=3, seed=0)
-            for k in sorted(res):
-                h.update(k.encode() + np.ascontiguousarray(res[k], dtype=np.float64).tobytes())
+            for k in sorted(res):  # the metrics, and (under env.model_noise) the drawn models
+                v = res[k]
+                h.update(k.encode() + (json.dumps(v, sort_keys=True, default=_jsonable).encode() if isinstance(v, dict)
+                                       else np.ascontiguousarray(v, dtype=np.float64).tobytes()))
     finally:
         ep.close()
     step_args = inspect.signature(StepCore.__init__).parameters

@@ -169,6 +169,9 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     summary["wall_seconds"] = timing["wall_seconds_this_process"]
     summary["num_threads"] = timing["num_threads"]
     summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
+    rob = run_dir / "robustness.json"  # train's `robustness` (e.g. +experiment=robust): kept with the run
+    if rob.exists():
+        summary["robustness"] = json.loads(rob.read_text())
     return summary
 
 

@@ -35,7 +35,8 @@ CELLS=(
     "robust_reuse2|ereps|algo.variant=robust algo.reuse_updates=2"
     "robust_eps_linear|ereps|algo.variant=robust algo.epsilon_final=0.5 algo.epsilon_schedule=linear"
     "robust_eps_geometric|ereps|algo.variant=robust algo.epsilon_final=0.5 algo.epsilon_schedule=geometric"
-    "cmaes_plain|cmaes|algo.noise_handling=false"
+    # the plain CMA-ES (noise_handling=false, no restarts: the defaults) is the thesis-protocol
+    # study's cmaes, results/train/v1/study.json (same config; the thread count changes no bit)
     "cmaes_noise|cmaes|algo.noise_handling=true"
     "cmaes_ipop|cmaes|algo.restarts=4 algo.incpopsize=2.0"
     "cmaes_noise_ipop|cmaes|algo.noise_handling=true algo.restarts=4 algo.incpopsize=2.0"
