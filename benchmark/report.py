@@ -71,7 +71,8 @@ FIGURES = {
     "sample_efficiency_rollouts": "sample_efficiency_rollouts.png",
     "sample_efficiency_experience": "sample_efficiency_experience.png",
 }
-DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO"}
+DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
+           "turbo": "TuRBO", "ereps_lab": "eREPS (lab)", "ereps_robust": "eREPS (robust)"}
 GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
