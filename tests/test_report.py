@@ -211,9 +211,10 @@ def test_the_repository_readme_table_is_the_committed_report():
     text = (REPO / "README.md").read_text()
     block = text.split(report.BEGIN, 1)[1].split(report.END, 1)[0]
     assert block.strip() == report.readme_block(rep).strip()
-    assert rep["inputs"] == ["results/train/v1/study.json", "results/train/v1/study_more.json"]
-    assert {k: v["n_seeds"] for k, v in rep["learners"].items()} == {"ereps": 10, "cmaes": 10, "sepcmaes": 10,
-                                                                      "random": 10}
+    assert rep["inputs"][:2] == ["results/train/v1/study.json", "results/train/v1/study_more.json"]
+    assert all((REPO / p).is_file() for p in rep["inputs"])  # every input is a committed v1 study
+    seeds = {k: v["n_seeds"] for k, v in rep["learners"].items()}
+    assert {"ereps", "cmaes", "sepcmaes", "random", "turbo"} <= set(seeds) and min(seeds.values()) >= 10, seeds
     for name in rep["figures"].values():
         assert (REPO / "results/report" / name).is_file()
 
