@@ -212,7 +212,7 @@ def test_the_repository_readme_table_is_the_committed_report():
     block = text.split(report.BEGIN, 1)[1].split(report.END, 1)[0]
     assert block.strip() == report.readme_block(rep).strip()
     assert rep["inputs"][:2] == ["results/train/v1/study.json", "results/train/v1/study_more.json"]
-    assert all((REPO / p).is_file() for p in rep["inputs"])  # every input is a committed v1 study
+    assert all((REPO / p.rpartition("=")[2]).is_file() for p in rep["inputs"])  # committed studies (NAME=PATH too)
     seeds = {k: v["n_seeds"] for k, v in rep["learners"].items()}
     assert {"ereps", "cmaes", "sepcmaes", "random", "turbo"} <= set(seeds) and min(seeds.values()) >= 10, seeds
     for name in rep["figures"].values():
