@@ -41,6 +41,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import importlib
+import sys
 import time
 
 import mujoco
@@ -294,7 +295,7 @@ def run_once(cfg: DictConfig) -> dict:
     model_noise = model_noise_choice(cfg, model_cfg)
     thetas = batch(cfg.population, cfg.perturbation, cfg.seed, cfg.physics)
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
-    result = {"command": "python -m benchmark.speed", "config": OmegaConf.to_container(cfg, resolve=True),
+    result = {"command": " ".join(["python -m benchmark.speed", *sys.argv[1:]]), "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "physics": version, "episodic": {}}
     if model_noise is not None:
         result["model_noise"] = dataclasses.asdict(model_noise)
