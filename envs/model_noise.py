@@ -203,6 +203,16 @@ def _dist(name: str, base: Dist, spec: Any) -> Dist:
     return Dist("uniform", low=low, high=high)
 
 
+
+def _check_low_high(name: str, d: "Dist", lo: float, hi: float, unit: str) -> None:
+    """A uniform spec's bounds: finite, in [lo, hi] and ordered (ModelNoiseError naming the field)."""
+    for key in ("low", "high"):
+        v = getattr(d, key)
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ModelNoiseError(f"model_noise.{name}.{key} = {v!r} is out of range: allowed [{lo:g}, {hi:g}]{unit}")
+    if d.low > d.high:
+        raise ModelNoiseError(f"model_noise.{name}: low = {d.low!r} must be <= high = {d.high!r}")
+
 def check_model_noise(cfg: ModelNoiseConfig) -> ModelNoiseConfig:
     """Refuse distributions whose support includes non-physical values (names the field)."""
     lo_f, hi_f = FACTOR_RANGE
@@ -217,24 +227,11 @@ def check_model_noise(cfg: ModelNoiseConfig) -> ModelNoiseConfig:
                     f"model_noise.{name}.std = {d.std!r} is out of range: allowed [0, {hi_std:g}] (the factor "
                     f"1 + std z, z truncated to +-{TRUNCATE:g}, must stay in [{lo_f:g}, {hi_f:g}] x nominal)")
         else:
-            for key in ("low", "high"):
-                v = getattr(d, key)
-                if not (math.isfinite(v) and lo_f <= v <= hi_f):
-                    raise ModelNoiseError(f"model_noise.{name}.{key} = {v!r} is out of range: allowed "
-                                          f"[{lo_f:g}, {hi_f:g}] (a factor on the nominal value)")
-            if d.low > d.high:
-                raise ModelNoiseError(f"model_noise.{name}: low = {d.low!r} must be <= high = {d.high!r}")
+            _check_low_high(name, d, lo_f, hi_f, " (a factor on the nominal value)")
     d = cfg.latency_ms
     if not isinstance(d, Dist) or d.kind != "uniform":
         raise ModelNoiseError(f"model_noise.latency_ms must be uniform (low, high in ms), got {d!r}")
-    lo_l, hi_l = LATENCY_RANGE_MS
-    for key in ("low", "high"):
-        v = getattr(d, key)
-        if not (math.isfinite(v) and lo_l <= v <= hi_l):
-            raise ModelNoiseError(f"model_noise.latency_ms.{key} = {v!r} is out of range: allowed "
-                                  f"[{lo_l:g}, {hi_l:g}] ms")
-    if d.low > d.high:
-        raise ModelNoiseError(f"model_noise.latency_ms: low = {d.low!r} must be <= high = {d.high!r}")
+    _check_low_high("latency_ms", d, *LATENCY_RANGE_MS, " ms")
     return cfg
 
 
@@ -255,7 +252,7 @@ def resolve_model_noise(spec: Any) -> ModelNoiseConfig:
     spec = dict(spec)
     preset = spec.pop("preset", None)
     preset = "none" if preset is None else preset
-    if preset not in MODEL_NOISE_PRESETS:
+    if not isinstance(preset, str) or preset not in MODEL_NOISE_PRESETS:  # e.g. {} (Hypothesis found it)
         raise ModelNoiseError(f"model_noise.preset = {preset!r}: allowed one of {sorted(MODEL_NOISE_PRESETS)}")
     unknown = sorted(str(k) for k in spec if k not in FIELDS)
     if unknown:
