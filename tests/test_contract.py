@@ -156,8 +156,8 @@ def test_committed_summaries_are_read_by_the_one_schema():
     kinds = set()
     for path in paths:
         raw = json.loads(path.read_text())
-        if raw.get("error"):
-            continue
+        if raw.get("error") or ("shifts" in raw and "final_mean_duration" not in raw):
+            continue  # a failed run, or a benchmark.robustness file (results/train/v1/model_noise/nominal_*)
         s = TrainSummary.from_dict(raw)
         kinds.add(s.kind)
         assert s.final_mean_duration == raw["final_mean_duration"] and s.first_success_update == raw[
@@ -165,8 +165,10 @@ def test_committed_summaries_are_read_by_the_one_schema():
         assert len(s.evaluated_updates) == len(s.mean_policy_duration_per_update) > 0, path
         if s.kind == "episodic":
             assert s.rollouts_used_per_evaluated_update == [u * raw["rollouts_per_update"] for u in s.evaluated_updates]
-        else:
+        elif "config" in raw:  # the PPO study's summaries from before the schema (results/ppo)
             assert s.algo_config == raw["config"] and s.learner_metrics["envs_sha256_train_ppo"] == raw.get("envs_sha256")
+        else:  # a step-based learner's run in the schema (results/train/v1/study_ppo)
+            assert s.algo_config == raw["algo_config"] and s.rollouts_used == raw["rollouts_used"], path
     assert kinds == {"episodic", "stepwise"}
 
 
