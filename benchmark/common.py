@@ -80,13 +80,12 @@ def physics_fingerprint(env: dict, noise: dict) -> dict | None:
     pseudo-random residual actions: rewards, terminations and observations. The task is chaotic,
     so any change of the simulated dynamics, set-up noise, seeds or drop test changes the hash."""
     import hashlib
+    import inspect
 
     if env.get("_target_") not in ("envs.JugglingEpisodicEnv", "envs.episodic.JugglingEpisodicEnv"):
         return None
     from envs import JugglingEpisodicEnv
     from envs.stepwise import StepCore
-
-    import inspect
 
     # every key of the env group (physics, model, task, time limit, ...) but its thread count
     kwargs = {k: v for k, v in env.items() if not k.startswith("_") and k not in ("num_threads", "population", "seed")}

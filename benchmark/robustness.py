@@ -57,6 +57,21 @@ def shifted(model_cfg, task_cfg, name: str, shift: float):
     raise ConfigError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
 
 
+def check_shifts_and_parameters(shifts, parameters, prefix: str = "", error: type = ConfigError
+                                ) -> tuple[list[float], list[str]]:
+    """The shifts (at least one, each a number in (-0.5, 0.5)) and the parameters (at least one of
+    PARAMETERS; None: all of them), checked for this command and for train's `robustness`
+    (prefix "robustness."); `error` names the field."""
+    shifts = list(shifts or [])
+    if not shifts or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not -0.5 < x < 0.5 for x in shifts):
+        raise error(f"{prefix}shifts must be a non-empty list of numbers in (-0.5, 0.5), got {shifts!r}")
+    params = list(PARAMETERS) if parameters is None else list(parameters)
+    bad = [p for p in params if p not in PARAMETERS]
+    if bad or not params:
+        raise error(f"{prefix}parameters: unknown {bad}; allowed a non-empty list of {list(PARAMETERS)}")
+    return [float(x) for x in shifts], params
+
+
 def shifted_evaluation(theta: np.ndarray, model_cfg, task_cfg, parameters, shifts, seeds, num_threads=None,
                        model_noise=None, report=None) -> dict[str, Any]:
     """Mean duration of `theta` over `seeds` on the nominal model and on every (parameter,
@@ -115,12 +130,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     theta, name = resolve_theta(cfg.policy, cfg.params)
     if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
         raise ConfigError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
-    unknown = [p for p in cfg.parameters if p not in PARAMETERS]
-    if unknown:
-        raise ConfigError(f"parameters: unknown {unknown}; allowed {list(PARAMETERS)}")
-    shifts = [float(s) for s in cfg.shifts]
-    if any(not -0.5 < s < 0.5 for s in shifts):
-        raise ConfigError(f"shifts must lie in (-0.5, 0.5), got {shifts}")
+    shifts, parameters = check_shifts_and_parameters(list(cfg.shifts), list(cfg.parameters))
     physics = cfg.physics or DEFAULT_PHYSICS
     model_cfg, task_cfg = physics_configs(physics)
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
@@ -137,10 +147,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         print(f"{p:22s} {s * 100:+5.1f} %: mean {row['mean_duration']:6.2f} s, kept {row['kept']:.2f}", flush=True)
 
     with as_config_error():  # every shifted model is built (and refused if out of range) before any simulation
-        for p in cfg.parameters:
+        for p in parameters:
             for s in shifts:
                 check_against_model(model_noise, shifted(model_cfg, task_cfg, p, s)[0])
-    ev = shifted_evaluation(theta, model_cfg, task_cfg, list(cfg.parameters), shifts, seeds, cfg.num_threads,
+    ev = shifted_evaluation(theta, model_cfg, task_cfg, parameters, shifts, seeds, cfg.num_threads,
                             model_noise, report)
     nominal, rows = ev["nominal_mean_duration"], ev["shifts"]
     result = {"what": "mean duration kept under one-parameter model shifts (benchmark.robustness)",

@@ -210,9 +210,8 @@ def stamp(study_paths: list[Path]) -> int:
                                                *overrides]))
         fp = physics_fingerprint(cfg0)
         for f in sorted((sp.parent / sp.stem).glob("*/seed*.json")):
-            s = json.loads(f.read_text())
-            if (s.get("physics_fingerprint") is None and s.get("study_overrides") == overrides
-                    and (s.get("code") or {}).get("envs_sha256") == envs_sha and fp is not None):
+            s = reusable(f, overrides, None, envs_sha)  # no fingerprint yet, same overrides, today's envs/
+            if s is not None and fp is not None:
                 s["physics_fingerprint"] = fp
                 f.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
                 n += 1

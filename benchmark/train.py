@@ -226,7 +226,7 @@ def check_train_config(cfg: DictConfig) -> TrainConfig:
 
 
 def check_robustness_config(rc: dict[str, Any]) -> RobustnessEvalConfig:
-    from benchmark.robustness import PARAMETERS
+    from benchmark.robustness import check_shifts_and_parameters
 
     allowed = [f.name for f in dataclasses.fields(RobustnessEvalConfig)]
     unknown = sorted(k for k in rc if k not in allowed)
@@ -237,15 +237,8 @@ def check_robustness_config(rc: dict[str, Any]) -> RobustnessEvalConfig:
     out.rollouts = _int_in("robustness.rollouts", out.rollouts, 1, MAX_BATCH)
     if out.duration is not None:
         out.duration = _positive("robustness.duration", out.duration)
-    shifts = list(out.shifts or [])
-    if not shifts or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not -0.5 < x < 0.5 for x in shifts):
-        raise TrainConfigError(f"robustness.shifts must be a non-empty list of numbers in (-0.5, 0.5) (got {shifts!r})")
-    out.shifts = [float(x) for x in shifts]
-    params = list(PARAMETERS) if out.parameters is None else list(out.parameters)
-    bad = [p for p in params if p not in PARAMETERS]
-    if bad or not params:
-        raise TrainConfigError(f"robustness.parameters: unknown {bad}; allowed a non-empty list of {list(PARAMETERS)}")
-    out.parameters = params
+    out.shifts, out.parameters = check_shifts_and_parameters(out.shifts, out.parameters, "robustness.",
+                                                             TrainConfigError)
     return out
 
 

@@ -426,3 +426,23 @@ def test_the_step_env_outputs_each_episodes_model():
         assert td["model", "ball_mass"][1, 0].item() == draw(resolve_model_noise("small"), 10, mc, tc).ball_mass
     finally:
         env.close()
+
+
+def test_robustness_shifts_and_parameters_have_one_check_for_train_and_the_command():
+    import pytest
+
+    from benchmark.cli import ConfigError
+    from benchmark.contract import TrainConfigError
+    from benchmark.robustness import PARAMETERS, check_shifts_and_parameters
+    from benchmark.train import check_robustness_config
+
+    assert check_shifts_and_parameters([-0.05, 0.05], None) == ([-0.05, 0.05], list(PARAMETERS))
+    for shifts in ([], [0.5], [True], ["0.1"]):
+        with pytest.raises(ConfigError, match=r"^shifts must be a non-empty list of numbers in \(-0.5, 0.5\)"):
+            check_shifts_and_parameters(shifts, None)
+    with pytest.raises(TrainConfigError, match=r"^robustness.shifts must be a non-empty list"):
+        check_robustness_config({"shifts": [0.7]})
+    with pytest.raises(TrainConfigError, match=r"^robustness.parameters: unknown \['ball.colour'\]"):
+        check_robustness_config({"parameters": ["ball.colour"]})
+    with pytest.raises(TrainConfigError, match=r"^robustness.parameters: unknown \[\]; allowed a non-empty"):
+        check_robustness_config({"parameters": []})
