@@ -171,8 +171,35 @@ class Backend:
         pass
 
 
+class LocalWatchdogBackend(Backend):
+    """The stop and watchdog hooks of a backend whose robot side is a `Watchdog` held here
+    (`self.watchdog`), with the stop request in a text box (`self._stop_reason`, `.value`) and the
+    watchdog's trip in `self._tripped`: the sim twin, in this process and in a child process."""
+
+    def watchdog_arm(self, timeout: float) -> None:
+        self._stop_reason.value = ""
+        self._tripped = None
+        self._on_arm()
+        self.watchdog.arm(timeout)
+
+    def _on_arm(self) -> None:
+        """What a subclass does beside clearing the stop and the trip when armed."""
+
+    def watchdog_kick(self) -> None:
+        self.watchdog.kick()
+
+    def watchdog_disarm(self) -> None:
+        self.watchdog.disarm()
+
+    def watchdog_tripped(self) -> str | None:
+        return self._tripped
+
+    def stop(self, reason: str) -> None:
+        self._stop_reason.value = str(reason)[:200] or "stop"
+
+
 # ----------------------------------------------------------------------------- the twin
-class SimBackend(Backend):
+class SimBackend(LocalWatchdogBackend):
     """The MuJoCo twin: the same physics, initial state and metrics as envs.simulate.Simulator.
 
     For a checked trajectory of theta and a rollout seed it gives bit for bit the simulator's
@@ -244,24 +271,6 @@ class SimBackend(Backend):
     @property
     def pace(self) -> float:
         return self.realtime_factor
-
-    # ------------------------------------------------------------------ watchdog hooks
-    def watchdog_arm(self, timeout: float) -> None:
-        self._stop_reason.value = ""
-        self._tripped = None
-        self.watchdog.arm(timeout)
-
-    def watchdog_kick(self) -> None:
-        self.watchdog.kick()
-
-    def watchdog_disarm(self) -> None:
-        self.watchdog.disarm()
-
-    def watchdog_tripped(self) -> str | None:
-        return self._tripped
-
-    def stop(self, reason: str) -> None:
-        self._stop_reason.value = str(reason)[:200] or "stop"
 
     def record(self, event: str, reason: str) -> dict:
         rec = {"event": event, "reason": reason, "wall_time": time.time(), "monotonic": time.monotonic(),

@@ -21,7 +21,7 @@ import signal
 
 import numpy as np
 
-from envs.hardware.backends import Aborted, Backend, StopSignal, Watchdog
+from envs.hardware.backends import Aborted, LocalWatchdogBackend, StopSignal, Watchdog
 
 
 class _StrBox:
@@ -112,7 +112,7 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
             return
 
 
-class TwinProcess(Backend):
+class TwinProcess(LocalWatchdogBackend):
     """A SimBackend in a child process (same arguments), with the robot-side watchdog there."""
 
     name = "sim"
@@ -139,7 +139,7 @@ class TwinProcess(Backend):
         self._counts = ctx.Array("q", 2, lock=False)
         self._arm_gen = ctx.Value("q", 0, lock=False)
         self.watchdog = Watchdog(self._kick, self._timeout)
-        self._stop_box = _StrBox(self._stop)
+        self._stop_reason = _StrBox(self._stop)
         self._tripped: str | None = None
         self._conn, child_conn = ctx.Pipe()
         sim_kwargs = dict(model_cfg=self.model_cfg, task_cfg=self.task_cfg, policy_cfg=self.policy_cfg,
@@ -176,23 +176,8 @@ class TwinProcess(Backend):
         return np.array(self._q[:], dtype=np.float64)
 
     # ------------------------------------------------------------------ watchdog hooks
-    def watchdog_arm(self, timeout: float) -> None:
-        self._stop_box.value = ""
-        self._tripped = None
+    def _on_arm(self) -> None:  # the child clears its own hold when it sees a new arm generation
         self._arm_gen.value += 1
-        self.watchdog.arm(timeout)
-
-    def watchdog_kick(self) -> None:
-        self.watchdog.kick()
-
-    def watchdog_disarm(self) -> None:
-        self.watchdog.disarm()
-
-    def watchdog_tripped(self) -> str | None:
-        return self._tripped
-
-    def stop(self, reason: str) -> None:
-        self._stop_box.value = str(reason) or "stop"
 
     # ------------------------------------------------------------------ motion
     def _call(self, op, *args, abort=None):
