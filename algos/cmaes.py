@@ -1,8 +1,8 @@
 """CMA-ES and separable CMA-ES through pycma (package `cma`), behind the ask/tell interface.
 
-pycma minimises, so tell() passes -returns. Per-coordinate initial stds go in as sigma0 = 1 with
-option CMA_stds = sigma0. pycma's termination criteria are disabled or made unreachable: with
-binary or tied returns its `tolflatfitness` stop fires at once (facts sheet, "CMA-ES and PPO
+pycma minimises, so tell() passes -returns. Per-coordinate initial stds go in as option CMA_stds,
+with pycma's step size sigma0 = the config's `sigma_scale` (1: the initial stds as given).
+pycma's termination criteria are disabled or made unreachable: with binary or tied returns its `tolflatfitness` stop fires at once (facts sheet, "CMA-ES and PPO
 facts"), and the benchmark, not the optimiser, decides when to stop. pycma only reports stops
 in es.stop(), which this wrapper never acts on, so ask() keeps working regardless.
 
@@ -37,7 +37,7 @@ budget counted in rollouts (the thesis protocol's) counts every row, re-evaluati
   restarts, incpopsize: IPOP-CMA-ES (Auger and Hansen 2005; pycma's fmin restarts/incpopsize),
       in the learner: when es.stop() reports a termination criterion after a generation and fewer
       than `restarts` restarts were made, a new CMAEvolutionStrategy starts from the current mean
-      (es.result.xfavorite) with the initial step size (sigma0 = 1 on CMA_stds = the initial
+      (es.result.xfavorite) with the initial step size (sigma_scale on CMA_stds = the initial
       stds) and a population grown by incpopsize: the generation becomes m' = ceil(m * incpopsize)
       batches of n rollouts (pycma's popsize * incpopsize rounded up to a multiple of n, exact for
       incpopsize = 2: n, 2n, 4n, ...), so an update still is n rollouts and a generation m' of
@@ -82,6 +82,9 @@ class NumpyRandn:
 class CmaesConfig:
     """Config of (separable) CMA-ES via pycma."""
 
+    sigma_scale: float = 1.0
+    """pycma's initial step size, a factor on the initial per-coordinate stds (1: as the protocol
+    gives them); in (0, 100]."""
     popsize: Optional[int] = None
     """Samples per update; None: pycma's default 4 + floor(3 ln d) (13 for d = 21); >= 2."""
     seed: int = 0
@@ -103,6 +106,7 @@ class CmaesConfig:
     """With restarts: population factor per restart (pycma's incpopsize), rounded up to whole batches; >= 1."""
 
     def __post_init__(self) -> None:
+        check_float(self, "sigma_scale", gt=0.0, le=100.0)
         check_int(self, "popsize", min=2, allow_none=True)
         check_int(self, "seed", min=0)
         check_bool(self, "noise_handling")
@@ -200,7 +204,7 @@ class _PycmaLearner(EpisodicLearner):
                        if cfg.noise_handling else None)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.es = cma.CMAEvolutionStrategy(self.x0.numpy().copy(), 1.0, opts)
+            self.es = cma.CMAEvolutionStrategy(self.x0.numpy().copy(), cfg.sigma_scale, opts)
 
     def _sizes(self, multiple: int) -> tuple[int, int]:
         """(re-evaluations r, pycma popsize lambda) of a generation of multiple * n rows."""
@@ -338,7 +342,7 @@ class _PycmaLearner(EpisodicLearner):
         mean = np.asarray(self.es.result.xfavorite, dtype=float).copy()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.es = cma.CMAEvolutionStrategy(mean, 1.0, opts)
+            self.es = cma.CMAEvolutionStrategy(mean, self.config.sigma_scale, opts)
 
     def _base_diagnostics(self, returns: torch.Tensor) -> dict[str, float]:
         return {

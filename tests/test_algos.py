@@ -345,6 +345,17 @@ def test_pycma_covariance_matches_its_samples(name):
         assert torch.equal(cov, torch.diag(cov.diagonal()))
 
 
+@pytest.mark.parametrize("name", ["cmaes", "sepcmaes"])
+def test_pycma_sigma_scale_scales_the_initial_search_distribution(name):
+    stds = torch.linspace(0.01, 0.2, 5, dtype=torch.float64)
+    mean = torch.ones(5, dtype=torch.float64)
+    plain = algos.make(name, mean, stds, seed=3, popsize=8)
+    half = algos.make(name, mean, stds, seed=3, popsize=8, sigma_scale=0.5)
+    torch.testing.assert_close(half.covariance, 0.25 * plain.covariance, rtol=1e-12, atol=0)
+    # the same draws (same seed), half as far from the mean
+    torch.testing.assert_close(half.ask() - mean, 0.5 * (plain.ask() - mean), rtol=1e-9, atol=1e-15)
+
+
 def test_pycma_bounds_and_tell_checks():
     learner = algos.make("cmaes", torch.zeros(4), 1.0, seed=0, lower=[-0.1], upper=[0.1, 0.1, 0.1, 0.2])
     params = learner.ask()
@@ -423,6 +434,8 @@ def test_unknown_config_key_lists_allowed_keys():
     ("ereps", "shrinkage", 1.0, r"ErepsConfig.shrinkage must be >= 0.0 and < 1.0"),
     ("ereps", "eta_min", float("nan"), r"ErepsConfig.eta_min must be a finite float"),
     ("cmaes", "popsize", 1, r"CmaesConfig.popsize must be an int in \[2, inf\]"),
+    ("cmaes", "sigma_scale", 0.0, r"CmaesConfig.sigma_scale must be > 0.0 and <= 100.0"),
+    ("sepcmaes", "sigma_scale", 101.0, r"SepCmaesConfig.sigma_scale must be > 0.0 and <= 100.0"),
     ("sepcmaes", "lower", "abc", r"SepCmaesConfig.lower must be a list of floats"),
     ("random", "recenter", 1, r"RandomSearchConfig.recenter must be True or False"),
     ("random", "popsize", 0, r"RandomSearchConfig.popsize must be an int in \[1, inf\]"),

@@ -3,6 +3,7 @@ defaults:
   - schema_sepcmaes   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: sepcmaes
+sigma_scale: 1.0      # initial step size, a factor on the initial stds (1: the protocol's), in (0, 100]
 lower: null           # optional bounds (a list of 21, or of 1 for all)
 upper: null
 options: null         # further cma.CMAOptions

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 14 items 1 and 2 on physics v1, thesis protocol (25 rollouts x 20 updates, 10 s cut, from
-# expert_init), seeds 0-9: the plain eREPS update (variant lab and robust) and each remedy one at a
-# time against it (algos/ereps.py), and CMA-ES plain, with noise handling, with IPOP restarts
+# expert_init), seeds 0-9: each eREPS remedy one at a time against the plain update (variant lab
+# and robust) (algos/ereps.py), and CMA-ES plain, with noise handling, with IPOP restarts
 # (algos/cmaes.py). One study JSON per cell: results/train/v1/remedies/<name>.json, its per-run
 # summaries in results/train/v1/remedies/<name>/<algo>/seed<s>.json. With restarts, an update is
 # still 25 rollouts (a grown CMA-ES generation spans several updates), so the rollout budget is the
@@ -23,13 +23,14 @@ read -r -a EXTRA_ARGS <<< "${EXTRA:-}"
 
 # name | algo | overrides (the remedy under test; everything else at its default)
 CELLS=(
-    "lab_plain|ereps|algo.variant=lab"
+    # the plain updates are the thesis-protocol studies' runs on the same seeds (same config; the
+    # thread count changes no bit): variant lab results/train/v1/study_lab.json, variant robust (the
+    # default) the ereps of results/train/v1/study.json
     "lab_entropy_step|ereps|algo.variant=lab algo.entropy_floor=step algo.entropy_budget=1.0"
     "lab_entropy_schedule|ereps|algo.variant=lab algo.entropy_floor=schedule algo.entropy_budget=1.0"
     "lab_reuse2|ereps|algo.variant=lab algo.reuse_updates=2"
     "lab_eps_linear|ereps|algo.variant=lab algo.epsilon_final=0.5 algo.epsilon_schedule=linear"
     "lab_eps_geometric|ereps|algo.variant=lab algo.epsilon_final=0.5 algo.epsilon_schedule=geometric"
-    "robust_plain|ereps|algo.variant=robust"
     "robust_entropy_step|ereps|algo.variant=robust algo.entropy_floor=step algo.entropy_budget=1.0"
     "robust_entropy_schedule|ereps|algo.variant=robust algo.entropy_floor=schedule algo.entropy_budget=1.0"
     "robust_reuse2|ereps|algo.variant=robust algo.reuse_updates=2"
