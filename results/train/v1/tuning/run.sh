@@ -6,11 +6,20 @@
 # One study JSON per cell: results/train/v1/tuning/cmaes_<name>.json (per-run files beside it).
 # Resumable (benchmark.study reuses the per-run files). Two workers, one simulation thread each:
 #     bash results/train/v1/tuning/run.sh plain s05 & bash results/train/v1/tuning/run.sh s07 s14 &
+# then the chosen cell (the most seeds at success; s07 = 0.7) on the reported seeds, the thesis
+# study's 0-19 (two workers: SEEDS=0-9 and SEEDS=10-19, then SEEDS=0-19 to aggregate, all reused):
+#     SEEDS=0-9 bash results/train/v1/tuning/run.sh confirm & SEEDS=10-19 bash ... confirm &
 set -euo pipefail
 cd "$(dirname "$0")/../../../.."
 PY=${PY:-.venv/bin/python}
 SEEDS=${SEEDS:-100-109}
 declare -A CELLS=([plain]=1.0 [s05]=0.5 [s07]=0.7 [s14]=1.4)
+if [ "${1:-}" = confirm ]; then
+    exec "$PY" -m benchmark.study --algos cmaes --seeds "${SEEDS/100-109/0-19}" \
+        --out results/train/v1/study_tuned.json \
+        --note "physics v1: the thesis protocol (25 rollouts x 20 updates, 10 s cut, from expert_init); CMA-ES with algo.sigma_scale=0.7, chosen on held-out seeds 100-109 (results/train/v1/tuning)" \
+        -- algo.sigma_scale=0.7 env.num_threads=1 progress=false
+fi
 [ $# -gt 0 ] || set -- plain s05 s07 s14
 for name in "$@"; do
     scale=${CELLS[$name]:?unknown cell $name (plain s05 s07 s14)}
