@@ -72,7 +72,8 @@ FIGURES = {
     "sample_efficiency_experience": "sample_efficiency_experience.png",
 }
 DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
-           "turbo": "TuRBO", "ereps_lab": "eREPS (lab)", "ereps_robust": "eREPS (robust)"}
+           "turbo": "TuRBO", "ereps_lab": "eREPS (lab)", "ereps_robust": "eREPS (robust)",
+           "cmaes_tuned": "CMA-ES (sigma_scale 0.7)"}
 GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
