@@ -26,16 +26,16 @@ CELLS=(
     # the plain updates are the thesis-protocol studies' runs on the same seeds (same config; the
     # thread count changes no bit): variant lab results/train/v1/study_lab.json, variant robust (the
     # default) the ereps of results/train/v1/study.json
-    "lab_entropy_step|ereps|algo.variant=lab algo.entropy_floor=step algo.entropy_budget=1.0"
-    "lab_entropy_schedule|ereps|algo.variant=lab algo.entropy_floor=schedule algo.entropy_budget=1.0"
-    "lab_reuse2|ereps|algo.variant=lab algo.reuse_updates=2"
     "lab_eps_linear|ereps|algo.variant=lab algo.epsilon_final=0.5 algo.epsilon_schedule=linear"
     "lab_eps_geometric|ereps|algo.variant=lab algo.epsilon_final=0.5 algo.epsilon_schedule=geometric"
-    "robust_entropy_step|ereps|algo.variant=robust algo.entropy_floor=step algo.entropy_budget=1.0"
-    "robust_entropy_schedule|ereps|algo.variant=robust algo.entropy_floor=schedule algo.entropy_budget=1.0"
-    "robust_reuse2|ereps|algo.variant=robust algo.reuse_updates=2"
+    "lab_reuse2|ereps|algo.variant=lab algo.reuse_updates=2"
+    "lab_entropy_step|ereps|algo.variant=lab algo.entropy_floor=step algo.entropy_budget=1.0"
+    "lab_entropy_schedule|ereps|algo.variant=lab algo.entropy_floor=schedule algo.entropy_budget=1.0"
     "robust_eps_linear|ereps|algo.variant=robust algo.epsilon_final=0.5 algo.epsilon_schedule=linear"
     "robust_eps_geometric|ereps|algo.variant=robust algo.epsilon_final=0.5 algo.epsilon_schedule=geometric"
+    "robust_reuse2|ereps|algo.variant=robust algo.reuse_updates=2"
+    "robust_entropy_step|ereps|algo.variant=robust algo.entropy_floor=step algo.entropy_budget=1.0"
+    "robust_entropy_schedule|ereps|algo.variant=robust algo.entropy_floor=schedule algo.entropy_budget=1.0"
     # the plain CMA-ES (noise_handling=false, no restarts: the defaults) is the thesis-protocol
     # study's cmaes, results/train/v1/study.json (same config; the thread count changes no bit)
     "cmaes_noise|cmaes|algo.noise_handling=true"
