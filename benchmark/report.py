@@ -73,7 +73,7 @@ FIGURES = {
 }
 DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
            "turbo": "TuRBO", "ereps_lab": "eREPS (lab)", "ereps_robust": "eREPS (robust)",
-           "cmaes_tuned": "CMA-ES (sigma_scale 0.7)"}
+           "cmaes_tuned": "CMA-ES (sigma_scale 0.7)", "ereps_kl_geometric": "eREPS (robust, KL 2 to 0.5)"}
 GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
