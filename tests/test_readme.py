@@ -118,7 +118,10 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
         if "--readme" in argv:
             shutil.copy(REPO / "README.md", tmp_path / "README.md")
             argv[argv.index("--readme") + 1] = str(tmp_path / "README.md")
-        return [a if not a.startswith("results/") else str(REPO / a) for a in argv] + ["--reps", "200"]
+        def at_repo(a: str) -> str:  # a study path, or label=path
+            label, sep, path = a.rpartition("=") if "=results/" in a else ("", "", a)
+            return label + sep + str(REPO / path) if path.startswith("results/") else a
+        return [at_repo(a) for a in argv] + ["--reps", "200"]
     if cmd == "controller_model":  # two short rollouts per policy and model, into tmp_path
         return [*argv, "--rollouts", "2", "--duration", "0.3", "--out", str(tmp_path / "controller_model.json")]
     raise AssertionError(f"a README command this test does not know how to run: {line}")
