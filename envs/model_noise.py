@@ -203,7 +203,6 @@ def _dist(name: str, base: Dist, spec: Any) -> Dist:
     return Dist("uniform", low=low, high=high)
 
 
-
 def _check_low_high(name: str, d: "Dist", lo: float, hi: float, unit: str) -> None:
     """A uniform spec's bounds: finite, in [lo, hi] and ordered (ModelNoiseError naming the field)."""
     for key in ("low", "high"):
@@ -212,6 +211,7 @@ def _check_low_high(name: str, d: "Dist", lo: float, hi: float, unit: str) -> No
             raise ModelNoiseError(f"model_noise.{name}.{key} = {v!r} is out of range: allowed [{lo:g}, {hi:g}]{unit}")
     if d.low > d.high:
         raise ModelNoiseError(f"model_noise.{name}: low = {d.low!r} must be <= high = {d.high!r}")
+
 
 def check_model_noise(cfg: ModelNoiseConfig) -> ModelNoiseConfig:
     """Refuse distributions whose support includes non-physical values (names the field)."""

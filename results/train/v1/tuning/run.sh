@@ -12,14 +12,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/../../../.."
 PY=${PY:-.venv/bin/python}
-SEEDS=${SEEDS:-100-109}
 declare -A CELLS=([plain]=1.0 [s05]=0.5 [s07]=0.7 [s14]=1.4)
+CHOSEN=s07
 if [ "${1:-}" = confirm ]; then
-    exec "$PY" -m benchmark.study --algos cmaes --seeds "${SEEDS/100-109/0-19}" \
+    exec "$PY" -m benchmark.study --algos cmaes --seeds "${SEEDS:-0-19}" \
         --out results/train/v1/study_tuned.json \
-        --note "physics v1: the thesis protocol (25 rollouts x 20 updates, 10 s cut, from expert_init); CMA-ES with algo.sigma_scale=0.7, chosen on held-out seeds 100-109 (results/train/v1/tuning)" \
-        -- algo.sigma_scale=0.7 env.num_threads=1 progress=false
+        --note "physics v1: the thesis protocol (25 rollouts x 20 updates, 10 s cut, from expert_init); CMA-ES with algo.sigma_scale=${CELLS[$CHOSEN]}, chosen on held-out seeds 100-109 (results/train/v1/tuning)" \
+        -- "algo.sigma_scale=${CELLS[$CHOSEN]}" env.num_threads=1 progress=false
 fi
+SEEDS=${SEEDS:-100-109}
 [ $# -gt 0 ] || set -- plain s05 s07 s14
 for name in "$@"; do
     scale=${CELLS[$name]:?unknown cell $name (plain s05 s07 s14)}
