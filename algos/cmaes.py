@@ -4,7 +4,8 @@ pycma minimises, so tell() passes -returns. Per-coordinate initial stds go in as
 with pycma's step size sigma0 = the config's `sigma_scale` (1: the initial stds as given).
 pycma's termination criteria are disabled or made unreachable: with binary or tied returns its
 `tolflatfitness` stop fires at once (facts sheet, "CMA-ES and PPO facts"), and the benchmark, not
-the optimiser, decides when to stop. pycma only reports stops in es.stop(), which this wrapper never acts on, so ask() keeps working regardless.
+the optimiser, decides when to stop. pycma only reports stops in es.stop(), which this wrapper
+never acts on, so ask() keeps working regardless.
 
 Randomness: pycma draws from its option `randn`; here that is this learner's own
 numpy Generator (seeded from `seed`), never numpy's global RNG. The Generator lives inside the
