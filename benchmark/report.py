@@ -8,7 +8,9 @@ Inputs: study JSONs of `benchmark.study` (their per-run summaries are read from 
 directories (every per-run summary below them: a study's <algo>/seed<N>.json, or run
 directories' summary.json), or single summary JSONs. A learner is named by its `algo`;
 `NAME=PATH` names every run of PATH (which must hold one learner). Runs of the same name from
-several inputs are one learner (they must share its config). Every run is read through the one
+several inputs are one learner (they must share its config). Tables and figures label a learner
+by what it ran (`display_name`: its algorithm and the config fields it changed from the
+defaults), not by its input's name. Every run is read through the one
 summary schema (benchmark.contract.TrainSummary), so episodic learners and PPO are read alike.
 
 Per learner, over its seeds (rliable; one task, so the stratified bootstrap resamples seeds):
@@ -71,9 +73,9 @@ FIGURES = {
     "sample_efficiency_rollouts": "sample_efficiency_rollouts.png",
     "sample_efficiency_experience": "sample_efficiency_experience.png",
 }
-DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
-           "turbo": "TuRBO", "ereps_lab": "eREPS (lab)", "ereps_robust": "eREPS (robust)",
-           "cmaes_tuned": "CMA-ES (sigma_scale 0.7)", "ereps_kl_geometric": "eREPS (robust, KL 2 to 0.5)"}
+ALGO_DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
+                "turbo": "TuRBO"}
+RUN_SET_FIELDS = ("seed", "popsize")  # filled in by the run (benchmark.contract.TrainSummary.algo_config)
 GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
@@ -153,6 +155,17 @@ def _config_key(s: Any) -> str:
     cfg = {**_config_defaults(s.algo), **(s.algo_config or {})}
     cfg = {k: v for k, v in cfg.items() if k != "seed"}
     return json.dumps(cfg, sort_keys=True, default=str)
+
+
+def display_name(algo: str, algo_config: Optional[dict]) -> str:
+    """What the report calls a learner: its algorithm, and every config field it ran away from the
+    learner's defaults (the run-set seed and popsize aside), so that a label says what was run
+    rather than what its input was named: `CMA-ES (sigma_scale 0.7)`, `eREPS (variant lab)`."""
+    defaults = _config_defaults(algo)
+    changed = [(k, v) for k, v in sorted((algo_config or {}).items())
+               if k not in RUN_SET_FIELDS and k in defaults and v != defaults[k]]
+    base = ALGO_DISPLAY.get(algo, algo)
+    return f"{base} ({', '.join(f'{k} {v}' for k, v in changed)})" if changed else base
 
 
 def _diff(a: dict, b: dict) -> str:
@@ -344,7 +357,7 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
         ever = [r.summary.rollouts_to_first_success for r in done if r.summary.first_success_update is not None]
         s0 = done[0].summary
         per[learner] = {
-            "display": DISPLAY.get(learner, learner),
+            "display": display_name(s0.algo, s0.algo_config),
             "algo": s0.algo, "kind": s0.kind, "physics": s0.physics or "v0", "protocol": protocol_of(s0),
             "algo_config": {k2: v for k2, v in (s0.algo_config or {}).items() if k2 != "seed"},
             "sources": sorted({r.source for r in runs}),
@@ -371,6 +384,10 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
     order = sorted(per, key=lambda k: -per[k]["iqm_final_mean_duration"]["point"])
     limit = max(p["time_limit"] for p in per.values())
     taus = np.linspace(0.0, limit, PROFILE_POINTS)
+    labels = [per[k]["display"] for k in order]
+    for k in order:  # one label for two learners (same config, named apart): the names tell them apart
+        if labels.count(per[k]["display"]) > 1:
+            per[k]["display"] += f" [{k}]"
     profile = {}
     for learner in order:
         final = np.asarray(per[learner]["final_mean_duration_per_seed"])[:, None]

@@ -228,3 +228,21 @@ def test_a_config_field_added_after_a_run_counts_as_its_default():
     other = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "reuse_updates": 2})
     assert report._config_key(old) == report._config_key(new)
     assert report._config_key(old) != report._config_key(other)
+
+
+def test_a_learner_is_labelled_by_what_it_ran_not_by_its_input_name():
+    assert report.display_name("cmaes", {"seed": 3, "popsize": 25, "sigma_scale": 1.0}) == "CMA-ES"  # run-set: no
+    assert report.display_name("cmaes", {"popsize": 25, "sigma_scale": 0.7}) == "CMA-ES (sigma_scale 0.7)"
+    assert (report.display_name("ereps", {"epsilon_schedule": "geometric", "epsilon_final": 0.5, "variant": "robust"})
+            == "eREPS (epsilon_final 0.5, epsilon_schedule geometric)")
+    assert report.display_name("my_learner", {"lr": 1}) == "my_learner"  # unknown here: its name, no guessed defaults
+
+
+def test_two_names_for_one_config_are_told_apart_in_the_labels(tiny_study, tmp_path):
+    per_run = tiny_study.parent / tiny_study.stem
+    out = tmp_path / "report"
+    p = _run("-m", "benchmark.report", f"a={per_run / 'cmaes'}", f"b={per_run / 'cmaes'}", "--out", out, *REPS)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert {a["display"] for a in rep["learners"].values()} == {"CMA-ES [a]", "CMA-ES [b]"}
+    assert "| CMA-ES [a]" in (out / "README.md").read_text()
