@@ -419,7 +419,11 @@ def _warn_title(ax, warns: list[str]) -> None:
     """The warnings, short (up to their details in parentheses), in red above the figure."""
     if warns:
         short = [w.split(" (")[0] for w in warns]
-        ax.figure.suptitle("WARNING: " + "; ".join(short), color="red", fontsize=9, y=1.06)
+        fig = ax.figure
+        box = fig.get_tightbbox(fig.canvas.get_renderer())  # inches: just above what is drawn
+        w, h = fig.get_size_inches()
+        fig.text((box.x0 + box.x1) / 2 / w, (box.y1 + 0.08) / h, "WARNING: " + "; ".join(short), ha="center",
+                 va="bottom", color="red", fontsize=9)
 
 
 def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
@@ -445,7 +449,7 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
     fig, axes = plot_utils.plot_interval_estimates(
         point, interval, metric_names=["IQM final duration (s)", "success rate"], algorithms=[names[k] for k in order],
         colors=colors, xlabel="final mean policy over seeds: point, 95 % bootstrap interval", subfigure_width=4.0,
-        row_height=0.75, xlabel_y_coordinate=-0.45 / max(len(order), 1) - 0.12)
+        row_height=0.75, xlabel_y_coordinate=0.11 - 0.7 / (0.75 * max(len(order), 1)))  # 0.7 in under the axes
     limit = max(per[k]["time_limit"] for k in order)
     axes[0].set_xlim(0, limit * 1.02)
     axes[1].set_xlim(-0.02, 1.02)
