@@ -10,7 +10,9 @@ rollouts of the suite share a seed:
   of update 0, which has no learning rollouts: rollout_seed(seed, 0, j), j < 500;
 - learning episode `index` (in start order) of update u of a step-based learner:
   10^12 + seed * 10^9 + u * 10^5 + index, past every seed above (an update may start up to
-  10^5 episodes).
+  10^5 episodes);
+- fresh rollout j of a final mean policy (benchmark.reliability): 5 * 10^11 + seed * 10^5 + j,
+  j < 10^5: past every episodic seed of run seeds below 5 * 10^4, below every step-based one.
 """
 
 from __future__ import annotations
@@ -34,6 +36,17 @@ def robustness_seed(seed: int, index: int) -> int:
 def eval_seed(seed: int, update: int) -> int:
     """First seed of the evaluations after update `update` (0: the initial policy)."""
     return rollout_seed(seed, update, MAX_BATCH)
+
+
+RELIABILITY_ROLLOUTS_MAX = 10**5
+_RELIABILITY_OFFSET = 5 * 10**11
+
+
+def reliability_seed(seed: int, index: int) -> int:
+    """Seed of fresh rollout `index` of run `seed`'s final mean policy (benchmark.reliability)."""
+    if not 0 <= int(index) < RELIABILITY_ROLLOUTS_MAX:
+        raise ValueError(f"reliability rollout index must lie in [0, {RELIABILITY_ROLLOUTS_MAX}), got {index}")
+    return _RELIABILITY_OFFSET + int(seed) * RELIABILITY_ROLLOUTS_MAX + int(index)
 
 
 def episode_seed(seed: int, update: int, index: int) -> int:

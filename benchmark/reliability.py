@@ -1,0 +1,172 @@
+"""How reliably a study's final mean policies juggle: `python -m benchmark.reliability` (issue 14).
+
+    python -m benchmark.reliability results/train/v1/study.json --rollouts 100 \
+        --out results/train/v1/reliability.json
+
+The protocol counts a seed as a success when its final mean policy reached the time limit in
+every one of its `eval_rollouts` (10) evaluations. That is one draw of a binomial: a policy that
+reaches the limit in 95 % of rollouts passes 10 of 10 only 60 % of the time, so a learner whose
+policies all juggle at 95 % scores 60 % on that criterion. This command measures the underlying
+share instead. For every (episodic) run of the inputs: its final mean policy, `--rollouts` fresh
+noisy rollouts at the run's physics, set-up noise and time limit, on seeds no training,
+evaluation or robustness rollout uses (benchmark.seeds.reliability_seed); the share reaching the
+limit with its Wilson 95 % interval, and p^k, the chance that it passes the protocol's k of k.
+
+Per learner, over its seeds: how many policies reach the limit in at least 90 % / 99 % of the
+fresh rollouts, the median share, and the mean of p^k (the success rate the protocol's criterion
+would show, averaged over its own evaluation noise) beside the protocol's observed rate.
+
+Inputs as for benchmark.report (study JSONs, directories of per-run summaries, NAME=PATH).
+Runs that change the model or task (env.model.* / env.task.* / model noise in their overrides) and
+step-based runs (a network policy) are refused or skipped with a message. Resumable: --out is
+rewritten after every policy and a policy already in it (same run file, rollouts and seeds) is not
+run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmark.cli import ConfigError, argparse_command, check_writable
+from benchmark.common import machine, wilson_interval
+from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
+
+THRESHOLDS = (0.9, 0.99)
+
+
+ENV_CHANGING = ("env.model.", "env.task.", "env.model_noise", "model_noise", "experiment=robust")
+
+
+def _check_reconstructible(run: Any) -> None:
+    """The fresh rollouts run the run's physics version, set-up noise and time limit (its summary
+    holds them) on that version's nominal model: refuse a run whose overrides changed the model or
+    the task, or drew models, which the summary does not hold."""
+    overrides = run.summary.learner_metrics.get("study_overrides") or []
+    touched = [o for o in overrides if o.lstrip("+~").startswith(ENV_CHANGING)]
+    if touched:
+        raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.reliability "
+                          "runs the run's physics version, noise and time limit only")
+
+
+def measure(run: Any, rollouts: int, num_threads: int | None) -> dict[str, Any]:
+    from envs.episodic import JugglingEpisodicEnv
+
+    s = run.summary
+    first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
+    env = JugglingEpisodicEnv(population=1, noise=dict(s.noise), time_limit=float(s.time_limit),
+                              num_threads=num_threads, physics=s.physics or "v0")
+    try:
+        durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
+                                 duration=float(s.time_limit))["duration"]
+    finally:
+        env.close()
+    at = int((durations >= float(s.time_limit) - 1e-9).sum())
+    p = at / rollouts
+    lo, hi = wilson_interval(at, rollouts)
+    k = int(s.eval_rollouts)
+    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, "physics": s.physics or "v0",
+            "time_limit": float(s.time_limit), "rollouts": rollouts, "first_seed": first,
+            "at_limit": at, "share_at_limit": p, "wilson_95": [lo, hi],
+            "mean_duration": float(durations.mean()), "durations": durations.tolist(),
+            "protocol_eval_rollouts": k, "protocol_final_success": bool(s.final_success),
+            "protocol_final_success_fraction": s.final_success_fraction,
+            "p_pass_all_k": p ** k}
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    shares = [r["share_at_limit"] for r in rows]
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in rows], "n": len(rows),
+                           "median_share_at_limit": statistics.median(shares),
+                           "share_at_limit_per_seed": shares,
+                           "expected_protocol_success_rate": float(np.mean([r["p_pass_all_k"] for r in rows])),
+                           "observed_protocol_success_rate": float(np.mean([r["protocol_final_success"] for r in rows]))}
+    for t in THRESHOLDS:
+        n_ok = sum(x >= t for x in shares)
+        out[f"policies_at_least_{t:g}"] = {"count": n_ok, "wilson_95": list(wilson_interval(n_ok, len(rows)))}
+    return out
+
+
+def table(learners: dict[str, dict[str, Any]]) -> str:
+    head = ("| learner | seeds | policies >= 90 % at the limit | >= 99 % | median share | protocol success "
+            "(observed) | mean p^k (expected) |\n|---|---|---|---|---|---|---|\n")
+    rows = []
+    for name, c in learners.items():
+        a, b = c["policies_at_least_0.9"], c["policies_at_least_0.99"]
+        rows.append(f"| {name} | {c['n']} | {a['count']}/{c['n']} [{a['wilson_95'][0]:.0%}, {a['wilson_95'][1]:.0%}] | "
+                    f"{b['count']}/{c['n']} | {c['median_share_at_limit']:.2f} | "
+                    f"{c['observed_protocol_success_rate']:.0%} | {c['expected_protocol_success_rate']:.0%} |")
+    return head + "\n".join(rows) + "\n"
+
+
+def _write(out: Path, report: dict[str, Any]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=1) + "\n")
+    tmp.replace(out)  # a kill leaves the last complete file
+
+
+@argparse_command
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from benchmark.report import load_runs
+
+    argv = sys.argv[1:] if argv is None else argv
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("inputs", nargs="+", help="study JSONs, directories of run summaries; NAME=PATH names a learner")
+    ap.add_argument("--rollouts", type=int, default=100, help=f"fresh rollouts per policy (1 to {RELIABILITY_ROLLOUTS_MAX})")
+    ap.add_argument("--num-threads", type=int, default=None, help="simulation threads (default: every CPU)")
+    ap.add_argument("--out", type=Path, required=True, help="the JSON (rewritten after every policy; resumable)")
+    args = ap.parse_args(argv)
+    if not 1 <= args.rollouts <= RELIABILITY_ROLLOUTS_MAX:
+        raise ConfigError(f"--rollouts must lie in [1, {RELIABILITY_ROLLOUTS_MAX}], got {args.rollouts}")
+    if args.num_threads is not None and args.num_threads < 1:
+        raise ConfigError(f"--num-threads must be >= 1, got {args.num_threads}")
+    check_writable(args.out, field="--out", suffixes=(".json",))
+    learners, _ = load_runs(args.inputs)
+    runs, skipped = [], []
+    for name, rs in learners.items():
+        for r in rs:
+            if r.summary is None:
+                skipped.append({"learner": name, "seed": r.seed, "why": f"the run failed: {r.error}"})
+            elif r.summary.kind != "episodic" or r.summary.final_mean is None:
+                skipped.append({"learner": name, "seed": r.seed, "why": f"{r.summary.kind} run: no parameter vector"})
+            else:
+                _check_reconstructible(r)
+                runs.append(r)
+    if not runs:
+        raise ConfigError("no episodic run with a final mean policy in the inputs")
+    old: dict[tuple, dict] = {}
+    if args.out.is_file():
+        try:
+            for row in json.loads(args.out.read_text()).get("policies", []):
+                old[(row["run_file"], row["rollouts"], row["first_seed"])] = row
+        except (ValueError, KeyError, AttributeError):
+            raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.reliability JSON") from None
+    report: dict[str, Any] = {
+        "what": "final mean policies' share of fresh noisy rollouts at the time limit (benchmark.reliability)",
+        "command": "python -m benchmark.reliability " + " ".join(argv), "machine": machine(),
+        "rollouts_per_policy": args.rollouts, "skipped": skipped, "policies": [], "complete": False}
+    for r in runs:
+        key = (r.path, args.rollouts, reliability_seed(r.seed, 0))
+        row = old.get(key) or measure(r, args.rollouts, args.num_threads)
+        report["policies"].append(row)
+        _write(args.out, report)
+        print(f"{r.learner} seed {r.seed}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
+              f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
+    report["learners"] = {name: summarise([p for p in report["policies"] if p["learner"] == name])
+                          for name in dict.fromkeys(p["learner"] for p in report["policies"])}
+    report["table"] = table(report["learners"])
+    report["complete"] = True
+    _write(args.out, report)
+    print(report["table"])
+    return report
+
+
+if __name__ == "__main__":
+    main()
