@@ -86,7 +86,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
                            "median_share_at_limit": statistics.median(shares),
                            "share_at_limit_per_seed": shares,
                            "expected_protocol_success_rate": float(np.mean([r["p_pass_all_k"] for r in rows])),
-                           "observed_protocol_success_rate": float(np.mean([r["protocol_final_success"] for r in rows]))}
+                           "observed_protocol_success_rate": float(np.mean([r["protocol_final_success"]
+                                                                            for r in rows]))}
     for t in THRESHOLDS:
         n_ok = sum(x >= t for x in shares)
         out[f"policies_at_least_{t:g}"] = {"count": n_ok, "wilson_95": list(wilson_interval(n_ok, len(rows)))}
@@ -117,9 +118,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from benchmark.report import load_runs
 
     argv = sys.argv[1:] if argv is None else argv
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("inputs", nargs="+", help="study JSONs, directories of run summaries; NAME=PATH names a learner")
-    ap.add_argument("--rollouts", type=int, default=100, help=f"fresh rollouts per policy (1 to {RELIABILITY_ROLLOUTS_MAX})")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("inputs", nargs="+",
+                    help="study JSONs, directories of run summaries; NAME=PATH names a learner")
+    ap.add_argument("--rollouts", type=int, default=100,
+                    help=f"fresh rollouts per policy (1 to {RELIABILITY_ROLLOUTS_MAX})")
     ap.add_argument("--num-threads", type=int, default=None, help="simulation threads (default: every CPU)")
     ap.add_argument("--out", type=Path, required=True, help="the JSON (rewritten after every policy; resumable)")
     args = ap.parse_args(argv)
