@@ -37,6 +37,7 @@ import numpy as np
 from benchmark.cli import ConfigError, argparse_command, check_writable
 from benchmark.common import machine, wilson_interval
 from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
+from envs.durable import write_durable
 
 THRESHOLDS = (0.9, 0.99)
 
@@ -55,18 +56,13 @@ def _check_reconstructible(run: Any) -> None:
                           "runs the run's physics version, noise and time limit only")
 
 
-def measure(run: Any, rollouts: int, num_threads: int | None) -> dict[str, Any]:
-    from envs.episodic import JugglingEpisodicEnv
-
+def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
+    """`rollouts` fresh rollouts of the run's final mean on `env` (the run's physics, noise and
+    time limit: _env_for); env.evaluate does not advance the env's seed, so envs are shared."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
-    env = JugglingEpisodicEnv(population=1, noise=dict(s.noise), time_limit=float(s.time_limit),
-                              num_threads=num_threads, physics=s.physics or "v0")
-    try:
-        durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
-                                 duration=float(s.time_limit))["duration"]
-    finally:
-        env.close()
+    durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
+                             duration=float(s.time_limit))["duration"]
     at = int((durations >= float(s.time_limit) - 1e-9).sum())
     p = at / rollouts
     lo, hi = wilson_interval(at, rollouts)
@@ -78,6 +74,16 @@ def measure(run: Any, rollouts: int, num_threads: int | None) -> dict[str, Any]:
             "protocol_eval_rollouts": k, "protocol_final_success": bool(s.final_success),
             "protocol_final_success_fraction": s.final_success_fraction,
             "p_pass_all_k": p ** k}
+
+
+def _env_for(s: Any, envs: dict[str, Any], num_threads: int | None) -> Any:
+    from envs.episodic import JugglingEpisodicEnv
+
+    key = json.dumps([s.physics or "v0", s.noise, float(s.time_limit)], sort_keys=True)
+    if key not in envs:
+        envs[key] = JugglingEpisodicEnv(population=1, noise=dict(s.noise), time_limit=float(s.time_limit),
+                                        num_threads=num_threads, physics=s.physics or "v0")
+    return envs[key]
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -108,9 +114,7 @@ def table(learners: dict[str, dict[str, Any]]) -> str:
 
 def _write(out: Path, report: dict[str, Any]) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=1) + "\n")
-    tmp.replace(out)  # a kill leaves the last complete file
+    write_durable(out, (json.dumps(report, indent=1) + "\n").encode())  # a kill leaves the last complete file
 
 
 @argparse_command
@@ -156,13 +160,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "what": "final mean policies' share of fresh noisy rollouts at the time limit (benchmark.reliability)",
         "command": "python -m benchmark.reliability " + " ".join(argv), "machine": machine(),
         "rollouts_per_policy": args.rollouts, "skipped": skipped, "policies": [], "complete": False}
-    for r in runs:
-        key = (r.path, args.rollouts, reliability_seed(r.seed, 0))
-        row = old.get(key) or measure(r, args.rollouts, args.num_threads)
-        report["policies"].append(row)
-        _write(args.out, report)
-        print(f"{r.learner} seed {r.seed}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
-              f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
+    envs: dict[str, Any] = {}  # one per (physics, noise, time limit), built when first needed
+    try:
+        for r in runs:
+            key = (r.path, args.rollouts, reliability_seed(r.seed, 0))
+            row = old.get(key) or measure(r, args.rollouts, _env_for(r.summary, envs, args.num_threads))
+            report["policies"].append(row)
+            _write(args.out, report)
+            print(f"{r.learner} seed {r.seed}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
+                  f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
+    finally:
+        for env in envs.values():
+            env.close()
     report["learners"] = {name: summarise([p for p in report["policies"] if p["learner"] == name])
                           for name in dict.fromkeys(p["learner"] for p in report["policies"])}
     report["table"] = table(report["learners"])
