@@ -464,7 +464,7 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
                                  for k in order},
         colors=colors, xlabel=r"final mean-policy duration $\tau$ (s)", ylabel=r"fraction of seeds $\geq \tau$",
         ax=ax, labelsize="large", ticklabelsize="large")
-    ax.legend(loc="lower left", fontsize=9)
+    _legend_outside(ax)
     _warn_title(ax, warns)
     written["performance_profile"] = _save(fig, out / FIGURES["performance_profile"])
 
@@ -502,11 +502,16 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
                       + ("; symlog axis" if wide else ""))
         ax.set_ylabel("mean policy: IQM duration (s)")
         ax.set_title("IQM over seeds, 95 % stratified bootstrap intervals", fontsize=10)
-        ax.legend(fontsize=9, loc="upper left")
+        _legend_outside(ax)
         ax.grid(alpha=0.25)
         _warn_title(ax, warns)
         written[key] = _save(fig, out / FIGURES[key])
     return written
+
+
+def _legend_outside(ax) -> None:
+    """The legend right of the axes, so that it never covers a curve (savefig's tight bbox keeps it)."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=False, borderaxespad=0.0)
 
 
 def _save(fig, path: Path) -> str:
