@@ -7,7 +7,8 @@
 # script continues. Seeds go in blocks (0-4, then 0-9) so that a partial result covers every
 # learner of a worker. Two workers (one simulation process each):
 #     bash results/train/v1/run_2500.sh A & bash results/train/v1/run_2500.sh B &
-# then the report: python -m benchmark.report results/train/v1/study_2500.json ... --out results/report_2500
+# then, when both are done, `BLOCKS=0-9 bash results/train/v1/run_2500.sh aggregate` (nothing is rerun), and
+# the report: python -m benchmark.report results/train/v1/study_2500.json ... --out results/report_2500
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 PY=${PY:-.venv/bin/python}
@@ -18,7 +19,7 @@ study() {  # seeds out algos... -- overrides
     "$PY" -m benchmark.study --seeds "$seeds" --out "$D/$out.json" "$@"
 }
 for seeds in ${BLOCKS:-0-4 0-9}; do
-    case "${1:?A or B}" in
+    case "${1:?A, B or aggregate}" in
     A)
         study "$seeds" study_2500 --algos cmaes --note "$NOTE" -- updates=100 eval_every=5 env.num_threads=2
         study "$seeds" study_2500_more --algos sepcmaes random --note "$NOTE" -- updates=100 eval_every=5 env.num_threads=2
@@ -31,6 +32,9 @@ for seeds in ${BLOCKS:-0-4 0-9}; do
         study "$seeds" study_2500_ppo --algos ppo --note "physics v1: PPO, 75 updates x 320 s of experience (5x the thesis budget)" \
             -- updates=75 eval_every=5 env.num_threads=2
         ;;
-    *) echo "unknown worker $1: A or B" >&2; exit 2 ;;
+    aggregate)  # both workers write study_2500.json (cmaes / ereps): rewrite it with both from the per-run files
+        study "$seeds" study_2500 --algos ereps cmaes --note "$NOTE" -- updates=100 eval_every=5 env.num_threads=2
+        ;;
+    *) echo "unknown worker $1: A, B or aggregate" >&2; exit 2 ;;
     esac
 done
