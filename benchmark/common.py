@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs.durable import write_durable
 from envs.policies import POLICIES, named
 
 
@@ -245,8 +246,9 @@ def output_path(out: str | None, default_name: str) -> Path:
 
 
 def write_json(path: Path, data: dict) -> Path:
+    """Write `data` to `path` atomically (envs.durable.write_durable): a kill leaves the old file or the new."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1))
+    write_durable(path, json.dumps(data, indent=1).encode())
     return path
 
 
