@@ -31,8 +31,10 @@ an edit of envs/ that leaves every simulated outcome bit for bit (a new option o
 keeps committed runs, and one that changes a single bit reruns them. A per-run file from before
 the fingerprint is reused if its `code.envs_sha256` equals today's; `--stamp` adds the
 fingerprint to such files (run it before editing envs/). The study JSON is
-rewritten after every run (`complete: false` until the last), so a part of a long study can be
-committed and drawn.
+rewritten after every run that ran (`complete: false` until the last), so a part of a long study can
+be committed and drawn; a study whose every run is reused and whose results equal the existing
+study JSON's leaves that file as it is (its machine, commit and wall time stay the ones that made
+it). Every file is written atomically (envs.durable.write_durable): a kill leaves the old or the new.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ from benchmark import train
 from benchmark.common import code_version, machine
 from benchmark.contract import PROTOCOL, TrainSummary  # noqa: F401  (PROTOCOL: the study's protocol keys)
 from benchmark.runlog import to_jsonable
+from envs.durable import write_durable
+
+# the fields of a study JSON that say what it found (the rest says where, when and by which command)
+RESULT_FIELDS = ("overrides", "note", "physics_fingerprint", "protocol", "algos", "complete")
 
 
 
@@ -219,6 +225,19 @@ def stamp(study_paths: list[Path]) -> int:
     return n
 
 
+def unchanged(path: Path, study: dict[str, Any]) -> bool:
+    """Does the study JSON at `path` hold these results (RESULT_FIELDS, complete), whatever its
+    machine, commit, command and wall time?"""
+    if not path.exists():
+        return False
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return False
+    new = json.loads(json.dumps(to_jsonable({**study, "complete": True})))
+    return all(old.get(k) == new.get(k) for k in RESULT_FIELDS)
+
+
 def table(study: dict[str, Any]) -> str:
     """A markdown table, one line per learner (for results/README.md)."""
     p = study["protocol"]
@@ -279,10 +298,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
 
     def write(complete: bool) -> None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         study["study_wall_seconds"] = time.time() - t0
         study["complete"] = complete
-        args.out.write_text(json.dumps(to_jsonable(study), indent=2) + "\n")
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_durable(args.out, (json.dumps(to_jsonable(study), indent=2) + "\n").encode())
+
+    ran = False  # did any run of this call run (not reused)?
 
     for ai, algo in enumerate(args.algos):
         runs = []
@@ -294,7 +315,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 s["study_overrides"] = overrides
                 s["physics_fingerprint"] = study["physics_fingerprint"]
                 dest.parent.mkdir(parents=True, exist_ok=True)
-                dest.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+                write_durable(dest, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+                ran = True
             runs.append(s)
             good = [r for r in runs if not r.get("error")]
             protocol = {k: good[0][k] for k in PROTOCOL} if good else None
@@ -303,7 +325,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                     **aggregate(runs)}
             if study["protocol"] is None:
                 study["protocol"] = protocol  # the first learner's (each learner's: algos.<name>.protocol)
-            write(complete=ai == len(args.algos) - 1 and si == len(args.seeds) - 1)  # after every run
+            last = ai == len(args.algos) - 1 and si == len(args.seeds) - 1
+            if ran or (last and not unchanged(args.out, study)):  # after every run that ran
+                write(complete=last)
             if s.get("error"):
                 print(f"{algo} seed {seed}: FAILED in update {s['failed_in_update']}: {s['error']}", flush=True)
                 continue

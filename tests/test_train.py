@@ -200,6 +200,14 @@ def test_study_aggregates_runs(tmp_path):
     assert result["machine"]["cpu_count"] >= 1 and "benchmark.study" in result["command"]
     assert result["protocol"]["updates"] == 2 and result["protocol"]["time_limit"] == 1.5
     assert result["complete"] is True
+    # the same study again: every run reused, results equal, so the JSON (its machine, commit and
+    # wall time) is left as it was, byte for byte
+    before = out.read_bytes()
+    same = study.main(["--algos", "random", "--seeds", "0-1", "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
+                       "--", "rollouts_per_update=4", "updates=2", "eval_rollouts=2", "env.time_limit=1.5",
+                       "env.num_threads=1"])
+    assert out.read_bytes() == before and same["algos"] == result["algos"]
+    assert not list(out.parent.glob("*.tmp"))
 
     # a clean checkout has the committed per-run files but no run directories: they are reused
     import shutil
