@@ -55,7 +55,7 @@ from benchmark.cli import ConfigError, argparse_command, check_writable, one_lin
 from benchmark import train
 from benchmark.common import code_version, machine
 from benchmark.contract import PROTOCOL, TrainSummary  # noqa: F401  (PROTOCOL: the study's protocol keys)
-from benchmark.runlog import to_jsonable
+from benchmark.runlog import read_latest_checkpoint, to_jsonable
 from envs.durable import write_durable
 
 # the fields of a study JSON that say what it found (the rest says where, when and by which command)
@@ -147,6 +147,14 @@ def compose_train(overrides: list[str]):
         raise ConfigError(one_line(exc)) from exc
 
 
+def _checkpoint(run_dir: Path) -> bool:
+    """Does run_dir hold a checkpoint that loads?"""
+    try:
+        return read_latest_checkpoint(run_dir) is not None
+    except Exception:  # noqa: BLE001  (a torn or foreign file: the run starts again)
+        return False
+
+
 def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[str, Any]:
     """One benchmark.train run (or the summary of a finished one in run_dir)."""
     summary_path = run_dir / "summary.json"
@@ -157,22 +165,39 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
     if summary_path.exists() and stale:
         summary_path.unlink()  # made with other overrides or another model: run it again
     if not summary_path.exists():
-        if run_dir.exists():
-            shutil.rmtree(run_dir)  # an unfinished run: start it again (its seeds make it identical)
-        cfg = compose_train([f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
+        fresh = compose_train([f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
+        # an unfinished run of this study (killed) on today's envs/ continues from its last
+        # checkpoint: train's resume, which gives the rollouts an uninterrupted run gives, and
+        # refuses (before it writes anything) a checkpoint made with another config
+        resumable = (marker.exists() and json.loads(marker.read_text()) == overrides and code.exists()
+                     and json.loads(code.read_text())["envs_sha256"] == code_version()["envs_sha256"]
+                     and _checkpoint(run_dir))
         try:  # benchmark.train writes code.json (the commit and envs_sha256) into run_dir
-            train.run_training(cfg, run_dir)
+            if resumable:
+                try:
+                    train.run_training(compose_train([f"algo={algo}", f"seed={seed}", "progress=false",
+                                                      "resume=true", *overrides]), run_dir)
+                except ConfigError:
+                    resumable = False
+            if not resumable:
+                if run_dir.exists():
+                    shutil.rmtree(run_dir)  # an unfinished run that cannot resume: again (its seeds make it identical)
+                run_dir.mkdir(parents=True)
+                marker.write_text(json.dumps(overrides))  # before the run, so that a killed one can resume
+                train.run_training(fresh, run_dir)
         except ConfigError:
             raise  # a config error fails the study at once (one line), not as a failed run
         except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
             return {**_failed_run(algo, seed, run_dir, exc), "code": code_version()}
-        marker.write_text(json.dumps(overrides))
     summary = TrainSummary.from_dict(json.loads(summary_path.read_text())).to_dict()  # the one schema
     timing = json.loads((run_dir / "timing.json").read_text())
     last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
     last = [r["duration"] for r in last if r["update"] == summary["updates"]]
     summary["code"] = json.loads(code.read_text()) if code.exists() else None
     summary["wall_seconds"] = timing["wall_seconds_this_process"]
+    if timing.get("resumed_from_update") is not None:  # killed and resumed: the updates' wall time over both processes
+        summary["wall_seconds"] = timing["wall_seconds_updates"]
+        summary["resumed_from_update"] = timing["resumed_from_update"]
     summary["num_threads"] = timing["num_threads"]
     summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
     rob = run_dir / "robustness.json"  # train's `robustness` (e.g. +experiment=robust): kept with the run
@@ -278,6 +303,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-9"), help="e.g. 0-9 or 0,2,5")
     p.add_argument("--out", type=Path, default=Path("results/train/study.json"), help="the study JSON")
     p.add_argument("--runs-dir", type=Path, default=None, help="run directories (default outputs/study/<stem>)")
+    p.add_argument("--per-run-dir", type=Path, default=None,
+                   help="the per-run files <dir>/<algo>/seed<N>.json (default: --out without .json); set it to "
+                        "let parallel workers share one study's per-run files, each with its own scratch --out")
     p.add_argument("--note", default="", help="free text stored in the JSON")
     args = p.parse_args(argv)
     for o in overrides:
@@ -288,8 +316,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # the overrides, checked once before any run (a typo fails the study at once, on one line)
     cfg0, _ = train.resolve(compose_train([f"algo={args.algos[0]}", "seed=0", "progress=false", *overrides]))
     train.check_train_config(cfg0)
-    runs_dir = args.runs_dir or Path("outputs/study") / args.out.stem
-    per_run_dir = args.out.parent / args.out.stem
+    runs_dir = args.runs_dir or Path("outputs/study") / (args.per_run_dir or args.out).stem
+    per_run_dir = args.per_run_dir or args.out.parent / args.out.stem
     t0 = time.time()
     study: dict[str, Any] = {
         "command": "python -m benchmark.study " + shlex.join([*argv, *(["--", *overrides] if overrides else [])]),

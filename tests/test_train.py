@@ -257,3 +257,32 @@ def test_eval_every_evaluates_update_0_every_kth_and_the_last(tmp_path):
     assert summary["rollouts_used"] == 20
     with pytest.raises(train.TrainConfigError, match=r"eval_every must be an int in \[1, "):
         train.run_training(config("eval_every=0", *TINY), tmp_path / "bad")
+
+
+def test_study_resumes_a_killed_run_from_its_checkpoint(tmp_path):
+    """A study killed inside a run continues that run from its checkpoint (not from update 1) on
+    the next start, and its per-run file equals the one of a study that was never killed."""
+    args = ["--algos", "cmaes", "--seeds", "1", "--", "rollouts_per_update=6", "updates=3", "eval_rollouts=2",
+            "env.time_limit=1.5", "env.num_threads=1"]
+
+    def study_cli(out: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+        return subprocess.run([PY, "-m", "benchmark.study", "--out", str(out), "--runs-dir",
+                               str(out.parent / "runs"), *args], cwd=REPO, capture_output=True, text=True,
+                              env={**os.environ, **(env or {})}, timeout=600)
+
+    full, cut = tmp_path / "full" / "s.json", tmp_path / "cut" / "s.json"
+    assert study_cli(full).returncode == 0
+    killed = study_cli(cut, {train.CRASH_ENV: "2"})
+    assert killed.returncode == 75, killed.stderr
+    assert not (cut.parent / "s" / "cmaes" / "seed1.json").exists()
+    again = study_cli(cut)
+    assert again.returncode == 0, again.stderr
+    run = cut.parent / "runs" / "cmaes" / "seed1"
+    assert json.loads((run / "timing.json").read_text())["resumed_from_update"] == 2
+    assert _strip_wall(lines(run / "rollouts.jsonl")) == _strip_wall(lines(full.parent / "runs" / "cmaes" / "seed1"
+                                                                         / "rollouts.jsonl"))
+    a, b = (json.loads((f.parent / "s" / "cmaes" / "seed1.json").read_text()) for f in (full, cut))
+    assert b.pop("resumed_from_update") == 2
+    for s in (a, b):
+        s.pop("wall_seconds"), s.pop("code")
+    assert a == b
