@@ -43,7 +43,9 @@ Writes <out>/README.md (tables, the figures, the command and machine), <out>/rep
 number) and the figures as PNG. `--readme FILE` rewrites the block between
 `<!-- report:begin -->` and `<!-- report:end -->` in FILE with the comparison table (generated,
 never typed); everything outside the block is left as it is, and a second run changes nothing
-(the bootstrap is seeded: --seed).
+(the bootstrap is seeded: --seed). `--readme-block NAME` writes the block between
+`<!-- report:NAME:begin -->` and `<!-- report:NAME:end -->` instead, so that one README holds the
+tables of several reports (the thesis budget's and the longer one's).
 """
 
 from __future__ import annotations
@@ -65,6 +67,16 @@ from benchmark.cli import ConfigError, argparse_command, check_writable
 from benchmark.common import wilson_interval as wilson
 
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
+
+
+def markers(name: Optional[str] = None) -> tuple[str, str]:
+    """The begin and end markers of the README block `name` (None: the default block)."""
+    if name is None:
+        return BEGIN, END
+    if not re.fullmatch(r"[a-z0-9][a-z0-9_-]*", name):
+        raise ConfigError(f"--readme-block must be lower-case letters, digits, - and _ (got {name!r})")
+    return f"<!-- report:{name}:begin -->", f"<!-- report:{name}:end -->"
+
 Z95 = 1.959963984540054  # the normal quantile of 0.975
 FIGURES = {
     "aggregates": "aggregates.png",
@@ -576,14 +588,22 @@ def readme_block(rep: dict[str, Any]) -> str:
             + ("\n" + "\n".join(f"**Warning:** {w}." for w in rep["warnings"]) + "\n" if rep["warnings"] else ""))
 
 
-def rewrite_readme(path: Path, block: str) -> bool:
-    """Replace the block between BEGIN and END in path; True if the file changed."""
+def check_readme(path: Path, name: Optional[str] = None) -> str:
+    """path's text, if it holds exactly one block `name` (else a ConfigError saying what is needed)."""
+    begin, end = markers(name)
     text = path.read_text()
-    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
-        raise ConfigError(f"--readme {path}: needs exactly one {BEGIN} ... {END} block (the generated table goes there)")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    new = f"{head}{BEGIN}\n{block.rstrip()}\n{END}{tail}"
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise ConfigError(f"--readme {path}: needs exactly one {begin} ... {end} block (the generated table goes there)")
+    return text
+
+
+def rewrite_readme(path: Path, block: str, name: Optional[str] = None) -> bool:
+    """Replace the block `name` (between its markers) in path; True if the file changed."""
+    begin, end = markers(name)
+    text = check_readme(path, name)
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    new = f"{head}{begin}\n{block.rstrip()}\n{end}{tail}"
     if new != text:
         path.write_text(new)
     return new != text
@@ -679,6 +699,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--out", type=Path, default=Path("results/report"), help="the report's directory")
     p.add_argument("--readme", type=Path, default=None,
                    help=f"rewrite the {BEGIN} ... {END} block of this file with the comparison table")
+    p.add_argument("--readme-block", default=None, metavar="NAME",
+                   help="with --readme: the block <!-- report:NAME:begin --> ... <!-- report:NAME:end --> instead")
     p.add_argument("--reps", type=int, default=10000, help="bootstrap resamples (rliable's default: 50000)")
     p.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
     p.add_argument("--allow-single-seed", action="store_true", help="draw a learner with one seed (with a warning)")
@@ -694,11 +716,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.readme is not None:
         if not args.readme.is_file():
             raise ConfigError(f"--readme {args.readme} does not exist")
-        rewrite_readme_check = args.readme.read_text()
-        if rewrite_readme_check.count(BEGIN) != 1 or rewrite_readme_check.count(END) != 1:
-            raise ConfigError(f"--readme {args.readme}: needs exactly one {BEGIN} ... {END} block "
-                              "(the generated table goes there)")
+        check_readme(args.readme, args.readme_block)
         check_writable(args.readme, field="--readme")
+    elif args.readme_block is not None:
+        raise ConfigError("--readme-block names a block of --readme: give --readme FILE too")
 
     learners, sources = load_runs(args.inputs)
     warns = check_runs(learners, args.allow_mixed_physics, args.allow_mixed_protocols, args.allow_single_seed)
@@ -728,8 +749,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(comparison_table(rep))
     print(f"wrote {args.out}/README.md, {args.out}/report.json and {len(rep['figures'])} figures")
     if args.readme is not None:
-        changed = rewrite_readme(args.readme, readme_block(rep))
-        print(f"{args.readme}: the report block {'rewritten' if changed else 'unchanged'}")
+        changed = rewrite_readme(args.readme, readme_block(rep), args.readme_block)
+        print(f"{args.readme}: the report block {markers(args.readme_block)[0]} "
+              f"{'rewritten' if changed else 'unchanged'}")
     return rep
 
 

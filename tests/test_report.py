@@ -200,9 +200,22 @@ def test_the_readme_block_is_generated_and_its_rewrite_idempotent(tiny_study, tm
     assert readme.read_text() == first  # a second run changes nothing
     assert report.rewrite_readme(readme, report.readme_block(rep)) is False
 
+    # a named block beside the default one: each report writes its own, the other stays
+    b2, e2 = report.markers("long")
+    readme.write_text(first + f"\n{b2}\nstale too\n{e2}\n")
+    rep2 = report.main([*args, "--readme-block", "long"])
+    both = readme.read_text()
+    assert both.startswith(first) and both.endswith(f"{b2}\n{report.readme_block(rep2).rstrip()}\n{e2}\n")
+    assert "stale too" not in both
+
     readme.write_text("no block here\n")
     p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme", readme, *REPS)
     assert p.returncode == 2 and "needs exactly one <!-- report:begin --> ... <!-- report:end --> block" in p.stderr
+    p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme", readme,
+             "--readme-block", "long", *REPS)
+    assert p.returncode == 2 and "needs exactly one <!-- report:long:begin --> ... <!-- report:long:end -->" in p.stderr
+    p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme-block", "Bad Name", *REPS)
+    assert p.returncode == 2 and "--readme-block" in p.stderr
 
 
 def test_the_repository_readme_table_is_the_committed_report():
