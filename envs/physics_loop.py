@@ -72,6 +72,19 @@ def _ball_rest_offset(model_cfg: ModelConfig, stroke_q0: tuple) -> tuple[np.ndar
     return rel, rel_quat
 
 
+#: the set-up noise's standard-normal draws, in the order they are drawn: (name, size); a
+#: component's value is its draw times its std (NoiseConfig.<name>_std)
+SETUP_DRAWS = (("init_qpos", 4), ("release_pos", 3), ("release_vel", 3), ("release_time", 1))
+
+
+def setup_draws(seed: int | None) -> dict[str, np.ndarray]:
+    """The standard-normal draws of rollout `seed`'s set-up noise (initial_state scales them by
+    the stds): all drawn in one fixed order, so that one field's std does not shift another's
+    draws, and a std set to 0 leaves every other component's values as they were."""
+    rng = np.random.default_rng(seed)
+    return {name: rng.standard_normal(n) for name, n in SETUP_DRAWS}
+
+
 def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelConfig, task_cfg: TaskConfig,
                   policy_cfg: PolicyConfig, seed: int | None, ix: Indices | None = None,
                   ball_radius_delta: float = 0.0) -> np.ndarray:
@@ -87,12 +100,11 @@ def initial_state(model: mujoco.MjModel, data: mujoco.MjData, model_cfg: ModelCo
     in free fall. `data` is scratch space. The same seed gives the same state, bit for bit.
     """
     noise = task_cfg.noise
-    rng = np.random.default_rng(seed)
-    # draw all noise in a fixed order so that one field's std does not shift another's draws
-    dq = rng.standard_normal(4) * noise.init_qpos_std
-    dpos = rng.standard_normal(3) * noise.release_pos_std
-    dvel = rng.standard_normal(3) * noise.release_vel_std
-    dtime = rng.standard_normal() * noise.release_time_std
+    z = setup_draws(seed)
+    dq = z["init_qpos"] * noise.init_qpos_std
+    dpos = z["release_pos"] * noise.release_pos_std
+    dvel = z["release_vel"] * noise.release_vel_std
+    dtime = float(z["release_time"][0]) * noise.release_time_std
     if seed is None:
         dq[:], dpos[:], dvel[:], dtime = 0.0, 0.0, 0.0, 0.0
     ix = Indices(model) if ix is None else ix

@@ -94,3 +94,67 @@ def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tm
     p = _run("-m", "benchmark.reliability", tmp_path / "changed", "--out", tmp_path / "b.json")
     assert p.returncode != 0 and "env.model.ball.mass=0.06" in p.stderr and "change the model" in p.stderr
     assert not (tmp_path / "b.json").exists()
+
+
+def test_setup_draws_are_the_set_up_noise_and_one_std_off_keeps_the_others():
+    """envs.physics_loop.setup_draws is what initial_state scales: the arm's start offset is the
+    joint draws times their std, with any other std at 0 or not."""
+    import mujoco
+
+    import dataclasses
+
+    from envs.config import NoiseConfig, physics_configs
+    from envs.model import build_model
+    from envs.physics_loop import initial_state, setup_draws
+    from envs.policy import PolicyConfig
+
+    model_cfg, task_cfg = physics_configs("v1")
+    model = build_model(model_cfg)
+    data = mujoco.MjData(model)
+    pol = PolicyConfig()
+    z = setup_draws(123)
+    assert [len(v) for v in z.values()] == [4, 3, 3, 1] and np.array_equal(setup_draws(123)["release_vel"], z["release_vel"])
+    q = []
+    for vel_std in (0.01, 0.0):
+        task = dataclasses.replace(task_cfg, noise=NoiseConfig(init_qpos_std=0.002, release_vel_std=vel_std))
+        q.append(initial_state(model, data, model_cfg, task, pol, 123)[1:5])  # mjSTATE_FULLPHYSICS: time, then qpos
+    np.testing.assert_allclose(q[0] - np.asarray(pol.stroke_q0), z["init_qpos"] * 0.002, atol=1e-15)
+    assert np.array_equal(q[0], q[1])
+
+
+def test_noise_attribution_reproduces_each_failure_and_reruns_it_with_each_group_off(tmp_path):
+    """On real rollouts of expert_init (on v1 it drops a ball at 1.1 to 1.7 s, so at a 1.65 s limit
+    some of its rollouts fail): the failed set-ups rerun unchanged fail again bit for bit, the statistics
+    count every rollout, and the table and a resumed run follow from the JSON."""
+    from benchmark.common import resolve_theta
+    from envs.episodic import JugglingEpisodicEnv
+
+    theta, _ = resolve_theta("expert_init", None, "v1")
+    noise = {"release_pos_std": 0.002, "release_vel_std": 0.01, "release_time_std": 0.002, "init_qpos_std": 0.002}
+    env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=1.65, num_threads=1, physics="v1")
+    first = 10**6
+    d = env.evaluate(theta, rollouts=8, seed=first, duration=1.65)["duration"]
+    env.close()
+    failed = int((d < 1.65).sum())
+    assert 0 < failed < 8, d  # else the test says nothing: pick another first seed
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"final_mean": np.asarray(theta).tolist(), "noise": noise, "physics": "v1"}))
+    rel = tmp_path / "rel.json"
+    rel.write_text(json.dumps({"policies": [{"learner": "x", "seed": 0, "run_file": str(run), "time_limit": 1.65,
+                                             "first_seed": first, "durations": d.tolist(),
+                                             "share_at_limit": 1 - failed / 8}]}))
+    out = tmp_path / "attr.json"
+    p = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "0", "--num-threads", "1", "--out", out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    assert rep["complete"] and rep["statistics"]["rollouts"] == 8 and rep["statistics"]["failed"] == failed
+    (c,) = rep["counterfactuals"].values()
+    assert c["unchanged"]["durations"] == [x for x in d.tolist() if x < 1.65] and c["unchanged"]["rescued"] == 0
+    assert all(len(c[g]["durations"]) == failed for g in ("init_qpos", "release_pos", "release_vel", "release_time"))
+    assert len(rep["draw_names"]) == 11 and f"The {failed} failed set-ups again" in rep["table"]
+    again = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "0", "--out", out)  # resumed: nothing rerun
+    assert again.returncode == 0 and json.loads(out.read_text())["counterfactuals"] == rep["counterfactuals"]
+    bad = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "1.5", "--out", out)
+    assert bad.returncode == 2 and "--min-share must lie in [0, 1)" in bad.stderr
+    bad = _run("-m", "benchmark.noise_attribution", run, "--out", tmp_path / "x.json")
+    assert bad.returncode == 2 and "not a benchmark.reliability JSON" in bad.stderr
