@@ -497,19 +497,25 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
         if not ls:
             continue
         fig, ax = plt.subplots(figsize=(7, 4.5))
+        # by rollouts, PPO's many short episodes would squeeze the rest: cut; experience seconds
+        # are every learner's common currency, so that axis is drawn whole
+        cut, beyond = x_cut({k: se["learners"][k]["x"][-1] for k in ls}) if axis == "rollouts" else (None, set())
         for k in ls:
             c = se["learners"][k]
+            label = names[k] + (f" (to {c['x'][-1]:,.0f}: past the axis)" if k in beyond else "")
             ax.plot(c["x"], c["iqm"], color=palette[k], lw=2, marker=None if se["interpolated"] else "o", ms=3,
-                    label=names[k])
+                    label=label)
             ax.fill_between(c["x"], c["ci_low"], c["ci_high"], color=palette[k], alpha=0.2)
         limit = max(per[k]["time_limit"] for k in order)
         ax.axhline(limit, color="k", lw=0.8, ls=":")
         ax.set_ylim(0, limit * 1.05)
-        ends = [se["learners"][k]["x"][-1] for k in ls]
-        wide = min(ends) > 0 and max(ends) / min(ends) > 20  # e.g. PPO beside an episodic learner
+        ends = [se["learners"][k]["x"][-1] for k in ls if k not in beyond]
+        wide = min(ends) > 0 and max(ends) / min(ends) > 20  # e.g. a short budget beside a long one
         if wide:
             ax.set_xscale("symlog", linthresh=min(ends) / 5)
             ax.set_xlim(0, max(ends) * 1.1)
+        elif cut is not None:
+            ax.set_xlim(0, cut * 1.05)
         ax.set_xlabel(xlabel + (" (interpolated onto a common grid)" if se["interpolated"] else "")
                       + ("; symlog axis" if wide else ""))
         ax.set_ylabel("mean policy: IQM duration (s)")
@@ -519,6 +525,19 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
         _warn_title(ax, warns)
         written[key] = _save(fig, out / FIGURES[key])
     return written
+
+
+def x_cut(ends: dict[str, float]) -> tuple[Optional[float], set[str]]:
+    """Where a sample-efficiency figure's x axis ends when a few learners run far longer than
+    the rest (PPO's thousands of short episodes beside the episodic learners' 500 rollouts): at
+    the longest of the learners that end within 1.5x the median end, with the learners that run
+    past 1.5x that cut off (their labels say how far they go). (None, {}) when none does."""
+    if not ends:
+        return None, set()
+    med = float(np.median(list(ends.values())))
+    cut = max(e for e in ends.values() if e <= 1.5 * med)
+    beyond = {k for k, e in ends.items() if e > 1.5 * cut}
+    return (cut, beyond) if beyond else (None, set())
 
 
 def _legend_outside(ax) -> None:

@@ -259,3 +259,14 @@ def test_two_names_for_one_config_are_told_apart_in_the_labels(tiny_study, tmp_p
     rep = json.loads((out / "report.json").read_text())
     assert {a["display"] for a in rep["learners"].values()} == {"CMA-ES [a]", "CMA-ES [b]"}
     assert "| CMA-ES [a]" in (out / "README.md").read_text()
+
+
+def test_a_learner_far_longer_than_the_rest_is_cut_off_the_sample_efficiency_axis():
+    """PPO's 2600 episodes beside eight episodic learners' 500 rollouts: the axis ends at 500 and
+    PPO's label says it runs on; learners of similar budgets, or one alone, keep the whole axis."""
+    eps = {f"e{i}": 500.0 for i in range(8)}
+    assert report.x_cut({**eps, "ppo": 2600.0}) == (500.0, {"ppo"})
+    assert report.x_cut({"a": 500.0, "b": 700.0}) == (None, set())
+    assert report.x_cut({"ppo": 2600.0}) == (None, set())
+    assert report.x_cut({}) == (None, set())
+    assert report.x_cut({"a": 500.0, "b": 2500.0, "c": 2500.0})[0] is None  # the median is the long budget
