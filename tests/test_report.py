@@ -270,3 +270,15 @@ def test_a_learner_far_longer_than_the_rest_is_cut_off_the_sample_efficiency_axi
     assert report.x_cut({"ppo": 2600.0}) == (None, set())
     assert report.x_cut({}) == (None, set())
     assert report.x_cut({"a": 500.0, "b": 2500.0, "c": 2500.0})[0] is None  # the median is the long budget
+
+
+def test_the_readme_2500_rollout_table_is_the_committed_report():
+    """README.md's budget2500 block is what results/report_2500/report.json renders, not typed."""
+    rep = json.loads((REPO / "results/report_2500/report.json").read_text())
+    begin, end = report.markers("budget2500")
+    block = (REPO / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0]
+    assert block.strip() == report.readme_block(rep).strip()
+    assert all((REPO / p.rpartition("=")[2]).is_file() for p in rep["inputs"])
+    assert {a["protocol"]["updates"] for a in rep["learners"].values()} <= {75, 100}
+    for name in rep["figures"].values():
+        assert (REPO / "results/report_2500" / name).is_file()
