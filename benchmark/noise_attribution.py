@@ -76,9 +76,13 @@ def statistics_of(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def counterfactuals(row: dict[str, Any], run: dict[str, Any], num_threads: int | None) -> dict[str, Any]:
-    """Part 2 for one policy: its failed rollouts rerun unchanged and with each group off."""
-    from envs.episodic import JugglingEpisodicEnv
+def counterfactuals(row: dict[str, Any], run: dict[str, Any], envs: dict[str, Any],
+                    num_threads: int | None) -> dict[str, Any]:
+    """Part 2 for one policy: its failed rollouts rerun unchanged and with each group off (on
+    benchmark.reliability.env_for's envs, one per physics, noise and time limit, shared)."""
+    from types import SimpleNamespace
+
+    from benchmark.reliability import env_for
 
     limit = float(row["time_limit"])
     seeds = [row["first_seed"] + j for j, d in enumerate(row["durations"]) if d < limit - 1e-9]
@@ -89,13 +93,9 @@ def counterfactuals(row: dict[str, Any], run: dict[str, Any], num_threads: int |
         noise = dict(run["noise"])
         if off != "unchanged":
             noise[f"{off}_std"] = 0.0
-        env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=limit, num_threads=num_threads,
-                                  physics=run.get("physics") or "v0")
-        try:
-            res = env.sim.rollout(np.repeat(theta[None], len(seeds), axis=0), seeds=seeds, duration=limit)
-            d = np.asarray(res.metrics()["duration"], dtype=float)
-        finally:
-            env.close()
+        env = env_for(SimpleNamespace(physics=run.get("physics"), noise=noise, time_limit=limit), envs, num_threads)
+        res = env.sim.rollout(np.repeat(theta[None], len(seeds), axis=0), seeds=seeds, duration=limit)
+        d = np.asarray(res.metrics()["duration"], dtype=float)
         out[off] = {"durations": d.tolist(), "rescued": int((d >= limit - 1e-9).sum())}
     return out
 
@@ -163,16 +163,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "policies": [{"run_file": r["run_file"], "learner": r["learner"], "seed": r["seed"],
                       "share_at_limit": r["share_at_limit"]} for r in rows],
         "statistics": statistics_of(rows), "counterfactuals": {}, "complete": False}
-    for r in rows:
-        key = f"{r['run_file']}@{r['first_seed']}"
-        if key not in old:
-            run = json.loads(Path(r["run_file"]).read_text())
-            old[key] = counterfactuals(r, run, args.num_threads)
-        rep["counterfactuals"][key] = old[key]
-        write_json(args.out, rep)
-        c = old[key]
-        print(f"{r['learner']} seed {r['seed']} ({r['share_at_limit']:.2f}): {len(c['failed_seeds'])} failed; rescued "
-              + ", ".join(f"{g} {c[g]['rescued']}" for g in ("unchanged", *GROUPS)), flush=True)
+    envs: dict[str, Any] = {}  # benchmark.reliability.env_for's, built when first needed
+    try:
+        for r in rows:
+            key = f"{r['run_file']}@{r['first_seed']}"
+            if key not in old:
+                run = json.loads(Path(r["run_file"]).read_text())
+                old[key] = counterfactuals(r, run, envs, args.num_threads)
+            rep["counterfactuals"][key] = old[key]
+            write_json(args.out, rep)
+            c = old[key]
+            print(f"{r['learner']} seed {r['seed']} ({r['share_at_limit']:.2f}): {len(c['failed_seeds'])} failed; "
+                  "rescued " + ", ".join(f"{g} {c[g]['rescued']}" for g in ("unchanged", *GROUPS)), flush=True)
+    finally:
+        for env in envs.values():
+            env.close()
     rep["table"] = table(rep)
     rep["complete"] = True
     write_json(args.out, rep)

@@ -58,7 +58,7 @@ def _check_reconstructible(run: Any) -> None:
 
 def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
     """`rollouts` fresh rollouts of the run's final mean on `env` (the run's physics, noise and
-    time limit: _env_for); env.evaluate does not advance the env's seed, so envs are shared."""
+    time limit: env_for); env.evaluate does not advance the env's seed, so envs are shared."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
     durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
@@ -76,7 +76,9 @@ def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
             "p_pass_all_k": p ** k}
 
 
-def _env_for(s: Any, envs: dict[str, Any], num_threads: int | None) -> Any:
+def env_for(s: Any, envs: dict[str, Any], num_threads: int | None) -> Any:
+    """The simulated env of s's physics, noise and time limit (s: a run summary, or anything with
+    those three fields), from `envs` (built and added on first use; the caller closes them)."""
     from envs.episodic import JugglingEpisodicEnv
 
     key = json.dumps([s.physics or "v0", s.noise, float(s.time_limit)], sort_keys=True)
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     try:
         for r in runs:
             key = (r.path, args.rollouts, reliability_seed(r.seed, 0))
-            row = old.get(key) or measure(r, args.rollouts, _env_for(r.summary, envs, args.num_threads))
+            row = old.get(key) or measure(r, args.rollouts, env_for(r.summary, envs, args.num_threads))
             report["policies"].append(row)
             _write(args.out, report)
             print(f"{r.learner} seed {r.seed}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "

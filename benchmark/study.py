@@ -169,9 +169,7 @@ def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[s
         # an unfinished run of this study (killed) on today's envs/ continues from its last
         # checkpoint: train's resume, which gives the rollouts an uninterrupted run gives, and
         # refuses (before it writes anything) a checkpoint made with another config
-        resumable = (marker.exists() and json.loads(marker.read_text()) == overrides and code.exists()
-                     and json.loads(code.read_text())["envs_sha256"] == code_version()["envs_sha256"]
-                     and _checkpoint(run_dir))
+        resumable = not stale and _checkpoint(run_dir)
         try:  # benchmark.train writes code.json (the commit and envs_sha256) into run_dir
             if resumable:
                 try:

@@ -25,24 +25,25 @@ NOTE="physics v1: 5x the thesis budget (25 rollouts x 100 updates = 2500 rollout
 LEARNERS="cmaes ereps sepcmaes lab turbo ppo random"
 CLAIMS=outputs/claims_2500
 
-study() {  # learner seeds [scratch]: benchmark.study for this learner on these seeds, with the study's
-    # overrides; its study JSON is results/train/v1/<study>.json, or with `scratch` a scratch file
-    # of the job's claim (two workers would overwrite each other's): `aggregate` writes the real ones
-    local learner=$1 seeds=$2 scratch=${3:-}
-    case "$learner" in
-    cmaes|ereps) set -- study_2500 --algos "$learner" --note "$NOTE" -- updates=100 eval_every=5 env.num_threads=2 ;;
-    sepcmaes|random) set -- study_2500_more --algos "$learner" --note "$NOTE" -- updates=100 eval_every=5 env.num_threads=2 ;;
-    turbo) set -- study_2500_bo --algos turbo --note "$NOTE: TuRBO-1 (BoTorch)" -- updates=100 eval_every=5 env.num_threads=2 ;;
-    lab) set -- study_2500_lab --algos ereps --note "$NOTE: eREPS variant=lab" \
-            -- algo.variant=lab updates=100 eval_every=5 env.num_threads=2 ;;
+OV="updates=100 eval_every=5 env.num_threads=2"
+study() {  # learners seeds [scratch]: benchmark.study for these learners (of one study JSON) on these
+    # seeds, with the study's overrides; its study JSON is results/train/v1/<study>.json, or with
+    # `scratch` a scratch file of the job's claim (two workers would overwrite each other's):
+    # `aggregate` writes the real ones
+    local learners=$1 seeds=$2 scratch=${3:-}
+    case "${learners%% *}" in
+    cmaes|ereps) set -- study_2500 --algos $learners --note "$NOTE" -- $OV ;;
+    sepcmaes|random) set -- study_2500_more --algos $learners --note "$NOTE" -- $OV ;;
+    turbo) set -- study_2500_bo --algos turbo --note "$NOTE: TuRBO-1 (BoTorch)" -- $OV ;;
+    lab) set -- study_2500_lab --algos ereps --note "$NOTE: eREPS variant=lab" -- algo.variant=lab $OV ;;
     ppo) set -- study_2500_ppo --algos ppo \
             --note "physics v1: PPO, 75 updates x 320 s of experience (5x the thesis budget)" \
             -- updates=75 eval_every=5 env.num_threads=2 ;;
-    *) echo "unknown learner $learner" >&2; return 2 ;;
+    *) echo "unknown learner $learners" >&2; return 2 ;;
     esac
     local out=$1; shift
     if [ -n "$scratch" ]; then
-        "$PY" -m benchmark.study --seeds "$seeds" --out "$CLAIMS/$learner.seed$seeds/study.json" --per-run-dir "$D/$out" "$@"
+        "$PY" -m benchmark.study --seeds "$seeds" --out "$CLAIMS/$learners.seed$seeds/study.json" --per-run-dir "$D/$out" "$@"
     else
         "$PY" -m benchmark.study --seeds "$seeds" --out "$D/$out.json" "$@"
     fi
@@ -72,11 +73,7 @@ worker)
     done
     ;;
 aggregate)  # the study JSONs from the per-run files: each holds every learner that writes to it
-    "$PY" -m benchmark.study --seeds "$SEEDS" --out $D/study_2500.json --algos ereps cmaes --note "$NOTE" \
-        -- updates=100 eval_every=5 env.num_threads=2
-    "$PY" -m benchmark.study --seeds "$SEEDS" --out $D/study_2500_more.json --algos sepcmaes random --note "$NOTE" \
-        -- updates=100 eval_every=5 env.num_threads=2
-    for learner in turbo lab ppo; do study "$learner" "$SEEDS"; done
+    for learners in "ereps cmaes" "sepcmaes random" turbo lab ppo; do study "$learners" "$SEEDS"; done
     ;;
 *) echo "unknown command $1: worker or aggregate" >&2; exit 2 ;;
 esac
