@@ -118,7 +118,23 @@ def physics_fingerprint(env: dict, noise: dict) -> dict | None:
                 break
     finally:
         core.close()
-    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest()}
+    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest(), "definition": physics_definition(kwargs)}
+
+
+def physics_definition(kwargs: dict) -> str:
+    """sha256 of what defines a simulated run's physics, machine-independently: the env kwargs
+    (physics version, model, task, time limit, noise group; not the thread count), envs_sha256()
+    (the simulation's code and data) and the MuJoCo version. physics_fingerprint's `sha256` hashes
+    bit-exact outcomes, and those differ between CPUs (the task is chaotic, so a last-bit difference
+    of a floating-point routine grows into another trajectory): two runs with the same definition
+    on two machines are the same physics drawn with other rounding, the same within noise."""
+    import hashlib
+
+    import mujoco
+
+    return hashlib.sha256(json.dumps({"fingerprint_version": FINGERPRINT_VERSION, "env": kwargs,
+                                      "envs_sha256": envs_sha256(), "mujoco": mujoco.__version__},
+                                     sort_keys=True, default=_jsonable).encode()).hexdigest()
 
 
 PARAMS_FORMATS = ("a vector file (.json list, .npy, .pt tensor)", "a .json with 'theta', 'mean' or 'final_mean' "

@@ -28,9 +28,15 @@ a committed per-run file made with the same overrides on the same physics, so a 
 from a clean checkout too. "The same physics" is its `physics_fingerprint`: a hash of the exact
 outcomes of a few reference rollouts (episodic and step-based) on the study's env config, so that
 an edit of envs/ that leaves every simulated outcome bit for bit (a new option off by default)
-keeps committed runs, and one that changes a single bit reruns them. A per-run file from before
-the fingerprint is reused if its `code.envs_sha256` equals today's; `--stamp` adds the
-fingerprint to such files (run it before editing envs/). The study JSON is
+keeps committed runs, and one that changes a single bit reruns them. Those bits differ between
+CPUs (another rounding of a floating-point routine grows, in a chaotic task, into another
+trajectory), so the fingerprint also holds a machine-independent `definition` (the env config,
+envs/'s hash, the MuJoCo version): a run made on another CPU is reused if its definition is
+today's, and each learner's `runs_per_outcome_hash` counts its runs per outcome hash (one per CPU
+kind). A per-run file from before the fingerprint is reused if its `code.envs_sha256` equals
+today's; `--stamp` adds the fingerprint to such files (run it before editing envs/), and the
+definition to fingerprinted files from before it (made here, or on another CPU with today's
+MuJoCo and envs/ and configs/ unchanged in git since their commit). The study JSON is
 rewritten after every run that ran (`complete: false` until the last), so a part of a long study can
 be committed and drawn; a study whose every run is reused and whose results equal the existing
 study JSON's leaves that file as it is (its machine, commit and wall time stay the ones that made
@@ -95,6 +101,10 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
                        else float("inf") for r in runs)
     med_all = statistics.median(all_first) if all_first else None
     walls = [r["wall_seconds"] for r in runs if r["wall_seconds"] is not None]
+    outcomes: dict[str, int] = {}  # runs per bit-exact outcome hash: one per CPU kind that made them
+    for r in runs:
+        k = ((r.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
+        outcomes[k] = outcomes.get(k, 0) + 1
     final = [r["final_mean_duration"] for r in runs if r["final_mean_duration"] is not None]
     last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs
                      if r["last_update_mean_rollout_duration"] is not None]
@@ -116,6 +126,7 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
         "wall_seconds_per_run_mean": sum(walls) / len(walls) if walls else None,
         "wall_seconds_per_run_max": max(walls) if walls else None,
+        "runs_per_outcome_hash": outcomes,
         "failed_runs": [{"seed": r["seed"], "error": r["error"], "failed_in_update": r["failed_in_update"]}
                         for r in failed],
     }
@@ -216,20 +227,54 @@ def physics_fingerprint(cfg) -> dict[str, Any] | None:
 def reusable(path: Path, overrides: list[str], fingerprint: dict[str, Any] | None,
              envs_sha256: str) -> dict[str, Any] | None:
     """A committed per-run file made with these overrides on this physics (else None): the same
-    physics_fingerprint, or (a file from before the fingerprint) the same envs/ hash."""
+    physics_fingerprint (its bit-exact outcomes, `sha256`, or, made on another CPU whose rounding
+    differs, its machine-independent `definition`), or (a file from before the fingerprint) the
+    same envs/ hash."""
     if not path.exists():
         return None
     s = json.loads(path.read_text())
     if s.get("study_overrides") != overrides:
         return None
-    if s.get("physics_fingerprint") is not None:
-        return s if fingerprint is not None and s["physics_fingerprint"] == fingerprint else None
+    fp = s.get("physics_fingerprint")
+    if fp is not None:
+        if fingerprint is None:
+            return None
+        if fp.get("sha256") == fingerprint.get("sha256"):
+            return s  # the same outcomes, bit for bit
+        return s if fp.get("definition") is not None and fp.get("definition") == fingerprint.get("definition") else None
     return s if (s.get("code") or {}).get("envs_sha256") == envs_sha256 else None
 
 
+def unchanged_since(commit: str | None, paths: tuple[str, ...] = ("envs", "configs"),
+                    repo: Path | None = None) -> bool:
+    """Are `paths` (the simulation's code and the configs a run is composed from) in today's work
+    tree, uncommitted changes included, the same as at `commit`? False without git or commit."""
+    import subprocess
+
+    if not commit:
+        return False
+    repo = repo or Path(__file__).resolve().parents[1]
+    try:
+        r = subprocess.run(["git", "diff", "--quiet", commit, "--", *paths], cwd=repo, capture_output=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return r.returncode == 0
+
+
 def stamp(study_paths: list[Path]) -> int:
-    """Add today's physics_fingerprint to the committed per-run files of these studies that were
-    made on today's envs/ (same envs_sha256) and have none; returns how many were stamped."""
+    """Stamp the committed per-run files of these studies (made with their study's overrides) with
+    today's physics fingerprint where it is known to hold; returns how many were stamped:
+
+    - a file from before the fingerprint, made on today's envs/ (same envs_sha256): the fingerprint;
+    - a file with a fingerprint but no `definition` (from before it): today's definition, if its
+      outcome hash is known to be today's physics: this machine's; or that of a file made on
+      another CPU with today's MuJoCo and with envs/ and configs/ unchanged in git since its
+      commit (only the machine's rounding differs); or that of a file with today's definition
+      (the same outcomes bit for bit on one machine: the same physics, at another commit).
+      Its own outcome hash (its machine's) stays.
+    """
+    import mujoco
+
     envs_sha = code_version()["envs_sha256"]
     n = 0
     for sp in study_paths:
@@ -238,13 +283,32 @@ def stamp(study_paths: list[Path]) -> int:
         cfg0, _ = train.resolve(compose_train([f"algo={next(iter(st['algos']))}", "seed=0", "progress=false",
                                                *overrides]))
         fp = physics_fingerprint(cfg0)
-        for f in sorted((sp.parent / sp.stem).glob("*/seed*.json")):
-            s = reusable(f, overrides, None, envs_sha)  # no fingerprint yet, same overrides, today's envs/
-            if s is not None and fp is not None:
-                s["physics_fingerprint"] = fp
-                f.write_text(json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n")
+        if fp is None:
+            continue
+        same_mujoco = (st.get("machine") or {}).get("mujoco") == mujoco.__version__
+        files = [(f, json.loads(f.read_text())) for f in sorted((sp.parent / sp.stem).glob("*/seed*.json"))]
+        files = [(f, s) for f, s in files if s.get("study_overrides") == overrides]
+        known = {fp["sha256"]}  # outcome hashes of today's physics (one per machine)
+        for f, s in files:
+            old, code = s.get("physics_fingerprint"), s.get("code") or {}
+            if old is None:
+                if code.get("envs_sha256") == envs_sha:  # no fingerprint yet, same overrides, today's envs/
+                    s["physics_fingerprint"] = fp
+                    write_durable(f, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+                    n += 1
+            elif old.get("version") == fp["version"] and (
+                    old.get("definition") == fp["definition"]
+                    or (old.get("definition") is None and same_mujoco and code.get("envs_sha256") == envs_sha
+                        and unchanged_since(code.get("commit")))):
+                known.add(old.get("sha256"))
+        for f, s in files:
+            old = s.get("physics_fingerprint")
+            if old is not None and old.get("definition") is None and old.get("version") == fp["version"] \
+                    and old.get("sha256") in known:
+                s["physics_fingerprint"] = {**old, "definition": fp["definition"]}
+                write_durable(f, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
                 n += 1
-        print(f"{sp}: fingerprint {fp['sha256'][:12] if fp else None}", flush=True)
+        print(f"{sp}: fingerprint {fp['sha256'][:12]}", flush=True)
     return n
 
 

@@ -248,6 +248,79 @@ def test_study_reuses_by_physics_fingerprint_not_by_file_hash(tmp_path):
     assert study.reusable(f, ov, fp, "old") is not None and study.reusable(f, ov, fp, "new") is None
 
 
+def test_a_run_from_another_cpu_is_reused_by_its_physics_definition(tmp_path):
+    """Bit-exact outcomes differ between CPUs: a per-run file whose outcome hash is another's is
+    reused when its machine-independent definition is today's, rerun when the definition differs
+    (other physics, other MuJoCo, other envs/); the study counts its runs per outcome hash."""
+    from benchmark import study
+
+    base = ["algo=random", "seed=0", "progress=false", "env.time_limit=1.0"]
+    fp = study.physics_fingerprint(train.resolve(study.compose_train(base))[0])
+    heavier = study.physics_fingerprint(train.resolve(study.compose_train([*base, "env.model.ball.mass=0.0571"]))[0])
+    assert len(fp["definition"]) == 64 and fp["definition"] != heavier["definition"]
+    ov = ["updates=1"]
+    f = tmp_path / "seed0.json"
+    other_cpu = {**fp, "sha256": "0" * 64}  # the same definition, other rounding
+    f.write_text(json.dumps({"study_overrides": ov, "physics_fingerprint": other_cpu, "code": {"envs_sha256": "x"}}))
+    assert study.reusable(f, ov, fp, "new") is not None
+    assert study.reusable(f, ov, heavier, "new") is None                       # other physics
+    assert study.reusable(f, ov, {**fp, "definition": "1" * 64}, "new") is None  # e.g. other MuJoCo
+    f.write_text(json.dumps({"study_overrides": ov, "physics_fingerprint": {"version": 1, "sha256": "0" * 64}}))
+    assert study.reusable(f, ov, fp, "new") is None  # no definition, other outcomes: rerun (until --stamp vouches)
+    runs = [{"seed": s, "final_success": False, "rollouts_to_first_success": None, "wall_seconds": 1.0,
+             "final_mean_duration": 1.0, "last_update_mean_rollout_duration": 1.0, "rollouts_used": 4,
+             "eval_rollouts_used": 2, "experience_seconds": 4.0, "physics_fingerprint": p}
+            for s, p in enumerate([fp, fp, other_cpu])]
+    assert study.aggregate(runs)["runs_per_outcome_hash"] == {fp["sha256"][:12]: 2, "0" * 12: 1}
+
+
+def test_stamp_vouches_for_a_run_from_another_cpu_only_if_envs_and_configs_are_unchanged(tmp_path, monkeypatch):
+    """--stamp adds today's definition to a fingerprinted file from before it: made here (same
+    outcome hash), or on another CPU with today's MuJoCo and envs/, configs/ unchanged in git since
+    its commit; its own outcome hash stays. Anything else is left as it is."""
+    import mujoco
+
+    from benchmark import common, study
+
+    git = lambda *a: subprocess.run(["git", *a], cwd=tmp_path / "repo", check=True, capture_output=True,  # noqa: E731
+                                    text=True).stdout.strip()
+    (tmp_path / "repo" / "configs").mkdir(parents=True)
+    (tmp_path / "repo" / "configs" / "a.yaml").write_text("x: 1\n")
+    git("init", "-q")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "0")
+    git("add", "."), git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "a")
+    c1 = git("rev-parse", "HEAD")
+    assert study.unchanged_since(c1, repo=tmp_path / "repo")
+    assert not study.unchanged_since(c1 + "~1", repo=tmp_path / "repo")  # configs/ differ since then
+    assert not study.unchanged_since("f" * 40, repo=tmp_path / "repo") and not study.unchanged_since(None)
+    (tmp_path / "repo" / "configs" / "a.yaml").write_text("x: 2\n")     # an uncommitted change counts
+    assert not study.unchanged_since(c1, repo=tmp_path / "repo")
+
+    ov = ["env.time_limit=1.0"]
+    fp = study.physics_fingerprint(train.resolve(study.compose_train(["algo=random", "seed=0", "progress=false", *ov]))[0])
+    sp = tmp_path / "st.json"
+    sp.write_text(json.dumps({"overrides": ov, "algos": {"random": {}}, "machine": {"mujoco": mujoco.__version__}}))
+    old = {"version": fp["version"], "sha256": "0" * 64}
+    envs = common.envs_sha256()
+    other = {"version": fp["version"], "sha256": "1" * 64}
+    # name: (outcome hash, commit, envs/ hash); "earlier" has the vouched run's outcomes at a commit
+    # whose envs/ differ (an edit that left every bit), "moved" and "other_envs" are not vouched for
+    files = {"vouched": (old, "good", envs), "earlier": (old, "bad", "z"), "here": ({**old, "sha256": fp["sha256"]}, "bad", envs),
+             "moved": (other, "bad", envs), "other_envs": (other, "good", "y")}
+    for name, (fpo, commit, e) in files.items():
+        (tmp_path / "st" / name).mkdir(parents=True)
+        (tmp_path / "st" / name / "seed0.json").write_text(json.dumps({
+            "study_overrides": ov, "physics_fingerprint": fpo, "code": {"commit": commit, "envs_sha256": e}}))
+    monkeypatch.setattr(study, "unchanged_since", lambda commit, *a, **k: commit == "good")
+    assert study.stamp([sp]) == 3
+    got = {n: json.loads((tmp_path / "st" / n / "seed0.json").read_text())["physics_fingerprint"] for n in files}
+    assert got["vouched"] == got["earlier"] == {**old, "definition": fp["definition"]}  # their own outcome hash stays
+    assert got["here"] == fp
+    assert got["moved"] == other and got["other_envs"] == other
+    assert study.stamp([sp]) == 0  # idempotent
+    assert study.reusable(tmp_path / "st" / "vouched" / "seed0.json", ov, fp, envs) is not None
+
+
 def test_eval_every_evaluates_update_0_every_kth_and_the_last(tmp_path):
     summary = train.run_training(config("algo=random", "seed=2", "rollouts_per_update=4", "updates=5",
                                         "eval_rollouts=2", "eval_every=2", "env.time_limit=1.0",
