@@ -213,6 +213,11 @@ def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, A
                 run = Run(learner, int(raw["seed"]), str(f), arg, TrainSummary.from_dict(raw))
             learners.setdefault(learner, []).append(run)
         src["learners"] = sorted({name or r["algo"] for _, r in raws})
+        hashes: dict[str, int] = {}  # runs per bit-exact outcome hash of the physics: one per CPU kind
+        for _, r in raws:
+            k = ((r.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
+            hashes[k] = hashes.get(k, 0) + 1
+        src["runs_per_outcome_hash"] = hashes
     for learner, runs in learners.items():
         done = [r for r in runs if r.summary is not None]
         for r in done[1:]:  # first: two configs under one name are two learners
@@ -279,6 +284,23 @@ def check_runs(learners: dict[str, list[Run]], allow_mixed_physics: bool, allow_
                 raise ConfigError(msg + ("" if n == 0 else "; run more seeds, or --allow-single-seed draws it with a warning"))
             warns.append(msg + ": its intervals are a single point, not an uncertainty")
     return warns
+
+
+def machine_kinds(sources: list[dict[str, Any]]) -> list[str]:
+    """A warning where the runs come from more than one machine kind: their physics fingerprints'
+    bit-exact outcome hashes differ (benchmark.study reuses a run from another CPU by the
+    fingerprint's machine-independent definition): the same physics, rounded differently, so the
+    runs agree in distribution, not bit for bit."""
+    hashes: dict[str, int] = {}
+    for src in sources:
+        for k, n in src.get("runs_per_outcome_hash", {}).items():
+            hashes[k] = hashes.get(k, 0) + n
+    known = {k: n for k, n in hashes.items() if k != "none"}
+    if len(known) < 2:
+        return []
+    what = ", ".join(f"{n} runs {k}" for k, n in sorted(known.items(), key=lambda kv: -kv[1]))
+    return [f"the runs come from {len(known)} machine kinds (physics outcome hashes: {what}): the same physics "
+            "definition rounded by other CPUs, alike in distribution, not bit for bit"]
 
 
 # --- the statistics ---------------------------------------------------------------------------
@@ -744,6 +766,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     warns = check_runs(learners, args.allow_mixed_physics, args.allow_mixed_protocols, args.allow_single_seed)
     warns += [f"the study {src['path']} is not complete (complete: false): its runs so far" for src in sources
               if src.get("complete") is False]
+    warns += machine_kinds(sources)
     for w in warns:
         print(f"WARNING: {w}", file=sys.stderr, flush=True)
 

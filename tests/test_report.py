@@ -150,6 +150,22 @@ def test_a_study_still_running_is_reported_with_a_warning(tiny_study, tmp_path):
     assert rep["warnings"] == [f"the study {partial} is not complete (complete: false): its runs so far"]
 
 
+def test_runs_from_two_machine_kinds_are_reported_with_a_warning(tiny_study, tmp_path):
+    """A study whose runs' physics outcome hashes differ (runs reused from another CPU) says so."""
+    st = tmp_path / "mixed.json"
+    st.write_text(tiny_study.read_text())
+    _copy_runs(tiny_study, tmp_path / "mixed")
+    f = tmp_path / "mixed" / "cmaes" / "seed1.json"
+    raw = json.loads(f.read_text())
+    raw["physics_fingerprint"] = {**raw["physics_fingerprint"], "sha256": "ab" * 32}
+    f.write_text(json.dumps(raw))
+    rep = report.main([str(st), "--out", str(tmp_path / "r"), *REPS])
+    [w] = [w for w in rep["warnings"] if "machine kinds" in w]
+    assert w.startswith("the runs come from 2 machine kinds (physics outcome hashes: 3 runs ") and "1 runs abababababab" in w
+    assert "machine kinds" in (tmp_path / "r" / "README.md").read_text()
+    assert report.machine_kinds([{"runs_per_outcome_hash": {"a": 2}}, {"runs_per_outcome_hash": {"a": 1, "none": 3}}]) == []
+
+
 def test_mixed_physics_and_protocols_are_refused(tiny_study, tmp_path):
     def legacy(d):  # a summary from before physics versions: v0
         d.pop("physics")
