@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from machine_rounding import assert_same_up_to_rounding
+
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -56,7 +58,8 @@ def test_episodic_runs_are_those_of_the_code_before_the_contract(name, tmp_path)
         assert proc.returncode == 0, proc.stderr[-3000:]
     else:
         train.run_training(config(*REFERENCE_RUNS[name]), tmp_path)
-    assert rollouts(tmp_path / "rollouts.jsonl") == rollouts(REFERENCE / name / "rollouts.jsonl")
+    # bit for bit on the CPU kind that made the references, up to rounding on another (tests/machine_rounding.py)
+    assert_same_up_to_rounding(rollouts(tmp_path / "rollouts.jsonl"), rollouts(REFERENCE / name / "rollouts.jsonl"))
     old = json.loads((REFERENCE / name / "summary.json").read_text())
     new = json.loads((tmp_path / "summary.json").read_text())
     # algo_config: the old fields keep their values; fields added since (e.g. issue 14's remedies,
@@ -65,7 +68,8 @@ def test_episodic_runs_are_those_of_the_code_before_the_contract(name, tmp_path)
     defaults = dataclasses.asdict(algos.config_class(name)())
     assert added == {k: defaults[k] for k in added}
     new["algo_config"] = {k: v for k, v in new["algo_config"].items() if k in old["algo_config"]}
-    assert {k: new.get(k) for k in old} == old
+    assert_same_up_to_rounding({k: new.get(k) for k in old}, old,
+                               exact_keys=("final_mean_duration", "mean_policy_duration_per_update"))
     assert list(new) == sorted(TrainSummary.KEYS)  # written with sorted keys
     if name == "random":
         assert new["clipped_samples"] > 0  # the clipping path is pinned too

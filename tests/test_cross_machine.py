@@ -46,3 +46,26 @@ def test_a_reference_that_is_not_an_evaluation_is_refused_on_one_line(tmp_path):
     p = _run("-m", "benchmark.cross_machine", tmp_path / "nope.json", "--out", tmp_path / "o.json")
     assert p.returncode == 2 and "no durations, catches" in p.stderr
     assert not (tmp_path / "o.json").exists()
+
+
+def test_the_pinned_reference_comparison_fails_on_any_change_beyond_rounding(monkeypatch):
+    """tests/machine_rounding.py: bit for bit on the pinned CPU kind; on another, floats to 1e-9
+    but outcomes (durations, catches) and everything not a float exactly."""
+    import pytest
+
+    import machine_rounding as mr
+
+    ref = [{"seed": 7, "duration": 1.466, "catches": 1, "theta": [0.1, 1.0], "clipped": False}]
+    rounded = [{**ref[0], "theta": [0.1 + 1e-13, 1.0]}]
+    monkeypatch.setattr(mr, "machine_kind", lambda: "0" * 12)
+    mr.assert_same_up_to_rounding(rounded, ref)                                   # another CPU kind: fine
+    for bad in ({"theta": [0.1 + 1e-6, 1.0]}, {"duration": 1.466 + 1e-13}, {"catches": 2}, {"seed": 8},
+                {"clipped": True}):
+        with pytest.raises(AssertionError, match="machine kind 000000000000"):
+            mr.assert_same_up_to_rounding([{**ref[0], **bad}], ref)
+    with pytest.raises(AssertionError):
+        mr.assert_same_up_to_rounding(ref + ref, ref)
+    monkeypatch.setattr(mr, "machine_kind", lambda: mr.PINNED_KIND)
+    with pytest.raises(AssertionError):
+        mr.assert_same_up_to_rounding(rounded, ref)                               # the pinned kind: bit for bit
+    mr.assert_same_up_to_rounding(ref, [dict(ref[0])])

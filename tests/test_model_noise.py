@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from machine_rounding import assert_same_up_to_rounding
+
 import mujoco
 import numpy as np
 import pytest
@@ -76,10 +78,12 @@ def test_the_nominal_outcomes_are_those_before_model_noise():
         r = sim.rollout(batch(), seeds=list(range(40, 48)))
     finally:
         sim.close()
-    assert r.duration.tolist() == [2.321, 1.665, 1.6640000000000001, 1.682, 3.0, 3.0, 3.0, 3.0]
-    assert r.catches.tolist() == [2, 2, 2, 2, 6, 6, 6, 6]
-    assert r.peak_acc_g.tolist() == [6.9144638489861725, 6.723389679337213, 6.726771220923213, 6.749027263966168,
-                                     6.602756532927634, 6.68902053986262, 6.4828821205505305, 6.693962484044965]
+    # bit for bit on the CPU kind that pinned them, up to rounding on another (tests/machine_rounding.py)
+    assert_same_up_to_rounding(
+        {"duration": r.duration.tolist(), "catches": r.catches.tolist(), "peak_acc_g": r.peak_acc_g.tolist()},
+        {"duration": [2.321, 1.665, 1.6640000000000001, 1.682, 3.0, 3.0, 3.0, 3.0], "catches": [2, 2, 2, 2, 6, 6, 6, 6],
+         "peak_acc_g": [6.9144638489861725, 6.723389679337213, 6.726771220923213, 6.749027263966168,
+                        6.602756532927634, 6.68902053986262, 6.4828821205505305, 6.693962484044965]})
 
 
 def test_a_reference_training_run_with_model_noise_none_is_the_committed_one(tmp_path):
@@ -97,7 +101,7 @@ def test_a_reference_training_run_with_model_noise_none_is_the_committed_one(tmp
     def rollouts(p):
         return [{k: v for k, v in json.loads(x).items() if k != "wall_time"} for x in p.read_text().splitlines()]
 
-    assert rollouts(tmp_path / "rollouts.jsonl") == rollouts(REFERENCE / "cmaes" / "rollouts.jsonl")
+    assert_same_up_to_rounding(rollouts(tmp_path / "rollouts.jsonl"), rollouts(REFERENCE / "cmaes" / "rollouts.jsonl"))
     # the fingerprint of a run at model_noise none has no model_noise (checkpoints from before resume)
     assert "model_noise" not in train.fingerprint(cfg)["env"] and "robustness" not in train.fingerprint(cfg)
 

@@ -145,8 +145,11 @@ def test_bad_physics_values_are_refused_naming_the_field(overrides, field):
 
 def test_physics_v0_reproduces_the_committed_results_bit_for_bit():
     """results/evaluate/*.json were measured before physics versions existed: physics=v0 (and
-    v0's hand_tuned) gives their per-rollout durations, catches and accelerations exactly."""
+    v0's hand_tuned) gives their per-rollout durations, catches and accelerations exactly (on
+    the CPU kind that made them; up to v0's rounding-sensitive rollouts on another)."""
     import json
+
+    from machine_rounding import machine_kind, pinned_rounding
     from pathlib import Path
 
     from envs import JugglingEpisodicEnv
@@ -162,9 +165,18 @@ def test_physics_v0_reproduces_the_committed_results_bit_for_bit():
         assert env.physics == "v0"
         m = env.evaluate(theta, rollouts=ref["rollouts"], seed=ref["seed"], duration=10.0)
         env.close()
-        assert m["duration"].tolist() == ref["durations"]
-        assert m["catches"].astype(int).tolist() == ref["catches"]
-        assert m["peak_acc_g"].tolist() == ref["peak_acc_g"]
+        got = {"durations": m["duration"].tolist(), "catches": m["catches"].astype(int).tolist(),
+               "peak_acc_g": m["peak_acc_g"].tolist()}
+        if pinned_rounding():  # the CPU kind that made them (tests/machine_rounding.py)
+            assert got == {k: ref[k] for k in got}
+            continue
+        # another CPU kind: v0 (which juggles only at its tuned step) turns the last-bit rounding
+        # into another outcome in a few rollouts (4 of hand_tuned's 30 on an AMD EPYC; v1: 0 of
+        # 200, results/cross_machine_v1.json); the others keep duration and catches exactly
+        same = [i for i, (a, b) in enumerate(zip(got["durations"], ref["durations"])) if a == b]
+        assert len(same) >= 0.8 * len(ref["durations"]), (name, machine_kind(), len(same))
+        assert [got["catches"][i] for i in same] == [ref["catches"][i] for i in same]
+        assert abs(sum(got["durations"]) - sum(ref["durations"])) / len(ref["durations"]) < 0.5
 
 
 def test_gymnasium_ids_name_the_physics_version():
