@@ -137,6 +137,16 @@ def physics_definition(kwargs: dict) -> str:
                                      sort_keys=True, default=_jsonable).encode()).hexdigest()
 
 
+def runs_per_outcome_hash(summaries) -> dict[str, int]:
+    """How many of these per-run summaries each physics outcome hash (its first 12 hex digits;
+    "none" for a run without a fingerprint) made: one hash per CPU kind (physics_definition)."""
+    counts: dict[str, int] = {}
+    for s in summaries:
+        k = ((s.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
+        counts[k] = counts.get(k, 0) + 1
+    return counts
+
+
 PARAMS_FORMATS = ("a vector file (.json list, .npy, .pt tensor)", "a .json with 'theta', 'mean' or 'final_mean' "
                   "(summary.json, evaluate.json, a study's per-run file)", "a training checkpoint "
                   "(checkpoints/update_NNNNNN.pt: its learner's mean)", "a run directory (its summary.json, "

@@ -46,16 +46,17 @@ def compare(ref: dict[str, Any], here: dict[str, Any]) -> dict[str, Any]:
     if len(here["durations"]) != n:
         raise ConfigError(f"the rerun has {len(here['durations'])} rollouts, the reference {n}")
     pairs = lambda k: list(zip(ref[k], here[k]))  # noqa: E731
+    equal = {k: sum(a == b for a, b in pairs(k)) for k in ("durations", "catches", "peak_acc_g")}
     acc = [abs(a - b) for a, b in pairs("peak_acc_g")]
     return {
         "rollouts": n,
-        "durations_equal": sum(a == b for a, b in pairs("durations")),
-        "catches_equal": sum(a == b for a, b in pairs("catches")),
+        "durations_equal": equal["durations"],
+        "catches_equal": equal["catches"],
         "full_length": [ref["full_length"], here["full_length"]],
         "mean_duration": [ref["mean_duration"], here["mean_duration"]],
-        "peak_acc_g_bit_equal": sum(a == b for a, b in pairs("peak_acc_g")),
+        "peak_acc_g_bit_equal": equal["peak_acc_g"],
         "peak_acc_g_max_abs_diff": max(acc) if acc else 0.0,
-        "same_outcomes": all(a == b for a, b in pairs("durations")) and all(a == b for a, b in pairs("catches")),
+        "same_outcomes": equal["durations"] == n and equal["catches"] == n,
     }
 
 

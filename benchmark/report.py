@@ -187,6 +187,7 @@ def _diff(a: dict, b: dict) -> str:
 
 def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, Any]]]:
     """Every run of every input, grouped by learner name; and what each input was."""
+    from benchmark.common import runs_per_outcome_hash
     from benchmark.contract import TrainSummary
 
     learners: dict[str, list[Run]] = {}
@@ -213,11 +214,7 @@ def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, A
                 run = Run(learner, int(raw["seed"]), str(f), arg, TrainSummary.from_dict(raw))
             learners.setdefault(learner, []).append(run)
         src["learners"] = sorted({name or r["algo"] for _, r in raws})
-        hashes: dict[str, int] = {}  # runs per bit-exact outcome hash of the physics: one per CPU kind
-        for _, r in raws:
-            k = ((r.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
-            hashes[k] = hashes.get(k, 0) + 1
-        src["runs_per_outcome_hash"] = hashes
+        src["runs_per_outcome_hash"] = runs_per_outcome_hash(r for _, r in raws)  # one hash per CPU kind
     for learner, runs in learners.items():
         done = [r for r in runs if r.summary is not None]
         for r in done[1:]:  # first: two configs under one name are two learners

@@ -59,7 +59,7 @@ from hydra import compose, initialize_config_dir
 
 from benchmark.cli import ConfigError, argparse_command, check_writable, one_line
 from benchmark import train
-from benchmark.common import code_version, machine
+from benchmark.common import code_version, machine, runs_per_outcome_hash
 from benchmark.contract import PROTOCOL, TrainSummary  # noqa: F401  (PROTOCOL: the study's protocol keys)
 from benchmark.runlog import read_latest_checkpoint, to_jsonable
 from envs.durable import write_durable
@@ -101,10 +101,6 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
                        else float("inf") for r in runs)
     med_all = statistics.median(all_first) if all_first else None
     walls = [r["wall_seconds"] for r in runs if r["wall_seconds"] is not None]
-    outcomes: dict[str, int] = {}  # runs per bit-exact outcome hash: one per CPU kind that made them
-    for r in runs:
-        k = ((r.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
-        outcomes[k] = outcomes.get(k, 0) + 1
     final = [r["final_mean_duration"] for r in runs if r["final_mean_duration"] is not None]
     last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs
                      if r["last_update_mean_rollout_duration"] is not None]
@@ -126,7 +122,7 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
         "wall_seconds_per_run_mean": sum(walls) / len(walls) if walls else None,
         "wall_seconds_per_run_max": max(walls) if walls else None,
-        "runs_per_outcome_hash": outcomes,
+        "runs_per_outcome_hash": runs_per_outcome_hash(runs),
         "failed_runs": [{"seed": r["seed"], "error": r["error"], "failed_in_update": r["failed_in_update"]}
                         for r in failed],
     }
@@ -245,6 +241,11 @@ def reusable(path: Path, overrides: list[str], fingerprint: dict[str, Any] | Non
     return s if (s.get("code") or {}).get("envs_sha256") == envs_sha256 else None
 
 
+def write_run_file(path: Path, s: dict[str, Any]) -> None:
+    """A per-run file, atomically (sorted keys, so that a rewrite changes only what changed)."""
+    write_durable(path, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+
+
 def unchanged_since(commit: str | None, paths: tuple[str, ...] = ("envs", "configs"),
                     repo: Path | None = None) -> bool:
     """Are `paths` (the simulation's code and the configs a run is composed from) in today's work
@@ -294,7 +295,7 @@ def stamp(study_paths: list[Path]) -> int:
             if old is None:
                 if code.get("envs_sha256") == envs_sha:  # no fingerprint yet, same overrides, today's envs/
                     s["physics_fingerprint"] = fp
-                    write_durable(f, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+                    write_run_file(f, s)
                     n += 1
             elif old.get("version") == fp["version"] and (
                     old.get("definition") == fp["definition"]
@@ -306,7 +307,7 @@ def stamp(study_paths: list[Path]) -> int:
             if old is not None and old.get("definition") is None and old.get("version") == fp["version"] \
                     and old.get("sha256") in known:
                 s["physics_fingerprint"] = {**old, "definition": fp["definition"]}
-                write_durable(f, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+                write_run_file(f, s)
                 n += 1
         print(f"{sp}: fingerprint {fp['sha256'][:12]}", flush=True)
     return n
@@ -405,7 +406,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 s["study_overrides"] = overrides
                 s["physics_fingerprint"] = study["physics_fingerprint"]
                 dest.parent.mkdir(parents=True, exist_ok=True)
-                write_durable(dest, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
+                write_run_file(dest, s)
                 ran = True
             runs.append(s)
             good = [r for r in runs if not r.get("error")]

@@ -148,11 +148,10 @@ def test_physics_v0_reproduces_the_committed_results_bit_for_bit():
     v0's hand_tuned) gives their per-rollout durations, catches and accelerations exactly (on
     the CPU kind that made them; up to v0's rounding-sensitive rollouts on another)."""
     import json
-
-    from machine_rounding import machine_kind, pinned_rounding
     from pathlib import Path
 
     from envs import JugglingEpisodicEnv
+    from machine_rounding import machine_kind, pinned_rounding
 
     root = Path(__file__).resolve().parents[1] / "results" / "evaluate"
     for name, policy in (("hand_tuned_10s", "hand_tuned"), ("expert_init_10s", "expert_init")):
