@@ -103,6 +103,13 @@ class ControllerConfig:
     torque_limit: Vec4 = (150.0, 125.0, 40.0, 60.0)
     # [facts] gravity compensation includes the 0.315 kg tool; [ours] switchable for ablations
     gravity_compensation: bool = True
+    # where the torque law is evaluated:
+    #   pd_in_step   MuJoCo's position + velocity actuators and actuatorgravcomp compute the torque
+    #                from the state of every physics step; the set-point is held over the tick
+    #   torque_hold  [thesis] 5.1's 500 Hz torque loop: the torque (PD + gravity compensation,
+    #                clipped) is computed from the state at the start of each control tick and held
+    #                over the tick's physics steps (envs.torque_hold, a MuJoCo actuator plugin)
+    loop: str = "pd_in_step"
 
 
 # [thesis] 5.2: the balls are sand-filled and do not bounce. [ours] The source model's direct
@@ -240,6 +247,7 @@ class PhysicsConfig:
 
 
 INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")
+CONTROLLER_LOOPS = ("pd_in_step", "torque_hold")
 
 
 @dataclass(frozen=True)
@@ -287,6 +295,8 @@ def check_model_config(cfg: "ModelConfig") -> None:
     _check_range("physics.timestep (s)", ph.timestep, 0.0, 0.01, lo_open=True)
     if isinstance(ph.substeps, bool) or not isinstance(ph.substeps, int) or not 1 <= ph.substeps <= 64:
         raise ModelConfigError(f"physics.substeps = {ph.substeps!r} is out of range: allowed an integer in [1, 64]")
+    if cfg.controller.loop not in CONTROLLER_LOOPS:
+        raise ModelConfigError(f"controller.loop = {cfg.controller.loop!r}: allowed {list(CONTROLLER_LOOPS)}")
     if ph.integrator not in INTEGRATORS:
         raise ModelConfigError(f"physics.integrator = {ph.integrator!r}: allowed {list(INTEGRATORS)}")
     _check_range("physics.gravity (m/s^2)", ph.gravity, -20.0, 0.0)
@@ -342,6 +352,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
             "funnel": {"solref": (0.004, 1.0), "friction": (1.0, 0.005, 0.0001)},
             "floor": {"solref": (0.004, 1.0)},
             "physics": {"timestep": 0.002, "substeps": 1, "integrator": "Euler", "warmstart": False},
+            "controller": {"loop": "pd_in_step"},
         },
         "task": {"release": _RELEASE_V0},
     },
@@ -356,6 +367,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
             "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
             "floor": {"solref": (0.015, 1.0)},
             "physics": {"timestep": 0.001, "substeps": 2, "integrator": "Euler", "warmstart": False},
+            "controller": {"loop": "pd_in_step"},
         },
         "task": {"release": _RELEASE_V0},
     },

@@ -5,7 +5,10 @@ funnel, spheres for the balls. The controller lives inside the model ([facts] 'C
 per joint a position actuator (kp) and a velocity actuator (kd), gravity compensation routed
 through the actuators (`actuatorgravcomp`) and the joint's `actuatorfrcrange` clipping the sum,
 which is exactly tau = clip(Kp (q_ref - q) + Kd (qd_ref - qd) + g(q), -limit, limit) computed
-in MuJoCo's own C step. Controls: ctrl[0:4] = q_ref, ctrl[4:8] = qd_ref.
+in MuJoCo's own C step from the state of every physics step (controller.loop = pd_in_step).
+With controller.loop = torque_hold the same law is computed from the state at the start of each
+control tick and held over the tick (envs.torque_hold: p<j> are plugin actuators, v<j> carry
+qd_ref and kd with zero gear). Controls either way: ctrl[0:4] = q_ref, ctrl[4:8] = qd_ref.
 """
 
 from __future__ import annotations
@@ -22,21 +25,29 @@ N_JOINTS = 4
 JOINT_NAMES = ("J0", "J1", "J2", "J3")
 BALL_NAMES = ("ball1", "ball2")
 FUNNEL_SITE = "funnel_ball"
+HOLD_PLUGIN = "juggling.torque_hold"  # envs.torque_hold.PLUGIN_NAME
 
 
 def _f(values) -> str:
     return " ".join(f"{float(v):.10g}" for v in np.atleast_1d(values))
 
 
+def _gravcomp(cfg: ModelConfig) -> int:
+    """The bodies' gravcomp attribute: MuJoCo compensates gravity in every step for the PD in the
+    step; the torque hold compensates it itself, from the tick's configuration."""
+    return int(cfg.controller.gravity_compensation and cfg.controller.loop == "pd_in_step")
+
+
 def _link(name: str, link: LinkConfig, joint: int, cfg: ModelConfig, inner: str, visual: str) -> str:
     arm = cfg.arm
     lo, hi = arm.joint_range[joint]
     lim = cfg.controller.torque_limit[joint]
+    gc = "true" if cfg.controller.loop == "pd_in_step" else "false"
     return f"""
-<body name="{name}" pos="{_f(link.pos)}" quat="{_f(link.quat)}" gravcomp="{int(cfg.controller.gravity_compensation)}">
+<body name="{name}" pos="{_f(link.pos)}" quat="{_f(link.quat)}" gravcomp="{_gravcomp(cfg)}">
   <inertial pos="{_f(link.com)}" mass="{link.mass:.10g}" fullinertia="{_f(link.inertia)}"/>
   <joint name="{JOINT_NAMES[joint]}" axis="0 0 1" range="{lo:.10g} {hi:.10g}" frictionloss="{arm.frictionloss:.10g}"
-         damping="{arm.damping:.10g}" armature="{arm.armature:.10g}" actuatorgravcomp="true"
+         damping="{arm.damping:.10g}" armature="{arm.armature:.10g}" actuatorgravcomp="{gc}"
          actuatorfrclimited="true" actuatorfrcrange="{-lim:.10g} {lim:.10g}"/>
   {visual}
   {inner}
@@ -95,7 +106,7 @@ def _funnel(cfg: ModelConfig) -> str:
                    f'size="{size[0]:.6g} {size[1]:.6g} 0.001"/>')
     del alpha
     return f"""
-<body name="funnel" pos="{_f(arm.funnel_pos)}" quat="{_f(arm.funnel_quat)}" gravcomp="{int(cfg.controller.gravity_compensation)}">
+<body name="funnel" pos="{_f(arm.funnel_pos)}" quat="{_f(arm.funnel_quat)}" gravcomp="{_gravcomp(cfg)}">
   <inertial pos="{_f(arm.tool_com)}" mass="{arm.tool_mass:.10g}" fullinertia="{_f(arm.tool_inertia)}"/>
   {''.join(geoms)}
   {''.join(vis)}
@@ -128,11 +139,22 @@ def build_mjcf(cfg: ModelConfig) -> str:
   <freejoint name="{name}"/>
   <geom name="{name}" class="ball" rgba="{'0.9 0.2 0.1 1' if i == 0 else '0.1 0.4 0.9 1'}"/>
 </body>""" for i, name in enumerate(BALL_NAMES))
-    acts = []
-    for j, name in enumerate(JOINT_NAMES):
-        acts.append(f'<position name="p{j}" joint="{name}" kp="{ctl.kp[j]:.10g}"/>')
-    for j, name in enumerate(JOINT_NAMES):
-        acts.append(f'<velocity name="v{j}" joint="{name}" kv="{ctl.kd[j]:.10g}"/>')
+    acts, extension = [], ""
+    if ctl.loop == "pd_in_step":
+        for j, name in enumerate(JOINT_NAMES):
+            acts.append(f'<position name="p{j}" joint="{name}" kp="{ctl.kp[j]:.10g}"/>')
+        for j, name in enumerate(JOINT_NAMES):
+            acts.append(f'<velocity name="v{j}" joint="{name}" kv="{ctl.kd[j]:.10g}"/>')
+    else:  # envs.torque_hold: p<j> hold the tick's torque; v<j> carry qd_ref and kd (zero gear)
+        inst = "".join(
+            f'<instance name="hold{j}"><config key="substeps" value="{ph.substeps}"/>'
+            f'<config key="gravcomp" value="{int(ctl.gravity_compensation)}"/></instance>'
+            for j in range(len(JOINT_NAMES)))
+        extension = f'<extension><plugin plugin="{HOLD_PLUGIN}">{inst}</plugin></extension>'
+        for j, name in enumerate(JOINT_NAMES):
+            acts.append(f'<plugin name="p{j}" joint="{name}" instance="hold{j}"/>')
+        for j, name in enumerate(JOINT_NAMES):
+            acts.append(f'<velocity name="v{j}" joint="{name}" kv="{ctl.kd[j]:.10g}" gear="0"/>')
     sensors = []
     for name in BALL_NAMES:
         sensors.append(f'<framepos name="{name}_pos" objtype="body" objname="{name}"/>')
@@ -145,7 +167,7 @@ def build_mjcf(cfg: ModelConfig) -> str:
         sensors.append(f'<jointactuatorfrc name="tau_{name}" joint="{name}"/>')
     flags = '<flag warmstart="disable"/>' if not ph.warmstart else ""
     return f"""<mujoco model="wam4_juggling">
-<compiler angle="radian" autolimits="true"/>
+<compiler angle="radian" autolimits="true"/>{extension}
 <option timestep="{ph.timestep:.10g}" integrator="{ph.integrator}" gravity="0 0 {ph.gravity:.10g}">{flags}</option>
 <visual><global offwidth="1280" offheight="720"/><quality shadowsize="2048"/></visual>
 <default>
@@ -179,7 +201,19 @@ def build_mjcf(cfg: ModelConfig) -> str:
 @functools.lru_cache(maxsize=16)
 def build_model(cfg: ModelConfig | None = None) -> mujoco.MjModel:
     """The compiled model for `cfg` (cached: the same config gives the same MjModel object)."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(cfg or ModelConfig()))
+    cfg = cfg or ModelConfig()
+    if cfg.controller.loop == "pd_in_step":
+        return mujoco.MjModel.from_xml_string(build_mjcf(cfg))
+    from envs import torque_hold
+
+    torque_hold.ensure_loaded()
+    model = mujoco.MjModel.from_xml_string(build_mjcf(cfg))
+    # the plugin reads kp where a position actuator keeps it (MJCF gives a plugin actuator no
+    # gains), so envs.model_noise sets the gains of both controller loops alike
+    p = np.arange(N_JOINTS)
+    model.actuator_gainprm[p, 0] = cfg.controller.kp
+    model.actuator_biasprm[p, 1] = -np.asarray(cfg.controller.kp)
+    return model
 
 
 class Indices:
