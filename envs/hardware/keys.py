@@ -14,14 +14,15 @@ import argparse
 import datetime
 import ipaddress
 import os
+import re
 import stat
 from pathlib import Path
-from urllib.parse import urlparse
 
 import zmq.auth
 
 
 SECRET_MODE = 0o600  # owner read/write only; a secret readable by group or others is refused
+DIR_MODE = 0o700  # a key directory the server or the key tool creates
 
 
 def _cert_text(public: bytes, secret: bytes | None) -> str:
@@ -47,10 +48,46 @@ def _write_new(path: Path, text: str, mode: int) -> None:
         os.close(fd)
 
 
-def create(directory: str | Path, name: str) -> tuple[Path, Path]:
-    """DIR/NAME.key (public, 0644) and DIR/NAME.key_secret (0600); refuses to overwrite either."""
+def make_private_dir(directory: str | Path) -> Path:
+    """Create `directory` (and missing parents) 0700 whatever the umask; an existing one is
+    checked (check_dir), never loosened or tightened behind the owner's back."""
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
+    missing = []
+    p = d
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    for q in reversed(missing):
+        try:
+            os.mkdir(q, DIR_MODE)
+        except FileExistsError:
+            continue
+        os.chmod(q, DIR_MODE)  # the umask may have removed bits; chmod sets exactly 0700
+    check_dir(d)
+    return d
+
+
+def check_dir(directory: str | Path, what: str = "directory") -> None:
+    """Raise PermissionError if `directory` is writable by group or others, or owned by
+    another user (root excepted): anyone who can write it can add or swap a key or a result."""
+    d = Path(directory)
+    st = os.stat(d)
+    if not stat.S_ISDIR(st.st_mode):
+        raise NotADirectoryError(f"{what} '{d}' is not a directory")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o022:
+        raise PermissionError(f"{what} '{d}' has mode {mode:04o}: group or others can write it, refusing to "
+                              f"use it (chmod 700 '{d}')")
+    if st.st_uid not in (os.getuid(), 0):
+        raise PermissionError(f"{what} '{d}' is owned by uid {st.st_uid}, not by this user ({os.getuid()}) or "
+                              "root: refusing to use it")
+
+
+def create(directory: str | Path, name: str) -> tuple[Path, Path]:
+    """DIR/NAME.key (public, 0644) and DIR/NAME.key_secret (0600) in a directory that is made
+    0700 if it does not exist; refuses to overwrite either, or to write into a directory that
+    group or others can write."""
+    d = make_private_dir(directory)
     pub_path, sec_path = d / f"{name}.key", d / f"{name}.key_secret"
     for p in (pub_path, sec_path):
         if p.exists():
@@ -77,6 +114,7 @@ def load_secret(path: str | Path) -> tuple[bytes, bytes]:
     if not p.is_file():
         raise FileNotFoundError(f"CURVE secret key file '{p}' does not exist")
     check_private(p)
+    check_dir(p.parent, "the directory of CURVE secret key file")
     pub, sec = zmq.auth.load_certificate(str(p))
     if sec is None:
         raise ValueError(f"'{p}' holds no secret key (use the .key_secret file)")
@@ -91,31 +129,105 @@ def load_public(path: str | Path) -> bytes:
     return pub
 
 
-def load_allow_list(directory: str | Path) -> set[bytes]:
+def _check_key_file(f: Path) -> None:
+    mode = stat.S_IMODE(os.lstat(f).st_mode)
+    if not stat.S_ISREG(os.lstat(f).st_mode):
+        raise PermissionError(f"CURVE key '{f}' is not a regular file (a symlink or device): refused")
+    if mode & 0o022:
+        raise PermissionError(f"CURVE key '{f}' has mode {mode:04o}: group or others can write it, refused")
+
+
+def allow_list_signature(directory: str | Path) -> tuple:
+    """What changes when a key in clients_dir is added, removed or edited (names, inodes,
+    sizes, mtimes, and the directory's own mode): cheap enough to take several times a second."""
+    d = Path(directory)
+    st = os.stat(d)
+    entries = []
+    with os.scandir(d) as it:
+        for e in it:
+            if e.name.endswith(".key"):
+                s = e.stat(follow_symlinks=False)
+                entries.append((e.name, s.st_ino, s.st_size, s.st_mtime_ns, s.st_mode))
+    return (st.st_mode, st.st_uid, st.st_mtime_ns, tuple(sorted(entries)))
+
+
+def load_allow_list(directory: str | Path, allow_empty: bool = False) -> set[bytes]:
+    """The public keys in clients_dir (*.key). Refused: a directory that group or others can
+    write, a key file that they can write or that is not a regular file."""
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"CURVE clients_dir '{d}' is not a directory")
+    check_dir(d, "CURVE clients_dir")
     keys = set()
     for f in sorted(d.glob("*.key")):
+        _check_key_file(f)
         keys.add(load_public(f))
-    if not keys:
+    if not keys and not allow_empty:
         raise ValueError(f"CURVE clients_dir '{d}' holds no client public keys (*.key): nobody could connect")
     return keys
 
 
-def is_loopback(endpoint: str) -> bool:
-    """True for tcp://127.x.x.x, tcp://localhost, tcp://[::1] and ipc:// or inproc:// endpoints."""
-    if endpoint.startswith(("ipc://", "inproc://")):
-        return True
-    u = urlparse(endpoint)
-    if u.scheme != "tcp" or not u.hostname:
-        return False
-    if u.hostname == "localhost":
-        return True
+# The endpoint forms the server binds. ZeroMQ itself accepts more (a source address before ';',
+# anything after the port digits, '@...', hex and decimal IPv4, interface names) and binds what
+# its own parser reads; a check that parses differently can be bypassed. So a bind address must
+# match one of these exactly, and the endpoint ZeroMQ reports after binding is checked again.
+_PORT = r"(?P<port>\*|[0-9]{1,5})"
+_TCP_RE = re.compile(r"\Atcp://(?:(?P<v4>[0-9]{1,3}(?:\.[0-9]{1,3}){3})|\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<star>\*)"
+                     r"|(?P<name>[A-Za-z0-9](?:[A-Za-z0-9-]{0,62})(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}))*))"
+                     r":" + _PORT + r"\Z")
+_IPC_RE = re.compile(r"\Aipc://[\x21-\x7e]{1,100}\Z")
+_INPROC_RE = re.compile(r"\Ainproc://[A-Za-z0-9._:-]{1,100}\Z")
+
+
+def parse_endpoint(endpoint) -> dict:
+    """{"transport", "host", "kind", "port"} of a bind address this server accepts; ValueError
+    for anything else. kind: "v4", "v6", "star", "name" (a host or interface name), "ipc",
+    "inproc"."""
+    if type(endpoint) is not str:
+        raise ValueError(f"a bind address is a string, got {type(endpoint).__name__}")
+    if _IPC_RE.fullmatch(endpoint):
+        return {"transport": "ipc", "host": None, "kind": "ipc", "port": None}
+    if _INPROC_RE.fullmatch(endpoint):
+        return {"transport": "inproc", "host": None, "kind": "inproc", "port": None}
+    m = _TCP_RE.fullmatch(endpoint)
+    if m is None:
+        raise ValueError(f"bind address {endpoint!r} is not one this server accepts: tcp://<IPv4>:<port>, "
+                         "tcp://[<IPv6>]:<port>, tcp://<host or interface name>:<port>, tcp://*:<port> (port "
+                         "digits or *), ipc://<path> or inproc://<name>; nothing after the port, no ';' or '@'")
+    port = m.group("port")
+    if port != "*" and not 0 <= int(port) <= 65535:
+        raise ValueError(f"bind address {endpoint!r}: port {port} is not in 0..65535")
+    for kind in ("v4", "v6", "star", "name"):
+        host = m.group(kind)
+        if host is not None:
+            break
+    if kind in ("v4", "v6"):
+        try:
+            addr = ipaddress.IPv4Address(host) if kind == "v4" else ipaddress.IPv6Address(host)
+        except ValueError:
+            raise ValueError(f"bind address {endpoint!r}: {host!r} is not an IP{kind} address") from None
+        host = str(addr)
+    return {"transport": "tcp", "host": host, "kind": kind, "port": port}
+
+
+def is_loopback(endpoint) -> bool:
+    """True only for an address of parse_endpoint's forms that can reach nothing beyond this
+    machine: tcp to a 127.0.0.0/8 or ::1 literal (or ::ffff:127.x.x.x), tcp://localhost, ipc:// and inproc://.
+    Everything else (a wildcard, another address, an interface name, a form this server does
+    not accept) is False, so it needs CURVE. The server checks the bound endpoint too."""
     try:
-        return ipaddress.ip_address(u.hostname).is_loopback
+        ep = parse_endpoint(endpoint)
     except ValueError:
-        return False  # an interface name or '*': not loopback
+        return False
+    if ep["transport"] in ("ipc", "inproc"):
+        return True
+    if ep["kind"] == "name":
+        return ep["host"] == "localhost"
+    if ep["kind"] in ("v4", "v6"):
+        addr = ipaddress.ip_address(ep["host"])
+        mapped = getattr(addr, "ipv4_mapped", None)  # ::ffff:127.0.0.1 reaches only 127.0.0.1
+        return (mapped or addr).is_loopback
+    return False
 
 
 def main(argv=None) -> None:

@@ -114,8 +114,8 @@ class WamServer:
     def start(self) -> "WamServer":
         self._thread = threading.Thread(target=self._serve_quietly, name="wam-router", daemon=True)
         self._thread.start()
-        if not self._ready.wait(30):
-            raise RuntimeError(f"server did not start: {self.error!r}")
+        if not self._ready.wait(30) or self.error is not None:
+            raise RuntimeError(f"server did not start: {self.error!r}") from self.error
         return self
 
     def _serve_quietly(self) -> None:

@@ -29,7 +29,7 @@ import zmq
 from zmq.utils.monitor import parse_monitor_message
 
 from envs.hardware import protocol as P
-from envs.hardware.keys import is_loopback, load_allow_list, load_secret
+from envs.hardware.keys import is_loopback, load_allow_list, load_secret, parse_endpoint
 
 log = logging.getLogger("envs.hardware.server")
 
@@ -86,6 +86,8 @@ class Transport:
     # ------------------------------------------------------------------ security
     def _check_security(self) -> bool:
         endpoints = [self.bind] + ([self.pub_bind] if self.pub_bind else [])
+        for e in endpoints:
+            parse_endpoint(e)  # a form this server does not accept is refused, with or without keys
         open_bind = [e for e in endpoints if not is_loopback(e)]
         have = bool(self.curve.server_secret_file and self.curve.clients_dir)
         if (open_bind or self.curve.required) and not have:
@@ -139,8 +141,8 @@ class Transport:
         r.setsockopt(zmq.HEARTBEAT_IVL, int(self.zmtp_heartbeat * 1000))  # a frozen or vanished peer
         r.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(self.zmtp_timeout * 1000))  # is disconnected
         self._secure(r)
-        r.bind(self.bind)
         self.router = r
+        self._bind_checked(r, self.bind)
         # the link: each request's connection (its file descriptor, SRCFD) and every disconnection
         self.monitor = r.get_monitor_socket(zmq.EVENT_DISCONNECTED)
         self.port = _port(r)
@@ -149,8 +151,23 @@ class Transport:
             self.pub = self.ctx.socket(zmq.PUB)
             self.pub.setsockopt(zmq.LINGER, 0)
             self._secure(self.pub)
-            self.pub.bind(self.pub_bind)
+            self._bind_checked(self.pub, self.pub_bind)
             self.pub_port = _port(self.pub)
+
+    def _bind_checked(self, sock, endpoint: str) -> None:
+        """Bind, then read back what ZeroMQ bound: without CURVE it must be loopback, whatever
+        the address said; otherwise the endpoint is unbound and the server refuses to start."""
+        if parse_endpoint(endpoint)["kind"] == "v6":
+            sock.ipv6 = True
+        sock.bind(endpoint)
+        bound = sock.getsockopt(zmq.LAST_ENDPOINT).decode(errors="replace")
+        if not self.use_curve and not is_loopback(bound):
+            try:
+                sock.unbind(bound)
+            except zmq.ZMQError:
+                pass
+            raise ValueError(f"bind address {endpoint!r} bound {bound!r}, which is not loopback, with CURVE off: "
+                             "unbound and refusing to serve; set curve.server_secret_file and curve.clients_dir")
 
     def run(self, handler, beat, stop: threading.Event, on_disconnect=None) -> None:
         """Serve until `stop` is set. handler(body: bytes, envelope, peer) -> reply dict or None
@@ -250,14 +267,17 @@ class Transport:
             log.info("reply to a gone client dropped (%s)", e)
 
     def close(self) -> None:
-        self.router.disable_monitor()
-        self.monitor.close()
-        self.router.close()
-        if self.pub is not None:
-            self.pub.close()
-        if self.auth is not None:
-            self.auth.stop()
-        self.ctx.term()
+        """Close whatever open() made, each step on its own (open() may have failed half way)."""
+        steps = [lambda: self.router.disable_monitor(), lambda: self.monitor.close(), lambda: self.router.close(),
+                 lambda: self.pub is not None and self.pub.close(),
+                 lambda: self.auth is not None and self.auth.stop(), lambda: self.ctx.term()]
+        for step in steps:
+            try:
+                step()
+            except AttributeError:  # not made: open() failed before it
+                pass
+            except Exception:  # noqa: BLE001
+                log.error("closing the transport: %s", traceback.format_exc())
 
 
 def _port(sock) -> int | None:
