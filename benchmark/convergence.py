@@ -8,6 +8,13 @@ statistics over many noisy rollouts are what must not. A step is *converged* for
 for every policy, its intervals of the mean duration (widened by one 2 ms control tick, the
 duration's resolution) and of the mean catches overlap those of the next finer step.
 
+A family is a physics version with ModelConfig overrides, so the controller is an axis like the
+contacts: `controller: {loop: torque_hold}` runs the WAM's held 500 Hz torque
+(envs.torque_hold), `pd_in_step` (v0's and v1's) the PD inside every physics step; each cell
+records its controller loop. For each family, `chosen_step` is the coarsest step that agrees
+with the next finer step and whose finer step agrees with the one after it (None: no such step
+among those run).
+
 Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
 command and the machine) after every cell, so a killed run resumes where it stopped (cells
 already there with the same rollouts, seed and duration are skipped), and `figure` (PNG).
@@ -86,6 +93,23 @@ def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, A
                 out[f"{fam}|{integ}|{dt:g}|{sub}"] = {
                     "finer": f"{dt2:g}|{sub2}", "per_policy": per_policy, "policies_compared": len(known),
                     "converged": all(known) if known else None}
+    return out
+
+
+def chosen_steps(verd: dict, families, integrators, steps) -> dict[str, Any]:
+    """Per family and integrator: the coarsest step converged twice over (it agrees with the next
+    finer step, and that one with the one after), as [timestep, substeps]; None if none is."""
+    out: dict[str, Any] = {}
+    for fam in families:
+        for integ in integrators:
+            chosen = None
+            for (dt, sub), (dt2, sub2) in zip(steps[:-2], steps[1:-1]):
+                a = verd.get(f"{fam}|{integ}|{dt:g}|{sub}", {}).get("converged")
+                b = verd.get(f"{fam}|{integ}|{dt2:g}|{sub2}", {}).get("converged")
+                if a and b:
+                    chosen = [dt, sub]
+                    break
+            out[f"{fam}|{integ}"] = chosen
     return out
 
 
@@ -181,13 +205,16 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             for pol in todo:
                 t0 = time.time()
                 res = sim.rollout(np.tile(thetas[pol], (len(seeds), 1)), seeds=seeds)
-                cell = {"family": fam, "integrator": integ, "timestep": dt, "substeps": sub, "policy": pol,
+                cell = {"family": fam, "controller": mcfg.controller.loop, "integrator": integ, "timestep": dt,
+                        "substeps": sub, "policy": pol,
                         "rollouts": int(cfg.rollouts), "seed": int(cfg.seed), "duration_limit": float(cfg.duration),
                         **summarise(res.duration, res.catches, int(cfg.bootstrap)),
                         "durations": res.duration.round(6).tolist(), "catches": res.catches.tolist(),
+                        "torque_limit_fraction": float(np.mean(res.torque_limit_fraction)),
+                        "simulated_seconds": float(res.simulated_steps.sum() * dt),
                         "wall_seconds": round(time.time() - t0, 2)}
                 cells[cell_key(fam, integ, dt, sub, pol)] = cell
-                print(f"{fam:8s} {integ:12s} dt={dt * 1e3:g} ms x{sub}  {pol:40s} duration {cell['mean_duration']:6.2f} "
+                print(f"{fam:8s} {mcfg.controller.loop:11s} {integ:12s} dt={dt * 1e3:g} ms x{sub}  {pol:40s} duration {cell['mean_duration']:6.2f} "
                       f"[{cell['ci_duration'][0]:.2f}, {cell['ci_duration'][1]:.2f}] s  catches "
                       f"{cell['mean_catches']:5.2f}  ({cell['wall_seconds']:.0f} s)", flush=True)
                 data.update({"cells": cells})
@@ -199,6 +226,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     policies = policies + [p for p in dict.fromkeys(c["policy"] for c in cells.values()) if p not in policies]
     integrators = integrators + [i for i in dict.fromkeys(c["integrator"] for c in cells.values())
                                  if i not in integrators]
+    # every step on file, coarsest first: a verdict compares a step with the next finer one run
+    steps = sorted({(float(dt), int(sub)) for dt, sub in steps} |
+                   {(float(c["timestep"]), int(c["substeps"])) for c in cells.values()}, key=lambda x: -x[0])
     data.update({
         "what": "outcome statistics of the juggling simulation against the physics step (benchmark.convergence)",
         "command": "python -m benchmark.convergence " + " ".join(sys.argv[1:]),
@@ -209,6 +239,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "cells": cells,
         "verdicts": verdicts(cells, all_families, integrators, steps, policies),
     })
+    data["chosen_step"] = chosen_steps(data["verdicts"], all_families, integrators, steps)
     _write(out, data)
     if cfg.figure:
         figure(data, Path(hydra.utils.to_absolute_path(cfg.figure)))

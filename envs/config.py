@@ -240,6 +240,12 @@ class PhysicsConfig:
     # set-point) while the PD + gravity compensation inside MuJoCo's step acts at the physics
     # rate. The control period is timestep x substeps (v1: 1 ms x 2; v0: 2 ms x 1).
     substeps: int = 2
+    # the contact solver (MuJoCo's <option> defaults; v0 and v1 use them): friction cone
+    # (pyramidal | elliptic), algorithm (Newton | CG | PGS), its iteration cap and tolerance
+    cone: str = "pyramidal"
+    solver: str = "Newton"
+    iterations: int = 100
+    tolerance: float = 1e-8
 
     @property
     def control_timestep(self) -> float:
@@ -248,6 +254,8 @@ class PhysicsConfig:
 
 INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")
 CONTROLLER_LOOPS = ("pd_in_step", "torque_hold")
+CONES = ("pyramidal", "elliptic")
+SOLVERS = ("Newton", "CG", "PGS")
 
 
 @dataclass(frozen=True)
@@ -299,6 +307,13 @@ def check_model_config(cfg: "ModelConfig") -> None:
         raise ModelConfigError(f"controller.loop = {cfg.controller.loop!r}: allowed {list(CONTROLLER_LOOPS)}")
     if ph.integrator not in INTEGRATORS:
         raise ModelConfigError(f"physics.integrator = {ph.integrator!r}: allowed {list(INTEGRATORS)}")
+    if ph.cone not in CONES:
+        raise ModelConfigError(f"physics.cone = {ph.cone!r}: allowed {list(CONES)}")
+    if ph.solver not in SOLVERS:
+        raise ModelConfigError(f"physics.solver = {ph.solver!r}: allowed {list(SOLVERS)}")
+    if isinstance(ph.iterations, bool) or not isinstance(ph.iterations, int) or not 1 <= ph.iterations <= 1000:
+        raise ModelConfigError(f"physics.iterations = {ph.iterations!r} is out of range: allowed an integer in [1, 1000]")
+    _check_range("physics.tolerance", ph.tolerance, 0.0, 1e-2)
     _check_range("physics.gravity (m/s^2)", ph.gravity, -20.0, 0.0)
     b = cfg.ball
     _check_range("ball.mass (kg)", b.mass, 0.0, 1.0, lo_open=True)
@@ -351,7 +366,8 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
                      "friction": (1e-4, 1e-4, 0.05)},
             "funnel": {"solref": (0.004, 1.0), "friction": (1.0, 0.005, 0.0001)},
             "floor": {"solref": (0.004, 1.0)},
-            "physics": {"timestep": 0.002, "substeps": 1, "integrator": "Euler", "warmstart": False},
+            "physics": {"timestep": 0.002, "substeps": 1, "integrator": "Euler", "warmstart": False,
+                        "cone": "pyramidal", "solver": "Newton", "iterations": 100, "tolerance": 1e-8},
             "controller": {"loop": "pd_in_step"},
         },
         "task": {"release": _RELEASE_V0},
@@ -366,7 +382,8 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
                      "friction": (1e-4, 1e-4, 0.005)},
             "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
             "floor": {"solref": (0.015, 1.0)},
-            "physics": {"timestep": 0.001, "substeps": 2, "integrator": "Euler", "warmstart": False},
+            "physics": {"timestep": 0.001, "substeps": 2, "integrator": "Euler", "warmstart": False,
+                        "cone": "pyramidal", "solver": "Newton", "iterations": 100, "tolerance": 1e-8},
             "controller": {"loop": "pd_in_step"},
         },
         "task": {"release": _RELEASE_V0},

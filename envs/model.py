@@ -115,6 +115,17 @@ def _funnel(cfg: ModelConfig) -> str:
 </body>"""
 
 
+def _solver(ph) -> str:
+    """The solver attributes of <option> that differ from MuJoCo's defaults (none for v0 and v1,
+    whose MJCF stays as it was)."""
+    attrs = []
+    for name, default in (("cone", "pyramidal"), ("solver", "Newton"), ("iterations", 100), ("tolerance", 1e-8)):
+        value = getattr(ph, name)
+        if value != default:
+            attrs.append(f' {name}="{value:.10g}"' if isinstance(value, float) else f' {name}="{value}"')
+    return "".join(attrs)
+
+
 def build_mjcf(cfg: ModelConfig) -> str:
     """The MJCF text of the whole scene for `cfg`."""
     arm, ctl, ball, ph = cfg.arm, cfg.controller, cfg.ball, cfg.physics
@@ -168,7 +179,7 @@ def build_mjcf(cfg: ModelConfig) -> str:
     flags = '<flag warmstart="disable"/>' if not ph.warmstart else ""
     return f"""<mujoco model="wam4_juggling">
 <compiler angle="radian" autolimits="true"/>{extension}
-<option timestep="{ph.timestep:.10g}" integrator="{ph.integrator}" gravity="0 0 {ph.gravity:.10g}">{flags}</option>
+<option timestep="{ph.timestep:.10g}" integrator="{ph.integrator}" gravity="0 0 {ph.gravity:.10g}"{_solver(ph)}>{flags}</option>
 <visual><global offwidth="1280" offheight="720"/><quality shadowsize="2048"/></visual>
 <default>
   <default class="visual"><geom contype="0" conaffinity="0" group="1" rgba="0.75 0.75 0.78 1" mass="0"/></default>

@@ -164,21 +164,25 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("JUGGLING_BENCH_CACHE", Path.home() / ".cache" / "juggling_bench"))
 
 
-def library_path() -> Path:
-    """Where the compiled plugin of this source and MuJoCo version lives."""
-    key = hashlib.sha256((_SOURCE + mujoco.__version__).encode()).hexdigest()[:16]
-    return _cache_dir() / f"torque_hold_{mujoco.__version__}_{key}.so"
+def compile_library(source: str, name: str) -> Path:
+    """A shared library built from C `source` against MuJoCo's headers and library, cached by
+    the source text and the MuJoCo version (also for the benchmarks' own C callbacks)."""
+    key = hashlib.sha256((source + mujoco.__version__).encode()).hexdigest()[:16]
+    out = _cache_dir() / f"{name}_{mujoco.__version__}_{key}.so"
+    if not out.exists():
+        _compile(out, source)
+    return out
 
 
-def _compile(out: Path) -> None:
+def _compile(out: Path, source: str = _SOURCE) -> None:
     mj_dir = Path(mujoco.__file__).parent
     lib = next(mj_dir.glob("libmujoco.so*"), None)
     if lib is None:
         raise RuntimeError(f"the torque-hold plugin needs MuJoCo's shared library; none in {mj_dir}")
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        src = Path(tmp) / "torque_hold.c"
-        src.write_text(_SOURCE)
+        src = Path(tmp) / (out.stem + ".c")
+        src.write_text(source)
         so = Path(tmp) / out.name
         cc = os.environ.get("CC", "cc")
         cmd = [cc, "-O2", "-fPIC", "-shared", "-std=c99", f"-I{mj_dir / 'include'}", str(src), "-o", str(so),
@@ -189,7 +193,7 @@ def _compile(out: Path) -> None:
             raise RuntimeError(f"controller.loop=torque_hold compiles a MuJoCo plugin with a C compiler; "
                                f"'{cc}' was not found (set CC)") from None
         if proc.returncode != 0:
-            raise RuntimeError(f"compiling the torque-hold plugin failed ({' '.join(cmd)}):\n{proc.stderr}")
+            raise RuntimeError(f"compiling {out.stem} failed ({' '.join(cmd)}):\n{proc.stderr}")
         os.replace(so, out)  # atomic: concurrent processes see the whole library or none
 
 
@@ -199,7 +203,4 @@ def ensure_loaded() -> None:
     with _lock:
         if _handle is not None:
             return
-        path = library_path()
-        if not path.exists():
-            _compile(path)
-        _handle = ctypes.CDLL(str(path))  # its constructor registers the plugin
+        _handle = ctypes.CDLL(str(compile_library(_SOURCE, "torque_hold")))  # its constructor registers the plugin

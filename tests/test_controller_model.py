@@ -1,4 +1,4 @@
-"""benchmark.controller_model: the WAM's 2 ms torque zero-order hold, against the suite's PD in the step."""
+"""benchmark.controller_model: the WAM's held 500 Hz torque against the PD in the step, outcomes and cost."""
 
 import dataclasses
 import json
@@ -64,10 +64,44 @@ def test_command_line_writes_both_models_with_intervals(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(out.read_text())
     row = r["policies"][0]
-    for model in ("pd_in_step", "torque_zoh"):
+    for model in ("pd_in_step", "torque_hold"):
         lo, hi = row[model]["duration_ci95"]
         assert lo <= row[model]["mean_duration"] <= hi and len(row[model]["durations"]) == 3
     assert r["physics"] == "v1" and r["substeps"] == 2 and isinstance(row["agree_within_ci95"], bool)
     bad = subprocess.run([sys.executable, "-m", "benchmark.controller_model", "--rollouts", "1"], cwd=REPO,
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--rollouts must be >= 2" in bad.stderr
+
+
+def test_the_python_reference_hold_is_the_native_hold_up_to_its_gravity_compensation():
+    # zoh_rollouts holds the PD from each tick but takes MuJoCo's gravity compensation from every
+    # step; without gravity compensation the two holds are the same law: the same outcomes
+    m, t = physics_configs("v1")
+    m = dataclasses.replace(m, controller=dataclasses.replace(m.controller, gravity_compensation=False))
+    task = resolve_task_config(t, "default", 1.0)
+    theta = hand_tuned().numpy()
+    ref_sim = Simulator(m, task, num_threads=1)
+    hold = Simulator(dataclasses.replace(m, controller=dataclasses.replace(m.controller, loop="torque_hold")), task,
+                     num_threads=1)
+    try:
+        a = zoh_rollouts(ref_sim, theta, [0, 1], 1.0)
+        b = hold.rollout(theta[None].repeat(2, 0), seeds=[0, 1])
+    finally:
+        ref_sim.close()
+        hold.close()
+    np.testing.assert_array_equal(a["duration"], b.duration)
+    np.testing.assert_allclose(a["peak_acc_g"], b.peak_acc_g, rtol=1e-9)
+
+
+def test_cost_mode_times_configurations_side_by_side(tmp_path):
+    from benchmark.controller_model import main
+
+    out = tmp_path / "cost.json"
+    r = main(["--cost", "--configs", "v1", "v1,controller.loop=torque_hold,funnel.n_panels=18", "--rollouts", "1",
+              "--rounds", "1", "--duration", "0.2", "--profile-seconds", "0.05", "--out", str(out)])
+    assert json.loads(out.read_text())["configs"][1]["config"] == "v1,controller.loop=torque_hold,funnel.n_panels=18"
+    first, second = r["configs"]
+    assert first["ratio_to_first"] == 1.0 and second["controller"] == "torque_hold" and second["n_panels"] == 18
+    prof = second["profile"]
+    assert prof["steps"] == 50 and prof["us_per_step"]["step"] > 0 and prof["contacts_per_step"] > 0
+    assert "machine" in r

@@ -36,6 +36,26 @@ def test_convergence_writes_cells_and_verdicts_and_resumes(tmp_path):
     assert json.loads(out.read_text())["cells"] == cells
 
 
+def test_convergence_takes_the_controller_as_a_family_axis_and_names_the_chosen_step(tmp_path):
+    from benchmark.convergence import chosen_steps
+
+    out = tmp_path / "conv.json"
+    _run(["benchmark.convergence", "rollouts=2", "duration=0.2", "steps=[[0.001,2],[0.0005,4]]",
+          "integrators=[Euler]", "+families.hold={physics_version: v1, controller: {loop: torque_hold}}",
+          "only=[hold]", "policies=[expert_init]", f"out={out}", "figure=null", f"hydra.run.dir={tmp_path}"])
+    data = json.loads(out.read_text())
+    assert data["cells"]["hold|Euler|0.001|2|expert_init"]["controller"] == "torque_hold"
+    assert "hold|Euler" in data["chosen_step"]
+    steps = [(0.001, 2), (0.0005, 4), (0.00025, 8), (0.000125, 16)]
+
+    def verd(*flags):
+        return {f"f|Euler|{dt:g}|{sub}": {"converged": v} for (dt, sub), v in zip(steps, flags)}
+
+    assert chosen_steps(verd(False, True, True), ["f"], ["Euler"], steps) == {"f|Euler": [0.0005, 4]}
+    assert chosen_steps(verd(True, True, False), ["f"], ["Euler"], steps) == {"f|Euler": [0.001, 2]}
+    assert chosen_steps(verd(True, False, True), ["f"], ["Euler"], steps) == {"f|Euler": None}
+
+
 def test_calibrate_scores_a_candidate(tmp_path):
     out = tmp_path / "cal.json"
     _run(["benchmark.calibrate", "rollouts=3", "duration=1.0", "acc_seconds=0.5",
