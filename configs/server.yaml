@@ -9,7 +9,9 @@ defaults:
 
 bind: tcp://127.0.0.1:5555        # requests (ROUTER); loopback needs no keys, anything else CURVE
 pub_bind: tcp://127.0.0.1:5556    # heartbeat and state (PUB); null: none
-store_dir: wam_server_store       # every executed rollout's reply, fsynced before it is sent
+store_dir: wam_server_store       # every executed rollout's reply, fsynced before it is sent (made 0700)
+fallback_dir: null                # where a result goes if store_dir cannot take it (read-only, full); null:
+                                  # $TMPDIR/juggling-wam-fallback-<uid>; moved into the store at the next start
 heartbeat_interval: 0.25          # s
 reward_threshold: 0.6             # m ([thesis] 5.3): the one threshold; the backend stops and the server scores at it
                                   # (with backend.time_limit, the longest rollout, the server's one task config)

@@ -145,3 +145,188 @@ def test_the_server_command_refuses_the_bypass_forms_and_binds_nothing(tmp_path,
     import socket
     with socket.socket() as s:  # the port is still free on every interface
         s.bind(("0.0.0.0", port))
+
+
+# ----------------------------------------------------------------------------- 2. the data path
+def launch(tmp_path, port, pub, *overrides, log_name="server.log", fsize=None, twin=True):
+    """`python -m envs.hardware.server` with the twin's controller in its own process (paced to
+    wall-clock time), optionally under a file-size limit (a full disk); returns it once it answers."""
+    import resource
+
+    def limit():
+        if fsize is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+    base = ["backend.process=true", "backend.realtime_factor=1.0"] if twin else []
+    cmd = [PY, "-m", "envs.hardware.server", "backend=sim", f"bind=tcp://127.0.0.1:{port}",
+           f"pub_bind=tcp://127.0.0.1:{pub}", f"store_dir={tmp_path / 'store'}", "backend.time_limit=3.0",
+           f"fallback_dir={tmp_path / 'fallback'}", *base, *overrides]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(tmp_path / log_name, "ab"), stderr=subprocess.STDOUT,
+                            env=python_env(), preexec_fn=limit)
+    addr = f"tcp://127.0.0.1:{port}"
+    t0 = time.monotonic()
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited: {(tmp_path / log_name).read_text()[-3000:]}")
+        try:
+            raw_call(addr, "status", timeout=0.5)
+            return proc
+        except TimeoutError:
+            if time.monotonic() - t0 > 90:
+                proc.kill()
+                raise
+
+
+def end(proc):
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+    proc.wait(30)
+
+
+def status(addr, timeout=2.0):
+    return raw_call(addr, "status", timeout=timeout)["result"]
+
+
+def execute(addr, rid, seed=1, tl=1.0, timeout=60, **kw):
+    return raw_call(addr, "execute", rollout_id=rid, params=expert().tolist(), seed=seed, time_limit=tl,
+                    timeout=timeout, **kw)
+
+
+def fresh_beat(hb, after=None):
+    """The first heartbeat sent after `after` (wall time; default now): older ones queued in the
+    SUB socket are skipped."""
+    after = time.time() if after is None else after
+    while True:
+        beat = hb.wait(2)
+        if beat["time"] >= after:
+            return beat
+
+
+def start_execute(addr, rid, tl=1.0, seed=1):
+    t, out = in_thread(lambda: execute(addr, rid, seed=seed, tl=tl))
+    wait_for(lambda: status(addr)["state"] == "executing", 30, "the rollout to start")
+    return t, out
+
+
+def test_a_store_made_unwritable_mid_rollout_keeps_the_rollout_and_never_executes_it_again(tmp_path):
+    from envs.hardware.client import HeartbeatMonitor
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, "bounds.final_reply_ttl=0.5")
+    addr = f"tcp://127.0.0.1:{port}"
+    store = tmp_path / "store"
+    hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub}")
+    try:
+        t, out = start_execute(addr, "ro:1")
+        (store / "rollouts").rename(store / "rollouts.away")  # rollouts/ can no longer be written
+        (store / "rollouts").write_text("not a directory")
+        t.join(30)
+        rep = out["value"]
+        assert rep["status"] == "ok" and rep["result"]["duration"] > 0, rep
+        res = rep["result"]
+        assert res["stored"] is False and "fallback" in res["storage"]["kept"], res.get("storage")
+        assert Path(res["storage"]["fallback_path"]).exists()
+        st = status(addr)
+        assert st["storage_fault"] and st["executions"] == 1
+        assert fresh_beat(hb)["storage_fault"]
+        # no motion while the store cannot write; the kept result is served, unexecuted
+        rep = execute(addr, "ro:2")
+        assert rep["status"] == "error" and rep["error"]["code"] == "storage", rep
+        time.sleep(0.6)  # the retry cache's entries have expired; the executed fact has not
+        again = execute(addr, "ro:1")
+        assert again["status"] == "ok" and again["result"]["replayed"] is True
+        assert again["result"]["duration"] == res["duration"] and status(addr)["executions"] == 1
+        # the store is writable again: within a second the fault clears and the kept result is stored
+        (store / "rollouts").unlink()
+        (store / "rollouts.away").rename(store / "rollouts")
+        wait_for(lambda: status(addr)["storage_fault"] is None, 1.5, "the fault to clear")
+        assert (store / "rollouts" / "ro~1.msgpack").exists()
+        assert not list((store / "rollouts").glob("*.tmp"))
+        assert execute(addr, "ro:2")["status"] == "ok"
+        end(proc)
+        proc = launch(tmp_path, port, pub, log_name="server2.log")  # a new server and twin: still not re-run
+        rep = execute(addr, "ro:1")
+        assert rep["status"] == "ok" and rep["result"]["replayed"] and rep["result"]["stored"] is True
+        assert status(addr)["executions"] == 0
+        ev = events(store)
+        assert sum(e["event"] == "completed" and e["rollout_id"] == "ro:1" for e in ev) == 1
+    finally:
+        hb.close()
+        end(proc)
+
+
+def test_a_full_disk_mid_rollout_keeps_the_result_in_memory_and_a_restart_never_reexecutes_it(tmp_path):
+    port, pub = free_port(), free_port()
+    # 96 KiB per file: events.jsonl fits, a 1 s rollout's result (about 170 KB) does not
+    proc = launch(tmp_path, port, pub, fsize=96 << 10)
+    addr = f"tcp://127.0.0.1:{port}"
+    store = tmp_path / "store"
+    try:
+        rep = execute(addr, "full:1")
+        assert rep["status"] == "ok" and rep["result"]["stored"] is False, rep
+        assert rep["result"]["storage"]["kept"] == "memory" and "fallback_error" in rep["result"]["storage"]
+        assert not list((store / "rollouts").glob("*.tmp")) and not list((tmp_path / "fallback").rglob("*.tmp"))
+        assert execute(addr, "full:1")["result"]["duration"] == rep["result"]["duration"]
+        assert status(addr)["executions"] == 1 and status(addr)["storage_fault"]
+        assert execute(addr, "full:2")["error"]["code"] == "storage"
+        proc.kill()  # its memory is gone; the journal knows the id was executed
+        proc.wait()
+        proc = launch(tmp_path, port, pub, log_name="server2.log")
+        rep = execute(addr, "full:1")
+        assert rep["status"] == "error" and rep["error"]["code"] == "unstored", rep
+        assert status(addr)["executions"] == 0
+        other = raw_call(addr, "execute", rollout_id="full:1", params=expert().tolist(), seed=2, time_limit=1.0)
+        assert other["error"]["code"] == "id_conflict"
+    finally:
+        end(proc)
+
+
+def test_a_torn_journal_tail_is_cut_on_open_and_before_every_append(tmp_path):
+    store = tmp_path / "store"
+    store.mkdir(mode=0o700)
+    good = json.dumps({"event": "refused_client", "rollout_id": None, "wall_time": 1.0})
+    (store / "events.jsonl").write_text(good + "\n" + '{"event": "compl')  # power lost mid-line
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, twin=False)
+    addr = f"tcp://127.0.0.1:{port}"
+    try:
+        assert (store / "events.jsonl").read_text() == good + "\n"
+        assert "compl" in (store / "events.torn").read_text()
+        with open(store / "events.jsonl", "a") as f:  # torn again while serving (a failed write)
+            f.write('{"event": "sta')
+        assert execute(addr, "torn:1")["status"] == "ok"
+        lines = (store / "events.jsonl").read_text().splitlines()
+        assert [json.loads(x)["event"] for x in lines] == ["refused_client", "started", "completed"]
+    finally:
+        end(proc)
+
+
+def test_an_unwritable_journal_mid_rollout_answers_everything_refuses_motions_and_recovers(tmp_path):
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub)
+    addr = f"tcp://127.0.0.1:{port}"
+    store = tmp_path / "store"
+    try:
+        assert execute(addr, "j:0", tl=0.5)["status"] == "ok"
+        t, out = start_execute(addr, "j:1", tl=3.0)
+        (store / "events.jsonl").rename(store / "events.away")
+        (store / "events.jsonl").mkdir()  # events.jsonl cannot be opened for writing
+        time.sleep(0.3)
+        rep = raw_call(addr, "abort", timeout=2)
+        assert rep["status"] == "ok" and rep["result"]["aborting"] == "j:1"
+        t.join(10)
+        assert out["value"]["status"] == "aborted", out
+        st = status(addr)
+        assert st["state"] == "idle" and st["storage_fault"]
+        assert execute(addr, "j:2")["error"]["code"] == "storage"
+        assert raw_call(addr, "go_home")["error"]["code"] == "storage"
+        rep = execute(addr, "j:0", tl=0.5)  # a stored reply is still served
+        assert rep["status"] == "ok" and rep["result"]["replayed"]
+        (store / "events.jsonl").rmdir()
+        (store / "events.away").rename(store / "events.jsonl")
+        wait_for(lambda: status(addr)["storage_fault"] is None, 1.5, "the fault to clear")
+        assert execute(addr, "j:2", tl=0.5)["status"] == "ok"
+        kinds = [(e["event"], e["rollout_id"]) for e in events(store)]
+        i = kinds.index(("aborted", "j:1"))  # the lines that waited went in, in order, before the new ones
+        assert ("abort_requested", "j:1") in kinds[:i] and kinds.index(("started", "j:2")) > i
+    finally:
+        end(proc)

@@ -29,6 +29,7 @@ import numpy as np
 
 from envs.hardware import protocol as P
 from envs.hardware.backends import Aborted, Backend, OperatorStopped, ReleaseNotDetected
+from envs.hardware.journal import StorageError
 from envs.hardware.safety import Rejection, SafetyChecker
 from envs.hardware.tracking import Track, TrackingConfig, corruption_reasons, juggling_duration
 
@@ -120,27 +121,42 @@ class Executor:
             if job is None:
                 return
             try:
-                if job.aborted or self._stopping.is_set():
-                    rep = P.reply(None, "aborted", {"rollout_id": job.key, "during": "queue", "by": "abort"})
-                    if job.kind == "execute":
-                        self.store.event("aborted", job.key, during="queue")
-                elif job.kind == "go_home":
-                    rep = self._run_go_home()
-                else:
-                    rep = self._run_execute(job)
-            except Exception as e:  # noqa: BLE001 - a backend failure is an error reply, the arm stopped
-                log.error("backend failure: %s", traceback.format_exc())
-                self._safe_stop(f"backend failure: {type(e).__name__}")
-                if job.kind == "execute":
-                    self.store.event("failed", job.key, message=f"{type(e).__name__}: {e}")
-                rep = P.reply(None, "error", error={"code": "backend", "field": None,
-                                                    "message": f"{type(e).__name__}: {e}"})
-            finally:
+                rep = self._run_job(job)
+            except BaseException:  # noqa: BLE001 - the worker never dies: the job is answered
+                log.error("worker error (serving on): %s", traceback.format_exc())
+                rep = P.reply(None, "error", error={"code": "internal", "field": None,
+                                                    "message": "the worker failed on this job; the arm is stopped"})
+                self._safe_stop("worker error")
+            try:
                 self.set_state("idle", None)
+            except Exception:  # noqa: BLE001
+                log.error("set_state failed: %s", traceback.format_exc())
             try:
                 self.on_done(job, rep)
             except Exception:  # noqa: BLE001
                 log.error("job completion failed: %s", traceback.format_exc())
+
+    def _run_job(self, job) -> dict:
+        try:
+            if job.aborted or self._stopping.is_set():
+                if job.kind == "execute":
+                    self.store.event("aborted", job.key, during="queue")
+                return P.reply(None, "aborted", {"rollout_id": job.key, "during": "queue", "by": "abort"})
+            if job.kind == "go_home":
+                return self._run_go_home()
+            return self._run_execute(job)
+        except StorageError as e:  # the started line could not be written: nothing moved
+            log.error("execute %s refused, nothing moved: %s", job.key, e)
+            return P.reply(None, "error", error={"code": "storage", "field": None,
+                                                 "message": f"{e}; nothing moved, and no motion is accepted until "
+                                                            "the store can write again"})
+        except Exception as e:  # noqa: BLE001 - a backend failure is an error reply, the arm stopped
+            log.error("backend failure: %s", traceback.format_exc())
+            self._safe_stop(f"backend failure: {type(e).__name__}")
+            if job.kind == "execute":
+                self.store.event("failed", job.key, message=f"{type(e).__name__}: {e}"[:500])
+            return P.reply(None, "error", error={"code": "backend", "field": None,
+                                                 "message": f"{type(e).__name__}: {e}"[:1000]})
 
     def _safe_stop(self, reason: str) -> None:
         try:
@@ -194,7 +210,7 @@ class Executor:
     def _run_execute(self, job) -> dict:
         rid, digest, traj, seed, tl = job.key, job.digest, job.traj, job.seed, job.time_limit
         store, checker = self.store, self.move_checker
-        store.event("started", rid, digest=digest, seed=seed)
+        store.event("started", rid, required=True, digest=digest, seed=seed)  # on disk before anything moves
         moved = False
         q = self.backend.measured_joints()
         j = checker.start_mismatch(q, traj)
@@ -253,9 +269,12 @@ class Executor:
         result = {"rollout_id": rid, "digest": digest, "seed": seed, "time_limit": tl, "reward_threshold": thr,
                   "duration": duration, "metrics": metrics, "reasons": reasons, "logs": meas["logs"],
                   "mocap": meas["mocap"], "safety": traj.report, "moved_to_start": moved, "wall_time": t_wall,
-                  "server_id": self.server_id, "backend": self.backend.name, "replayed": False}
-        store.put(rid, {"status": status, "result": result})  # on disk before the reply
-        store.event("completed", rid, status=status, duration=duration, reasons=reasons)
+                  "server_id": self.server_id, "backend": self.backend.name, "replayed": False, "stored": True}
+        # on disk before the reply; if rollouts/ cannot take it, kept in memory and in the fallback
+        # directory, the reply says so (stored: false, storage), and the id is executed for good
+        rec = store.save_result(rid, {"status": status, "result": result})
+        store.event("completed", rid, status=status, duration=duration, reasons=reasons, digest=digest,
+                    stored=rec["stored"])
         log.info("execute %s: %s, %.3f s of juggling%s", rid, status, duration,
                  f" ({'; '.join(reasons)})" if reasons else "")
         return P.reply(None, status, result)

@@ -25,7 +25,8 @@ MAX_MESSAGE_BYTES = 1 << 20  # a request is small: anything larger is answered w
 MAX_DEPTH = 6  # nesting of maps and lists in a request (a valid one needs 4: message, args, array map, shape)
 MAX_ARRAY_DIMS = 4
 ARRAY_DTYPES = ("<f8", "<i8", "|b1")
-ERROR_CODES = ("malformed", "schema", "version", "id_conflict", "unknown_rollout", "backend", "internal", "busy")
+ERROR_CODES = ("malformed", "schema", "version", "id_conflict", "unknown_rollout", "backend", "internal", "busy",
+               "storage", "unstored", "integrity", "refused")
 
 # The request schema, one table: check_request enforces it and the fuzz test generates from it.
 # kind: "params" (a list, or an encoded array; its contents are the safety checks'), "rollout_id",

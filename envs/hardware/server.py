@@ -61,13 +61,13 @@ class WamServer:
                  home_q=None, max_time_limit: float | None = None, reward_threshold: float | None = None,
                  tracking_cfg: TrackingConfig | None = None, heartbeat_interval: float = 0.25,
                  watchdog: WatchdogConfig | None = None, final_reply_max: int = 1000,
-                 final_reply_ttl: float = 300.0, refused_keys_max: int = 256):
+                 final_reply_ttl: float = 300.0, refused_keys_max: int = 256, fallback_dir=None):
         self.backend, self.checker = backend, checker
         self.task = _task(backend, max_time_limit, reward_threshold)
         self.server_id = uuid.uuid4().hex[:12]
         self.transport = Transport(bind, pub_bind, curve, heartbeat_interval=heartbeat_interval,
                                    refused_keys_max=refused_keys_max, on_refused_event=self._refused_event)
-        self.store = RolloutStore(store_dir)
+        self.store = RolloutStore(store_dir, fallback_dir)
         home = np.asarray(home_q if home_q is not None else checker.policy_cfg.stroke_q0, dtype=np.float64)
         self.executor = Executor(backend, checker, self.task, self.store, self.server_id, home, tracking_cfg,
                                  watchdog)
@@ -106,7 +106,7 @@ class WamServer:
         except Exception:  # noqa: BLE001
             q = None
         return {"v": P.PROTOCOL_VERSION, "seq": seq, "time": time.time(), "server_id": self.server_id,
-                "q": q, **self.service.state(), **self.backend.info(),
+                "q": q, **self.service.state(), **self.backend.info(), "storage_fault": self.store.healthy(),
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "watchdog_timeout": self.executor.wd.timeout}
 
@@ -214,6 +214,7 @@ def build_server(cfg) -> WamServer:
         raise ValueError(f"unknown backend fields {sorted(b)} for backend={name}")
     try:
         return WamServer(backend, checker, c["store_dir"], bind=c["bind"], pub_bind=c.get("pub_bind"), curve=curve,
+                         fallback_dir=c.get("fallback_dir"),
                          home_q=c.get("home_q"), tracking_cfg=tracking, watchdog=wd,
                          heartbeat_interval=float(c.get("heartbeat_interval", 0.25)), **kw)
     except BaseException:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.hardware import protocol as P
+from envs.hardware.journal import IntegrityError
 from envs.hardware.safety import Rejection
 
 log = logging.getLogger("envs.hardware.server")
@@ -130,7 +131,10 @@ class RolloutService:
 
     def _job_done(self, job: Job, rep: dict) -> None:
         with self._lock:
-            if job.kind == "execute" and rep["status"] not in ("ok", "corrupted"):
+            # outcomes that did not move for a reason of the server (its store, its controller)
+            # are not cached: once the fault is gone the same id may run
+            unmoved = rep["status"] == "error" and (rep.get("error") or {}).get("code") == "storage"
+            if job.kind == "execute" and rep["status"] not in ("ok", "corrupted") and not unmoved:
                 self.final.put(job.key, job.digest, rep)
             if self.current is job:
                 self.current = None
@@ -166,6 +170,7 @@ class RolloutService:
                 "q": self.backend.last_joints().tolist(), **self.state(), **self.backend.info(),
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "completed": self.store.completed_count(), "curve": self.transport.use_curve,
+                "storage_fault": self.store.healthy(),
                 "watchdog_timeout": self.executor.wd.timeout, "link_timeout": self.executor.wd.link_timeout}
 
     def _call_status(self, envelope, req_id, args) -> dict:
@@ -217,7 +222,22 @@ class RolloutService:
             digest = P.params_digest(np.asarray(params, dtype=np.float64).reshape(-1), seed, tl)
         except (TypeError, ValueError, OverflowError):
             digest = None
-        stored = self.store.get(rid)
+        try:
+            stored = self.store.get(rid)
+        except IntegrityError as e:
+            log.error("execute %s: %s; not executed again", rid, e)
+            self.store.event("integrity_failed", rid, message=str(e)[:300])
+            return _error(req_id, "integrity", f"{e}: the stored result of rollout id {rid} is not served, and the "
+                          "id is never executed again", "args.rollout_id")
+        except OSError as e:
+            return _error(req_id, "storage", f"{e}; no motion is accepted until the store can be read")
+        if stored is None and self.store.is_executed(rid):
+            known = self.store.executed.get(rid)
+            if known is not None and known != digest:
+                return _error(req_id, "id_conflict", f"rollout id {rid} was executed with other params, seed or "
+                              "time_limit", "args.rollout_id")
+            return _error(req_id, "unstored", f"rollout id {rid} was executed here but its result is not available "
+                          "(the store could not keep it); it is never executed again", "args.rollout_id")
         if stored is not None:
             if stored["result"].get("digest") != digest:
                 return _error(req_id, "id_conflict", f"rollout id {rid} was executed with other params, seed or "
@@ -238,6 +258,9 @@ class RolloutService:
                     return None
                 return P.reply(req_id, "busy", error={"code": "busy", "field": None,
                                                       "message": f"executing {cur.key}"})
+            fault = self.store.healthy()
+            if fault is not None:
+                return _error(req_id, "storage", f"{fault}; no motion is accepted until the store can write again")
             r = self._too_long(tl)
             if r is not None:
                 rej = r
@@ -274,7 +297,12 @@ class RolloutService:
 
     def _call_mark_corrupted(self, envelope, req_id, args) -> dict:
         rid = args["rollout_id"]
-        stored = self.store.mark_corrupted(rid, args["reason"])
+        try:
+            stored = self.store.mark_corrupted(rid, args["reason"])
+        except IntegrityError as e:
+            return _error(req_id, "integrity", str(e), "args.rollout_id")
+        except OSError as e:
+            return _error(req_id, "storage", f"the mark could not be stored: {type(e).__name__}: {e}"[:1000])
         if stored is None:
             return _error(req_id, "unknown_rollout", f"no stored result for rollout id {rid}: only an executed "
                           "rollout can be marked corrupted", "args.rollout_id")
@@ -283,6 +311,9 @@ class RolloutService:
                                       "reasons": stored["result"]["reasons"]})
 
     def _call_go_home(self, envelope, req_id, args) -> dict | None:
+        fault = self.store.healthy()
+        if fault is not None:
+            return _error(req_id, "storage", f"{fault}; no motion is accepted until the store can write again")
         with self._lock:
             if self.current is not None:
                 return P.reply(req_id, "busy", error={"code": "busy", "field": None,
