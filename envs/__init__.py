@@ -4,6 +4,7 @@ Nothing here imports the learners (`algos`) or the runner (`benchmark`).
 
     from envs import JugglingEpisodicEnv          # TorchRL, one rollout per batch element and step
     gymnasium.make("envs:JugglingEpisodic-v1")    # Gymnasium, one step per episode (physics v1)
+    gymnasium.make("envs:JugglingContextualEpisodic-v1")  # the same, reset reports the measured release
     gymnasium.make("envs:Juggling-v1")            # Gymnasium, step-based (envs.stepwise)
 
 The TorchRL classes are imported lazily, so `import envs.config` stays light.
@@ -18,6 +19,7 @@ import gymnasium as _gym  # noqa: E402
 
 _LAZY = {
     "JugglingEpisodicEnv": ("envs.episodic", "JugglingEpisodicEnv"),
+    "JugglingContextualEpisodicEnv": ("envs.contextual", "JugglingContextualEpisodicEnv"),
     "JugglingStepEnv": ("envs.stepwise", "JugglingStepEnv"),
     "expert_init": ("envs.policies", "expert_init"),
     "hand_tuned": ("envs.policies", "hand_tuned"),
@@ -43,6 +45,10 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 # -v0 the first model, kept to reproduce its results
 _register("JugglingEpisodic-v1", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v1"})
 _register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v0"})
+# the same task with the set-up as the robot measures it: reset's observation is ball 2's measured
+# release (envs.contextual), the action theta for it
+_register("JugglingContextualEpisodic-v1", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v1"})
+_register("JugglingContextualEpisodic-v0", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v0"})
 # step-based: joint targets or residuals at a control rate, the binary step reward
 _register("Juggling-v1", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v1"})
 _register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v0"})
