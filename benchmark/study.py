@@ -1,98 +1,477 @@
-"""The learning study: several learners x several seeds of benchmark.train, one process, one run at a time.
+"""A study: learners x seeds x overrides of benchmark.train, run as independent, idempotent jobs.
 
-    python -m benchmark.study --algos ereps cmaes random ppo --seeds 0-9 \
-        --out results/train/study.json [-- extra Hydra overrides, e.g. updates=40 env.num_threads=2]
-    python -m benchmark.study --table results/train/study.json     # markdown, one line per learner
-    python -m benchmark.study --stamp results/train/v1/study.json   # add the physics fingerprint (see below)
+    python -m benchmark.study study=v1_thesis                       # every job, on this machine
+    python -m benchmark.study study=v1_thesis seeds=0-4 dry_run=true  # which jobs are done
+    python -m benchmark.study study=v1_thesis launcher=slurm launcher.partition=cpu
+    python -m benchmark.study study=v1_thesis launcher=ray launcher.address=auto
 
-Any registered learner, episodic or step-based: the study reads only the one summary schema
-(benchmark.contract.TrainSummary). Each run is `benchmark.train` with `algo=<name> seed=<s>` plus
-the extra overrides (e.g. `updates=3`), composed from
-configs/train.yaml and run in this process (sequentially, so that wall-clock figures are not
-shared between runs). Run directories go under --runs-dir (default: outputs/study/<out stem>);
-the per-run summaries (plus their wall clock) are copied next to the study JSON, under
-<out dir>/<out stem>/<algo>/seed<s>.json, and the study JSON aggregates them per learner:
+A study is a config, configs/study/<name>.yaml (a user's lives in <dir>/study/<name>.yaml, found
+with "hydra.searchpath=[file://<dir>]"); StudyConfig lists its keys. Each (learner, seed) is one
+job: benchmark.train with `algo=<algo> seed=<seed>`, the study's overrides and the learner's, in
+its own run directory <runs>/<learner>/seed<N>/ with its log <runs>/<learner>/seed<N>.log. A job
+ends by writing its per-run file <out>/<learner>/seed<N>.json (benchmark.contract.TrainSummary
+plus the job's definition, machine and wall time); the study JSON <out>/study.json aggregates
+the per-run files per learner.
 
-- final_success_fraction: seeds whose final mean policy juggles the whole time limit in all of
-  its eval_rollouts evaluations;
-- ever_success_fraction and median_rollouts_to_first_success: seeds with an update whose mean
-  policy did, and the median over those of the learning rollouts until the first one
-  (`median_rollouts_to_first_success_all` counts the others as not reached: null if half or more
-  never did), and of the experience seconds until then;
-- final mean-policy durations, the learning rollouts' mean duration in the last update, and the
-  wall clock per run.
+A job's definition is the sha256 of everything that decides its results: the resolved training
+config (physics version, env, noise, learner config, protocol, seed; not the thread count, the
+progress bar or the checkpoint policy) and the MuJoCo version. A job whose per-run file carries
+its definition is done and costs nothing; a run directory with the job's definition resumes from
+its checkpoint (benchmark.train's resume, which gives the rollouts an uninterrupted run gives).
+So the rerun of a killed study is its resume: it runs only what is missing and ends with the
+study JSON of an uninterrupted run. A job that fails does not stop the others; the study names it,
+its log and its exit status at the end, exits with status 1, and a rerun retries it. A learner's
+own declared failure (algos.CovarianceCollapseError) is a result: its per-run file has `error`.
 
-The JSON records the command, the overrides, and the machine (platform, CPU count, versions).
-An existing run with a summary.json is reused, not rerun (so a killed study continues), and so is
-a committed per-run file made with the same overrides on the same physics, so a study continues
-from a clean checkout too. "The same physics" is its `physics_fingerprint`: a hash of the exact
-outcomes of a few reference rollouts (episodic and step-based) on the study's env config, so that
-an edit of envs/ that leaves every simulated outcome bit for bit (a new option off by default)
-keeps committed runs, and one that changes a single bit reruns them. Those bits differ between
-CPUs (another rounding of a floating-point routine grows, in a chaotic task, into another
-trajectory), so the fingerprint also holds a machine-independent `definition` (the env config,
-envs/'s hash, the MuJoCo version): a run made on another CPU is reused if its definition is
-today's, and each learner's `runs_per_outcome_hash` counts its runs per outcome hash (one per CPU
-kind). A per-run file from before the fingerprint is reused if its `code.envs_sha256` equals
-today's; `--stamp` adds the fingerprint to such files (run it before editing envs/), and the
-definition to fingerprinted files from before it (made here, or on another CPU with today's
-MuJoCo and envs/ and configs/ unchanged in git since their commit). The study JSON is
-rewritten after every run that ran (`complete: false` until the last), so a part of a long study can
-be committed and drawn; a study whose every run is reused and whose results equal the existing
-study JSON's leaves that file as it is (its machine, commit and wall time stay the ones that made
-it). Every file is written atomically (envs.durable.write_durable): a kill leaves the old or the new.
+Launchers (configs/launcher/): local (parallel processes, CPUs // the study's threads at a time),
+slurm (a submitit job array), ray (a Ray cluster, or a local Ray instance). Every job runs in a
+child process of the launcher's worker that dies with it (benchmark.launchers).
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import hashlib
 import json
+import os
+import re
 import shlex
-import shutil
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
-from hydra import compose, initialize_config_dir
-
-from benchmark.cli import ConfigError, argparse_command, check_writable, one_line
-from benchmark import train
-from benchmark.common import code_version, machine, runs_per_outcome_hash
-from benchmark.contract import PROTOCOL, TrainSummary  # noqa: F401  (PROTOCOL: the study's protocol keys)
-from benchmark.runlog import read_latest_checkpoint, to_jsonable
+from benchmark.cli import ConfigError, argparse_command, one_line
+from benchmark.contract import PROTOCOL, TrainSummary
+from benchmark.runlog import to_jsonable
 from envs.durable import write_durable
 
-# the fields of a study JSON that say what it found (the rest says where, when and by which command)
-RESULT_FIELDS = ("overrides", "note", "physics_fingerprint", "protocol", "algos", "complete")
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+DEFAULT_OUT = Path("results/studies")
+DEFAULT_RUNS = Path("outputs/studies")
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+#: keys a study's overrides may not set: the job sets them
+JOB_KEYS = ("algo", "seed", "resume", "hydra.run.dir", "progress", "env.num_threads")
 
 
+# --- the study config ---------------------------------------------------------------------------
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-9' or '0,3,5' or '0-4,10' -> a list of ints."""
+@dataclass
+class LearnerConfig:
+    """One learner of a study (a key of `learners:`)."""
+
+    algo: str  # a learner config, configs/algo/<algo>.yaml
+    overrides: list[str] = field(default_factory=list)  # benchmark.train overrides of this learner
+    label: Optional[str] = None  # its name in the report and figures (null: the learner's key)
+    seeds: Optional[str] = None  # its seeds, if not the study's (e.g. 0-5)
+
+
+@dataclass
+class StudyConfig:
+    """configs/study/<name>.yaml."""
+
+    note: str = ""  # what the study measures (stored in its JSON)
+    seeds: str = "0-9"  # e.g. 0-19, 0,3,5 or 0-4,10
+    overrides: list[str] = field(default_factory=list)  # benchmark.train overrides of every job
+    learners: dict[str, LearnerConfig] = field(default_factory=dict)
+    threads: int = 1  # C simulation threads per job (env.num_threads; no result depends on it)
+
+
+@dataclass
+class LocalLauncher:
+    name: str = "local"
+    workers: Optional[int] = None
+
+
+@dataclass
+class SlurmLauncher:
+    name: str = "slurm"
+    partition: Optional[str] = None
+    account: Optional[str] = None
+    time_min: int = 240
+    cpus_per_task: Optional[int] = None
+    mem_gb: float = 4
+    array_parallelism: int = 64
+    folder: Optional[str] = None
+    cluster: Optional[str] = None
+    setup: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RayLauncher:
+    name: str = "ray"
+    address: Optional[str] = None
+    num_cpus: Optional[int] = None
+
+
+LAUNCHERS = {"local": LocalLauncher, "slurm": SlurmLauncher, "ray": RayLauncher}
+COMMAND_KEYS = ("study", "launcher", "seeds", "out", "runs", "dry_run")
+
+
+def parse_seeds(text: Any, field_name: str = "seeds") -> list[int]:
+    """'0-9', '0,3,5', '0-4,10' or an int -> a sorted list of distinct ints >= 0."""
+    if isinstance(text, bool):
+        text = None
+    if isinstance(text, int):
+        text = str(text)
     seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-")
-            seeds.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            seeds.append(int(part))
-    if not seeds or any(s < 0 for s in seeds):
-        raise argparse.ArgumentTypeError(f"--seeds must list ints >= 0 like 0-9 or 0,2,5 (got {text!r})")
-    return seeds
+    try:
+        for part in str(text).split(","):
+            part = part.strip()
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-"))
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            elif part:
+                seeds.append(int(part))
+    except ValueError:
+        seeds = []
+    if text is None or not seeds or any(s < 0 for s in seeds):
+        raise ConfigError(f"{field_name} must list ints >= 0 like 0-9, 0,2,5 or 0-4,10 (got {text!r})")
+    return sorted(set(seeds))
 
 
-def _median(values: list[float]) -> float | None:
+def _typed(key: str, value: Any, hint: Any) -> Any:
+    """value checked against a field's type (str, int, float, bool, list[str], Optional[...])."""
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        if value is None:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    names = {str: "a string", int: "an int", float: "a number", bool: "true or false"}
+    if origin is list:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{key} must be a list of strings like [updates=20] (got {value!r})")
+        return list(value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint is str and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)  # seeds: 5 reads as an int
+    if hint in names and (not isinstance(value, hint) or (hint is int and isinstance(value, bool))):
+        raise ConfigError(f"{key} must be {names[hint]} (got {value!r})")
+    return value
+
+
+def build(cls: type, data: Any, prefix: str) -> Any:
+    """A dataclass from a plain dict; an unknown key or a wrong type raises ConfigError naming it."""
+    import typing
+
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.')} must be a mapping of {[f.name for f in dataclasses.fields(cls)]} "
+                          f"(got {data!r})")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(k for k in data if k not in fields)
+    if unknown:
+        raise ConfigError(f"unknown key(s) {[prefix + str(k) for k in unknown]}; allowed: {[prefix + k for k in fields]}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, f in fields.items():
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{prefix}{name} is required")
+            continue
+        if typing.get_origin(hints[name]) is dict:
+            sub = data[name]
+            if not isinstance(sub, dict) or not sub:
+                raise ConfigError(f"{prefix}{name} must map names to learners, e.g. {{ereps: {{algo: ereps}}}} "
+                                  f"(got {sub!r})")
+            kwargs[name] = {str(k): build(LearnerConfig, v, f"{prefix}{name}.{k}.") for k, v in sub.items()}
+        else:
+            kwargs[name] = _typed(prefix + name, data[name], hints[name])
+    return cls(**kwargs)
+
+
+def study_names(searchpath: Optional[list[str]] = None) -> list[str]:
+    """The studies this install knows: configs/study/*.yaml and <dir>/study/*.yaml of the search path."""
+    dirs = [CONFIG_DIR / "study"] + [Path(p.removeprefix("file://")) / "study" for p in searchpath or []]
+    return sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.yaml")})
+
+
+def _override_value(args: list[str], key: str) -> Optional[str]:
+    for a in args:
+        if a.startswith(f"{key}="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def load(args: list[str]) -> tuple[str, StudyConfig, Any, dict[str, Any]]:
+    """(study name, StudyConfig, the launcher dataclass, the command's other keys) from the
+    command line's overrides; every mistake is a ConfigError naming the key."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    sp = _override_value(args, "hydra.searchpath")
+    searchpath = [p.strip() for p in sp.strip("[]").split(",") if p.strip()] if sp else []
+    name = _override_value(args, "study")
+    known = study_names(searchpath)
+    if not name:
+        raise ConfigError(f"study must name a study config: one of {known} (or yours on hydra.searchpath)")
+    if name not in known:
+        raise ConfigError(f"study = {name!r} is not a study config; known: {known} (a study of your own: "
+                          "<dir>/study/<name>.yaml with \"hydra.searchpath=[file://<dir>]\")")
+    for a in args:
+        key = a.split("=", 1)[0].lstrip("+~")
+        if not a.startswith("hydra.searchpath=") and key.split(".")[0] not in COMMAND_KEYS:
+            raise ConfigError(f"unknown key {key!r}; allowed: {list(COMMAND_KEYS)}, launcher.<field>, hydra.searchpath "
+                              "(a training override belongs in the study config's overrides)")
+    try:
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose("studies", overrides=args)
+    except (HydraException, OmegaConfBaseException) as exc:
+        text = one_line(exc)
+        m = re.search(r"Could not override '([\w.]+)'", text)
+        if m:
+            launcher = _override_value(args, "launcher") or "local"
+            allowed = [f"launcher.{f.name}" for f in dataclasses.fields(LAUNCHERS.get(launcher, LocalLauncher))]
+            raise ConfigError(f"unknown key {m.group(1)!r}; allowed: {allowed}") from None
+        raise ConfigError(text) from None
+    data = OmegaConf.to_container(cfg, resolve=True)
+    study = build(StudyConfig, data.get("study") or {}, "study.")
+    parse_seeds(study.seeds, "study.seeds")
+    if study.threads < 1:
+        raise ConfigError(f"study.threads must be an int >= 1 (got {study.threads})")
+    for key, lc in study.learners.items():
+        if not NAME_RE.fullmatch(key):
+            raise ConfigError(f"study.learners: {key!r} must be letters, digits, '_', '.' and '-' (a folder name)")
+        if lc.seeds is not None:
+            parse_seeds(lc.seeds, f"study.learners.{key}.seeds")
+        for o in [*study.overrides, *lc.overrides]:
+            k = o.split("=", 1)[0].lstrip("+~")
+            if k in JOB_KEYS:
+                where = "study.overrides" if o in study.overrides else f"study.learners.{key}.overrides"
+                raise ConfigError(f"{where}: {o!r} sets {k}, which the study sets per job "
+                                  "(learners.<name>.algo, seeds, study.threads)")
+    launcher = data.get("launcher") or {}
+    lname = launcher.get("name")
+    if lname not in LAUNCHERS:
+        raise ConfigError(f"launcher must be one of {sorted(LAUNCHERS)} (got {lname!r})")
+    launcher = build(LAUNCHERS[lname], launcher, "launcher.")
+    rest = {k: data.get(k) for k in ("seeds", "out", "runs", "dry_run")}
+    if not isinstance(rest["dry_run"], bool):
+        raise ConfigError(f"dry_run must be true or false (got {rest['dry_run']!r})")
+    if rest["seeds"] is not None:
+        rest["seeds"] = parse_seeds(rest["seeds"])
+    return name, study, launcher, rest
+
+
+# --- jobs -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Job:
+    study: str
+    learner: str
+    seed: int
+    overrides: list[str]  # benchmark.train's overrides, the seed and the thread count included
+    definition: str
+    run_dir: str
+    result: str  # the per-run file
+    log: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.learner} seed {self.seed}"
+
+    def spec(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def compose_train(overrides: list[str]):
+    """configs/train.yaml with the overrides; a composition error (a typo'd key) is a ConfigError."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from benchmark import train
+
+    try:
+        with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+            return compose("train", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(one_line(exc)) from exc
+
+
+def train_definition(cfg) -> dict[str, Any]:
+    """What decides a training run's results: benchmark.train's resume fingerprint of the
+    resolved config (no thread count, progress bar or checkpoint policy) and the MuJoCo version."""
+    import mujoco
+
+    from benchmark import train
+
+    resolved, _ = train.resolve(cfg)
+    return {"train": train.fingerprint(resolved), "mujoco": mujoco.__version__}
+
+
+def definition_hash(definition: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(definition, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def learner_overrides(study: StudyConfig, key: str, seed: int) -> list[str]:
+    lc = study.learners[key]
+    return [f"algo={lc.algo}", f"seed={seed}", "progress=false", f"env.num_threads={study.threads}",
+            *study.overrides, *lc.overrides]
+
+
+def plan(name: str, study: StudyConfig, seeds: Optional[list[int]], out: Path, runs: Path) -> list[Job]:
+    """Every job of the study (seed-major: seed 0 of every learner, then seed 1, ...), each
+    learner's config checked once; a bad learner config fails here, before any job starts."""
+    from benchmark import train
+    from benchmark.cli import as_config_error
+
+    base: dict[str, dict[str, Any]] = {}
+    learner_seeds: dict[str, list[int]] = {}
+    for key, lc in study.learners.items():
+        try:
+            with as_config_error():
+                cfg = compose_train(learner_overrides(study, key, 0))
+                resolved, _ = train.resolve(cfg)
+                tc = train.check_train_config(resolved)
+                train.learner_fields(resolved, tc)
+                train.noise_fields(resolved)
+                base[key] = train_definition(cfg)
+        except ConfigError as exc:
+            raise ConfigError(f"study.learners.{key}: {exc}") from None
+        own = parse_seeds(lc.seeds or study.seeds, f"study.learners.{key}.seeds")
+        learner_seeds[key] = [s for s in own if seeds is None or s in seeds]
+    jobs = []
+    for seed in sorted({s for v in learner_seeds.values() for s in v}):
+        for key in study.learners:
+            if seed not in learner_seeds[key]:
+                continue
+            d = json.loads(json.dumps(base[key], default=str))
+            d["train"]["seed"] = seed
+            jobs.append(Job(study=name, learner=key, seed=seed, overrides=learner_overrides(study, key, seed),
+                            definition=definition_hash(d), run_dir=str(runs / key / f"seed{seed}"),
+                            result=str(out / key / f"seed{seed}.json"), log=str(runs / key / f"seed{seed}.log")))
+    return jobs
+
+
+def _read_json(path: Path) -> Optional[dict[str, Any]]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def status(job: Job) -> str:
+    """done (its per-run file has its definition), reusable (a finished run directory with its
+    definition), resumable (a checkpoint with its definition), to run, or stale (a per-run file or
+    run directory of another definition: run again)."""
+    from benchmark.runlog import checkpoint_paths
+
+    res = _read_json(Path(job.result))
+    if res is not None and res.get("definition") == job.definition:
+        return "done"
+    run_dir = Path(job.run_dir)
+    marker = _read_json(run_dir / "definition.json")
+    if marker is not None and marker.get("definition") == job.definition:
+        if (run_dir / "summary.json").exists():
+            return "reusable"
+        if checkpoint_paths(run_dir):
+            return "resumable"
+    return "stale" if res is not None or run_dir.exists() else "to run"
+
+
+# --- one job ------------------------------------------------------------------------------------
+
+
+def _failed_run(job: Job, exc: Exception, run_dir: Path) -> dict[str, Any]:
+    """A run whose learner declared a failure: a result, counted as not successful."""
+    records = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()] \
+        if (run_dir / "rollouts.jsonl").exists() else []
+    return {"algo": job.overrides[0].split("=", 1)[1], "seed": job.seed, "error": f"{type(exc).__name__}: {exc}",
+            "failed_in_update": max((r["update"] for r in records), default=0), "first_success_update": None,
+            "rollouts_to_first_success": None, "final_success": False, "experience_seconds_to_first_success": None,
+            "final_mean_duration": None, "rollouts_used": len(records), "eval_rollouts_used": None,
+            "experience_seconds": sum(r["duration"] for r in records), "last_update_mean_rollout_duration": None,
+            "algo_config": None, "wall_seconds": None, "num_threads": None}
+
+
+def run_job(spec: dict[str, Any]) -> dict[str, Any]:
+    """Run (or resume, or collect) one job and write its per-run file; returns it."""
+    import logging
+    import shutil
+
+    import algos
+    from benchmark import train
+    from benchmark.common import machine
+
+    job = Job(**spec)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s", force=True)
+    run_dir = Path(job.run_dir)
+    state = status(job)
+    if state == "done":
+        return json.loads(Path(job.result).read_text())
+    error = None
+    if state != "reusable":
+        resume = state == "resumable"
+        if not resume:
+            if run_dir.exists():
+                shutil.rmtree(run_dir)  # another definition's run, or one that never checkpointed
+            run_dir.mkdir(parents=True)
+            write_durable(run_dir / "definition.json",
+                          json.dumps({"definition": job.definition, "overrides": job.overrides}).encode())
+        cfg = compose_train([*job.overrides, *(["resume=true"] if resume else [])])
+        logging.getLogger("benchmark.study").info("%s: %s %s", job.label, "resuming" if resume else "running",
+                                                  shlex.join(job.overrides))
+        try:
+            train.run_training(cfg, run_dir)
+        except algos.CovarianceCollapseError as exc:
+            error = exc
+    if error is not None:
+        rec = _failed_run(job, error, run_dir)
+    else:
+        rec = TrainSummary.from_dict(json.loads((run_dir / "summary.json").read_text())).to_dict()
+        timing = json.loads((run_dir / "timing.json").read_text())
+        last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
+        last = [r["duration"] for r in last if r["update"] == rec["updates"]]
+        rec["last_update_mean_rollout_duration"] = sum(last) / len(last)
+        rec["wall_seconds"] = timing["wall_seconds_this_process"]
+        if timing.get("resumed_from_update") is not None:  # the updates' wall time over both processes
+            rec["wall_seconds"] = timing["wall_seconds_updates"]
+            rec["resumed_from_update"] = timing["resumed_from_update"]
+        rec["num_threads"] = timing["num_threads"]
+        if (run_dir / "robustness.json").exists():
+            rec["robustness"] = json.loads((run_dir / "robustness.json").read_text())
+    code = _read_json(run_dir / "code.json")
+    rec.update(study=job.study, learner=job.learner, job_overrides=job.overrides, definition=job.definition,
+               machine=machine(), code=code)
+    write_run_file(Path(job.result), rec)
+    return rec
+
+
+def write_run_file(path: Path, rec: dict[str, Any]) -> None:
+    """A per-run file, atomically (sorted keys, so that a rewrite changes only what changed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_durable(path, (json.dumps(to_jsonable(rec), indent=2, sort_keys=True) + "\n").encode())
+
+
+# --- the study JSON -----------------------------------------------------------------------------
+
+
+def _median(values: list[float]) -> Optional[float]:
     return float(statistics.median(values)) if values else None
 
 
 def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per-learner figures over its seeds (see the module docstring)."""
+    """One learner's figures over its seeds:
+    - final_success_fraction: seeds whose final mean policy juggles the whole time limit in all of
+      its eval_rollouts evaluations;
+    - ever_success_fraction and median_rollouts_to_first_success: seeds with an update whose mean
+      policy did, and the median over those of the learning rollouts until the first one
+      (`median_rollouts_to_first_success_all` counts the others as not reached: null if half or
+      more never did), and of the experience seconds until then;
+    - the final mean-policy durations and the learning rollouts' mean duration in the last update."""
     n = len(runs)
-    failed = [r for r in runs if r.get("error")]
     ok = [r for r in runs if not r.get("error")] or [{"rollouts_used": None, "eval_rollouts_used": None}]
     to_first = [r["rollouts_to_first_success"] for r in runs if r["rollouts_to_first_success"] is not None]
     exp_first = [r["experience_seconds_to_first_success"] for r in runs
@@ -100,10 +479,8 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
     all_first = sorted(r["rollouts_to_first_success"] if r["rollouts_to_first_success"] is not None
                        else float("inf") for r in runs)
     med_all = statistics.median(all_first) if all_first else None
-    walls = [r["wall_seconds"] for r in runs if r["wall_seconds"] is not None]
     final = [r["final_mean_duration"] for r in runs if r["final_mean_duration"] is not None]
-    last_rollouts = [r["last_update_mean_rollout_duration"] for r in runs
-                     if r["last_update_mean_rollout_duration"] is not None]
+    last = [r["last_update_mean_rollout_duration"] for r in runs if r["last_update_mean_rollout_duration"] is not None]
     return {
         "seeds": [r["seed"] for r in runs],
         "n_seeds": n,
@@ -115,317 +492,148 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "final_mean_duration_median": _median(final),
         "final_mean_duration_mean": sum(final) / len(final) if final else None,
         "final_mean_duration_per_seed": [r["final_mean_duration"] for r in runs],
-        "last_update_mean_rollout_duration_mean": sum(last_rollouts) / len(last_rollouts) if last_rollouts else None,
+        "last_update_mean_rollout_duration_mean": sum(last) / len(last) if last else None,
         "rollouts_used": ok[0]["rollouts_used"],
         "rollouts_used_per_seed": [r["rollouts_used"] for r in runs],
         "eval_rollouts_used": ok[0]["eval_rollouts_used"],
         "experience_seconds_mean": sum(r["experience_seconds"] for r in runs) / n,
-        "wall_seconds_per_run_mean": sum(walls) / len(walls) if walls else None,
-        "wall_seconds_per_run_max": max(walls) if walls else None,
-        "runs_per_outcome_hash": runs_per_outcome_hash(runs),
-        "failed_runs": [{"seed": r["seed"], "error": r["error"], "failed_in_update": r["failed_in_update"]}
-                        for r in failed],
+        "failed_runs": [{"seed": r["seed"], "error": r["error"], "failed_in_update": r.get("failed_in_update")}
+                        for r in runs if r.get("error")],
     }
 
 
-def _failed_run(algo: str, seed: int, run_dir: Path, exc: Exception) -> dict[str, Any]:
-    """A run that raised: counted as not successful; the error and the update it reached are kept."""
-    records = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()] \
-        if (run_dir / "rollouts.jsonl").exists() else []
-    timing = {"wall_seconds": None, "num_threads": None}
-    return {"algo": algo, "seed": seed, "error": f"{type(exc).__name__}: {exc}",
-            "failed_in_update": max((r["update"] for r in records), default=0),
-            "first_success_update": None, "rollouts_to_first_success": None, "final_success": False,
-            "experience_seconds_to_first_success": None,
-            "final_mean_duration": None, "rollouts_used": len(records), "eval_rollouts_used": None,
-            "experience_seconds": sum(r["duration"] for r in records),
-            "last_update_mean_rollout_duration": None, "algo_config": None, **timing}
+def _cpu_kinds(runs: list[dict[str, Any]]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for r in runs:
+        cpu = (r.get("machine") or {}).get("cpu") or "unknown"
+        counts[cpu] = counts.get(cpu, 0) + 1
+    return counts
 
 
-def compose_train(overrides: list[str]):
-    """configs/train.yaml with the overrides; a composition error (a typo'd key) is a ConfigError."""
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
+def study_json(name: str, study: StudyConfig, jobs: list[Job], command: str, t0: float) -> dict[str, Any]:
+    """The study JSON from the per-run files there are. Everything but `provenance` (command,
+    machine, code, wall times, CPU kinds) is a pure function of the per-run files' results."""
+    from benchmark.common import code_version, machine
 
-    try:
-        with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
-            return compose("train", overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(one_line(exc)) from exc
-
-
-def _checkpoint(run_dir: Path) -> bool:
-    """Does run_dir hold a checkpoint that loads?"""
-    try:
-        return read_latest_checkpoint(run_dir) is not None
-    except Exception:  # noqa: BLE001  (a torn or foreign file: the run starts again)
-        return False
-
-
-def run_one(algo: str, seed: int, overrides: list[str], run_dir: Path) -> dict[str, Any]:
-    """One benchmark.train run (or the summary of a finished one in run_dir)."""
-    summary_path = run_dir / "summary.json"
-    marker = run_dir / "study_overrides.json"
-    code = run_dir / "code.json"
-    stale = (not marker.exists() or json.loads(marker.read_text()) != overrides or not code.exists()
-             or json.loads(code.read_text())["envs_sha256"] != code_version()["envs_sha256"])
-    if summary_path.exists() and stale:
-        summary_path.unlink()  # made with other overrides or another model: run it again
-    if not summary_path.exists():
-        fresh = compose_train([f"algo={algo}", f"seed={seed}", "progress=false", *overrides])
-        # an unfinished run of this study (killed) on today's envs/ continues from its last
-        # checkpoint: train's resume, which gives the rollouts an uninterrupted run gives, and
-        # refuses (before it writes anything) a checkpoint made with another config
-        resumable = not stale and _checkpoint(run_dir)
-        try:  # benchmark.train writes code.json (the commit and envs_sha256) into run_dir
-            if resumable:
-                try:
-                    train.run_training(compose_train([f"algo={algo}", f"seed={seed}", "progress=false",
-                                                      "resume=true", *overrides]), run_dir)
-                except ConfigError:
-                    resumable = False
-            if not resumable:
-                if run_dir.exists():
-                    shutil.rmtree(run_dir)  # an unfinished run that cannot resume: again (its seeds make it identical)
-                run_dir.mkdir(parents=True)
-                marker.write_text(json.dumps(overrides))  # before the run, so that a killed one can resume
-                train.run_training(fresh, run_dir)
-        except ConfigError:
-            raise  # a config error fails the study at once (one line), not as a failed run
-        except Exception as exc:  # e.g. eREPS variant=thesis: CovarianceCollapseError
-            return {**_failed_run(algo, seed, run_dir, exc), "code": code_version()}
-    summary = TrainSummary.from_dict(json.loads(summary_path.read_text())).to_dict()  # the one schema
-    timing = json.loads((run_dir / "timing.json").read_text())
-    last = [json.loads(x) for x in (run_dir / "rollouts.jsonl").read_text().splitlines()]
-    last = [r["duration"] for r in last if r["update"] == summary["updates"]]
-    summary["code"] = json.loads(code.read_text()) if code.exists() else None
-    summary["wall_seconds"] = timing["wall_seconds_this_process"]
-    if timing.get("resumed_from_update") is not None:  # killed and resumed: the updates' wall time over both processes
-        summary["wall_seconds"] = timing["wall_seconds_updates"]
-        summary["resumed_from_update"] = timing["resumed_from_update"]
-    summary["num_threads"] = timing["num_threads"]
-    summary["last_update_mean_rollout_duration"] = sum(last) / len(last)
-    rob = run_dir / "robustness.json"  # train's `robustness` (e.g. +experiment=robust): kept with the run
-    if rob.exists():
-        summary["robustness"] = json.loads(rob.read_text())
-    return summary
+    learners: dict[str, Any] = {}
+    walls: dict[str, Any] = {}
+    cpus: dict[str, Any] = {}
+    n_done = 0
+    for key, lc in study.learners.items():
+        mine = [j for j in jobs if j.learner == key]
+        runs = [r for r in (_read_json(Path(j.result)) for j in mine) if r and r.get("definition")
+                in {j.definition for j in mine}]
+        n_done += len(runs)
+        entry: dict[str, Any] = {"label": lc.label or key, "algo": lc.algo, "overrides": lc.overrides,
+                                 "jobs": len(mine)}
+        if runs:
+            good = [r for r in runs if not r.get("error")]
+            entry.update(kind=good[0]["kind"] if good else None, config=good[0]["algo_config"] if good else None,
+                         protocol={k: good[0][k] for k in PROTOCOL} if good else None,
+                         physics=good[0].get("physics") if good else None, **aggregate(runs))
+            w = [r["wall_seconds"] for r in runs if r.get("wall_seconds") is not None]
+            walls[key] = {"mean": sum(w) / len(w) if w else None, "max": max(w) if w else None}
+            cpus[key] = _cpu_kinds(runs)
+        learners[key] = entry
+    return {"study": name, "note": study.note, "config": dataclasses.asdict(study),
+            "complete": n_done == len(jobs), "learners": learners,
+            "provenance": {"command": command, "machine": machine(), "code": code_version(),
+                           "study_wall_seconds": time.time() - t0, "wall_seconds_per_run": walls,
+                           "cpu_kinds": cpus}}
 
 
-def physics_fingerprint(cfg) -> dict[str, Any] | None:
-    """benchmark.common.physics_fingerprint of a composed train config's env and noise group."""
-    from omegaconf import OmegaConf
-
-    from benchmark.common import physics_fingerprint as fingerprint
-
-    return fingerprint(OmegaConf.to_container(cfg.env, resolve=True), train.noise_fields(cfg))
-
-
-def reusable(path: Path, overrides: list[str], fingerprint: dict[str, Any] | None,
-             envs_sha256: str) -> dict[str, Any] | None:
-    """A committed per-run file made with these overrides on this physics (else None): the same
-    physics_fingerprint (its bit-exact outcomes, `sha256`, or, made on another CPU whose rounding
-    differs, its machine-independent `definition`), or (a file from before the fingerprint) the
-    same envs/ hash."""
-    if not path.exists():
+def results_of(d: Optional[dict[str, Any]]) -> Optional[dict[str, Any]]:
+    """A study JSON without its provenance: what two runs of one study must agree on."""
+    if d is None:
         return None
-    s = json.loads(path.read_text())
-    if s.get("study_overrides") != overrides:
-        return None
-    fp = s.get("physics_fingerprint")
-    if fp is not None:
-        if fingerprint is None:
-            return None
-        if fp.get("sha256") == fingerprint.get("sha256"):
-            return s  # the same outcomes, bit for bit
-        return s if fp.get("definition") is not None and fp.get("definition") == fingerprint.get("definition") else None
-    return s if (s.get("code") or {}).get("envs_sha256") == envs_sha256 else None
+    return json.loads(json.dumps(to_jsonable({k: v for k, v in d.items() if k != "provenance"})))
 
 
-def write_run_file(path: Path, s: dict[str, Any]) -> None:
-    """A per-run file, atomically (sorted keys, so that a rewrite changes only what changed)."""
-    write_durable(path, (json.dumps(to_jsonable(s), indent=2, sort_keys=True) + "\n").encode())
-
-
-def unchanged_since(commit: str | None, paths: tuple[str, ...] = ("envs", "configs"),
-                    repo: Path | None = None) -> bool:
-    """Are `paths` (the simulation's code and the configs a run is composed from) in today's work
-    tree, uncommitted changes included, the same as at `commit`? False without git or commit."""
-    import subprocess
-
-    if not commit:
+def write_study(path: Path, data: dict[str, Any], force: bool) -> bool:
+    """Write the study JSON unless nothing ran (`force` false) and its results are the file's."""
+    if not force and results_of(_read_json(path)) == results_of(data):
         return False
-    repo = repo or Path(__file__).resolve().parents[1]
-    try:
-        r = subprocess.run(["git", "diff", "--quiet", commit, "--", *paths], cwd=repo, capture_output=True, timeout=60)
-    except (OSError, subprocess.SubprocessError):
-        return False
-    return r.returncode == 0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_durable(path, (json.dumps(to_jsonable(data), indent=2) + "\n").encode())
+    return True
 
 
-def stamp(study_paths: list[Path]) -> int:
-    """Stamp the committed per-run files of these studies (made with their study's overrides) with
-    today's physics fingerprint where it is known to hold; returns how many were stamped:
-
-    - a file from before the fingerprint, made on today's envs/ (same envs_sha256): the fingerprint;
-    - a file with a fingerprint but no `definition` (from before it): today's definition, if its
-      outcome hash is known to be today's physics: this machine's; or that of a file made on
-      another CPU with today's MuJoCo and with envs/ and configs/ unchanged in git since its
-      commit (only the machine's rounding differs); or that of a file with today's definition
-      (the same outcomes bit for bit on one machine: the same physics, at another commit).
-      Its own outcome hash (its machine's) stays.
-    """
-    import mujoco
-
-    envs_sha = code_version()["envs_sha256"]
-    n = 0
-    for sp in study_paths:
-        st = json.loads(sp.read_text())
-        overrides = st["overrides"]
-        cfg0, _ = train.resolve(compose_train([f"algo={next(iter(st['algos']))}", "seed=0", "progress=false",
-                                               *overrides]))
-        fp = physics_fingerprint(cfg0)
-        if fp is None:
-            continue
-        same_mujoco = (st.get("machine") or {}).get("mujoco") == mujoco.__version__
-        files = [(f, json.loads(f.read_text())) for f in sorted((sp.parent / sp.stem).glob("*/seed*.json"))]
-        files = [(f, s) for f, s in files if s.get("study_overrides") == overrides]
-        known = {fp["sha256"]}  # outcome hashes of today's physics (one per machine)
-        for f, s in files:
-            old, code = s.get("physics_fingerprint"), s.get("code") or {}
-            if old is None:
-                if code.get("envs_sha256") == envs_sha:  # no fingerprint yet, same overrides, today's envs/
-                    s["physics_fingerprint"] = fp
-                    write_run_file(f, s)
-                    n += 1
-            elif old.get("version") == fp["version"] and (
-                    old.get("definition") == fp["definition"]
-                    or (old.get("definition") is None and same_mujoco and code.get("envs_sha256") == envs_sha
-                        and unchanged_since(code.get("commit")))):
-                known.add(old.get("sha256"))
-        for f, s in files:
-            old = s.get("physics_fingerprint")
-            if old is not None and old.get("definition") is None and old.get("version") == fp["version"] \
-                    and old.get("sha256") in known:
-                s["physics_fingerprint"] = {**old, "definition": fp["definition"]}
-                write_run_file(f, s)
-                n += 1
-        print(f"{sp}: fingerprint {fp['sha256'][:12]}", flush=True)
-    return n
+# --- the command --------------------------------------------------------------------------------
 
 
-def unchanged(path: Path, study: dict[str, Any]) -> bool:
-    """Does the study JSON at `path` hold these results (RESULT_FIELDS, complete), whatever its
-    machine, commit, command and wall time?"""
-    if not path.exists():
-        return False
-    try:
-        old = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return False
-    new = json.loads(json.dumps(to_jsonable({**study, "complete": True})))
-    return all(old.get(k) == new.get(k) for k in RESULT_FIELDS)
+def _result_line(job: Job) -> str:
+    r = _read_json(Path(job.result)) or {}
+    if r.get("error"):
+        return f"{job.label}: the learner failed in update {r.get('failed_in_update')}: {r['error']}"
+    if r.get("final_mean_duration") is None:
+        return f"{job.label}: no per-run file"
+    return (f"{job.label}: final mean {r['final_mean_duration']:.2f} s (success {r['final_success']}), "
+            f"first success at update {r['first_success_update']}, {r.get('wall_seconds') or 0:.1f} s wall")
 
 
-def table(study: dict[str, Any]) -> str:
-    """A markdown table, one line per learner (for results/README.md)."""
-    p = study["protocol"]
-    per = f"x {p['rollouts_per_update']}/update" if p.get("rollouts_per_update") else "learning"
-    head = (f"| learner | seeds | rollouts ({per}) | final mean policy 10 s in "
-            f"{p['eval_rollouts']}/{p['eval_rollouts']} evals | ever | median rollouts to first success | "
-            "final mean-policy duration (median, s) | last-update rollouts (mean, s) | wall per run (mean / max, s) |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
-    rows = []
-    for name, a in study["algos"].items():
-        med = a["median_rollouts_to_first_success"]
-        fmt = lambda v, f="{:.2f}": "n/a" if v is None else f.format(v)  # noqa: E731
-        rows.append(f"| {name} | {a['n_seeds']} | {a['rollouts_used']} | {a['final_success_fraction']:.0%} | "
-                    f"{a['ever_success_fraction']:.0%} | {'not reached' if med is None else int(med)} | "
-                    f"{fmt(a['final_mean_duration_median'])} | {fmt(a['last_update_mean_rollout_duration_mean'])} | "
-                    f"{fmt(a['wall_seconds_per_run_mean'], '{:.0f}')} / {fmt(a['wall_seconds_per_run_max'], '{:.0f}')} |")
-    return head + "\n".join(rows) + "\n"
+def dry_run(jobs: list[Job]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for job in jobs:
+        s = status(job)
+        counts[s] = counts.get(s, 0) + 1
+        print(f"{s:10s} {job.label}  ({job.result})")
+    print("jobs: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(jobs)}")
+    return counts
+
+
+HELP = """usage: python -m benchmark.study study=<name> [seeds=0-4] [out=DIR] [runs=DIR] [dry_run=true]
+       [launcher=local|slurm|ray] [launcher.<field>=<value> ...] ["hydra.searchpath=[file://DIR]"]
+
+Runs a study (configs/study/<name>.yaml: learners x seeds x benchmark.train overrides) as
+independent jobs, each skipped when its per-run file carries its definition, resumed from its
+checkpoint when it was interrupted, and retried when it failed. Results: <out>/<learner>/seed<N>.json
+and <out>/study.json (out: results/studies/<name>); run directories and one log per job under
+runs (outputs/studies/<name>).
+
+launcher=local  workers=<n> (default: CPUs // study.threads)
+launcher=slurm  partition, account, time_min, cpus_per_task, mem_gb, array_parallelism, folder,
+                cluster (null: Slurm; local: submitit's LocalExecutor), setup
+launcher=ray    address (auto | host:port; null: a Ray instance on this machine), num_cpus
+
+Studies here: {names}
+"""
 
 
 @argparse_command
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["--table"]:
-        for path in argv[1:]:
-            print(table(json.loads(Path(path).read_text())))
-        return {}
-    if argv[:1] == ["--stamp"]:
-        print(f"stamped {stamp([Path(p) for p in argv[1:]])} per-run files")
-        return {}
-    if "--" in argv:
-        i = argv.index("--")
-        argv, overrides = argv[:i], argv[i + 1:]
-    else:
-        overrides = []
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algos", nargs="+", default=["ereps", "cmaes", "random"], help="learner names")
-    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-9"), help="e.g. 0-9 or 0,2,5")
-    p.add_argument("--out", type=Path, default=Path("results/train/study.json"), help="the study JSON")
-    p.add_argument("--runs-dir", type=Path, default=None, help="run directories (default outputs/study/<stem>)")
-    p.add_argument("--per-run-dir", type=Path, default=None,
-                   help="the per-run files <dir>/<algo>/seed<N>.json (default: --out without .json); set it to "
-                        "let parallel workers share one study's per-run files, each with its own scratch --out")
-    p.add_argument("--note", default="", help="free text stored in the JSON")
-    args = p.parse_args(argv)
-    for o in overrides:
-        if o.split("=")[0].lstrip("+~") in ("algo", "seed"):
-            raise SystemExit(f"override {o!r}: set learners with --algos and seeds with --seeds")
+    from benchmark import launchers
 
-    check_writable(args.out, field="--out", suffixes=(".json",))  # before any run
-    # the overrides, checked once before any run (a typo fails the study at once, on one line)
-    cfg0, _ = train.resolve(compose_train([f"algo={args.algos[0]}", "seed=0", "progress=false", *overrides]))
-    train.check_train_config(cfg0)
-    runs_dir = args.runs_dir or Path("outputs/study") / (args.per_run_dir or args.out).stem
-    per_run_dir = args.per_run_dir or args.out.parent / args.out.stem
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(HELP.format(names=", ".join(study_names())))
+        return {}
+    bad = [a for a in argv if a.startswith("-")]
+    if bad:
+        raise ConfigError(f"unknown option {bad[0]!r}: the study command takes key=value overrides (see --help)")
+    name, study, launcher, opts = load(argv)
+    out = Path(opts["out"]) if opts["out"] else DEFAULT_OUT / name
+    runs = Path(opts["runs"]) if opts["runs"] else DEFAULT_RUNS / name
     t0 = time.time()
-    study: dict[str, Any] = {
-        "command": "python -m benchmark.study " + shlex.join([*argv, *(["--", *overrides] if overrides else [])]),
-        "overrides": overrides, "note": args.note, "machine": machine(), "code": code_version(),
-        "physics_fingerprint": physics_fingerprint(cfg0), "protocol": None, "algos": {},
-    }
-
-    def write(complete: bool) -> None:
-        study["study_wall_seconds"] = time.time() - t0
-        study["complete"] = complete
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        write_durable(args.out, (json.dumps(to_jsonable(study), indent=2) + "\n").encode())
-
-    ran = False  # did any run of this call run (not reused)?
-
-    for ai, algo in enumerate(args.algos):
-        runs = []
-        for si, seed in enumerate(args.seeds):
-            dest = per_run_dir / algo / f"seed{seed}.json"
-            s = reusable(dest, overrides, study["physics_fingerprint"], study["code"]["envs_sha256"])
-            if s is None:
-                s = run_one(algo, seed, overrides, runs_dir / algo / f"seed{seed}")
-                s["study_overrides"] = overrides
-                s["physics_fingerprint"] = study["physics_fingerprint"]
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                write_run_file(dest, s)
-                ran = True
-            runs.append(s)
-            good = [r for r in runs if not r.get("error")]
-            protocol = {k: good[0][k] for k in PROTOCOL} if good else None
-            study["algos"][algo] = {"config": good[0]["algo_config"] if good else None,
-                                    "kind": good[0]["kind"] if good else None, "protocol": protocol,
-                                    **aggregate(runs)}
-            if study["protocol"] is None:
-                study["protocol"] = protocol  # the first learner's (each learner's: algos.<name>.protocol)
-            last = ai == len(args.algos) - 1 and si == len(args.seeds) - 1
-            if ran or (last and not unchanged(args.out, study)):  # after every run that ran
-                write(complete=last)
-            if s.get("error"):
-                print(f"{algo} seed {seed}: FAILED in update {s['failed_in_update']}: {s['error']}", flush=True)
-                continue
-            print(f"{algo} seed {seed}: first_success_update {s['first_success_update']}, final mean "
-                  f"{s['final_mean_duration']:.2f} s (success {s['final_success']}), last-update rollouts "
-                  f"{s['last_update_mean_rollout_duration']:.2f} s, {s['wall_seconds']:.1f} s wall", flush=True)
-    return study
+    jobs = plan(name, study, opts["seeds"], out, runs)
+    if not jobs:
+        raise ConfigError(f"seeds = {opts['seeds']} selects no job of study {name!r} (its seeds: {study.seeds})")
+    if opts["dry_run"]:
+        return {"jobs": len(jobs), "status": dry_run(jobs)}
+    command = "python -m benchmark.study " + shlex.join(argv)
+    study_path = out / "study.json"
+    todo = [j for j in jobs if status(j) != "done"]
+    outcome = launchers.launch(launcher, study.threads, jobs, todo, runs,
+                               on_finish=lambda: write_study(study_path, study_json(name, study, jobs, command, t0),
+                                                             force=True))
+    data = study_json(name, study, jobs, command, t0)
+    write_study(study_path, data, force=bool(outcome.ran))
+    for f in outcome.failed:
+        print(f"FAILED {f.job.label}: exit status {f.status}; log {f.log}", file=sys.stderr)
+    print(f"study JSON: {study_path} ({sum(1 for j in jobs if status(j) == 'done')}/{len(jobs)} jobs done"
+          f"{', complete' if data['complete'] else ''})")
+    if outcome.failed:
+        raise SystemExit(1)
+    return data
 
 
 if __name__ == "__main__":
