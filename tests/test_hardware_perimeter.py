@@ -330,3 +330,128 @@ def test_an_unwritable_journal_mid_rollout_answers_everything_refuses_motions_an
         assert ("abort_requested", "j:1") in kinds[:i] and kinds.index(("started", "j:2")) > i
     finally:
         end(proc)
+
+
+# ----------------------------------------------------------------------------- 3. the controller
+def trips(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_a_frozen_twin_controller_is_reported_at_once_its_rollout_ends_aborted_and_motions_wait_for_it(tmp_path):
+    from envs.hardware.client import HeartbeatMonitor
+    port, pub = free_port(), free_port()
+    log = tmp_path / "trips.jsonl"
+    proc = launch(tmp_path, port, pub, "watchdog.timeout=0.3", "backend.call_timeout=0.5", f"backend.trip_log={log}")
+    addr = f"tcp://127.0.0.1:{port}"
+    hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub}")
+    twin = status(addr)["twin_pid"]
+    try:
+        t, out = start_execute(addr, "frz:1", tl=3.0)
+        time.sleep(0.3)
+        t_stop = time.monotonic()
+        os.kill(twin, signal.SIGSTOP)
+        try:
+            wait_for(lambda: status(addr)["controller_fault"], 0.5 + 0.4, "the fault in status")
+            t.join(0.5 + 1.0)
+            latency = time.monotonic() - t_stop
+            rep = out["value"]
+            assert rep["status"] == "aborted" and rep["result"]["by"] == "controller", rep
+            assert "frozen" in rep["result"]["reason"] and latency < 1.5, (latency, rep)
+            st = status(addr)
+            assert st["state"] == "idle" and "frozen" in st["controller_fault"]
+            assert "frozen" in fresh_beat(hb)["controller_fault"]
+            rep = execute(addr, "frz:2")
+            assert rep["status"] == "error" and rep["error"]["code"] == "backend", rep
+            assert raw_call(addr, "go_home")["error"]["code"] == "backend"
+        finally:
+            os.kill(twin, signal.SIGCONT)
+        # back: it stops the abandoned rollout where it was (it never runs on), then motions resume
+        wait_for(lambda: status(addr)["controller_fault"] is None, 3, "the controller to be back")
+        stop = wait_for(lambda: [r for r in trips(log) if r["event"] in ("stop", "watchdog_stop")], 3, "its stop")[0]
+        assert stop["sim_time"] < 1.5, stop
+        assert execute(addr, "frz:2", tl=0.5)["status"] == "ok"
+        ev = [e for e in events(tmp_path / "store") if e["rollout_id"] == "frz:1"]
+        assert ev[-1]["event"] == "aborted" and ev[-1]["by"] == "controller"
+    finally:
+        hb.close()
+        end(proc)
+
+
+def test_a_killed_twin_controller_is_reported_at_once_and_no_motion_is_accepted(tmp_path):
+    from envs.hardware.client import HeartbeatMonitor
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, "backend.call_timeout=0.5")
+    addr = f"tcp://127.0.0.1:{port}"
+    hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub}")
+    try:
+        t, out = start_execute(addr, "kill:1", tl=3.0)
+        t_kill = time.monotonic()
+        os.kill(status(addr)["twin_pid"], signal.SIGKILL)
+        t.join(2)
+        rep = out["value"]
+        assert rep["status"] == "aborted" and rep["result"]["by"] == "controller", rep
+        assert time.monotonic() - t_kill < 1.0 and "controller" in rep["result"]["reason"]
+        st = status(addr)
+        assert st["state"] == "idle" and "ended" in st["controller_fault"]
+        assert "ended" in fresh_beat(hb)["controller_fault"]
+        for call in ("execute", "go_home"):
+            rep = execute(addr, "kill:2") if call == "execute" else raw_call(addr, "go_home")
+            assert rep["status"] == "error" and rep["error"]["code"] == "backend", rep
+        assert raw_call(addr, "validate", params=expert().tolist(), time_limit=0.5)["status"] == "ok"
+    finally:
+        hb.close()
+        end(proc)
+
+
+def test_every_call_to_a_wam_controller_has_a_deadline(tmp_path):
+    import threading
+
+    from envs.config import task_config
+    from envs.hardware.backends import WamBackend
+    from envs.hardware.tracking import ReplaySource
+    from test_hardware import PerfectTracker
+    from test_hardware_common import DATA
+
+    class Hanging(PerfectTracker):
+        """run() that ignores the abort and never returns until released; a query that hangs too."""
+
+        def __init__(self):
+            super().__init__()
+            self.release, self.hang_query = threading.Event(), False
+
+        def run(self, ctrl, dt, abort, on_start):
+            on_start()
+            self.release.wait(20)
+            return super().run(ctrl, dt, abort, lambda: None)
+
+        def joint_positions(self):
+            if self.hang_query:
+                self.release.wait(20)
+            return super().joint_positions()
+
+    ctrl = Hanging()
+    replay = ReplaySource(DATA / "ok.jsonl")
+    replay._clock = 12.5
+    be = WamBackend(ctrl, replay, task_cfg=task_config(time_limit=2.0), release_timeout=None, call_timeout=0.3)
+    srv = WamServer(be, SafetyChecker(), tmp_path / "store", bind="tcp://127.0.0.1:*", pub_bind=None,
+                    max_time_limit=2.0).start()
+    addr = address(srv)
+    try:
+        t0 = time.monotonic()
+        rep = raw_call(addr, "execute", rollout_id="w:1", params=expert().tolist(), seed=1, time_limit=1.0, timeout=10)
+        took = time.monotonic() - t0
+        assert rep["status"] == "aborted" and rep["result"]["by"] == "controller", rep
+        assert 1.0 < took < 1.0 + 0.3 + 1.0, took  # the trajectory's 1 s, then call_timeout
+        assert "run()" in status(addr)["controller_fault"]
+        assert raw_call(addr, "execute", rollout_id="w:2", params=expert().tolist(), seed=1)["error"]["code"] == "backend"
+        ctrl.release.set()  # the late call returns: the controller is back
+        wait_for(lambda: status(addr)["controller_fault"] is None, 2, "the controller to be back")
+        ctrl.release.clear()
+        ctrl.hang_query = True
+        t0 = time.monotonic()
+        rep = raw_call(addr, "execute", rollout_id="w:3", params=expert().tolist(), seed=1, time_limit=1.0, timeout=10)
+        assert rep["status"] == "error" and rep["error"]["code"] == "backend", rep
+        assert time.monotonic() - t0 < 0.3 + 1.0 and "joint_positions" in status(addr)["controller_fault"]
+    finally:
+        ctrl.release.set()
+        srv.stop()

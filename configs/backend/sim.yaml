@@ -9,3 +9,6 @@ inject: []              # test faults: [{seed: S, reason: mocap_lost|release_not
 process: false          # true: the twin's controller runs in its own process, as a robot's does: its
                         # watchdog stops the arm when the server is killed or frozen (the fault tests)
 trip_log: null          # a file: every stop of the twin's arm as a JSON line (reason, time, joints)
+call_timeout: 1.0       # s (backend.process: true): a twin process that shows no sign of life for this
+                        # long, or does not answer within it after a stop, is lost: the motion ends
+                        # aborted, no motion starts until it is back (controller_fault)

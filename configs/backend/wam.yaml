@@ -6,6 +6,9 @@ controller_args: {}     # keyword arguments of that class
 time_limit: 130.0       # s: the longest rollout a client may ask for (thesis evaluation: 120 s)
 release_timeout: 30.0   # s: wait this long for the mocap to see the launcher ball fall (it starts the rollout)
 release_drop: 0.02      # m it must fall to count as released
+call_timeout: 1.0       # s: a controller call (or run() past its duration, or after a stop) that does not
+                        # return by then marks the controller lost: the motion ends aborted, no motion
+                        # starts until it answers again (status and heartbeat: controller_fault)
 noise: none             # not used on the robot (its noise is reality); kept for the status reply
 tracking:
   source: natnet        # natnet (OptiTrack Motive) | replay (recorded frames) | none

@@ -20,6 +20,7 @@ refuses to run until one is configured.
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib
 import json
 import os
@@ -46,6 +47,12 @@ class Aborted(Exception):
 
 class OperatorStopped(Aborted):
     """The operator at the robot stopped the rollout (a lab's controller raises it on its stop button)."""
+
+
+class ControllerLost(Aborted):
+    """The controller is frozen, dead or missed a call's deadline: the motion ends here (the
+    server stops the arm, the robot side's watchdog holds it) and no motion starts until
+    Backend.health() is None again."""
 
 
 class ReleaseNotDetected(RuntimeError):
@@ -148,6 +155,11 @@ class Backend:
 
     def watchdog_tripped(self) -> str | None:
         """Why the robot side stopped the arm since the last arm (None: it did not)."""
+        return None
+
+    def health(self) -> str | None:
+        """None while the controller is alive and answers in time; else why not (frozen, dead,
+        a call past its deadline). Cheap and non-blocking: status and the heartbeat read it."""
         return None
 
     def measured_joints(self) -> np.ndarray:
@@ -488,7 +500,7 @@ class WamBackend(Backend):
 
     def __init__(self, controller: WamController | None, tracking: FrameSource | None,
                  model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
-                 release_timeout: float | None = 30.0, release_drop: float = 0.02):
+                 release_timeout: float | None = 30.0, release_drop: float = 0.02, call_timeout: float = 1.0):
         if controller is None:
             load_controller(None)
         if tracking is None:
@@ -507,25 +519,78 @@ class WamBackend(Backend):
             raise ValueError(f"backend.release_timeout must be > 0 s or null, got {release_timeout}")
         self.release_timeout, self.release_drop = release_timeout, float(release_drop)
         self.start_wait = float(release_timeout or 0.0)
+        if not 0 < call_timeout <= 60:
+            raise ValueError(f"backend.call_timeout must be in (0, 60] s, got {call_timeout!r}")
+        self.call_timeout = float(call_timeout)
+        # every controller call runs on a lane thread with a deadline: run() on its own, stop()
+        # on its own (it must work while run() runs), the watchdog hooks and queries on a third
+        self._lanes = {k: concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"wam-ctrl-{k}")
+                       for k in ("run", "stop", "hooks")}
+        self._hung: dict[str, tuple[str, concurrent.futures.Future]] = {}
+        self._hung_lock = threading.Lock()
+
+    def health(self) -> str | None:
+        with self._hung_lock:
+            for lane, (name, fut) in list(self._hung.items()):
+                if fut.done():  # the late call returned: the controller is back
+                    del self._hung[lane]
+            if self._hung:
+                return "; ".join(f"controller.{name}() has not returned within its deadline"
+                                 for name, _ in self._hung.values())
+        return None
+
+    def _guard(self, lane: str, name: str, fn, timeout: float | None = None, abort=None, budget=None,
+               precheck: bool = True):
+        """Run fn() on `lane` with a deadline: `timeout` (default call_timeout), or for run():
+        `budget` s, and call_timeout after `abort` is set. A missed deadline: ControllerLost,
+        and health() reports it until the call returns."""
+        fault = self.health() if precheck else None
+        if fault is not None:
+            raise ControllerLost(f"controller unavailable: {fault}")
+        fut = self._lanes[lane].submit(fn)
+        t0, t_abort = time.monotonic(), None
+        limit = self.call_timeout if timeout is None else timeout
+        while True:
+            try:
+                return fut.result(0.005 if budget is not None else limit)
+            except concurrent.futures.TimeoutError:
+                pass
+            now = time.monotonic()
+            if budget is None:
+                late = f"controller.{name}() did not return within {limit} s"
+            elif abort is not None and abort.is_set():
+                t_abort = t_abort or now
+                late = (f"controller.{name}() did not return within {self.call_timeout} s of the stop"
+                        if now - t_abort > self.call_timeout else None)
+            else:
+                late = f"controller.{name}() overran its {budget:.3f} s" if now - t0 > budget else None
+            if late:
+                with self._hung_lock:
+                    self._hung[lane] = (name, fut)
+                raise ControllerLost(late)
 
     def info(self) -> dict:
         return {"backend": self.name, "executions": self.executions, "moves": self.moves,
                 "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
 
     def stop(self, reason: str) -> None:
-        self.controller.stop()
+        self._guard("stop", "stop", self.controller.stop, precheck=False)  # always tried
 
     def watchdog_arm(self, timeout: float) -> None:
-        self.controller.watchdog_arm(timeout)
+        self._guard("hooks", "watchdog_arm", lambda: self.controller.watchdog_arm(timeout))
 
     def watchdog_kick(self) -> None:
-        self.controller.watchdog_kick()
+        self._guard("hooks", "watchdog_kick", self.controller.watchdog_kick)
 
     def watchdog_disarm(self) -> None:
-        self.controller.watchdog_disarm()
+        self._guard("hooks", "watchdog_disarm", self.controller.watchdog_disarm)
 
     def watchdog_tripped(self) -> str | None:
-        return self.controller.watchdog_tripped()
+        return self._guard("hooks", "watchdog_tripped", self.controller.watchdog_tripped)
+
+    def close(self) -> None:
+        for lane in self._lanes.values():
+            lane.shutdown(wait=False, cancel_futures=True)
 
     def _wait_for_release(self, abort: threading.Event) -> None:
         if self.release_timeout is None:
@@ -547,7 +612,7 @@ class WamBackend(Backend):
                                  f"{self.release_timeout} s")
 
     def measured_joints(self) -> np.ndarray:
-        q = np.asarray(self.controller.joint_positions(), dtype=np.float64)
+        q = np.asarray(self._guard("hooks", "joint_positions", self.controller.joint_positions), dtype=np.float64)
         if q.shape != (4,) or not np.all(np.isfinite(q)):
             raise RuntimeError(f"controller.joint_positions() returned {q!r}, not 4 finite numbers")
         self._q_last = q.copy()
@@ -559,15 +624,17 @@ class WamBackend(Backend):
 
     def _run(self, traj: CheckedTrajectory, abort: threading.Event, on_start=lambda: None) -> dict:
         traj.verify()
+        budget = traj.n_steps * traj.dt + self.call_timeout
         try:
-            logs = self.controller.run(np.asarray(traj.ctrl), traj.dt, abort, on_start)
+            logs = self._guard("run", "run", lambda: self.controller.run(np.asarray(traj.ctrl), traj.dt, abort,
+                                                                         on_start), abort=abort, budget=budget)
         except BaseException:
-            self.controller.stop()
+            self.stop("run failed")
             raise
         if abort.is_set():
-            self.controller.stop()
+            self.stop("abort")
             raise Aborted(getattr(abort, "reason", None) or "abort")
-        tripped = self.controller.watchdog_tripped()
+        tripped = self.watchdog_tripped()
         if tripped:
             raise Aborted(f"watchdog: {tripped}")
         return {k: np.asarray(logs[k], dtype=np.float64) for k in ("t", "q", "qd", "tau")}

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.hardware import protocol as P
-from envs.hardware.backends import Aborted, Backend, OperatorStopped, ReleaseNotDetected
+from envs.hardware.backends import Aborted, Backend, ControllerLost, OperatorStopped, ReleaseNotDetected
 from envs.hardware.journal import StorageError
 from envs.hardware.safety import Rejection, SafetyChecker
 from envs.hardware.tracking import Track, TrackingConfig, corruption_reasons, juggling_duration
@@ -188,6 +188,9 @@ class Executor:
 
     def _aborted_by(self, e: Exception) -> tuple[str, str]:
         msg = str(e)
+        if isinstance(e, ControllerLost):
+            self._safe_stop(f"controller lost: {msg}")  # the robot side's hold, whatever stopped kicking
+            return "controller", msg
         if self._trip or "watchdog" in msg:
             return "watchdog", self._trip or msg
         if self._stopping.is_set():
@@ -282,6 +285,12 @@ class Executor:
     # ------------------------------------------------------------------ the supervisor
     def problems(self) -> list[str]:
         out = []
+        try:
+            fault = self.backend.health()
+        except Exception as e:  # noqa: BLE001 - an unknown state is a problem
+            fault = f"controller health check failed: {type(e).__name__}"
+        if fault:
+            out.append(fault)
         if time.monotonic() > self._deadline:
             out.append(f"the worker missed its deadline (motion overran by more than {self.wd.worker_grace} s)")
         try:

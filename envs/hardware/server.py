@@ -107,6 +107,7 @@ class WamServer:
             q = None
         return {"v": P.PROTOCOL_VERSION, "seq": seq, "time": time.time(), "server_id": self.server_id,
                 "q": q, **self.service.state(), **self.backend.info(), "storage_fault": self.store.healthy(),
+                "controller_fault": self.backend.health(),
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "watchdog_timeout": self.executor.wd.timeout}
 
@@ -197,15 +198,17 @@ def build_server(cfg) -> WamServer:
         sim = dict(realtime_factor=float(b.pop("realtime_factor", 0.0)), mocap_rate=b.pop("mocap_rate", None),
                    initial_q=b.pop("initial_q", None), inject=b.pop("inject", None))
         process, trip_log = b.pop("process", False), b.pop("trip_log", None)
+        call_timeout = float(b.pop("call_timeout", 1.0))
         if process:  # the twin's controller in its own process: its watchdog survives the server
             from envs.hardware.twin_process import TwinProcess
-            backend = TwinProcess(model_cfg, task_cfg, trip_log=trip_log, **sim)
+            backend = TwinProcess(model_cfg, task_cfg, trip_log=trip_log, call_timeout=call_timeout, **sim)
         else:
             backend = SimBackend(model_cfg, task_cfg, trip_log=trip_log, **sim)
     elif name == "wam":
         controller = load_controller(b.pop("controller", None), **(b.pop("controller_args", None) or {}))
         backend = WamBackend(controller, make_tracking(b.pop("tracking", None)), model_cfg, task_cfg,
-                             release_timeout=b.pop("release_timeout", 30.0), release_drop=b.pop("release_drop", 0.02))
+                             release_timeout=b.pop("release_timeout", 30.0), release_drop=b.pop("release_drop", 0.02),
+                             call_timeout=float(b.pop("call_timeout", 1.0)))
     else:
         raise ValueError(f"backend.name must be sim or wam, got {name!r}")
     b.pop("tracking", None)

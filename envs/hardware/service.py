@@ -170,7 +170,7 @@ class RolloutService:
                 "q": self.backend.last_joints().tolist(), **self.state(), **self.backend.info(),
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "completed": self.store.completed_count(), "curve": self.transport.use_curve,
-                "storage_fault": self.store.healthy(),
+                "storage_fault": self.store.healthy(), "controller_fault": self.backend.health(),
                 "watchdog_timeout": self.executor.wd.timeout, "link_timeout": self.executor.wd.link_timeout}
 
     def _call_status(self, envelope, req_id, args) -> dict:
@@ -258,9 +258,9 @@ class RolloutService:
                     return None
                 return P.reply(req_id, "busy", error={"code": "busy", "field": None,
                                                       "message": f"executing {cur.key}"})
-            fault = self.store.healthy()
-            if fault is not None:
-                return _error(req_id, "storage", f"{fault}; no motion is accepted until the store can write again")
+            refused = self._motion_refused(req_id)
+            if refused is not None:
+                return refused
             r = self._too_long(tl)
             if r is not None:
                 rej = r
@@ -310,10 +310,22 @@ class RolloutService:
         return P.reply(req_id, "ok", {"rollout_id": rid, "status": stored["status"],
                                       "reasons": stored["result"]["reasons"]})
 
-    def _call_go_home(self, envelope, req_id, args) -> dict | None:
+    def _motion_refused(self, req_id) -> dict | None:
+        """An error reply if the server may not start a motion now (its store or its controller
+        is at fault), else None."""
         fault = self.store.healthy()
         if fault is not None:
             return _error(req_id, "storage", f"{fault}; no motion is accepted until the store can write again")
+        fault = self.backend.health()
+        if fault is not None:
+            return _error(req_id, "backend", f"the controller is not available: {fault}; no motion is accepted "
+                          "until it is back")
+        return None
+
+    def _call_go_home(self, envelope, req_id, args) -> dict | None:
+        refused = self._motion_refused(req_id)
+        if refused is not None:
+            return refused
         with self._lock:
             if self.current is not None:
                 return P.reply(req_id, "busy", error={"code": "busy", "field": None,

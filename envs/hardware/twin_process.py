@@ -18,10 +18,14 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
+import time
 
 import numpy as np
 
-from envs.hardware.backends import Aborted, LocalWatchdogBackend, StopSignal, Watchdog
+from envs.hardware.backends import Aborted, ControllerLost, LocalWatchdogBackend, StopSignal, Watchdog
+
+ALIVE_PERIOD = 0.01  # s between the child's signs of life
 
 
 class _StrBox:
@@ -53,8 +57,14 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
     from envs.hardware.backends import SimBackend
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C goes to the whole group: the server decides
-    kick, timeout, stop, abort, q, counts, arm_gen = shared
+    kick, timeout, stop, abort, q, counts, arm_gen, alive = shared
     backend = None
+
+    def beat():  # a sign of life: it stops when the process is frozen (SIGSTOP) or dead
+        while True:
+            alive.value = time.monotonic()
+            time.sleep(ALIVE_PERIOD)
+    threading.Thread(target=beat, name="twin-alive", daemon=True).start()
 
     def publish():
         if backend is not None:
@@ -77,7 +87,8 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
         except (EOFError, OSError):
             backend.record("twin_exit", "the server closed the link to the twin")
             return
-        op = msg[0]
+        seq, op = msg[0], msg[1]
+        msg = msg[1:]
         if op == "close":
             return
         if arm_gen.value != gen:  # the server armed the watchdog again: a trip no longer holds the arm
@@ -85,7 +96,7 @@ def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
             backend._tripped = None
         def send(*reply) -> bool:
             try:
-                conn.send(reply)
+                conn.send((seq, *reply))
                 return True
             except (OSError, EOFError):  # the server is gone: hold, say so, end
                 backend.record("twin_exit", "the server process is gone: the arm holds where it stopped")
@@ -119,7 +130,7 @@ class TwinProcess(LocalWatchdogBackend):
 
     def __init__(self, model_cfg=None, task_cfg=None, policy_cfg=None, realtime_factor: float = 0.0,
                  mocap_rate=None, initial_q=None, inject=None, trip_log: str | None = None,
-                 start_timeout: float = 120.0):
+                 start_timeout: float = 120.0, call_timeout: float = 1.0):
         from envs.config import ModelConfig, TaskConfig
         from envs.policy import PolicyConfig
 
@@ -138,13 +149,21 @@ class TwinProcess(LocalWatchdogBackend):
         self._q = ctx.Array("d", 4, lock=False)
         self._counts = ctx.Array("q", 2, lock=False)
         self._arm_gen = ctx.Value("q", 0, lock=False)
+        self._alive = ctx.Value("d", time.monotonic(), lock=False)
+        if not 0 < call_timeout <= 60:
+            raise ValueError(f"backend.call_timeout must be in (0, 60] s, got {call_timeout!r}")
+        self.call_timeout = float(call_timeout)
+        self._seq = 0
+        self._abandoned: int | None = None  # the sequence number of an operation the server gave up on
+        self._pipe = threading.RLock()  # one operation on the pipe at a time
         self.watchdog = Watchdog(self._kick, self._timeout)
         self._stop_reason = _StrBox(self._stop)
         self._tripped: str | None = None
         self._conn, child_conn = ctx.Pipe()
         sim_kwargs = dict(model_cfg=self.model_cfg, task_cfg=self.task_cfg, policy_cfg=self.policy_cfg,
                           realtime_factor=realtime_factor, mocap_rate=mocap_rate, initial_q=initial_q, inject=inject)
-        shared = (self._kick, self._timeout, self._stop, self._abort, self._q, self._counts, self._arm_gen)
+        shared = (self._kick, self._timeout, self._stop, self._abort, self._q, self._counts, self._arm_gen,
+                  self._alive)
         self.proc = ctx.Process(target=_child, args=(child_conn, sim_kwargs, shared, os.getpid(), trip_log),
                                 name="wam-twin", daemon=True)
         self.proc.start()
@@ -168,7 +187,7 @@ class TwinProcess(LocalWatchdogBackend):
         return int(self._counts[1])
 
     def info(self) -> dict:
-        return {"backend": self.name, "executions": self.executions, "moves": self.moves,
+        return {"backend": self.name, "executions": self.executions, "moves": self.moves, "twin_pid": self.pid,
                 "noise": {k: float(v) for k, v in vars(self.task_cfg.noise).items()},
                 "time_limit": self.task_cfg.time_limit, "reward_threshold": self.task_cfg.reward_threshold}
 
@@ -180,17 +199,67 @@ class TwinProcess(LocalWatchdogBackend):
         self._arm_gen.value += 1
 
     # ------------------------------------------------------------------ motion
-    def _call(self, op, *args, abort=None):
+    def health(self) -> str | None:
+        """The twin's controller is lost when its process ended, when it showed no sign of life
+        (a thread in it beats every 10 ms) for call_timeout s (frozen or starved), or while it
+        has not yet ended an operation the server gave up on (it holds the arm stopped)."""
         if not self.proc.is_alive():
-            raise RuntimeError(f"the twin process ended (exit code {self.proc.exitcode})")
-        self._abort.value = 0
-        self._conn.send((op, *args))
-        while not self._conn.poll(0.01):
-            if abort is not None and abort.is_set():
-                self._abort.value = 1
-            if not self.proc.is_alive():
-                raise RuntimeError(f"the twin process ended during {op} (exit code {self.proc.exitcode})")
-        rep = self._conn.recv()
+            return f"the twin's controller process ended (exit code {self.proc.exitcode})"
+        quiet = time.monotonic() - self._alive.value
+        if quiet > self.call_timeout:
+            return f"the twin's controller is frozen: no sign of life for {quiet:.2f} s"
+        if self._abandoned is not None and self._pipe.acquire(blocking=False):
+            try:
+                while self._abandoned is not None and self._conn.poll(0):
+                    if self._conn.recv()[0] == self._abandoned:
+                        self._abandoned = None
+            except (EOFError, OSError):
+                pass
+            finally:
+                self._pipe.release()
+        if self._abandoned is not None:
+            return "the twin's controller has not yet ended the operation the server gave up on"
+        return None
+
+    def _call(self, op, *args, abort=None):
+        """One operation in the child, supervised: a lost controller (health()) or no answer
+        within call_timeout of an abort ends it with ControllerLost, after setting the shared
+        stop, so the child stops and holds the arm as soon as it runs again. Each request has a
+        sequence number: a late answer to an abandoned one is never taken for a new one, and no
+        new operation starts before the child has answered the abandoned one."""
+        with self._pipe:
+            fault = self.health()
+            if fault is not None:
+                raise ControllerLost(f"controller unavailable: {fault}")
+            self._seq += 1
+            seq = self._seq
+            self._abort.value = 0
+            self._conn.send((seq, op, *args))
+            t_abort = None
+            while True:
+                lost = None
+                try:
+                    while self._conn.poll(0.005):
+                        rep = self._conn.recv()
+                        if rep[0] == seq:
+                            return self._answer(rep[1:])
+                except (EOFError, OSError):
+                    lost = f"the link to the twin's controller closed during {op}"
+                if lost is None and abort is not None and abort.is_set():
+                    self._abort.value = 1
+                    t_abort = t_abort or time.monotonic()
+                    if time.monotonic() - t_abort > self.call_timeout:
+                        lost = f"the twin's controller did not answer within {self.call_timeout} s of the stop ({op})"
+                if lost is None:
+                    fault = self.health()
+                    lost = None if fault is None else f"{fault} (during {op})"
+                if lost is not None:
+                    self._abandoned = seq
+                    self._stop_reason.value = f"controller lost: {lost}"
+                    self._abort.value = 1
+                    raise ControllerLost(lost)
+
+    def _answer(self, rep):
         if rep[0] == "aborted":
             if rep[2]:
                 self._tripped = rep[2]
@@ -213,7 +282,7 @@ class TwinProcess(LocalWatchdogBackend):
     def close(self) -> None:
         if self.proc.is_alive():
             try:
-                self._conn.send(("close",))
+                self._conn.send((0, "close"))
             except OSError:
                 pass
             self.proc.join(5)
