@@ -148,7 +148,7 @@ def test_the_server_command_refuses_the_bypass_forms_and_binds_nothing(tmp_path,
 
 
 # ----------------------------------------------------------------------------- 2. the data path
-def launch(tmp_path, port, pub, *overrides, log_name="server.log", fsize=None, twin=True):
+def launch(tmp_path, port, pub, *overrides, log_name="server.log", fsize=None, twin=True, umask=None, check=True):
     """`python -m envs.hardware.server` with the twin's controller in its own process (paced to
     wall-clock time), optionally under a file-size limit (a full disk); returns it once it answers."""
     import resource
@@ -156,12 +156,16 @@ def launch(tmp_path, port, pub, *overrides, log_name="server.log", fsize=None, t
     def limit():
         if fsize is not None:
             resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+        if umask is not None:
+            os.umask(umask)
     base = ["backend.process=true", "backend.realtime_factor=1.0"] if twin else []
     cmd = [PY, "-m", "envs.hardware.server", "backend=sim", f"bind=tcp://127.0.0.1:{port}",
            f"pub_bind=tcp://127.0.0.1:{pub}", f"store_dir={tmp_path / 'store'}", "backend.time_limit=3.0",
            f"fallback_dir={tmp_path / 'fallback'}", *base, *overrides]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(tmp_path / log_name, "ab"), stderr=subprocess.STDOUT,
                             env=python_env(), preexec_fn=limit)
+    if not check:
+        return proc
     addr = f"tcp://127.0.0.1:{port}"
     t0 = time.monotonic()
     while True:
@@ -455,3 +459,115 @@ def test_every_call_to_a_wam_controller_has_a_deadline(tmp_path):
     finally:
         ctrl.release.set()
         srv.stop()
+
+
+# ----------------------------------------------------------------------------- 5. keys and files
+def curve_setup(tmp_path, *names):
+    keys = tmp_path / "keys"
+    create(keys / "server", "server")
+    clients = keys / "clients"
+    clients.mkdir(mode=0o700)
+    for n in names:
+        create(keys / n, n)
+        (clients / f"{n}.key").write_bytes((keys / n / f"{n}.key").read_bytes())
+    over = [f"curve.server_secret_file={keys / 'server' / 'server.key_secret'}", f"curve.clients_dir={clients}",
+            "curve.required=true"]
+    return keys, clients, over
+
+
+def client_for(keys, addr, name, timeout=0.5):
+    from envs.hardware.client import WamClient
+    return WamClient(addr, request_timeout=timeout, retries=0, server_public_key=str(keys / "server" / "server.key"),
+                     client_secret_key=str(keys / name / f"{name}.key_secret"))
+
+
+def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
+    from envs.hardware.client import ServerError, ServerUnavailable
+    keys, clients, over = curve_setup(tmp_path, "alice", "bob")
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, *over, twin=False, check=False)
+    addr = f"tcp://127.0.0.1:{port}"
+    alice, bob = client_for(keys, addr, "alice"), client_for(keys, addr, "bob")
+    try:
+        wait_for(lambda: _answers(alice), 90, "the server")
+        (clients / "alice.key").unlink()
+        t0 = time.monotonic()
+
+        def refused():
+            try:
+                alice.status()
+            except ServerError as e:
+                return e.code == "refused"
+            return False
+        wait_for(refused, 1.0, "alice's open connection to be refused")
+        assert time.monotonic() - t0 < 1.0
+        with pytest.raises(ServerUnavailable):  # nor does a new connection get through the handshake
+            client_for(keys, addr, "alice").status()
+        assert bob.status()["curve"] is True
+        (clients / "alice.key").write_bytes((keys / "alice" / "alice.key").read_bytes())
+        wait_for(lambda: _answers(client_for(keys, addr, "alice")), 1.5, "alice to be admitted again")
+        # clients_dir made writable by others while serving: nobody is admitted
+        clients.chmod(0o777)
+        wait_for(lambda: not _answers(bob), 1.5, "bob to be refused")
+        clients.chmod(0o700)
+        wait_for(lambda: _answers(bob), 1.5, "bob to be admitted again")
+    finally:
+        for c in (alice, bob):
+            c.close()
+        end(proc)
+
+
+def _answers(client) -> bool:
+    try:
+        client.status()
+        return True
+    except Exception:  # noqa: BLE001 - refused, timed out
+        return False
+
+
+def test_writable_key_dirs_and_store_dirs_are_refused_at_start(tmp_path):
+    keys, clients, over = curve_setup(tmp_path, "alice")
+    for bad, what in ((clients, "clients_dir"), (keys / "server", "secret key file"), (tmp_path / "store", "store_dir")):
+        bad.mkdir(exist_ok=True)
+        bad.chmod(0o777)
+        port = free_port()
+        proc = launch(tmp_path, port, free_port(), *over, twin=False, check=False)
+        try:
+            assert proc.wait(90) != 0
+        finally:
+            end(proc)
+        text = (tmp_path / "server.log").read_text()
+        assert "group or others can write it" in text and what in text, text[-2000:]
+        bad.chmod(0o700)
+        (tmp_path / "server.log").unlink()
+
+
+def test_under_umask_000_the_store_and_keys_are_private_and_an_edited_result_is_not_replayed(tmp_path):
+    import stat as st_
+    r = subprocess.run([PY, "-c", "import os, sys; os.umask(0); from envs.hardware.keys import main; "
+                        f"main(['{tmp_path / 'newkeys'}', 'lab'])"], cwd=ROOT, env=python_env(), capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, umask=0)
+    addr = f"tcp://127.0.0.1:{port}"
+    try:
+        assert execute(addr, "u:1", tl=0.5)["status"] == "ok"
+        assert execute(addr, "u:2", tl=0.5, seed=2)["status"] == "ok"
+        modes = {}
+        for root in (tmp_path / "store", tmp_path / "fallback", tmp_path / "newkeys"):
+            for p in [root, *root.rglob("*")]:
+                modes[p] = st_.S_IMODE(p.lstat().st_mode)
+        loose = {str(p): oct(m) for p, m in modes.items()
+                 if m & (0o077 if p.suffix != ".key" else 0o022) or (p.is_dir() and m != 0o700)}
+        assert not loose, loose
+        assert (tmp_path / "store" / "rollouts" / "u~1.msgpack") in modes and len(modes) > 10
+        f = tmp_path / "store" / "rollouts" / "u~1.msgpack"
+        blob = bytearray(f.read_bytes())
+        blob[-20] ^= 0x01  # one bit of the stored logs changed
+        f.write_bytes(bytes(blob))
+        rep = execute(addr, "u:1", tl=0.5)
+        assert rep["status"] == "error" and rep["error"]["code"] == "integrity", rep
+        assert status(addr)["executions"] == 2
+    finally:
+        end(proc)

@@ -289,10 +289,12 @@ class SimBackend(LocalWatchdogBackend):
                "q": self.measured_joints().tolist(), "sim_time": self._sim_time, "pid": os.getpid()}
         self.stops.append(rec)
         if self.trip_log:
-            with open(self.trip_log, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+            fd = os.open(self.trip_log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)  # private whatever the umask
+            try:
+                os.write(fd, (json.dumps(rec) + "\n").encode())
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         return rec
 
     def _signal(self, abort) -> StopSignal:

@@ -226,7 +226,13 @@ def build_server(cfg) -> WamServer:
 
 
 def main() -> None:
+    import os
+
     import hydra
+
+    # everything the server creates (store, fallback, keys, logs, Hydra's run directory) is
+    # private to its user, whatever umask it was started with; the store also sets its modes
+    os.umask(0o077)
 
     @hydra.main(version_base="1.3", config_path="../../configs", config_name="server")
     def _run(cfg) -> None:

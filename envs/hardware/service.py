@@ -100,6 +100,7 @@ class RolloutService:
         self.current: Job | None = None
         self.internal_errors = 0  # requests answered by a catch-all (a bug: the fuzz test wants 0)
         self._peer = None  # the connection of the request being handled (request thread only)
+        self._client = None  # the CURVE key of that request (request thread only)
         executor.on_done = self._job_done
         executor.set_state = self.set_state
 
@@ -143,8 +144,12 @@ class RolloutService:
             self.transport.reply(envelope, {**rep, "id": req_id})
 
     # ------------------------------------------------------------------ requests
-    def handle(self, body: bytes, envelope: list[bytes], peer: int | None = None) -> dict | None:
+    def handle(self, body: bytes, envelope: list[bytes], peer: int | None = None,
+               client: str | None = None) -> dict | None:
+        """One request. peer: its connection (an fd) or None; client: the CURVE key that sent it
+        (z85), or None without CURVE."""
         req_id = None
+        self._client = client
         try:
             msg = P.unpack(body)
             req_id = msg.get("id") if type(msg.get("id")) is str and len(msg["id"]) <= 64 else None

@@ -29,7 +29,7 @@ import zmq
 from zmq.utils.monitor import parse_monitor_message
 
 from envs.hardware import protocol as P
-from envs.hardware.keys import is_loopback, load_allow_list, load_secret, parse_endpoint
+from envs.hardware.keys import allow_list_signature, is_loopback, load_allow_list, load_secret, parse_endpoint
 
 log = logging.getLogger("envs.hardware.server")
 
@@ -41,16 +41,62 @@ class CurveConfig:
     server_secret_file: str | None = None
     clients_dir: str | None = None
     required: bool = False  # also on loopback (tests; paranoid labs)
+    operators_dir: str | None = None  # public keys that may also mark any rollout corrupted (admitted too)
 
 
 class _AllowList:
-    """zmq.auth credentials provider: admits the listed client keys, reports every refusal."""
+    """zmq.auth credentials provider: admits the listed client keys, reports every refusal.
 
-    def __init__(self, keys: set[bytes], on_refused):
-        self.keys, self.on_refused = keys, on_refused
+    refresh() re-reads clients_dir (and operators_dir) when a cheap signature of it changes
+    (names, inodes, sizes, mtimes, the directory's mode): a removed key is refused from then
+    on, for new connections (here) and for every message of an open one (Transport._handle).
+    A directory that cannot be read or that group or others can write admits nobody."""
+
+    def __init__(self, dirs: list[str], on_refused):
+        self.dirs, self.on_refused = [d for d in dirs if d], on_refused
+        self._lock = threading.Lock()
+        self.error: str | None = None
+        self.keys: set[bytes] = set()
+        self.operators: set[bytes] = set()
+        self._sig = None
+        self.refresh(initial=True)
+
+    def refresh(self, initial: bool = False) -> None:
+        try:
+            sig = tuple(allow_list_signature(d) for d in self.dirs)
+        except OSError:
+            sig = None
+        if sig is not None and sig == self._sig and self.error is None:
+            return
+        try:
+            sets = [load_allow_list(d, allow_empty=i > 0 or not initial) for i, d in enumerate(self.dirs)]
+            err = None
+        except (OSError, ValueError) as e:
+            if initial:
+                raise
+            sets, err = [set() for _ in self.dirs], f"{type(e).__name__}: {e}"
+        keys = set().union(*sets)
+        with self._lock:
+            changed = keys != self.keys
+            self.keys, self.operators = keys, (sets[1] if len(sets) > 1 else set())
+            self._sig = sig
+        if err != self.error:
+            if err:
+                log.error("CURVE allow-list unusable, admitting nobody: %s", err)
+            self.error = err
+        if changed and not initial:
+            log.warning("CURVE allow-list re-read: %d keys admitted", len(keys))
+
+    def admits(self, key: bytes) -> bool:
+        with self._lock:
+            return key in self.keys
+
+    def is_operator(self, key: bytes) -> bool:
+        with self._lock:
+            return key in self.operators
 
     def callback(self, domain, key: bytes) -> bool:
-        if key in self.keys:
+        if self.admits(key):
             return True
         try:
             self.on_refused(key)
@@ -80,6 +126,7 @@ class Transport:
         self.port = None
         self.pub_port = None
         self.last_loop = time.monotonic()  # the request loop's liveness, read by the executor's watchdog
+        self.keys_refresh = 0.2  # s between looks at the allow-list's directories
         self.handled = 0
         self.internal_errors = 0
 
@@ -95,9 +142,10 @@ class Transport:
             raise ValueError(f"{what} requires CURVE keys: set curve.server_secret_file (the server's "
                              ".key_secret) and curve.clients_dir (the allow-list of client public keys); "
                              "make them with python -m envs.hardware.keys")
+        self.allow = None
         if have:
             self._server_keys = load_secret(self.curve.server_secret_file)
-            self._allowed = load_allow_list(self.curve.clients_dir)
+            self.allow = _AllowList([self.curve.clients_dir, self.curve.operators_dir], self.refused)
         return have
 
     def refused(self, key: bytes) -> None:
@@ -134,7 +182,7 @@ class Transport:
             from zmq.auth.thread import ThreadAuthenticator
             self.auth = ThreadAuthenticator(self.ctx, log=logging.getLogger("envs.hardware.server.auth"))
             self.auth.start()
-            self.auth.configure_curve_callback("*", credentials_provider=_AllowList(self._allowed, self.refused))
+            self.auth.configure_curve_callback("*", credentials_provider=self.allow)
         r = self.ctx.socket(zmq.ROUTER)
         r.setsockopt(zmq.LINGER, 0)
         r.setsockopt(zmq.MAXMSGSIZE, HARD_LIMIT_BYTES)
@@ -170,18 +218,22 @@ class Transport:
                              "unbound and refusing to serve; set curve.server_secret_file and curve.clients_dir")
 
     def run(self, handler, beat, stop: threading.Event, on_disconnect=None) -> None:
-        """Serve until `stop` is set. handler(body: bytes, envelope, peer) -> reply dict or None
-        (answered later through reply()); peer: the request's connection (an fd, or None);
+        """Serve until `stop` is set. handler(body: bytes, envelope, peer, client) -> reply dict or
+        None (answered later through reply()); peer: the request's connection (an fd, or None);
+        client: the CURVE key (z85) that sent it, or None without CURVE;
         beat(seq) -> heartbeat dict; on_disconnect(peer) when a connection closes (also a peer
         that stopped answering ZMTP heartbeats for zmtp_timeout s)."""
         self._on_disconnect = on_disconnect
         poller = zmq.Poller()
         poller.register(self.router, zmq.POLLIN)
         poller.register(self.monitor, zmq.POLLIN)
-        last_beat, seq = 0.0, 0
+        last_beat, seq, last_keys = 0.0, 0, 0.0
         while not stop.is_set():
             self.last_loop = time.monotonic()
             try:
+                if self.allow is not None and self.last_loop - last_keys >= self.keys_refresh:
+                    last_keys = self.last_loop
+                    self.allow.refresh()
                 events = dict(poller.poll(10))
                 self._drain_monitor()
                 for _ in range(100):  # bounded per turn: replies and the heartbeat still go out
@@ -224,6 +276,12 @@ class Transport:
         except Exception:  # noqa: BLE001 - no fd (inproc): the link is not tracked
             peer = None
         peer = peer if peer is not None and peer >= 0 else None
+        client = None
+        if self.use_curve:  # the key the handshake admitted, checked again against today's allow-list
+            try:
+                client = zframes[-1].get("User-Id")
+            except Exception:  # noqa: BLE001
+                client = None
         frames = [f.bytes for f in zframes]
         identity, rest = frames[0], frames[1:]
         if b"" in rest:
@@ -236,8 +294,14 @@ class Transport:
                 "code": "malformed", "field": "envelope",
                 "message": f"a request is one frame after the envelope, got {len(body)}"}))
             return
+        if self.use_curve and not (client and self.allow.admits(client.encode())):
+            self.refused((client or "?").encode())
+            self._send(envelope, P.reply(None, "error", error={
+                "code": "refused", "field": None,
+                "message": "this client's CURVE key is not (or no longer) on the server's allow-list"}))
+            return
         try:
-            out = handler(body[0], envelope, peer)
+            out = handler(body[0], envelope, peer, client)
         except Exception as e:  # noqa: BLE001 - the catch-all: any input gets an answer
             self.internal_errors += 1
             log.error("internal error on a request (answered, serving on): %s", traceback.format_exc())
