@@ -132,7 +132,13 @@ def parse_config(spec: str) -> tuple[Any, Any, str]:
         *path, last = key.split(".")
         for k in path:
             tree = tree.setdefault(k, {})
-        tree[last] = yaml.safe_load(value)
+        parsed = yaml.safe_load(value)
+        if isinstance(parsed, str):  # YAML 1.1 reads 1e-6 as a string
+            try:
+                parsed = float(parsed)
+            except ValueError:
+                pass
+        tree[last] = parsed
     try:
         mc, tc = physics_configs(version, model=over)
     except ValueError as exc:

@@ -13,7 +13,8 @@ contacts: `controller: {loop: torque_hold}` runs the WAM's held 500 Hz torque
 (envs.torque_hold), `pd_in_step` (v0's and v1's) the PD inside every physics step; each cell
 records its controller loop. For each family, `chosen_step` is the coarsest step that agrees
 with the next finer step and whose finer step agrees with the one after it (None: no such step
-among those run).
+among those run); `family_agreement` compares every two families at the same step (does a
+cheaper contact model keep a reference family's statistics?).
 
 Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
 command and the machine) after every cell, so a killed run resumes where it stopped (cells
@@ -93,6 +94,28 @@ def verdicts(cells: dict, families, integrators, steps, policies) -> dict[str, A
                 out[f"{fam}|{integ}|{dt:g}|{sub}"] = {
                     "finer": f"{dt2:g}|{sub2}", "per_policy": per_policy, "policies_compared": len(known),
                     "converged": all(known) if known else None}
+    return out
+
+
+def family_agreement(cells: dict, families, integrators, steps, policies) -> dict[str, Any]:
+    """Per pair of families, integrator and step: do their outcome statistics agree (agrees) for
+    every policy that both have? A cheaper contact model keeps the physics of a reference family
+    where they agree at the steps that matter."""
+    out: dict[str, Any] = {}
+    fams = list(families)
+    for i, f in enumerate(fams):
+        for g in fams[i + 1:]:
+            for integ in integrators:
+                for dt, sub in steps:
+                    per_policy = {}
+                    for pol in policies:
+                        a = cells.get(cell_key(f, integ, dt, sub, pol))
+                        b = cells.get(cell_key(g, integ, dt, sub, pol))
+                        if a is not None and b is not None:
+                            per_policy[pol] = agrees(a, b)
+                    if per_policy:
+                        out[f"{f}~{g}|{integ}|{dt:g}|{sub}"] = {"per_policy": per_policy,
+                                                                 "agree": all(per_policy.values())}
     return out
 
 
@@ -240,6 +263,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "verdicts": verdicts(cells, all_families, integrators, steps, policies),
     })
     data["chosen_step"] = chosen_steps(data["verdicts"], all_families, integrators, steps)
+    data["family_agreement"] = family_agreement(cells, all_families, integrators, steps, policies)
     _write(out, data)
     if cfg.figure:
         figure(data, Path(hydra.utils.to_absolute_path(cfg.figure)))

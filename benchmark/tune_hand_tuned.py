@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import cma
 import numpy as np
 
+from benchmark.common import machine
 from envs.config import physics_configs, task_config
 from envs.policies import expert_init
 from envs.policy import LOWER, UPPER, PolicyParameterError, validate
@@ -46,13 +45,14 @@ def main(argv=None) -> None:
                     help="weight of the noise-free rollout in a candidate's score (the rest: noisy mean)")
     ap.add_argument("--physics", type=str, default="v0", help="the physics version (envs.config.PHYSICS_VERSIONS)")
     ap.add_argument("--out", type=str, default=None, help="default: envs/hand_tuned.json (v0), envs/hand_tuned_<physics>.json")
+    ap.add_argument("--num-threads", type=int, default=None, help="C threads per batch (default: every CPU)")
     args = ap.parse_args(argv)
     if args.out is None:
         args.out = "envs/hand_tuned.json" if args.physics == "v0" else f"envs/hand_tuned_{args.physics}.json"
 
     model_cfg, task_cfg = physics_configs(args.physics)
     sim = Simulator(model_cfg, dataclasses.replace(task_cfg, noise=task_config(noise="default").noise,
-                                                   time_limit=args.time_limit))
+                                                   time_limit=args.time_limit), num_threads=args.num_threads)
     x0 = np.asarray(json.loads(Path(args.x0).read_text())["theta"]) if args.x0 else expert_init().numpy()
     es = cma.CMAEvolutionStrategy(x0, args.sigma, {
         "popsize": args.popsize, "seed": args.seed, "verbose": -9, "verb_log": 0,
@@ -115,7 +115,7 @@ def main(argv=None) -> None:
         "rollouts_used": rollouts, "iterations": args.iterations, "wall_seconds": time.time() - t0,
         "command": "python -m benchmark.tune_hand_tuned " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores",
+        "machine": machine(),
         "history": history}, indent=1))
     print(f"chosen {chosen}: noise-free {selection[chosen]['noise_free_duration']:.2f} s, "
           f"{selection[chosen]['mean_duration']:.2f} s mean over "

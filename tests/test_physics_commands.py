@@ -55,6 +55,15 @@ def test_convergence_takes_the_controller_as_a_family_axis_and_names_the_chosen_
     assert chosen_steps(verd(True, True, False), ["f"], ["Euler"], steps) == {"f|Euler": [0.001, 2]}
     assert chosen_steps(verd(True, False, True), ["f"], ["Euler"], steps) == {"f|Euler": None}
 
+    from benchmark.convergence import family_agreement
+
+    def cell(mean):
+        return {"ci_duration": (mean - 0.1, mean + 0.1), "ci_catches": (mean, mean + 0.5)}
+
+    cells = {"ref|Euler|0.0005|4|p": cell(5.0), "same|Euler|0.0005|4|p": cell(5.1), "other|Euler|0.0005|4|p": cell(3.0)}
+    agree = family_agreement(cells, ["ref", "same", "other"], ["Euler"], [(0.0005, 4)], ["p"])
+    assert agree["ref~same|Euler|0.0005|4"]["agree"] and not agree["ref~other|Euler|0.0005|4"]["agree"]
+
 
 def test_calibrate_scores_a_candidate(tmp_path):
     out = tmp_path / "cal.json"

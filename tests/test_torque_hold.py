@@ -79,9 +79,11 @@ def test_held_torque_is_the_pd_law_on_the_ticks_state_and_constant_within_the_ti
     assert clipped > 10  # the sample reaches the torque limits
 
 
-def test_the_hold_in_a_rollout_is_the_law_on_each_ticks_first_state():
+@pytest.mark.parametrize("timestep,substeps", [(0.001, 2), (0.0005, 4), (0.000125, 16)])
+def test_the_hold_in_a_rollout_is_the_law_on_each_ticks_first_state(timestep, substeps):
     mc, tc = hold_config()
-    task = resolve_task_config(tc, "default", 1.0)
+    mc = _replace_nested(mc, {"physics": {"timestep": timestep, "substeps": substeps}})
+    task = resolve_task_config(tc, "default", 0.5)
     sim = Simulator(mc, task, num_threads=1)
     pd_model = build_model(physics_configs("v1")[0])
     pd_data = mujoco.MjData(pd_model)
