@@ -571,3 +571,62 @@ def test_under_umask_000_the_store_and_keys_are_private_and_an_edited_result_is_
         assert status(addr)["executions"] == 2
     finally:
         end(proc)
+
+
+# ----------------------------------------------------------------------------- 6. replies
+def test_documented_ranges_reserved_ids_and_escaped_log_records_through_the_server_command(tmp_path):
+    import msgpack
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub)
+    addr = f"tcp://127.0.0.1:{port}"
+    try:
+        rep = execute(addr, "tl:1", tl=0.001)
+        assert rep["status"] == "error" and rep["error"]["code"] == "schema" and rep["error"]["field"] == "args.time_limit"
+        for tl in (0.002, 0.0021, 0.003):
+            rep = execute(addr, f"tl:{tl}", tl=tl, seed=2**63 - 1)
+            assert rep["status"] in ("ok", "corrupted"), rep
+        # go_home's own id: refused for an execute, also while a go_home runs
+        t, out = in_thread(lambda: raw_call(addr, "go_home", timeout=30))
+        rep = raw_call(addr, "execute", rollout_id="go_home", params=["junk"], seed=None)
+        assert rep["status"] == "error" and rep["error"]["field"] == "args.rollout_id" and "reserved" in \
+            rep["error"]["message"], rep
+        t.join(30)
+        assert out["value"]["status"] in ("ok", "busy")
+        forged = "2026-01-01 00:00:00,000 envs.hardware.server ERROR FORGED"
+        body = msgpack.packb({"v": 1, "id": "f1", "call": "status", "args": {"x\n" + forged: 1}})
+        from test_hardware_common import raw_send
+        assert raw_send(addr, body)["error"]["code"] == "schema"
+        rep = raw_call(addr, "mark_corrupted", rollout_id="tl:0.002", reason="ok\r\n" + forged + "\u2028" + forged)
+        assert rep["status"] == "ok", rep
+        time.sleep(0.3)
+        text = (tmp_path / "server.log").read_text()
+        assert "FORGED" in text  # it was logged, escaped, inside the record that logged it
+        assert not [x for x in text.splitlines() if x.startswith("2026-01-01") or "\u2028" in x], text[-2000:]
+    finally:
+        end(proc)
+
+
+@settings(**{**BOUNDED, "max_examples": 60})
+@given(tl=st.one_of(st.sampled_from([0.0, 1e-4, 1e-3, 0.0015, 0.002, 0.00200001, 0.0025, 0.3, 0.30000001, 1e4, 1e5,
+                                     float("inf"), float("nan"), -0.002]), st.floats(0.002, 0.3)),
+       seed=st.one_of(st.sampled_from([0, 1, 2**31, 2**32, 2**63 - 1, 2**63, -1, None]), st.integers(0, 2**63 - 1)),
+       call=st.sampled_from(["execute", "validate"]))
+def test_fuzz_every_value_of_a_documented_field_gets_a_named_answer(server_03, tl, seed, call):
+    args = {"params": expert().tolist(), "time_limit": tl}
+    if call == "execute":
+        args.update(rollout_id=f"fz:{next(_ids)}", seed=seed)
+    rep = raw_call(address(server_03), call, timeout=30, **args)
+    assert rep["status"] in ("ok", "rejected", "corrupted", "error"), rep
+    if rep["status"] == "error":
+        assert rep["error"]["code"] == "schema" and rep["error"]["field"] in ("args.time_limit", "args.seed"), rep
+    assert server_03.service.internal_errors == 0 and server_03.transport.internal_errors == 0
+
+
+_ids = iter(range(10**9))
+
+
+@pytest.fixture(scope="module")
+def server_03(tmp_path_factory):
+    srv = make_server(tmp_path_factory.mktemp("fz"), time_limit=0.3)
+    yield srv
+    srv.stop()

@@ -32,9 +32,11 @@ ERROR_CODES = ("malformed", "schema", "version", "id_conflict", "unknown_rollout
 # kind: "params" (a list, or an encoded array; its contents are the safety checks'), "rollout_id",
 # "int" / "number" (exact types, bool is not a number) within [lo, hi], "str" with a length range;
 # nullable: nil allowed; required: must be present.
+CONTROL_PERIOD = 2e-3  # s: the robot's 500 Hz tick; a trajectory is at least one tick long
+RESERVED_IDS = ("go_home",)  # ids the server uses for its own jobs: never a rollout's
 ARG_SPECS = {
     "params": {"kind": "params"},
-    "time_limit": {"kind": "number", "lo": 1e-3, "hi": 1e4, "nullable": True},
+    "time_limit": {"kind": "number", "lo": CONTROL_PERIOD, "hi": 1e4, "nullable": True},
     "rollout_id": {"kind": "rollout_id"},
     "seed": {"kind": "int", "lo": 0, "hi": 2**63 - 1, "nullable": True},
     "reason": {"kind": "str", "lo": 1, "hi": 500},
@@ -160,6 +162,17 @@ def request(call: str, **args) -> dict:
     return {"v": PROTOCOL_VERSION, "id": uuid.uuid4().hex, "call": call, "args": args}
 
 
+_CONTROLS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def escape_controls(text: str) -> str:
+    """`text` with every control character (newlines, carriage returns, escapes, the C1 range,
+    Unicode line and paragraph separators) written as \\xNN or \\uNNNN: one log record stays one
+    line, whatever a client put in a key, an id or a reason."""
+    return _CONTROLS.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 0x100
+                         else f"\\u{ord(m.group()):04x}", text)
+
+
 def _short(value) -> str:
     """A bounded description of a bad value for an error message (never a deep repr)."""
     if type(value) in (int, float, bool) or value is None:
@@ -196,6 +209,8 @@ def check_arg(name: str, value):
     elif kind == "rollout_id":
         if type(value) is not str or not ROLLOUT_ID_RE.fullmatch(value):
             raise ProtocolError(field, f"must match {ROLLOUT_ID_RE.pattern}, got {_short(value)}")
+        if value in RESERVED_IDS:
+            raise ProtocolError(field, f"{value!r} is reserved for the server's own jobs ({list(RESERVED_IDS)})")
     elif kind == "str":
         if type(value) is not str or not spec["lo"] <= len(value) <= spec["hi"]:
             raise ProtocolError(field, f"must be a string of {spec['lo']} to {spec['hi']} characters, "

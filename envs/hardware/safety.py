@@ -274,7 +274,11 @@ class SafetyChecker:
         if not (isinstance(duration, (int, float)) and math.isfinite(duration)
                 and 0 < duration <= self.cfg.max_duration):
             raise Rejection("schema", f"time_limit must be in (0, {self.cfg.max_duration}] s, got {duration!r}")
+        if duration < self.dt * (1 - 1e-9):
+            raise Rejection("schema", f"time_limit {duration!r} s is shorter than one control tick ({self.dt} s)")
         ctrl, qdd, clipped = sample_rollout(theta, float(duration), self.dt, self.policy_cfg)
+        if len(ctrl) == 0:
+            raise Rejection("schema", f"time_limit {duration!r} s gives no control tick")
         if clipped:
             raise Rejection("joint_position", "via-points within the joint margin of a limit would be "
                             "clipped (rejected, never clipped): " + "; ".join(clipped),

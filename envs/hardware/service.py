@@ -257,7 +257,7 @@ class RolloutService:
                 return {**fin, "id": req_id}
             cur = self.current
             if cur is not None:
-                if cur.key == rid and cur.digest == digest:
+                if cur.kind == "execute" and cur.key == rid and cur.digest == digest:
                     cur.join(envelope, req_id, self._peer)  # a retry of the running rollout: answered when done
                     log.info("execute %s: already running, the retry will get its result", rid)
                     return None

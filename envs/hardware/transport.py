@@ -33,6 +33,28 @@ from envs.hardware.keys import allow_list_signature, is_loopback, load_allow_lis
 
 log = logging.getLogger("envs.hardware.server")
 
+
+class EscapeControls(logging.Filter):
+    """Every record of the server's loggers on one line: control characters in the message
+    escaped (protocol.escape_controls), each traceback line indented with '  | ' and escaped,
+    so no client input can start a line that reads as a record of its own."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            msg = record.getMessage()
+        except Exception:  # noqa: BLE001 - a bad format string is logged as it is
+            msg = str(record.msg)
+        record.msg, record.args = P.escape_controls(msg), None
+        if record.exc_info and not record.exc_text:
+            record.exc_text = "".join(traceback.format_exception(*record.exc_info))
+        if record.exc_text:
+            record.exc_text = "\n".join("  | " + P.escape_controls(x) for x in record.exc_text.splitlines())
+        return True
+
+
+for _name in ("envs.hardware.server", "envs.hardware.server.auth"):
+    logging.getLogger(_name).addFilter(EscapeControls())
+
 HARD_LIMIT_BYTES = 16 << 20
 
 
