@@ -14,8 +14,9 @@
 - Learners see vectors and returns only; they import nothing from envs or benchmark.
 - Registered learners: "ereps" (thesis 4.3), "cmaes" and "sepcmaes" (pycma), "random", "turbo"
   (TuRBO-1 Bayesian optimisation on BoTorch; BoTorch is imported when one is made), "lracmaes"
-  (LRA-CMA-ES, the `cmaes` package) and "pgpe" (PGPE with ClipUp, EvoTorch's functional API,
-  imported when one is made).
+  (LRA-CMA-ES, the `cmaes` package), "pgpe" (PGPE with ClipUp, EvoTorch's functional API,
+  imported when one is made) and "creps" (contextual REPS: also `ask_contexts(phi)`,
+  `tell_contexts(phi, params, returns)` and `policy(phi)` for contexts phi [N, c]).
 - Every learner has a config dataclass that validates itself in __post_init__ (so Hydra
   structured configs are checked too): `algos.config_class(name)`; `algos.make` also rejects
   unknown keys with a ConfigError (a TypeError and a ValueError) that lists the allowed ones.
@@ -33,6 +34,7 @@ from algos.validation import ConfigError
 # importing the learner modules registers them
 from algos import cmaes, ereps, random_search, turbo  # noqa: E402,F401  isort: skip
 from algos import lra_cmaes, pgpe  # noqa: E402,F401  isort: skip  (the `cmaes` package; EvoTorch, imported when made)
+from algos import creps  # noqa: E402,F401  isort: skip  (contextual: ask_contexts / tell_contexts)
 from algos import ppo  # noqa: E402,F401  isort: skip  (step-based: registers with register_stepwise)
 
 __all__ = [

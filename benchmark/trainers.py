@@ -10,6 +10,15 @@ Samples outside envs.policy's parameter box (LOWER, UPPER) are handled by `out_o
 and tells the learner the sample it asked for with the return of its projection (pycma requires
 its own samples back; for eREPS this keeps the update a fit to its own search distribution);
 "error" stops the run with the env's message naming the batch index and the parameter.
+
+Contextual learners (those with `ask_contexts`, e.g. algos.creps) on an env that reports
+contexts (envs.contextual.JugglingContextualEpisodicEnv, `env._target_=envs.contextual.
+JugglingContextualEpisodicEnv`): each rollout's measured release is standardised by the env's
+nominal release and spread, phi = (context - env.context_nominal) / env.context_scale, and the
+learner asks one theta per phi and is told (phi, theta, duration); rollouts.jsonl adds each
+rollout's context; evaluations run the mean policy mu + K phi at each evaluation rollout's own
+context. Any other pairing runs the plain path: an ordinary learner ignores the contexts (the
+rollouts are the plain task's), and a contextual learner on the plain env sees phi = 0.
 """
 
 from __future__ import annotations
@@ -94,6 +103,13 @@ class EpisodicTrainer(Trainer):
         self.num_threads = getattr(self.env, "num_threads", None)
         self.lower, self.upper = torch.as_tensor(LOWER), torch.as_tensor(UPPER)
         self.clipped_samples = 0
+        self.contextual = hasattr(self.learner, "ask_contexts") and hasattr(self.env, "contexts")
+
+    def _phi(self, seeds, **kwargs) -> tuple[np.ndarray, torch.Tensor]:
+        """(contexts [n, c], standardised phi [n, c]) of the rollouts with these seeds."""
+        ctx = self.env.contexts(seeds, **kwargs)
+        phi = (ctx - self.env.context_nominal) / self.env.context_scale
+        return ctx, torch.as_tensor(phi, dtype=torch.float64)
 
     def _project(self, theta: torch.Tensor) -> torch.Tensor:
         if self.run.out_of_bounds == "clip":
@@ -104,7 +120,12 @@ class EpisodicTrainer(Trainer):
         from tensordict import TensorDict
 
         n = self.run.rollouts_per_update
-        asked = self.learner.ask()
+        if self.contextual:
+            self.env.set_seed(rollout_seed(self.run.seed, update, 0))
+            contexts, phi = self._phi(self.env.next_seeds())
+            asked = self.learner.ask_contexts(phi)
+        else:
+            asked = self.learner.ask()
         executed = self._project(asked)
         clipped = (executed != asked).any(dim=1)
         self.env.set_seed(rollout_seed(self.run.seed, update, 0))
@@ -118,8 +139,12 @@ class EpisodicTrainer(Trainer):
                        "duration": float(durations[i]), "catches": int(catches[i]),
                        "seed": int(seeds[i]), "clipped": bool(clipped[i]),
                        **({} if models is None else {"model": models[i]}),
+                       **({"context": contexts[i].tolist()} if self.contextual else {}),
                        "wall_time": round(wall, 3)} for i in range(n)])
-        self.learner.tell(asked, durations)
+        if self.contextual:
+            self.learner.tell_contexts(phi, asked, durations)
+        else:
+            self.learner.tell(asked, durations)
         self.clipped_samples += int(clipped.sum())
         d = durations.numpy()
         at_cap = self.time_limit - 1e-9
@@ -135,7 +160,11 @@ class EpisodicTrainer(Trainer):
         # the mean policy's evaluations run on the nominal model, also when the learning rollouts
         # draw their models (env.model_noise): they measure the policy on the model it is for
         nominal = {"nominal_model": True} if getattr(self.env, "randomised", False) else {}
-        res = self.env.evaluate(self._project(self.learner.mean), self.run.eval_rollouts,
+        theta = self.learner.mean
+        if self.contextual:  # the mean policy at each evaluation rollout's own context
+            first = eval_seed(self.run.seed, update)
+            theta = self.learner.policy(self._phi(range(first, first + self.run.eval_rollouts), **nominal)[1])
+        res = self.env.evaluate(self._project(theta), self.run.eval_rollouts,
                                 seed=eval_seed(self.run.seed, update), **nominal)
         return np.asarray(res["duration"], dtype=np.float64).reshape(-1)
 
@@ -173,8 +202,13 @@ class EpisodicTrainer(Trainer):
         self.clipped_samples = int(state["clipped_samples"])
 
     def summary_fields(self) -> dict[str, Any]:
-        return {"init_policy": self.init["policy"], "init": self.init, "clipped_samples": self.clipped_samples,
-                "final_mean": self.learner.mean.tolist(), "physics": getattr(self.env, "physics", None)}
+        fields = {"init_policy": self.init["policy"], "init": self.init, "clipped_samples": self.clipped_samples,
+                  "final_mean": self.learner.mean.tolist(), "physics": getattr(self.env, "physics", None)}
+        if self.contextual:  # the final policy is mu + K (context - nominal) / scale
+            fields["learner_metrics"] = {"context_gain": self.learner.gain.tolist(),
+                                         "context_nominal": self.env.context_nominal.tolist(),
+                                         "context_scale": self.env.context_scale.tolist()}
+        return fields
 
     def close(self) -> None:
         self.env.close()

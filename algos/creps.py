@@ -1,0 +1,256 @@
+"""Contextual REPS: a linear-Gaussian upper-level policy theta ~ N(mu + K phi, Sigma) under a KL bound.
+
+The learner sees context vectors phi [c] (features of what the robot measures before the
+episode, standardised by the caller), parameter vectors theta [d] and returns; it imports nothing
+from envs or benchmark. One update from N samples (phi_i, theta_i, R_i) (Kupcsik et al. 2013;
+Deisenroth, Neumann and Peters 2013, "A Survey on Policy Search for Robotics", 2.4.2.2):
+
+  1. dual  g(eta, v) = eta epsilon + v^T mean_i psi_i + eta log mean_i exp((R_i - v^T psi_i) / eta),
+     minimised over eta >= eta_min and v (L-BFGS-B, analytic gradient). psi are the value
+     features of the context, psi = phi ("linear") or (phi, phi^2) ("quadratic", the default:
+     a quadratic return in theta makes the best achievable return quadratic in phi), so V(phi) =
+     v^T psi is a baseline that removes what the context alone explains from the returns;
+  2. weights p_i = exp((R_i - v^T psi_i) / eta) / sum_j (...): KL(p || uniform) <= epsilon, and the
+     reweighted context features match the sampled ones, sum_i p_i psi_i = mean_i psi_i;
+  3. mean map by weighted ridge regression of theta on (1, phi), the gain pulled toward the old one:
+        (mu, K) = argmin sum_i p_i ||theta_i - mu - K phi_i||^2 + ridge ||K - K_old||_F^2
+     (ridge is in units of the weighted sample: the feature block of sum_i p_i (1, phi_i)(1, phi_i)^T
+     is about the identity for standardised contexts, so ridge = 1 weighs K_old like the sample);
+  4. covariance of the residuals r_i = theta_i - mu - K phi_i, Sigma_fit = sum_i p_i r_i r_i^T /
+     (1 - sum_i p_i^2), with eREPS's robust remedies (algos.ereps): Sigma' = (1 - shrinkage)
+     Sigma_fit + shrinkage Sigma_old, and eigenvalues in units of the initial std floored at
+     eig_floor, so a fit to few effective samples stays positive definite.
+
+All returns equal (no information): the distribution is kept. The returns are standardised
+before the dual (the weights do not change; eta is reported in the returns' units).
+
+Without contexts (`ask()` / `tell(params, returns)`, e.g. on the plain task) phi = 0 for every
+sample: the update is eREPS's with the mean a weighted mean, and K is only pulled toward itself.
+The context dimension c is fixed by the first contextual call. Contextual use:
+
+    theta = learner.ask_contexts(phi)            # [N, d] for contexts [N, c]
+    learner.tell_contexts(phi, theta, returns)
+    learner.policy(phi)                          # the mean policy mu + K phi, [N, d]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from algos.base import DTYPE, EpisodicLearner, gaussian_entropy
+from algos.registry import register
+from algos.validation import check_choice, check_float, check_int
+
+
+@dataclass
+class CrepsConfig:
+    """Config of contextual REPS (linear-Gaussian policy in standardised context features)."""
+
+    epsilon: float = 1.0
+    """KL bound between the reweighted and the sampled distribution over (context, theta); > 0."""
+    popsize: int = 25
+    """Samples per update; >= 2."""
+    seed: int = 0
+    """Seed of this learner's own torch.Generator."""
+    value_features: str = "quadratic"
+    """The dual's baseline V(phi) = v^T psi: linear (psi = phi) | quadratic (psi = (phi, phi^2))."""
+    ridge: float = 1.0
+    """Weight of the old gain K in the mean-map regression, in units of the weighted sample; >= 0."""
+    shrinkage: float = 0.8
+    """Sigma' = (1 - shrinkage) Sigma_fit + shrinkage Sigma_old (eREPS robust's default); in [0, 1)."""
+    eig_floor: float = 1e-4
+    """Floor of Sigma's eigenvalues in units of the initial std squared; in [0, 1]."""
+    eta_min: float = 1e-8
+    """Lower bound of the dual's temperature (in standardised return units); > 0."""
+
+    def __post_init__(self) -> None:
+        check_float(self, "epsilon", gt=0.0, le=100.0)
+        check_int(self, "popsize", min=2)
+        check_int(self, "seed", min=0)
+        check_choice(self, "value_features", ("linear", "quadratic"))
+        check_float(self, "ridge", ge=0.0, le=1e6)
+        check_float(self, "shrinkage", ge=0.0, lt=1.0)
+        check_float(self, "eig_floor", ge=0.0, le=1.0)
+        check_float(self, "eta_min", gt=0.0, le=1.0)
+
+
+def value_features(phi: np.ndarray, kind: str) -> np.ndarray:
+    """psi [N, k]: phi, or phi and its squares."""
+    return phi if kind == "linear" else np.concatenate([phi, phi**2], axis=1)
+
+
+def solve_dual(returns: np.ndarray, psi: np.ndarray, epsilon: float, eta_min: float) -> tuple[float, np.ndarray]:
+    """(eta, v) minimising g(eta, v) (module docstring, step 1) for returns [N] and features psi [N, k]."""
+    from scipy.optimize import minimize
+
+    n, k = psi.shape
+    centred = psi - psi.mean(axis=0)  # the mean_i psi_i term then vanishes; the weights are unchanged
+    sd = centred.std(axis=0)
+    z = np.divide(centred, sd, out=np.zeros_like(centred), where=sd > 0)  # conditioning; constant columns: 0
+
+    def dual(x: np.ndarray) -> tuple[float, np.ndarray]:
+        eta, v = math.exp(x[0]), x[1:]
+        adv = returns - z @ v
+        m = adv.max()
+        e = np.exp((adv - m) / eta)
+        s = e.sum()
+        p = e / s
+        log_mean = math.log(s / n)
+        g = eta * epsilon + m + eta * log_mean
+        d_eta = epsilon + log_mean - float(p @ (adv - m)) / eta
+        return g, np.concatenate([[eta * d_eta], -(p @ z)])
+
+    x0 = np.zeros(1 + k)
+    res = minimize(dual, x0, jac=True, method="L-BFGS-B",
+                   bounds=[(math.log(eta_min), math.log(1e6))] + [(None, None)] * k,
+                   options={"maxiter": 1000, "ftol": 1e-14, "gtol": 1e-10})
+    eta, v = math.exp(res.x[0]), res.x[1:]
+    return eta, np.divide(v, sd, out=np.zeros_like(v), where=sd > 0)  # v for the centred, unscaled psi
+
+
+def dual_weights(returns: np.ndarray, psi: np.ndarray, eta: float, v: np.ndarray) -> np.ndarray:
+    """p [N]: exp((R_i - v^T psi_i) / eta), normalised (psi centred as in solve_dual)."""
+    adv = returns - (psi - psi.mean(axis=0)) @ v
+    e = np.exp((adv - adv.max()) / eta)
+    return e / e.sum()
+
+
+def mean_map_fit(phi: torch.Tensor, theta: torch.Tensor, p: torch.Tensor, mu_old: torch.Tensor,
+                 gain_old: torch.Tensor, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu [d], K [d, c]) of the weighted ridge regression (module docstring, step 3)."""
+    n, c = phi.shape
+    design = torch.cat([torch.ones(n, 1, dtype=DTYPE), phi], dim=1)  # [N, 1 + c]
+    gram = design.T @ (p[:, None] * design)
+    rhs = design.T @ (p[:, None] * theta)
+    if ridge > 0 and c > 0:
+        penalty = torch.diag(torch.cat([torch.zeros(1, dtype=DTYPE), torch.full((c,), ridge, dtype=DTYPE)]))
+        gram = gram + penalty
+        rhs = rhs + penalty @ torch.cat([mu_old[None], gain_old.T], dim=0)
+    coef = torch.linalg.lstsq(gram, rhs, driver="gelsd").solution  # [1 + c, d]; min-norm if singular
+    return coef[0].clone(), coef[1:].T.clone()
+
+
+@register("creps", CrepsConfig)
+class ContextualREPS(EpisodicLearner):
+    """Contextual REPS with a linear-Gaussian policy theta ~ N(mu + K phi, Sigma) (module docstring)."""
+
+    state_attributes = ("_mu", "_gain", "_chol", "context_dim")
+
+    def __init__(self, x0: Any, sigma0: Any, config: CrepsConfig | None = None):
+        super().__init__(x0, sigma0, config)
+        self._mu = self.x0.clone()
+        self._chol = torch.diag(self.sigma0.clone())
+        self.context_dim: int | None = None
+        self._gain = torch.zeros(self.dim, 0, dtype=DTYPE)
+
+    # --- the policy ---------------------------------------------------------------------------
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """mu: the mean policy at phi = 0 (the nominal context for standardised features)."""
+        return self._mu.clone()
+
+    @property
+    def gain(self) -> torch.Tensor:
+        """K [d, c] (c = 0 before the first contextual call)."""
+        return self._gain.clone()
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        return self._chol @ self._chol.T
+
+    def policy(self, contexts: Any) -> torch.Tensor:
+        """The mean policy mu + K phi for contexts [N, c] -> [N, d]."""
+        phi = self._contexts(contexts)
+        return self._mu[None] + phi @ self._gain.T
+
+    # --- contextual ask/tell --------------------------------------------------------------------
+
+    def ask_contexts(self, contexts: Any) -> torch.Tensor:
+        """One sample theta ~ N(mu + K phi_i, Sigma) per context row: [N, c] -> float64 [N, d]."""
+        phi = self._contexts(contexts)
+        z = torch.randn(phi.shape[0], self.dim, generator=self.generator, dtype=DTYPE)
+        return self._mu[None] + phi @ self._gain.T + z @ self._chol.T
+
+    def tell_contexts(self, contexts: Any, params: Any, returns: Any) -> None:
+        """Update from the contexts [N, c], parameter vectors [N, d] and returns [N] (higher is better)."""
+        phi = self._contexts(contexts)
+        params, returns = self.check_tell_inputs(params, returns)
+        if phi.shape[0] != params.shape[0]:
+            raise ValueError(f"contexts must have one row per params row ({params.shape[0]}), got {phi.shape[0]}")
+        self._update(phi, params, returns)
+        self.num_updates += 1
+
+    def _contexts(self, contexts: Any) -> torch.Tensor:
+        try:
+            phi = torch.as_tensor(contexts, dtype=DTYPE).detach().clone()
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"contexts must be an [N, c] array of numbers: {exc}") from None
+        if phi.ndim != 2 or phi.shape[0] < 1 or phi.shape[1] < 1:
+            raise ValueError(f"contexts must have shape [N, c] with N, c >= 1 (got {list(phi.shape)})")
+        if not torch.isfinite(phi).all():
+            raise ValueError("contexts must be finite")
+        if self.context_dim is None:
+            self.context_dim = int(phi.shape[1])
+            self._gain = torch.zeros(self.dim, self.context_dim, dtype=DTYPE)
+        elif phi.shape[1] != self.context_dim:
+            raise ValueError(f"contexts must have c = {self.context_dim} columns, as before (got {phi.shape[1]})")
+        return phi
+
+    # --- without contexts: phi = 0 -------------------------------------------------------------
+
+    def _zero_contexts(self, n: int) -> torch.Tensor:
+        return torch.zeros(n, self._gain.shape[1], dtype=DTYPE)
+
+    def _ask(self) -> torch.Tensor:
+        z = torch.randn(self.popsize, self.dim, generator=self.generator, dtype=DTYPE)
+        return self._mu[None] + z @ self._chol.T
+
+    def _tell(self, params: torch.Tensor, returns: torch.Tensor) -> None:
+        self._update(self._zero_contexts(params.shape[0]), params, returns)
+
+    # --- the update ---------------------------------------------------------------------------
+
+    def _update(self, phi: torch.Tensor, params: torch.Tensor, returns: torch.Tensor) -> None:
+        cfg = self.config
+        r = returns.numpy()
+        base = {"return_mean": float(r.mean()), "return_max": float(r.max()), "return_min": float(r.min())}
+        spread = float(r.std())
+        if not spread > 0:  # all returns equal: nothing to learn from
+            self._diagnostics = {**base, "tie": 1.0, "entropy": gaussian_entropy(self._chol),
+                                 "gain_norm": float(self._gain.norm())}
+            return
+        psi = value_features(phi.numpy(), cfg.value_features)
+        rs = (r - r.mean()) / spread
+        eta, v = solve_dual(rs, psi, cfg.epsilon, cfg.eta_min)
+        p_np = dual_weights(rs, psi, eta, v)
+        p = torch.as_tensor(p_np, dtype=DTYPE)
+        mu, gain = mean_map_fit(phi, params, p, self._mu, self._gain, cfg.ridge)
+        resid = params - mu[None] - phi @ gain.T
+        cov_fit = (resid.T @ (p[:, None] * resid)) / max(1.0 - float((p * p).sum()), 1e-12)
+        cov_old = self._chol @ self._chol.T
+        cov = (1 - cfg.shrinkage) * cov_fit + cfg.shrinkage * cov_old
+        cov, floored = self._floor_eigenvalues(cov)
+        self._mu, self._gain, self._chol = mu, gain, torch.linalg.cholesky(cov)
+        kl = float(np.sum(p_np * np.log(np.maximum(p_np * len(p_np), 1e-300))))
+        self._diagnostics = {**base, "tie": 0.0, "eta": eta * spread, "kl_weights": kl,
+                             "ess": float(1.0 / (p * p).sum()), "entropy": gaussian_entropy(self._chol),
+                             "gain_norm": float(gain.norm()), "eig_floored": float(floored),
+                             "feature_mismatch": float(np.abs(p_np @ (psi - psi.mean(axis=0))).max()) if psi.size else 0.0}
+
+    def _floor_eigenvalues(self, cov: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """cov with the eigenvalues of diag(sigma0)^-1 cov diag(sigma0)^-1 kept >= eig_floor."""
+        s = self.sigma0
+        scaled = cov / (s[:, None] * s[None, :])
+        scaled = 0.5 * (scaled + scaled.T)
+        vals, vecs = torch.linalg.eigh(scaled)
+        floor = self.config.eig_floor
+        low = int((vals < floor).sum())
+        vals = torch.clamp(vals, min=max(floor, 1e-300))
+        scaled = (vecs * vals) @ vecs.T
+        return scaled * (s[:, None] * s[None, :]), low

@@ -1,0 +1,14 @@
+# contextual REPS, a linear-Gaussian policy theta ~ N(mu + K phi, Sigma): algos.creps.CrepsConfig
+# (popsize = rollouts_per_update, seed = run seed). On the contextual env (env._target_=
+# envs.contextual.JugglingContextualEpisodicEnv) phi is the standardised measured release; on the
+# plain env phi = 0 and it runs as eREPS with the same remedies
+defaults:
+  - schema_creps   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - _self_
+name: creps
+epsilon: 1.0              # KL bound over (context, theta), > 0
+value_features: quadratic # the dual's baseline V(phi): linear | quadratic
+ridge: 1.0                # weight of the old gain K in the mean-map regression (units of the weighted sample), >= 0
+shrinkage: 0.8            # Sigma' = (1 - b) Sigma_fit + b Sigma_old, in [0, 1)
+eig_floor: 1.0e-4         # eigenvalue floor of Sigma in units of the initial std squared, in [0, 1]
+eta_min: 1.0e-8           # lower bound of the dual's temperature (standardised returns), > 0

@@ -1,0 +1,229 @@
+"""Contextual REPS (algos.creps): its update against an independent reference, recovery of a known
+linear map on a linear-quadratic problem, checkpoints, and the contextual path of the trainer."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
+
+import algos
+from benchmark import train
+
+CONTEXTUAL_ENV = "env._target_=envs.contextual.JugglingContextualEpisodicEnv"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # as benchmark.trainers runs the learners: on two busy cores L-BFGS-B with BLAS threads is 60x
+    # slower, and torch's small algebra on two intra-op threads about 10x
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+    torch.set_num_threads(threads)
+
+
+def lq_problem(d: int, c: int, seed: int):
+    """R(phi, theta) = -(theta - b - A phi)^T W (theta - b - A phi): the best theta is the linear map b + A phi."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(d, c, generator=g, dtype=torch.float64)
+    b = torch.randn(d, generator=g, dtype=torch.float64)
+    w = torch.diag(torch.linspace(0.5, 2.0, d, dtype=torch.float64))
+
+    def reward(phi, theta):
+        e = theta - b - phi @ a.T
+        return -((e @ w) * e).sum(1)
+
+    return a, b, reward, g
+
+
+# --- the update against a reference -------------------------------------------------------------
+
+
+def reference_update(phi, theta, returns, mu_old, gain_old, cov_old, cfg):
+    """The module docstring's update written out independently: the dual in its plain form (with
+    the mean-feature term, unstandardised features) minimised by Nelder-Mead, the regression as an
+    augmented least-squares problem."""
+    phi, theta, r = phi.numpy(), theta.numpy(), returns.numpy()
+    rs = (r - r.mean()) / r.std()
+    psi = np.concatenate([phi, phi**2], axis=1)
+    psi_bar = psi.mean(axis=0)
+
+    def g(x):
+        eta, v = math.exp(x[0]), x[1:]
+        a = rs - psi @ v
+        m = a.max()
+        return eta * cfg.epsilon + v @ psi_bar + m + eta * math.log(np.mean(np.exp((a - m) / eta)))
+
+    best = None
+    for start in (np.zeros(1 + psi.shape[1]), np.r_[1.0, np.zeros(psi.shape[1])]):
+        res = minimize(g, start, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 200000,
+                                                                "maxfev": 200000, "adaptive": True})
+        best = res if best is None or res.fun < best.fun else best
+    eta, v = math.exp(best.x[0]), best.x[1:]
+    e = np.exp((rs - psi @ v - (rs - psi @ v).max()) / eta)
+    p = e / e.sum()
+    n, c = phi.shape
+    design = np.concatenate([np.ones((n, 1)), phi], axis=1)
+    rows = np.sqrt(p)[:, None] * design
+    target = np.sqrt(p)[:, None] * theta
+    lam = math.sqrt(cfg.ridge)
+    prior_rows = np.concatenate([np.zeros((c, 1)), lam * np.eye(c)], axis=1)
+    prior_target = lam * gain_old.numpy().T
+    coef = np.linalg.lstsq(np.vstack([rows, prior_rows]), np.vstack([target, prior_target]), rcond=None)[0]
+    mu, gain = coef[0], coef[1:].T
+    resid = theta - mu - phi @ gain.T
+    cov_fit = (resid.T * p) @ resid / (1 - (p**2).sum())
+    cov = (1 - cfg.shrinkage) * cov_fit + cfg.shrinkage * cov_old.numpy()
+    return p, mu, gain, cov
+
+
+def test_update_matches_the_reference_and_meets_the_duals_conditions():
+    d, c, n = 3, 2, 30
+    _, _, reward, g = lq_problem(d, c, 0)
+    learner = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=3, epsilon=0.7, ridge=0.5, eig_floor=0.0)
+    for _ in range(2):  # a few updates first, so that K, mu and Sigma are not the initial ones
+        phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+        theta = learner.ask_contexts(phi)
+        learner.tell_contexts(phi, theta, reward(phi, theta))
+    phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+    theta = learner.ask_contexts(phi)
+    returns = reward(phi, theta) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)
+    old = (learner.mean, learner.gain, learner.covariance)
+    learner.tell_contexts(phi, theta, returns)
+    p, mu, gain, cov = reference_update(phi, theta, returns, *old, learner.config)
+    diag = learner.diagnostics()
+    assert diag["kl_weights"] == pytest.approx(0.7, abs=1e-6)  # the KL bound is active at the optimum
+    assert diag["feature_mismatch"] < 1e-6  # the reweighted context features match the sampled ones
+    assert diag["ess"] == pytest.approx(1 / (p**2).sum(), rel=1e-5)
+    np.testing.assert_allclose(learner.mean.numpy(), mu, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(learner.gain.numpy(), gain, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(learner.covariance.numpy(), cov, rtol=1e-5, atol=1e-9)
+
+
+# --- recovery of a known linear map --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_a_known_linear_map(seed):
+    d, c, n = 4, 2, 40
+    a, b, reward, g = lq_problem(d, c, seed)
+    learner = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=seed)
+    plain = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=seed)  # no contexts: phi = 0
+    for _ in range(60):
+        phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+        theta = learner.ask_contexts(phi)
+        learner.tell_contexts(phi, theta, reward(phi, theta))
+        theta0 = plain.ask()
+        plain.tell(theta0, reward(phi, theta0))  # the same contexts drive the returns, unseen
+    # measured over seeds 0-3: relative gain error 0.27 % - 0.51 %, mean error 0.0045 - 0.0065
+    assert float((learner.gain - a).norm() / a.norm()) < 0.02
+    assert float((learner.mean - b).norm()) < 0.02
+    test_phi = torch.randn(500, c, generator=g, dtype=torch.float64)
+    regret = -reward(test_phi, learner.policy(test_phi)).mean()
+    regret_plain = -reward(test_phi, plain.mean.expand(500, d)).mean()
+    assert regret < 0.01 * regret_plain  # a fixed theta cannot answer the context
+
+
+def test_context_checks_name_the_argument():
+    learner = algos.make("creps", torch.zeros(3), 0.1, popsize=4)
+    learner.ask_contexts(torch.zeros(4, 2))
+    with pytest.raises(ValueError, match=r"contexts must have c = 2 columns, as before \(got 3\)"):
+        learner.ask_contexts(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=r"contexts must have shape \[N, c\]"):
+        learner.policy(torch.zeros(4))
+    with pytest.raises(ValueError, match="contexts must be finite"):
+        learner.policy(torch.full((1, 2), math.nan))
+    with pytest.raises(ValueError, match=r"contexts must have one row per params row \(4\), got 3"):
+        learner.tell_contexts(torch.zeros(3, 2), torch.zeros(4, 3), torch.zeros(4))
+    with pytest.raises(algos.ConfigError, match=r"CrepsConfig.value_features must be one of \['linear', 'quadratic'\]"):
+        algos.make("creps", torch.zeros(3), 0.1, value_features="cubic")
+    with pytest.raises(algos.ConfigError, match=r"CrepsConfig.ridge must be >= 0.0"):
+        algos.make("creps", torch.zeros(3), 0.1, ridge=-1.0)
+
+
+def test_equal_returns_keep_the_distribution():
+    learner = algos.make("creps", torch.zeros(3), 0.1, popsize=5)
+    phi = torch.randn(5, 2, dtype=torch.float64)
+    before = (learner.mean, learner.covariance)
+    learner.tell_contexts(phi, learner.ask_contexts(phi), torch.full((5,), 10.0))
+    assert torch.equal(learner.mean, before[0]) and torch.equal(learner.covariance, before[1])
+    assert learner.diagnostics()["tie"] == 1.0 and learner.num_updates == 1
+
+
+def test_contextual_checkpoint_resumes_bit_for_bit():
+    d, c, n = 3, 2, 8
+    _, _, reward, g = lq_problem(d, c, 4)
+    original = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2)
+    phis = [torch.randn(n, c, generator=g, dtype=torch.float64) for _ in range(6)]
+    for phi in phis[:3]:
+        th = original.ask_contexts(phi)
+        original.tell_contexts(phi, th, reward(phi, th))
+    buffer = io.BytesIO()
+    torch.save(original.state_dict(), buffer)
+    buffer.seek(0)
+    restored = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2)
+    restored.load_state_dict(torch.load(buffer, weights_only=True))
+    assert restored.context_dim == c
+    for phi in phis[3:]:
+        a, b = original.ask_contexts(phi), restored.ask_contexts(phi)
+        assert torch.equal(a, b)
+        original.tell_contexts(phi, a, reward(phi, a))
+        restored.tell_contexts(phi, b, reward(phi, b))
+        assert torch.equal(original.gain, restored.gain) and torch.equal(original.covariance, restored.covariance)
+    assert original.diagnostics() == restored.diagnostics()
+
+
+# --- the trainer's contextual path -----------------------------------------------------------------
+
+TINY = ["rollouts_per_update=6", "eval_rollouts=3", "env.time_limit=2.0", "env.num_threads=1", "progress=false"]
+
+
+def config(*overrides: str):
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        return compose("train", overrides=list(overrides))
+
+
+def lines(path: Path) -> list[dict]:
+    return [{k: v for k, v in json.loads(x).items() if k != "wall_time"} for x in path.read_text().splitlines()]
+
+
+def test_training_on_the_contextual_env_feeds_the_measured_release_and_resumes(tmp_path):
+    from envs.contextual import JugglingContextualEpisodicEnv
+
+    args = ["algo=creps", "seed=4", CONTEXTUAL_ENV, *TINY]
+    full = train.run_training(config(*args, "updates=3"), tmp_path / "full")
+    records = lines(tmp_path / "full" / "rollouts.jsonl")
+    env = JugglingContextualEpisodicEnv(1, time_limit=2.0, num_threads=1)
+    try:
+        for r in records[:4]:
+            assert r["context"] == env.contexts([r["seed"]])[0].tolist()
+        nominal, scale = env.context_nominal.tolist(), env.context_scale.tolist()
+    finally:
+        env.close()
+    m = full["learner_metrics"]
+    assert m["context_nominal"] == nominal and m["context_scale"] == scale
+    assert len(m["context_gain"]) == 21 and len(m["context_gain"][0]) == 7
+    assert any(abs(x) > 0 for row in m["context_gain"] for x in row)  # the gain moved from 0
+    # two updates, then resumed to three: the same run
+    train.run_training(config(*args, "updates=2"), tmp_path / "cut")
+    resumed = train.run_training(config(*args, "updates=3", "resume=true"), tmp_path / "cut")
+    assert resumed == full
+    assert lines(tmp_path / "cut" / "rollouts.jsonl") == records
+
+
+def test_an_ordinary_learner_on_the_contextual_env_runs_the_plain_task(tmp_path):
+    args = ["algo=cmaes", "seed=1", "updates=2", *TINY]
+    plain = train.run_training(config(*args), tmp_path / "plain")
+    ctx = train.run_training(config(*args, CONTEXTUAL_ENV), tmp_path / "ctx")
+    assert lines(tmp_path / "plain" / "rollouts.jsonl") == lines(tmp_path / "ctx" / "rollouts.jsonl")
+    assert ctx == plain
