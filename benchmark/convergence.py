@@ -136,6 +136,46 @@ def chosen_steps(verd: dict, families, integrators, steps) -> dict[str, Any]:
     return out
 
 
+def import_cells(out: Path, sources: list[Path], families: list[str] | None = None,
+                 policies: list[str] | None = None, steps: list | None = None) -> int:
+    """Copy the cells of other convergence files (runs made side by side, each with its own
+    `out`) into `out`, keeping those already there: a run of this command with `out` then
+    computes the verdicts over all of them. `families`, `policies`, `steps` ([timestep,
+    substeps] pairs): only these (None: all). Cells from files made
+    before cells named their controller get it from their family's physics version. Returns
+    the number of cells added; `out` lists its sources under `imported_from`."""
+    from envs.config import physics_configs
+
+    data = json.loads(out.read_text()) if out.exists() else {}
+    cells = data.setdefault("cells", {})
+    added = 0
+    for src in sources:
+        other = json.loads(Path(src).read_text())
+        overrides = other.get("family_overrides", {})
+        for key, cell in other.get("cells", {}).items():
+            if key in cells or (families is not None and cell["family"] not in families):
+                continue
+            if policies is not None and cell["policy"] not in policies:
+                continue
+            if steps is not None and [float(cell["timestep"]), int(cell["substeps"])] not in \
+                    [[float(dt), int(sub)] for dt, sub in steps]:
+                continue
+            if "controller" not in cell:
+                over = json.loads(json.dumps(overrides.get(cell["family"], {})))
+                version = over.pop("physics_version", "v0")
+                cell = {**cell, "controller": physics_configs(version, model=over)[0].controller.loop}
+            cells[key] = cell
+            added += 1
+        for fam in {c["family"] for c in other.get("cells", {}).values()}:
+            if (families is None or fam in families) and fam in overrides:
+                data.setdefault("family_overrides", {}).setdefault(fam, overrides[fam])
+        data.setdefault("imported_from", [])
+        if str(src) not in data["imported_from"]:
+            data["imported_from"].append(str(src))
+    _write(out, data)
+    return added
+
+
 def _write(path: Path, data: dict) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1))

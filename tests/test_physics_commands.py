@@ -110,3 +110,24 @@ def test_physics_fields_from_the_command_line(tmp_path):
     assert not rollouts.exists() or rollouts.read_text() == ""
     typo = _run([*base, "env.model.ball.mas=0.05", f"hydra.run.dir={tmp_path / 'c'}"], ok=False)
     assert typo.returncode != 0 and "mas" in typo.stderr
+
+
+def test_convergence_imports_cells_of_side_by_side_runs(tmp_path):
+    from benchmark.convergence import import_cells
+
+    def cell(fam, pol, dt, sub, **extra):
+        return {"family": fam, "policy": pol, "timestep": dt, "substeps": sub, **extra}
+
+    a, b, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "out.json"
+    a.write_text(json.dumps({"cells": {"v1|Euler|0.001|2|p": cell("v1", "p", 0.001, 2),
+                                       "v1|Euler|0.002|1|p": cell("v1", "p", 0.002, 1),
+                                       "v1|Euler|0.001|2|q": cell("v1", "q", 0.001, 2)},
+                             "family_overrides": {"v1": {"physics_version": "v1"}}}))
+    b.write_text(json.dumps({"cells": {"h|Euler|0.001|2|p": cell("h", "p", 0.001, 2, controller="torque_hold")}}))
+    out.write_text(json.dumps({"cells": {"h|Euler|0.001|2|p": cell("h", "p", 0.001, 2, controller="x")}}))
+    assert import_cells(out, [a, b], policies=["p"], steps=[[0.001, 2]]) == 1
+    data = json.loads(out.read_text())
+    assert set(data["cells"]) == {"v1|Euler|0.001|2|p", "h|Euler|0.001|2|p"}
+    assert data["cells"]["v1|Euler|0.001|2|p"]["controller"] == "pd_in_step"
+    assert data["cells"]["h|Euler|0.001|2|p"]["controller"] == "x"  # cells already there are kept
+    assert data["imported_from"] == [str(a), str(b)] and data["family_overrides"]["v1"] == {"physics_version": "v1"}

@@ -176,3 +176,40 @@ def test_the_controller_loop_is_a_checked_field():
         model_config(controller={"loop": "pid"})
     for version in ("v0", "v1"):
         assert physics_configs(version)[0].controller.loop == "pd_in_step"
+
+
+def test_model_noise_gains_reach_the_hold():
+    """envs.model_noise sets kp and kd on a copy of the model; the plugin reads them there."""
+    from envs.model_noise import ModelPool
+
+    mc, _ = hold_config()
+    model = build_model(mc)
+    ix = Indices(model)
+    pool = ModelPool(model)
+    from envs.model_noise import draw, resolve_model_noise
+
+    noise = resolve_model_noise({"preset": "none", "kp": {"std": 0.1}, "kd": {"std": 0.1}})
+    d = draw(noise, 7, mc, physics_configs("v1")[1])
+    m2 = pool.apply(0, d)
+    data = mujoco.MjData(m2)
+    data.qpos[ix.arm_qpos] = (0.1, 1.0, 0.0, 1.0)
+    data.qvel[ix.arm_qvel] = (0.5, -0.5, 0.2, 0.3)
+    ref = np.array([0.0, 1.1, 0.0, 1.1, 0.0, 0.0, 0.0, 0.0])
+    data.ctrl[:] = ref
+    pd_model = build_model(physics_configs("v1")[0])
+    g = gravcomp(data.qpos.copy(), ix, pd_model, mujoco.MjData(pd_model))
+    mujoco.mj_forward(m2, data)
+    noisy = _replace_nested(mc, {"controller": {"kp": tuple(d.kp), "kd": tuple(d.kd)}})
+    expected = law(noisy, data.qpos[ix.arm_qpos], data.qvel[ix.arm_qvel], ref, g)
+    assert np.abs(data.qfrc_actuator[ix.arm_qvel] - expected).max() <= 1e-12
+    assert not np.allclose(d.kp, mc.controller.kp)
+
+
+def test_physics_v2_is_the_hold_at_its_converged_step_on_v1s_contacts():
+    v1, t1 = physics_configs("v1")
+    v2, t2 = physics_configs("v2")
+    assert v2.controller.loop == "torque_hold" and v2.physics.control_timestep == v1.physics.control_timestep
+    assert (v2.ball, v2.funnel, v2.floor, t2.release) == (v1.ball, v1.funnel, v1.floor, t1.release)
+    from envs.config import DEFAULT_PHYSICS, physics_version
+
+    assert physics_version(v2, t2) == "v2" and DEFAULT_PHYSICS == "v1"
