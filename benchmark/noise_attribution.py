@@ -4,8 +4,9 @@
         --min-share 0.8 --out results/train/v1/reliability/noise_attribution.json
 
 Takes benchmark.reliability JSONs (every final mean policy's fresh rollouts, their seeds and
-durations) and the policies among them that reach the time limit in at least --min-share but not
-all of their rollouts. Every rollout's set-up noise is a fixed sequence of standard-normal draws
+durations; each row names the study's per-run file its policy comes from, results/studies/<study>/
+<learner>/seed<N>.json) and the policies among them that reach the time limit in at least
+--min-share but not all of their rollouts. Every rollout's set-up noise is a fixed sequence of standard-normal draws
 (envs.physics_loop.setup_draws: 4 arm joints, ball 2's release position and velocity in x, y, z,
 its release time) scaled by the noise config's stds, so both analyses below use the very set-ups
 the reliability rollouts had:

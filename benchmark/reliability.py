@@ -1,7 +1,7 @@
-"""How reliably a study's final mean policies juggle: `python -m benchmark.reliability` (issue 14).
+"""How reliably a study's final mean policies juggle: `python -m benchmark.reliability`.
 
-    python -m benchmark.reliability results/train/v1/study.json --rollouts 100 \
-        --out results/train/v1/reliability.json
+    python -m benchmark.reliability study=v1_thesis --learners ereps cmaes --rollouts 100 \
+        --num-threads 1 --out results/train/v1/reliability/study.json
 
 The protocol counts a seed as a success when its final mean policy reached the time limit in
 every one of its `eval_rollouts` (10) evaluations. That is one draw of a binomial: a policy that
@@ -16,11 +16,13 @@ Per learner, over its seeds: how many policies reach the limit in at least 90 % 
 fresh rollouts, the median share, and the mean of p^k (the success rate the protocol's criterion
 would show, averaged over its own evaluation noise) beside the protocol's observed rate.
 
-Inputs as for benchmark.report (study JSONs, directories of per-run summaries, NAME=PATH).
-Runs that change the model or task (env.model.* / env.task.* / model noise in their overrides) and
-step-based runs (a network policy) are refused or skipped with a message. Resumable: --out is
-rewritten after every policy and a policy already in it (same run file, rollouts and seeds) is not
-run again.
+Inputs as for benchmark.report: studies of benchmark.study (`study=<name>`, `study=<folder>` or a
+study.json; benchmark.study.read_study), `--learners` to keep some of their learners (a key, or
+<study>:<key>); a row's `learner` is the learner's key (<study>:<key> where two studies share it).
+Runs that change the model or task (env.model.* / env.task.* / model noise in their job's
+overrides) are refused, and step-based runs (a network policy) skipped, with a message.
+Resumable: --out is rewritten after every policy and a policy already in it (same per-run file,
+rollouts and seeds) is not run again.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def _check_reconstructible(run: Any) -> None:
     """The fresh rollouts run the run's physics version, set-up noise and time limit (its summary
     holds them) on that version's nominal model: refuse a run whose overrides changed the model or
     the task, or drew models, which the summary does not hold."""
-    overrides = run.summary.learner_metrics.get("study_overrides") or []
+    overrides = run.summary.learner_metrics.get("job_overrides") or []  # the per-run file's
     touched = [o for o in overrides if o.lstrip("+~").startswith(ENV_CHANGING)]
     if touched:
         raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.reliability "
@@ -126,8 +128,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("inputs", nargs="+",
-                    help="study JSONs, directories of run summaries; NAME=PATH names a learner")
+    ap.add_argument("inputs", nargs="+", metavar="study=<name>",
+                    help="studies: study=<name> (results/studies/<name>), study=<folder>, or a study.json")
+    ap.add_argument("--learners", nargs="+", default=None, metavar="KEY",
+                    help="only these learners (a key, or <study>:<key> where two studies share it)")
     ap.add_argument("--rollouts", type=int, default=100,
                     help=f"fresh rollouts per policy (1 to {RELIABILITY_ROLLOUTS_MAX})")
     ap.add_argument("--num-threads", type=int, default=None, help="simulation threads (default: every CPU)")
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.num_threads is not None and args.num_threads < 1:
         raise ConfigError(f"--num-threads must be >= 1, got {args.num_threads}")
     check_writable(args.out, field="--out", suffixes=(".json",))
-    learners, _ = load_runs(args.inputs)
+    learners, _, _ = load_runs(args.inputs, args.learners)
     runs, skipped = [], []
     for name, rs in learners.items():
         for r in rs:
