@@ -1,18 +1,20 @@
-"""What training under drawn models buys: `python -m benchmark.robustness_report` (issue 15).
+"""What training under drawn models buys: `python -m benchmark.robustness_report`.
 
     python -m benchmark.robustness_report \
-        randomised=results/train/v1/model_noise/small_cmaes.json \
+        randomised=v1_model_noise:cmaes_small \
         nominal=results/train/v1/model_noise/nominal_cmaes \
         --out results/train/v1/model_noise/report_cmaes.json
 
-Each NAME=PATH is one condition: a benchmark.study JSON whose per-run files carry the run's
-`robustness` (train's end-of-run evaluation, +experiment=robust), or a directory of
-benchmark.robustness JSONs (seed<s>.json: a policy per file, e.g. the final means of a nominal
-study). Per condition, over its policies: the nominal mean duration (median), for every
-parameter and shift the median fraction of it kept, the worst kept per policy, and the share of
-policies that keep at least `--keep` (issue 15: 0.5) under every shift, with a Wilson 95 %
-interval; once over every policy and once over the juggling ones (nominal mean at least
-`--min-nominal` s: a policy that drops after 2 s has little to lose). JSON and a markdown table.
+Each NAME=SOURCE is one condition: STUDY:LEARNER, a learner of a benchmark.study study (STUDY: a
+study name, results/studies/<name>, or a study folder; read with benchmark.study.read_study)
+whose per-run files carry the run's `robustness` (train's end-of-run evaluation,
++experiment=robust), or a directory of benchmark.robustness JSONs (seed<s>.json: a policy per
+file, e.g. the final means of a nominal study). Per condition, over its policies: the nominal mean
+duration (median), for every parameter and shift the median fraction of it kept, the worst kept
+per policy, and the share of policies that keep at least `--keep` (default 0.5: half the nominal
+mean) under every shift, with a Wilson 95 % interval; once over every policy and once over the
+juggling ones (nominal mean at least `--min-nominal` s: a policy that drops after 2 s has little
+to lose). JSON and a markdown table.
 """
 
 from __future__ import annotations
@@ -28,23 +30,26 @@ from benchmark.cli import ConfigError, argparse_command, check_writable
 from benchmark.common import machine, wilson_interval
 
 
-def load_condition(path: Path) -> list[dict[str, Any]]:
-    """The robustness results of one condition (one dict per policy, with its `seed` if known)."""
-    if path.is_dir():
-        files = sorted(path.glob("seed*.json"))
-        out = [{**json.loads(f.read_text()), "policy_file": str(f)} for f in files]
-    elif path.suffix == ".json" and path.is_file():
-        per_run = path.parent / path.stem
-        out = []
-        for f in sorted(per_run.glob("*/seed*.json")):
-            s = json.loads(f.read_text())
-            if s.get("robustness"):
-                out.append({**s["robustness"], "policy_file": str(f), "trained_final_success": s.get("final_success"),
-                            "trained_final_mean_duration": s.get("final_mean_duration")})
+def load_condition(source: str) -> list[dict[str, Any]]:
+    """The robustness results of one condition (one dict per policy, with its `seed` if known):
+    STUDY:LEARNER (a study's per-run files) or a directory of robustness JSONs."""
+    path = Path(source)
+    if ":" in source and not path.is_dir():
+        from benchmark.study import read_study
+
+        study, _, learner = source.rpartition(":")
+        data, runs = read_study(study)
+        if learner not in runs:
+            raise ConfigError(f"{source}: study {study!r} has no learner {learner!r} (its learners: {sorted(runs)})")
+        out = [{**s["robustness"], "policy_file": str(f), "trained_final_success": s.get("final_success"),
+                "trained_final_mean_duration": s.get("final_mean_duration")}
+               for f, s in runs[learner] if s.get("robustness")]
+    elif path.is_dir():
+        out = [{**json.loads(f.read_text()), "policy_file": str(f)} for f in sorted(path.glob("seed*.json"))]
     else:
-        raise ConfigError(f"{path}: not a study JSON or a directory of robustness JSONs")
+        raise ConfigError(f"{source}: neither STUDY:LEARNER (a study's learner) nor a directory of robustness JSONs")
     if not out:
-        raise ConfigError(f"{path}: no robustness results found")
+        raise ConfigError(f"{source}: no robustness results found")
     return out
 
 
@@ -85,8 +90,9 @@ def table(report: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("conditions", nargs="+", help="NAME=PATH (a study JSON or a directory of robustness JSONs)")
-    ap.add_argument("--keep", type=float, default=0.5, help="the fraction of the nominal mean to keep (issue 15: 0.5)")
+    ap.add_argument("conditions", nargs="+",
+                    help="NAME=STUDY:LEARNER (a study's learner) or NAME=DIR (a directory of robustness JSONs)")
+    ap.add_argument("--keep", type=float, default=0.5, help="the fraction of the nominal mean to keep")
     ap.add_argument("--min-nominal", type=float, default=9.0,
                     help="s: the policies whose nominal mean reaches this are the juggling ones")
     ap.add_argument("--out", type=Path, required=True, help="the report JSON")
@@ -100,8 +106,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for spec in args.conditions:
         name, sep, path = spec.partition("=")
         if not sep or not name or not path:
-            raise ConfigError(f"condition {spec!r}: expected NAME=PATH")
-        results = load_condition(Path(path))
+            raise ConfigError(f"condition {spec!r}: expected NAME=STUDY:LEARNER or NAME=DIR")
+        results = load_condition(path)
         conds[name] = summarise(results, args.keep)
         juggling = [r for r in results if r["nominal_mean_duration"] >= args.min_nominal]
         if juggling:
