@@ -1,12 +1,13 @@
 """Does this machine simulate the same physics as another? `python -m benchmark.cross_machine`.
 
 The physics fingerprint's outcome hash (benchmark.common.physics_fingerprint) is bit-exact, and
-so it differs between CPU kinds; benchmark.study then reuses runs from another machine by the
-fingerprint's machine-independent definition. This command checks that reuse on evidence: it
-reruns, here, committed `benchmark.evaluate` JSONs made on another machine (each holds its own
-command: policy, rollouts, seeds, time limit, noise) and compares rollout by rollout: durations
-and catches (the outcomes a learner sees) and the peak acceleration (a float of the whole
-trajectory, whose last bits show the machines' rounding).
+so it differs between CPU kinds; benchmark.study reuses a per-run file made on any machine by its
+job definition, which is machine-independent (the resolved training config and the MuJoCo
+version), and records the CPU kind it ran on (machine.cpu). This command checks that reuse on
+evidence: it reruns, here, committed `benchmark.evaluate` JSONs made on another machine (each
+holds its own command: policy, rollouts, seeds, time limit, noise) and compares rollout by
+rollout: durations and catches (the outcomes a learner sees) and the peak acceleration (a float
+of the whole trajectory, whose last bits show the machines' rounding).
 
     python -m benchmark.cross_machine results/train/v1/reliability/hand_tuned_10s.json \
         results/train/v1/reliability/expert_init_10s.json --out results/cross_machine_v1.json
