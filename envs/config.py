@@ -388,6 +388,24 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         },
         "task": {"release": _RELEASE_V0},
     },
+    # the WAM's own 500 Hz torque loop ([thesis] 5.1): PD + gravity compensation computed from
+    # the state at each 2 ms tick and held over it (envs.torque_hold); v1's contacts (no cheaper
+    # contact model kept the outcome statistics, results/physics_v2/convergence_contacts.json);
+    # 0.5 ms physics steps, 4 per tick: the coarsest step whose outcome statistics agree with the
+    # next finer step for every policy, and that one's with the one after
+    # (results/physics_v2/convergence.json, chosen_step); calibration results/physics_v2/calibration.json
+    "v2": {
+        "model": {
+            "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
+                     "friction": (1e-4, 1e-4, 0.005)},
+            "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
+            "floor": {"solref": (0.015, 1.0)},
+            "physics": {"timestep": 0.0005, "substeps": 4, "integrator": "Euler", "warmstart": False,
+                        "cone": "pyramidal", "solver": "Newton", "iterations": 100, "tolerance": 1e-8},
+            "controller": {"loop": "torque_hold"},
+        },
+        "task": {"release": _RELEASE_V0},
+    },
 }
 DEFAULT_PHYSICS = "v1"  # the dataclass defaults above are this version's values
 
