@@ -61,30 +61,44 @@ class Outcome:
 
 
 class Progress:
-    """A progress bar over the study's jobs (done, reused, running, failed, ETA) and one line per
-    finished job."""
+    """The study's jobs as they finish: a progress bar (done, reused, running, failed, ETA) on a
+    terminal, and one line per finished job on stdout, ending in the counts so far (so that a
+    log, where no bar is drawn, says as much)."""
 
     def __init__(self, jobs: list, todo: list):
         from tqdm import tqdm
 
+        self.total = len(jobs)
         self.counts = {"done": len(jobs) - len(todo), "reused": 0, "running": 0, "failed": 0}
+        self.t0 = time.time()
+        self.first = self.counts["done"]
         self.bar = tqdm(total=len(jobs), initial=self.counts["done"], unit="job", dynamic_ncols=True,
-                        file=sys.stderr, mininterval=1.0, smoothing=0.0)
+                        file=sys.stderr, smoothing=0.0, disable=not sys.stderr.isatty())
         self._show()
 
     def _show(self) -> None:
         self.bar.set_postfix(self.counts, refresh=True)
 
     def running(self, n: int) -> None:
-        self.counts["running"] = n
-        self._show()
+        if n != self.counts["running"]:
+            self.counts["running"] = n
+            self._show()
+
+    def _eta(self) -> str:
+        finished = sum(self.counts[k] for k in ("done", "reused", "failed")) - self.first
+        left = self.total - sum(self.counts[k] for k in ("done", "reused", "failed"))
+        if finished <= 0 or left <= 0:
+            return ""
+        return f", ETA {time.strftime('%H:%M:%S', time.gmtime((time.time() - self.t0) / finished * left))}"
 
     def finished(self, line: str, kind: str) -> None:
         from tqdm import tqdm
 
         self.counts[kind] += 1
         self.bar.update(1)
-        tqdm.write(line, file=sys.stdout)
+        c = self.counts
+        tqdm.write(f"{line}  [{c['done'] + c['reused']}/{self.total} done, {c['failed']} failed{self._eta()}]",
+                   file=sys.stdout)
         sys.stdout.flush()
         self._show()
 

@@ -37,6 +37,13 @@ MAP = {
     "v1_tuning": {k: f"tuning/{k}/cmaes" for k in ("cmaes_plain", "cmaes_s05", "cmaes_s07", "cmaes_s14")},
     "v1_model_noise": {"cmaes_small": "model_noise/small_cmaes/cmaes", "ereps_small": "model_noise/small_ereps/ereps"},
 }
+OLD_V0 = Path("results/train")
+MAP_V0 = {
+    "v0_thesis": {k: f"study/{k}" for k in ("ereps", "cmaes", "random", "sepcmaes")},
+    "v0_budget": {"ereps_2500": "study_2500/ereps", "cmaes_2500": "study_2500/cmaes", "ereps_5000": "study_5000/ereps"},
+    "v0_noise_none": {k: f"study_noise_none/{k}" for k in ("ereps", "cmaes", "random")},
+    "v0_fig6_1": {k: f"fig6_1/{k}/ereps" for k in ("n10", "n25", "n50")},
+}
 
 
 def expected(job: st.Job) -> dict:
@@ -55,6 +62,14 @@ def expected(job: st.Job) -> dict:
 
 def mismatches(rec: dict, exp: dict) -> list[str]:
     out = []
+    rec = dict(rec)
+    if "physics" not in rec:  # a summary without it ran v0 (before physics versions)
+        rec["physics"] = "v0"
+    if "eval_every" not in rec and rec.get("evaluated_updates"):  # before eval_every: every update
+        ev = rec["evaluated_updates"]
+        rec["eval_every"] = ev[1] - ev[0] if len(ev) > 1 else rec.get("updates")
+    if "eval_every" not in rec and len(rec.get("mean_policy_duration_per_update") or []) == rec.get("updates", -1) + 1:
+        rec["eval_every"] = 1  # an evaluation after every update
     for k in ("algo", "seed", "updates", "eval_rollouts", "eval_every", "time_limit", "noise", "physics", "init"):
         if k == "init" and rec.get("kind") == "stepwise":
             continue  # a step-based learner records no initial distribution
@@ -76,13 +91,16 @@ def mismatches(rec: dict, exp: dict) -> list[str]:
 def main() -> int:
     check = "--check" in sys.argv
     bad = 0
-    for name, learners in MAP.items():
+    for name, learners in [*MAP.items(), *MAP_V0.items()]:
+        if not any(name.startswith(p) for p in [a for a in sys.argv[1:] if not a.startswith("--")] or [""]):
+            continue
+        old = OLD_V0 if name.startswith("v0_") else OLD
         _, study, _, _ = st.load([f"study={name}"])
         out = st.DEFAULT_OUT / name
         jobs = st.plan(name, study, None, out, st.DEFAULT_RUNS / name)
         assert set(learners) == set(study.learners), (name, set(learners) ^ set(study.learners))
         for job in jobs:
-            src = OLD / learners[job.learner] / f"seed{job.seed}.json"
+            src = old / learners[job.learner] / f"seed{job.seed}.json"
             if not src.exists():
                 print(f"{name}/{job.learner} seed {job.seed}: MISSING {src}")
                 bad += 1

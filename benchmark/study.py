@@ -558,6 +558,37 @@ def write_study(path: Path, data: dict[str, Any], force: bool) -> bool:
     return True
 
 
+def study_path(arg: str | os.PathLike) -> Path:
+    """The study JSON of `arg`: a study name (its default folder, results/studies/<name>), a study
+    folder, or a study JSON."""
+    p = Path(arg)
+    if p.suffix == ".json":
+        return p
+    if p.is_dir() or os.sep in str(arg):
+        return p / "study.json"
+    return DEFAULT_OUT / str(arg) / "study.json"
+
+
+def read_study(arg: str | os.PathLike) -> tuple[dict[str, Any], dict[str, list[tuple[Path, dict[str, Any]]]]]:
+    """(the study JSON, learner key -> [(per-run file, its content)] in seed order) of a study
+    (see study_path); a missing study or per-run file is a ConfigError naming it."""
+    path = study_path(arg)
+    data = _read_json(path)
+    if data is None or not isinstance(data.get("learners"), dict):
+        raise ConfigError(f"study {str(arg)!r}: {path} is not a study JSON of benchmark.study "
+                          "(run the study, or give study=<name>, a study folder or its study.json)")
+    runs: dict[str, list[tuple[Path, dict[str, Any]]]] = {}
+    for key, entry in data["learners"].items():
+        runs[key] = []
+        for seed in entry.get("seeds", []):
+            f = path.parent / key / f"seed{seed}.json"
+            rec = _read_json(f)
+            if rec is None:
+                raise ConfigError(f"study {str(arg)!r}: its per-run file {f} is missing or not JSON")
+            runs[key].append((f, rec))
+    return data, runs
+
+
 # --- the command --------------------------------------------------------------------------------
 
 
