@@ -7,9 +7,14 @@ Deisenroth, Neumann and Peters 2013, "A Survey on Policy Search for Robotics", 2
 
   1. dual  g(eta, v) = eta epsilon + v^T mean_i psi_i + eta log mean_i exp((R_i - v^T psi_i) / eta),
      minimised over eta >= eta_min and v (L-BFGS-B, analytic gradient). psi are the value
-     features of the context, psi = phi ("linear") or (phi, phi^2) ("quadratic", the default:
-     a quadratic return in theta makes the best achievable return quadratic in phi), so V(phi) =
-     v^T psi is a baseline that removes what the context alone explains from the returns;
+     features of the context, psi = phi ("linear", the default) or (phi, phi^2) ("quadratic": a
+     quadratic return in theta makes the best achievable return quadratic in phi), so V(phi) =
+     v^T psi is a baseline that removes what the context alone explains from the returns. The
+     quadratic baseline overfits few samples: with c = 7 and 25 samples (14 features) it explains
+     the returns away, eta falls to eta_min and the weights degenerate (measured on synthetic
+     juggling-like returns: feature mismatch up to 3, 120 ms per dual), where the linear one
+     solves in about 4 ms with the constraints met to 1e-7; diagnostics()["feature_mismatch"]
+     shows it;
   2. weights p_i = exp((R_i - v^T psi_i) / eta) / sum_j (...): KL(p || uniform) <= epsilon, and the
      reweighted context features match the sampled ones, sum_i p_i psi_i = mean_i psi_i;
   3. mean map by weighted ridge regression of theta on (1, phi), the gain pulled toward the old one:
@@ -57,8 +62,9 @@ class CrepsConfig:
     """Samples per update; >= 2."""
     seed: int = 0
     """Seed of this learner's own torch.Generator."""
-    value_features: str = "quadratic"
-    """The dual's baseline V(phi) = v^T psi: linear (psi = phi) | quadratic (psi = (phi, phi^2))."""
+    value_features: str = "linear"
+    """The dual's baseline V(phi) = v^T psi: linear (psi = phi) | quadratic (psi = (phi, phi^2)), which
+    needs many more samples per update than its 2c features (module docstring)."""
     ridge: float = 1.0
     """Weight of the old gain K in the mean-map regression, in units of the weighted sample; >= 0."""
     shrinkage: float = 0.8

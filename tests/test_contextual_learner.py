@@ -55,7 +55,7 @@ def reference_update(phi, theta, returns, mu_old, gain_old, cov_old, cfg):
     augmented least-squares problem."""
     phi, theta, r = phi.numpy(), theta.numpy(), returns.numpy()
     rs = (r - r.mean()) / r.std()
-    psi = np.concatenate([phi, phi**2], axis=1)
+    psi = np.concatenate([phi, phi**2], axis=1) if cfg.value_features == "quadratic" else phi
     psi_bar = psi.mean(axis=0)
 
     def g(x):
@@ -87,10 +87,12 @@ def reference_update(phi, theta, returns, mu_old, gain_old, cov_old, cfg):
     return p, mu, gain, cov
 
 
-def test_update_matches_the_reference_and_meets_the_duals_conditions():
+@pytest.mark.parametrize("features", ["linear", "quadratic"])
+def test_update_matches_the_reference_and_meets_the_duals_conditions(features):
     d, c, n = 3, 2, 30
     _, _, reward, g = lq_problem(d, c, 0)
-    learner = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=3, epsilon=0.7, ridge=0.5, eig_floor=0.0)
+    learner = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=3, epsilon=0.7, ridge=0.5, eig_floor=0.0,
+                         value_features=features)
     for _ in range(2):  # a few updates first, so that K, mu and Sigma are not the initial ones
         phi = torch.randn(n, c, generator=g, dtype=torch.float64)
         theta = learner.ask_contexts(phi)
@@ -125,7 +127,7 @@ def test_recovers_a_known_linear_map(seed):
         learner.tell_contexts(phi, theta, reward(phi, theta))
         theta0 = plain.ask()
         plain.tell(theta0, reward(phi, theta0))  # the same contexts drive the returns, unseen
-    # measured over seeds 0-3: relative gain error 0.27 % - 0.51 %, mean error 0.0045 - 0.0065
+    # measured over seeds 0-3: relative gain error 0.26 % - 0.35 %, mean error 0.002 - 0.008
     assert float((learner.gain - a).norm() / a.norm()) < 0.02
     assert float((learner.mean - b).norm()) < 0.02
     test_phi = torch.randn(500, c, generator=g, dtype=torch.float64)

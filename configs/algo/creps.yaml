@@ -7,7 +7,7 @@ defaults:
   - _self_
 name: creps
 epsilon: 1.0              # KL bound over (context, theta), > 0
-value_features: quadratic # the dual's baseline V(phi): linear | quadratic
+value_features: linear    # the dual's baseline V(phi): linear | quadratic (needs many more samples than 2c)
 ridge: 1.0                # weight of the old gain K in the mean-map regression (units of the weighted sample), >= 0
 shrinkage: 0.8            # Sigma' = (1 - b) Sigma_fit + b Sigma_old, in [0, 1)
 eig_floor: 1.0e-4         # eigenvalue floor of Sigma in units of the initial std squared, in [0, 1]
