@@ -73,7 +73,10 @@ FINGERPRINT_VERSION = 1  # bump when physics_fingerprint's reference rollouts ch
 def physics_fingerprint(env: dict, noise: dict) -> dict | None:
     """{"version", "sha256"}: a hash of the bit-exact outcomes of reference rollouts on a run's
     simulated env (`env`: the env group as a dict; `noise`: the noise group's fields), None for
-    an env that is not the simulation (e.g. the robot). benchmark.study reuses committed runs by it.
+    an env that is not the simulation (e.g. the robot). The same config gives one hash per CPU
+    kind (their floating-point routines round differently in the last bits, and the chaotic task
+    grows that into other trajectories): the tests that pin committed results tell the machine
+    that made them by it (tests/machine_rounding.py).
 
     Episodic: expert_init and the physics' hand_tuned, 3 noise seeds each, through the training
     path (envs.JugglingEpisodicEnv with cfg's physics, model, task, time limit and noise group):
@@ -118,33 +121,7 @@ def physics_fingerprint(env: dict, noise: dict) -> dict | None:
                 break
     finally:
         core.close()
-    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest(), "definition": physics_definition(kwargs)}
-
-
-def physics_definition(kwargs: dict) -> str:
-    """sha256 of what defines a simulated run's physics, machine-independently: the env kwargs
-    (physics version, model, task, time limit, noise group; not the thread count), envs_sha256()
-    (the simulation's code and data) and the MuJoCo version. physics_fingerprint's `sha256` hashes
-    bit-exact outcomes, and those differ between CPUs (the task is chaotic, so a last-bit difference
-    of a floating-point routine grows into another trajectory): two runs with the same definition
-    on two machines are the same physics drawn with other rounding, the same within noise."""
-    import hashlib
-
-    import mujoco
-
-    return hashlib.sha256(json.dumps({"fingerprint_version": FINGERPRINT_VERSION, "env": kwargs,
-                                      "envs_sha256": envs_sha256(), "mujoco": mujoco.__version__},
-                                     sort_keys=True, default=_jsonable).encode()).hexdigest()
-
-
-def runs_per_outcome_hash(summaries) -> dict[str, int]:
-    """How many of these per-run summaries each physics outcome hash (its first 12 hex digits;
-    "none" for a run without a fingerprint) made: one hash per CPU kind (physics_definition)."""
-    counts: dict[str, int] = {}
-    for s in summaries:
-        k = ((s.get("physics_fingerprint") or {}).get("sha256") or "none")[:12]
-        counts[k] = counts.get(k, 0) + 1
-    return counts
+    return {"version": FINGERPRINT_VERSION, "sha256": h.hexdigest()}
 
 
 PARAMS_FORMATS = ("a vector file (.json list, .npy, .pt tensor)", "a .json with 'theta', 'mean' or 'final_mean' "

@@ -4,15 +4,13 @@
 # benchmark.train.TrainConfig (Hydra's ConfigStore: train_schema), and this file holds its
 # defaults (tests/test_configs.py). null: the learner kind's default (the episodic learners: the
 # thesis protocol, benchmark.trainers.EpisodicTrainer.defaults); a key a learner cannot honour
-# (for ppo: rollouts_per_update, init.*, out_of_bounds) must stay null. Sweeps: add -m, e.g.
-#   python -m benchmark.train -m algo=ereps,cmaes seed=0,1,2          (joblib, this machine)
-#   python -m benchmark.train -m hydra/launcher=slurm algo=ereps seed='range(10)'   (Slurm)
+# (for ppo: rollouts_per_update, init.*, out_of_bounds) must stay null. Many runs (learners x
+# seeds, in parallel, on Slurm or Ray): a study, python -m benchmark.study study=<name>.
 defaults:
   - train_schema                     # benchmark.train.TrainNode, in Hydra's ConfigStore
   - algo: ereps
   - env: sim
   - noise: default
-  - override hydra/launcher: local   # configs/hydra/launcher/local.yaml (joblib); or slurm
   - _self_
 
 seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, update, index)

@@ -20,10 +20,12 @@ PINNED_KIND = "eca9f3652484"
 @functools.lru_cache(maxsize=1)
 def machine_kind() -> str:
     """This machine's physics outcome hash (12 hex digits) for the default env config."""
-    from benchmark import study, train
+    from omegaconf import OmegaConf
 
-    cfg = train.resolve(study.compose_train(["algo=random", "seed=0", "progress=false"]))[0]
-    return study.physics_fingerprint(cfg)["sha256"][:12]
+    from benchmark import common, study, train
+
+    cfg = train.resolve(study.compose_train(["algo=random", "seed=0", "progress=false", "env.physics=v1"]))[0]
+    return common.physics_fingerprint(OmegaConf.to_container(cfg.env, resolve=True), train.noise_fields(cfg))["sha256"][:12]
 
 
 def pinned_rounding() -> bool:

@@ -18,10 +18,10 @@ from benchmark import schemas, train
 from benchmark.trainers import EpisodicTrainer
 
 CONFIGS = Path(train.CONFIG_DIR)
-# not this suite's dataclasses: the robot server's (envs.hardware, its own tests) and Hydra's
-# launcher plugins (their yaml sets the values that differ from the plugin's defaults)
-OTHERS = {"server.yaml", "backend/sim.yaml", "backend/wam.yaml", "env/wam.yaml",
-          "hydra/launcher/local.yaml", "hydra/launcher/slurm.yaml"}
+# not checked here: the robot server's (envs.hardware, its own tests), the study command's primary
+# config and the studies (tests/test_study.py composes and validates every one)
+OTHERS = {"server.yaml", "backend/sim.yaml", "backend/wam.yaml", "env/wam.yaml", "studies.yaml"} | {
+    str(p.relative_to(CONFIGS)) for p in (CONFIGS / "study").glob("*.yaml")}
 
 
 def defaults_of(cls) -> dict:
@@ -53,6 +53,10 @@ def expected(path: str) -> dict:
             return {"name": name, "module": module, **{f.name: f.default for f in dataclasses.fields(cls)
                                                        if f.name not in train.RUN_SET}}
         return {k: v for k, v in defaults_of(train.algo_node(name)).items() if k != "module"}
+    if path.startswith("launcher/"):  # the study command's launchers
+        from benchmark import study
+
+        return dataclasses.asdict(study.LAUNCHERS[Path(path).stem]())
     if path == "experiment/thesis.yaml":  # the thesis protocol: the episodic defaults, spelled out
         tc = defaults_of(train.TrainConfig)
         return {"rollouts_per_update": EpisodicTrainer.defaults["rollouts_per_update"], "updates": tc["updates"],
@@ -127,8 +131,8 @@ def test_the_thesis_defaults_and_the_yaml_agree():
 
 def test_every_yaml_with_a_dataclass_names_its_schema():
     for path in ALL:
-        if path in OTHERS or path.startswith("experiment/"):
-            continue
+        if path in OTHERS or path.startswith(("experiment/", "launcher/")):
+            continue  # launcher/: benchmark.study checks them against its dataclasses when it loads them
         raw = OmegaConf.to_container(OmegaConf.load(CONFIGS / path))
         if raw.get("module"):  # a plug-in's learner is registered only when its module is imported
             continue
