@@ -1,30 +1,32 @@
 """The thesis's result figures (Ploeger 2020, Ch. 6), drawn from this suite's own runs.
 
-    python -m benchmark.figures fig6_1 --studies results/train/fig6_1/n10.json \
-        results/train/fig6_1/n25.json results/train/fig6_1/n50.json --out results/figures/fig6_1.png
-    python -m benchmark.figures fig6_2 --run outputs/study/study_5000/ereps/seed0 \
-        --out results/figures/fig6_2.png
-    python -m benchmark.figures fig6_3 --evals results/evaluate/hand_tuned_120s.json \
-        results/evaluate/ereps_5000_seed0_120s.json --labels hand-tuned "eREPS, 5000 rollouts" \
-        --out results/figures/fig6_3.png
-    python -m benchmark.figures curves --study results/train/study.json --out results/figures/curves.png
+    python -m benchmark.figures fig6_1 study=v1_fig6_1 --out results/figures/v1/fig6_1.png
+    python -m benchmark.figures fig6_2 --run results/train/v1/fig6_2/ereps_seed1 \
+        results/train/v1/fig6_2/cmaes_seed0 --out results/figures/v1/fig6_2.png
+    python -m benchmark.figures fig6_3 --evals results/evaluate/v1/hand_tuned_120s.json \
+        results/evaluate/v1/best_learned_120s.json --labels "hand-tuned (v1)" "CMA-ES (seed 0)" \
+        --out results/figures/v1/fig6_3.png
+    python -m benchmark.figures curves study=v1_thesis --out results/figures/v1/curves_thesis.png
 
 fig6_1: the distribution over seeds of the final mean policy's mean juggling duration, one box per
-        batch size N (the thesis: N = 10, 25, 50 over 60 seeds) and learner variant (the algo
-        config's `variant`, side by side), and the share of seeds whose final mean policy juggles
-        the time limit with its Wilson 95 % interval, from `benchmark.study` JSONs (a partial
-        study, `complete: false`, is drawn with the seeds it has).
+        learner of the study, placed by its batch size N (the thesis: N = 10, 25, 50 over 60
+        seeds) with the learner variants (the learner config's `variant`) side by side, and the
+        share of seeds whose final mean policy juggles the time limit with its Wilson 95 %
+        interval. A study still running (`complete: false`) is drawn with the seeds it has.
 fig6_2: every learning rollout's duration against its update (episode), from a run directory of
         `benchmark.train` (its rollouts.jsonl), with the per-update mean.
 fig6_3: the durations of repeated evaluations of policies (the thesis: 30 rollouts of up to
         120 s, hand-tuned against learned), from `benchmark.evaluate` JSONs.
 curves: learners compared: the mean policy's mean duration against learning rollouts, median
-        and quartiles over seeds, one line per learner, from a `benchmark.study` JSON and the
-        per-run summaries it keeps beside it.
+        and quartiles over seeds, one line per learner of the study (a learner whose seeds were
+        evaluated at different rollout counts, a step-based one, is left out and named).
 
-Each figure is written as PNG with a JSON next to it (same name, .json) that holds the plotted
-numbers, the inputs, the command and the machine, so that the figure can be checked without
-reading the image.
+fig6_1 and curves read studies of `benchmark.study`: `study=<name>` (results/studies/<name>),
+`study=<folder>` or a study.json, through benchmark.study.read_study; `--learners` keeps some of
+their learners. A learner is named by its study config's label and coloured by its place in the
+study config (benchmark.style), as in benchmark.report. Each figure is written as PNG with a JSON
+next to it (same name, .json) that holds the plotted numbers, the inputs, the command and the
+machine, so that the figure can be checked without reading the image.
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ matplotlib.use("Agg")  # headless: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmark.cli import argparse_command, check_writable
+from benchmark import style  # noqa: E402
+from benchmark.cli import ConfigError, argparse_command, check_writable
 from benchmark.common import machine, wilson_interval, write_json  # noqa: E402
 from benchmark.contract import TrainSummary  # noqa: E402
 from benchmark.runlog import ROLLOUTS  # noqa: E402
@@ -65,64 +68,74 @@ def _read_json(path: Path, what: str) -> dict:
         raise SystemExit(f"{what}: {path} is not JSON ({e})") from None
 
 
-def _study_physics(path: Path, algo: str, seeds: list[int]) -> str | None:
-    """The physics of a study's runs (from its per-run files, read by the one summary schema, which
-    reads files written before physics versions as v0)."""
-    names = set()
-    for seed in seeds:
-        run = path.parent / path.stem / algo / f"seed{seed}.json"
-        if run.is_file():
-            names.add(TrainSummary.from_dict(json.loads(run.read_text())).physics)
-    if len(names) > 1:
-        raise SystemExit(f"--studies: {path} mixes physics versions {sorted(names)}")
-    return names.pop() if names else None
+def _final(lr) -> dict[str, Any]:
+    """One learner's final mean policies over its seeds, from its per-run files."""
+    runs = [(f, raw) for f, raw in lr.runs]
+    done = [TrainSummary.from_dict(raw) for _, raw in runs if not raw.get("error")]
+    physics = sorted({str(r.physics) for r in done})
+    if len(physics) > 1:
+        raise ConfigError(f"study {lr.study}: learner {lr.key} mixes physics versions {physics}")
+    return {"runs": runs, "done": done, "physics": physics[0] if physics else None}
 
 
-def fig6_1(studies: list[Path], algo: str) -> tuple[plt.Figure, dict]:
+def fig6_1(studies: list[str], select: list[str] | None) -> tuple[plt.Figure, dict]:
+    learners, sources = style.load(studies, select)
     groups = []
-    for path in studies:
-        s = _read_json(path, "--studies")
-        if algo not in s.get("algos", {}):
-            raise SystemExit(f"--studies: {path} has no learner {algo!r} (has {sorted(s.get('algos', {}))})")
-        a = s["algos"][algo]
-        protocol = a.get("protocol") or s["protocol"]
-        d = np.asarray([x for x in a["final_mean_duration_per_seed"] if x is not None], dtype=float)
-        limit = float(protocol["time_limit"])
-        n_seeds = int(a["n_seeds"])
-        successes = int(round(a["final_success_fraction"] * n_seeds))
-        variant = (a.get("config") or {}).get("variant", "")
-        groups.append({"study": str(path), "variant": variant, "physics": _study_physics(path, algo, a["seeds"]),
-                       "complete": s.get("complete", True),
-                       "rollouts_per_update": int(protocol["rollouts_per_update"]),
-                       "updates": int(protocol["updates"]), "seeds": a["seeds"], "time_limit": limit,
-                       "final_mean_durations": d.tolist(), "median": float(np.median(d)) if d.size else None,
-                       "mean": float(d.mean()) if d.size else None, "failed_runs": len(a.get("failed_runs", [])),
-                       "seeds_at_limit": successes, "success_share": successes / n_seeds,
+    for lr in learners:
+        if not lr.runs:
+            continue  # a study still running: not started yet
+        fin = _final(lr)
+        if not fin["done"]:
+            raise ConfigError(f"study {lr.study}: every run of learner {lr.key} failed; leave it out with --learners")
+        s0 = fin["done"][0]  # the protocol: the same for every seed of a learner
+        if s0.rollouts_per_update is None:
+            raise ConfigError(f"study {lr.study}: learner {lr.key} is step-based (no rollouts per update); "
+                              "fig6_1 draws episodic learners")
+        d = np.asarray([r.final_mean_duration for r in fin["done"]], dtype=float)
+        n_seeds = len(fin["runs"])
+        successes = sum(bool(r.final_success) for r in fin["done"])
+        limit = float(s0.time_limit)
+        groups.append({"study": lr.study, "learner": lr.id, "label": lr.label, "colour": lr.colour,
+                       "variant": str((s0.algo_config or {}).get("variant") or ""),
+                       "physics": fin["physics"],
+                       "complete": next(s["complete"] for s in sources if s["study"] == lr.study),
+                       "rollouts_per_update": int(s0.rollouts_per_update),
+                       "updates": int(s0.updates), "seeds": [int(raw["seed"]) for _, raw in fin["runs"]],
+                       "time_limit": limit, "final_mean_durations": d.tolist(),
+                       "median": float(np.median(d)) if d.size else None, "mean": float(d.mean()) if d.size else None,
+                       "failed_runs": n_seeds - len(fin["done"]), "seeds_at_limit": successes,
+                       "success_share": successes / n_seeds,
                        "success_share_wilson95": list(wilson_interval(successes, n_seeds)),
                        "seeds_over_9s": int((d > 9.0).sum()), "n_seeds": n_seeds})
+    if not groups:
+        raise ConfigError(f"study: {studies} has no runs to draw yet")
     physics = sorted({str(g["physics"]) for g in groups})
     if len(physics) > 1:
-        raise SystemExit(f"--studies: the studies ran different physics versions {physics}; draw one at a time")
+        raise ConfigError(f"study: the learners ran different physics versions {physics}; draw one at a time")
+    cells: dict[tuple, str] = {}
+    for g in groups:
+        cell = (g["variant"], g["rollouts_per_update"])
+        if cell in cells:
+            raise ConfigError(f"study: learners {cells[cell]} and {g['learner']} are both variant {cell[0] or '(none)'!r} "
+                              f"at N = {cell[1]}; keep one with --learners")
+        cells[cell] = g["learner"]
     groups.sort(key=lambda g: (g["rollouts_per_update"], g["variant"]))
     variants = sorted({g["variant"] for g in groups}, key=lambda v: (v != "robust", v))
     sizes = sorted({g["rollouts_per_update"] for g in groups})
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 2]})
     width = 0.8 / len(variants)
     rng = np.random.default_rng(0)
-    for k, v in enumerate(variants):
-        color = f"C{k}"
-        for i, n in enumerate(sizes):
-            g = next((g for g in groups if g["variant"] == v and g["rollouts_per_update"] == n), None)
-            if g is None:
-                continue
-            x = i + 1 + (k - (len(variants) - 1) / 2) * width
-            d = g["final_mean_durations"]
-            ax.boxplot([d], positions=[x], widths=width * 0.8, showfliers=False,
-                       medianprops={"color": color}, boxprops={"color": color})
-            ax.scatter(x + rng.uniform(-0.25, 0.25, len(d)) * width, d, s=8, alpha=0.5, color=color)
-            lo, hi = g["success_share_wilson95"]
-            bx.errorbar(x, g["success_share"], yerr=[[g["success_share"] - lo], [hi - g["success_share"]]],
-                        fmt="o", color=color, capsize=3, label=(v or algo) if i == 0 else None)
+    for g in sorted(groups, key=lambda g: next(lr.position for lr in learners if lr.id == g["learner"])):
+        k, i = variants.index(g["variant"]), sizes.index(g["rollouts_per_update"])
+        color = g["colour"]
+        x = i + 1 + (k - (len(variants) - 1) / 2) * width
+        d = g["final_mean_durations"]
+        ax.boxplot([d], positions=[x], widths=width * 0.8, showfliers=False,
+                   medianprops={"color": color}, boxprops={"color": color})
+        ax.scatter(x + rng.uniform(-0.25, 0.25, len(d)) * width, d, s=8, alpha=0.5, color=color)
+        lo, hi = g["success_share_wilson95"]
+        bx.errorbar(x, g["success_share"], yerr=[[g["success_share"] - lo], [hi - g["success_share"]]],
+                    fmt="o", color=color, capsize=3, label=g["label"])
     labels = [f"N = {n}\n" + ", ".join(f"{g['seeds_at_limit']}/{g['n_seeds']}" for v in variants for g in groups
                                        if g["variant"] == v and g["rollouts_per_update"] == n) for n in sizes]
     for a_ in (ax, bx):
@@ -131,13 +144,14 @@ def fig6_1(studies: list[Path], algo: str) -> tuple[plt.Figure, dict]:
     limit = max(g["time_limit"] for g in groups)
     ax.set_ylabel("final mean policy: mean duration (s)")
     ax.set_ylim(0, limit * 1.05)
-    ax.set_title(f"{algo} ({', '.join(v or 'default' for v in variants)}): {groups[0]['updates']} updates of N "
-                 f"rollouts, physics {physics[0]}", fontsize=9)
+    ax.set_title(f"{', '.join(s['study'] for s in sources)} ({', '.join(v or 'default' for v in variants)}): "
+                 f"{groups[0]['updates']} updates of N rollouts, physics {physics[0]}", fontsize=9)
     bx.set_ylabel(f"seeds whose final mean policy juggles {limit:g} s\n(share, Wilson 95 % interval)")
     bx.set_ylim(0, 1)
-    bx.legend(fontsize=8)
+    bx.legend(fontsize=7)
     fig.tight_layout()
-    return fig, {"algo": algo, "physics": physics[0], "variants": variants, "groups": groups}
+    return fig, {"studies": [s["path"] for s in sources], "physics": physics[0], "variants": variants,
+                 "groups": groups}
 
 
 def _rollouts(run: Path) -> list[dict]:
@@ -208,44 +222,41 @@ def fig6_3(evals: list[Path], labels: list[str] | None) -> tuple[plt.Figure, dic
     return fig, {"items": items}
 
 
-def curves(study_path: Path) -> tuple[plt.Figure, dict]:
-    s = _read_json(study_path, "--study")
-    runs_dir = study_path.parent / study_path.stem
-    fig, ax = plt.subplots(figsize=(7, 4))
-    lines = []
-    for k, (algo, agg) in enumerate(s.get("algos", {}).items()):
-        per_seed, x = [], None
-        for seed in agg["seeds"]:
-            path = runs_dir / algo / f"seed{seed}.json"
-            raw = _read_json(path, "--study (a per-run summary)")
-            if raw.get("error"):
-                continue
-            r = TrainSummary.from_dict(raw)  # the one schema (also reads summaries written before it)
-            xs = r.rollouts_used_per_evaluated_update
-            if x is not None and xs != x:
-                raise SystemExit(f"--study: {path} was evaluated at other rollout counts than seed {agg['seeds'][0]}"
-                                 " (a step-based learner's episodes per update vary: draw it on its own)")
-            x = xs
-            per_seed.append(r.mean_policy_duration_per_update)
-        if not per_seed:
+def curves(studies: list[str], select: list[str] | None) -> tuple[plt.Figure, dict]:
+    learners, sources = style.load(studies, select)
+    fig, ax = plt.subplots(figsize=(10.5, 4.5))  # the legend beside the axes
+    lines, skipped = [], []
+    for lr in learners:
+        fin = _final(lr)
+        xs = {tuple(r.rollouts_used_per_evaluated_update or ()) for r in fin["done"]}
+        if not fin["done"]:
+            skipped.append({"learner": lr.id, "why": "no completed run"})
             continue
-        d = np.asarray(per_seed, dtype=float)
+        if len(xs) > 1 or not next(iter(xs)):
+            skipped.append({"learner": lr.id, "why": "its seeds were evaluated at different rollout counts "
+                                                     "(a step-based learner's episodes per update vary)"})
+            continue
+        x = list(next(iter(xs)))
+        d = np.asarray([r.mean_policy_duration_per_update for r in fin["done"]], dtype=float)
         q25, med, q75 = np.percentile(d, [25, 50, 75], axis=0)
-        ax.plot(x, med, color=f"C{k}", label=f"{algo} ({len(per_seed)} seeds)")
-        ax.fill_between(x, q25, q75, color=f"C{k}", alpha=0.2)
-        lines.append({"algo": algo, "rollouts": x, "median": med.tolist(), "q25": q25.tolist(),
-                      "q75": q75.tolist(), "n_seeds": len(per_seed)})
+        ax.plot(x, med, color=lr.colour, ls=lr.linestyle, label=f"{lr.label} ({len(d)} seeds)")
+        ax.fill_between(x, q25, q75, color=lr.colour, alpha=0.2)
+        lines.append({"study": lr.study, "learner": lr.id, "label": lr.label, "colour": lr.colour,
+                      "time_limit": float(fin["done"][0].time_limit), "rollouts": x,
+                      "median": med.tolist(), "q25": q25.tolist(), "q75": q75.tolist(), "n_seeds": len(d)})
+    for sk in skipped:
+        print(f"curves: {sk['learner']} left out: {sk['why']}", file=sys.stderr)
     if not lines:
-        raise SystemExit(f"--study: {study_path} has no successful runs to draw")
-    limit = float((s.get("protocol") or {}).get("time_limit", 10.0))
+        raise ConfigError(f"study: {studies} has no learner with completed runs at common rollout counts to draw")
+    limit = max(ln["time_limit"] for ln in lines)
     ax.axhline(limit, color="k", lw=0.8, ls=":")
     ax.set_xlabel("learning rollouts")
     ax.set_ylabel("mean policy: mean duration (s)")
     ax.set_ylim(0, limit * 1.05)
     ax.set_title("median and quartiles over seeds", fontsize=10)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.tight_layout()
-    return fig, {"study": str(study_path), "time_limit": limit, "lines": lines}
+    return fig, {"studies": [s["path"] for s in sources], "time_limit": limit, "lines": lines, "skipped": skipped}
 
 
 @argparse_command
@@ -255,15 +266,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     sub = p.add_subparsers(dest="figure", required=True)
     a = sub.add_parser("fig6_1", help="final-policy durations over seeds per batch size")
-    a.add_argument("--studies", type=Path, nargs="+", required=True)
-    a.add_argument("--algo", default="ereps")
     b = sub.add_parser("fig6_2", help="every rollout's duration against its update")
     b.add_argument("--run", type=Path, nargs="+", required=True)
     c = sub.add_parser("fig6_3", help="repeated evaluations of policies")
     c.add_argument("--evals", type=Path, nargs="+", required=True)
     c.add_argument("--labels", nargs="+", default=None)
     d = sub.add_parser("curves", help="learners compared: mean-policy duration against rollouts")
-    d.add_argument("--study", type=Path, required=True)
+    for q in (a, d):
+        q.add_argument("studies", nargs="+", metavar="study=<name>",
+                       help="studies: study=<name> (results/studies/<name>), study=<folder>, or a study.json")
+        q.add_argument("--learners", nargs="+", default=None, metavar="KEY",
+                       help="only these learners (a key, or <study>:<key> where two studies share it)")
     for q in (a, b, c, d):
         q.add_argument("--out", type=Path, required=True, help="the PNG (its data: the same name, .json)")
     args = p.parse_args(argv)
@@ -272,11 +285,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     check_writable(args.out, field="--out")  # and its .json, before anything is read or drawn
     check_writable(args.out.with_suffix(".json"), field="--out (its .json)")
     if args.figure == "fig6_1":
-        fig, data = fig6_1(args.studies, args.algo)
+        fig, data = fig6_1(args.studies, args.learners)
     elif args.figure == "fig6_2":
         fig, data = fig6_2(args.run)
     elif args.figure == "curves":
-        fig, data = curves(args.study)
+        fig, data = curves(args.studies, args.learners)
     else:
         fig, data = fig6_3(args.evals, args.labels)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,21 +1,23 @@
 """The comparison report: learners compared with honest uncertainty, built on rliable.
 
-    python -m benchmark.report results/train/v1/study.json results/train/v1/study_more.json \
-        --out results/report [--readme README.md]
-    python -m benchmark.report ppo_residual=outputs/study/residual results/train/v1/study ...
+    python -m benchmark.report study=v1_thesis --allow-mixed-protocols --out results/studies/v1_thesis/report
+    python -m benchmark.report study=v1_fig6_1 --learners robust_n25 lab_n25 --out DIR
+    python -m benchmark.report study=v1_thesis study=mine --allow-mixed-protocols --out DIR
 
-Inputs: study JSONs of `benchmark.study` (their per-run summaries are read from <dir>/<stem>/),
-directories (every per-run summary below them: a study's <algo>/seed<N>.json, or run
-directories' summary.json), or single summary JSONs. A learner is named by its `algo`;
-`NAME=PATH` names every run of PATH (which must hold one learner). Runs of the same name from
-several inputs are one learner (they must share its config). Tables and figures label a learner
-by what it ran (`display_name`: its algorithm and the config fields it changed from the
-defaults), not by its input's name. Every run is read through the one
-summary schema (benchmark.contract.TrainSummary), so episodic learners and PPO are read alike.
+Inputs: studies of `benchmark.study`, each `study=<name>` (results/studies/<name>),
+`study=<folder>` or a study folder or study.json path; their per-run files are read through
+benchmark.study.read_study. A learner is (study, learner key), named by its study config's
+`label` and coloured by its place in the study config (benchmark.style: the same name and colour
+as in benchmark.figures); `--learners` keeps some of them (a key, or <study>:<key> where two
+studies share a key). Every run is read through the one summary schema
+(benchmark.contract.TrainSummary), so episodic learners and PPO are read alike.
 
 Per learner, over its seeds (rliable; one task, so the stratified bootstrap resamples seeds):
-- IQM (the 25 % trimmed mean) of the final mean-policy duration, with a stratified bootstrap
-  95 % interval (rliable.library.get_interval_estimates, percentile method);
+- IQM (rliable.metrics.aggregate_iqm: scipy's trim_mean cutting int(0.25 n) seeds from each end)
+  of the final mean-policy duration, with a stratified bootstrap 95 % interval
+  (rliable.library.get_interval_estimates, percentile method). With n <= 3 seeds it cuts none (the
+  IQM is the plain mean), with n = 4 one from each end (the mean of the middle two: the median);
+  the report says so for every learner with fewer than 5 seeds;
 - success rate: the share of seeds whose final mean policy reached the time limit in every one
   of its evaluations (`final_success`), with a Wilson 95 % interval and rliable's bootstrap one;
 - the performance profile: the share of seeds whose final mean-policy duration is >= tau, for
@@ -35,9 +37,12 @@ Refused, each on one line (exit 2), unless a flag allows it: runs of different p
 versions (`physics`; a summary without it ran v0; --allow-mixed-physics), of different
 protocols (benchmark.contract.PROTOCOL: budget, evaluations, time limit, init, noise;
 --allow-mixed-protocols), a learner with fewer than 2 completed seeds (intervals need at least
-2 seeds; --allow-single-seed draws it with a visible warning). A run that failed (a study's
-per-run file with `error`) counts as not successful and has no duration; it is listed. A study
-JSON still being written (`complete: false`) is reported with the runs it has, with a warning.
+2 seeds; --allow-single-seed draws it with a visible warning). A run that failed (a per-run file
+with `error`) counts as not successful and has no duration; it is listed. A study still running
+(`complete: false`) is reported with the runs it has, with a warning (a learner with none yet is
+left out and named). Runs made on more than one CPU kind (the per-run files' `machine.cpu`) are
+reported with a warning: the same physics definition rounded differently, alike in distribution,
+not bit for bit.
 
 Writes <out>/README.md (tables, the figures, the command and machine), <out>/report.json (every
 number) and the figures as PNG. `--readme FILE` rewrites the block between
@@ -85,9 +90,6 @@ FIGURES = {
     "sample_efficiency_rollouts": "sample_efficiency_rollouts.png",
     "sample_efficiency_experience": "sample_efficiency_experience.png",
 }
-ALGO_DISPLAY = {"ereps": "eREPS", "cmaes": "CMA-ES", "sepcmaes": "sep-CMA-ES", "random": "random search", "ppo": "PPO",
-                "turbo": "TuRBO"}
-RUN_SET_FIELDS = ("seed", "popsize")  # filled in by the run (benchmark.contract.TrainSummary.algo_config)
 GRID_POINTS = 61  # even steps per learner of the common grid of an interpolated sample-efficiency axis
 PROFILE_POINTS = 101
 
@@ -97,139 +99,47 @@ PROFILE_POINTS = 101
 
 @dataclass
 class Run:
-    learner: str
+    learner: str  # the learner's id (benchmark.style.Learner.id)
     seed: int
-    path: str  # the per-run summary it was read from
-    source: str  # the input it came from
+    path: str  # the per-run file it was read from
+    source: str  # the study it belongs to
     summary: Any  # TrainSummary, None for a failed run
     error: Optional[str] = None
+    cpu: Optional[str] = None  # the CPU kind it ran on (its per-run file's machine.cpu)
 
 
-def _read(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot be read as JSON ({exc})") from None
+def load_runs(inputs: list[str], select: Optional[list[str]] = None
+              ) -> tuple[dict[str, list[Run]], list[dict[str, Any]], dict[str, Any]]:
+    """Every run of the studies `inputs` (benchmark.style.load), grouped by learner id in
+    study-config order; one record per study; and the learners (benchmark.style.Learner) by id.
+    A learner without runs in a study still running is left out (its study's record names it)."""
+    from benchmark import style
+    from benchmark.contract import TrainSummary
 
-
-def _is_summary(d: Any) -> bool:
-    return isinstance(d, dict) and "algo" in d and "seed" in d and (
-        "final_mean_duration" in d or "error" in d)
-
-
-def _summary_files(path: Path) -> list[Path]:
-    """The per-run summaries of one input (a study JSON, a directory, a summary JSON)."""
-    if path.is_dir():
-        files = sorted(p for p in path.rglob("*.json") if _is_summary(_read(p)))
-        if not files:
-            raise ConfigError(f"{path}: no run summaries below it (a study's <algo>/seed<N>.json or a run's summary.json)")
-        return files
-    if not path.is_file():
-        raise ConfigError(f"{path} does not exist")
-    d = _read(path)
-    if _is_summary(d):
-        return [path]
-    if isinstance(d, dict) and isinstance(d.get("algos"), dict):  # a benchmark.study JSON
-        runs_dir = path.parent / path.stem
-        files = []
-        for algo, agg in d["algos"].items():
-            for seed in agg.get("seeds", []):
-                f = runs_dir / algo / f"seed{seed}.json"
-                if not f.is_file():
-                    raise ConfigError(f"{path}: its per-run summary {f} does not exist")
-                files.append(f)
-        return files
-    raise ConfigError(f"{path}: neither a study JSON (benchmark.study), a run summary nor a directory of them")
-
-
-def _split_name(arg: str) -> tuple[Optional[str], str]:
-    m = re.match(r"^([A-Za-z][\w.+-]*)=(.+)$", arg)
-    if m and not Path(arg).exists():
-        return m.group(1), m.group(2)
-    return None, arg
-
-
-def _config_defaults(algo: str) -> dict[str, Any]:
-    """The learner config's defaults (empty for a learner this install does not know)."""
-    import dataclasses
-
-    import algos
-
-    try:
-        return dataclasses.asdict(algos.config_class(algo)())
-    except (TypeError, ValueError):  # not registered here, or no defaults
-        return {}
-
-
-def _config_key(s: Any) -> str:
-    """The learner config without its seed; a field a run's summary lacks (added to the learner
-    after it ran) counts as its default, which is what the run did."""
-    cfg = {**_config_defaults(s.algo), **(s.algo_config or {})}
-    cfg = {k: v for k, v in cfg.items() if k != "seed"}
-    return json.dumps(cfg, sort_keys=True, default=str)
-
-
-def display_name(algo: str, algo_config: Optional[dict]) -> str:
-    """What the report calls a learner: its algorithm, and every config field it ran away from the
-    learner's defaults (the run-set seed and popsize aside), so that a label says what was run
-    rather than what its input was named: `CMA-ES (sigma_scale 0.7)`, `eREPS (variant lab)`."""
-    defaults = _config_defaults(algo)
-    changed = [(k, v) for k, v in sorted((algo_config or {}).items())
-               if k not in RUN_SET_FIELDS and k in defaults and v != defaults[k]]
-    base = ALGO_DISPLAY.get(algo, algo)
-    return f"{base} ({', '.join(f'{k} {v}' for k, v in changed)})" if changed else base
+    meta, sources = style.load(inputs, select)
+    learners: dict[str, list[Run]] = {}
+    for lr in meta:
+        if not lr.runs:
+            src = next(s for s in sources if s["study"] == lr.study)
+            if src["complete"] is False:
+                src.setdefault("not_started", []).append(lr.id)
+                continue
+        runs = []
+        for f, raw in lr.runs:
+            cpu = (raw.get("machine") or {}).get("cpu")
+            if raw.get("error"):
+                runs.append(Run(lr.id, int(raw["seed"]), str(f), lr.study, None, str(raw["error"]), cpu))
+            else:
+                runs.append(Run(lr.id, int(raw["seed"]), str(f), lr.study, TrainSummary.from_dict(raw), cpu=cpu))
+        learners[lr.id] = sorted(runs, key=lambda r: r.seed)
+    for src in sources:
+        src["learners"] = [k for k in src["learners"] if k in learners]
+    return learners, sources, {lr.id: lr for lr in meta if lr.id in learners}
 
 
 def _diff(a: dict, b: dict) -> str:
     keys = sorted(set(a) | set(b), key=str)
     return ", ".join(f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys if a.get(k) != b.get(k))
-
-
-def load_runs(inputs: list[str]) -> tuple[dict[str, list[Run]], list[dict[str, Any]]]:
-    """Every run of every input, grouped by learner name; and what each input was."""
-    from benchmark.common import runs_per_outcome_hash
-    from benchmark.contract import TrainSummary
-
-    learners: dict[str, list[Run]] = {}
-    sources = []
-    for arg in inputs:
-        name, p = _split_name(arg)
-        path = Path(p)
-        files = _summary_files(path)
-        raws = [(f, _read(f)) for f in files]
-        algos_here = sorted({r["algo"] for _, r in raws})
-        if name is not None and len(algos_here) > 1:
-            raise ConfigError(f"{arg}: {p} holds several learners ({', '.join(algos_here)}); NAME=PATH names one")
-        src: dict[str, Any] = {"input": arg, "path": p, "runs": len(files)}
-        if path.is_file() and not _is_summary(_read(path)):
-            st = _read(path)
-            src.update({"command": st.get("command"), "note": st.get("note"), "machine": st.get("machine"),
-                        "code": st.get("code"), "complete": st.get("complete")})  # complete: False while it runs
-        sources.append(src)
-        for f, raw in raws:
-            learner = name or raw["algo"]
-            if raw.get("error"):
-                run = Run(learner, int(raw["seed"]), str(f), arg, None, str(raw["error"]))
-            else:
-                run = Run(learner, int(raw["seed"]), str(f), arg, TrainSummary.from_dict(raw))
-            learners.setdefault(learner, []).append(run)
-        src["learners"] = sorted({name or r["algo"] for _, r in raws})
-        src["runs_per_outcome_hash"] = runs_per_outcome_hash(r for _, r in raws)  # one hash per CPU kind
-    for learner, runs in learners.items():
-        done = [r for r in runs if r.summary is not None]
-        for r in done[1:]:  # first: two configs under one name are two learners
-            if _config_key(r.summary) != _config_key(done[0].summary):
-                a, b = json.loads(_config_key(done[0].summary)), json.loads(_config_key(r.summary))
-                raise ConfigError(f"learner {learner}: {done[0].path} and {r.path} ran different configs ({_diff(a, b)}); "
-                                  "name them apart with NAME=PATH")
-        seen: dict[int, Run] = {}
-        for r in runs:
-            if r.seed in seen:
-                raise ConfigError(f"learner {learner}: seed {r.seed} twice ({seen[r.seed].path} and {r.path}); "
-                                  "give each run once")
-            seen[r.seed] = r
-        runs.sort(key=lambda r: r.seed)
-    return learners, sources
 
 
 def protocol_of(s: Any) -> dict[str, Any]:
@@ -283,21 +193,35 @@ def check_runs(learners: dict[str, list[Run]], allow_mixed_physics: bool, allow_
     return warns
 
 
-def machine_kinds(sources: list[dict[str, Any]]) -> list[str]:
-    """A warning where the runs come from more than one machine kind: their physics fingerprints'
-    bit-exact outcome hashes differ (benchmark.study reuses a run from another CPU by the
-    fingerprint's machine-independent definition): the same physics, rounded differently, so the
-    runs agree in distribution, not bit for bit."""
-    hashes: dict[str, int] = {}
-    for src in sources:
-        for k, n in src.get("runs_per_outcome_hash", {}).items():
-            hashes[k] = hashes.get(k, 0) + n
-    known = {k: n for k, n in hashes.items() if k != "none"}
-    if len(known) < 2:
+def machine_kinds(learners: dict[str, list[Run]]) -> list[str]:
+    """A warning where the runs come from more than one CPU kind (their per-run files'
+    machine.cpu): benchmark.study reuses a run by its machine-independent definition, and another
+    CPU rounds the same physics differently, so the runs agree in distribution, not bit for bit."""
+    kinds: dict[str, int] = {}
+    for runs in learners.values():
+        for r in runs:
+            if r.cpu:
+                kinds[r.cpu] = kinds.get(r.cpu, 0) + 1
+    if len(kinds) < 2:
         return []
-    what = ", ".join(f"{n} runs {k}" for k, n in sorted(known.items(), key=lambda kv: -kv[1]))
-    return [f"the runs come from {len(known)} machine kinds (physics outcome hashes: {what}): the same physics "
-            "definition rounded by other CPUs, alike in distribution, not bit for bit"]
+    what = ", ".join(f"{n} runs on {k}" for k, n in sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0])))
+    return [f"the runs come from {len(kinds)} CPU kinds ({what}): the same physics definition rounded differently "
+            "by other CPUs, alike in distribution, not bit for bit"]
+
+
+def few_seeds(learners: dict[str, list[Run]], names: dict[str, str]) -> list[str]:
+    """What rliable's IQM is for a learner with fewer than 5 completed seeds: scipy's trim_mean
+    cuts int(0.25 n) seeds from each end, none for n <= 3, one for n = 4."""
+    out = []
+    for k, runs in learners.items():
+        n = sum(r.summary is not None for r in runs)
+        if 1 <= n <= 3:
+            out.append(f"{names[k]} has {n} completed seed{'s' if n > 1 else ''}: its IQM trims none of them (int(0.25 x {n}) = 0 "
+                       "from each end), so there the IQM is the plain mean")
+        elif n == 4:
+            out.append(f"{names[k]} has 4 completed seeds: its IQM drops the lowest and the highest, so there the "
+                       "IQM is the mean of the middle two (the median), not a mean of all four")
+    return out
 
 
 # --- the statistics ---------------------------------------------------------------------------
@@ -373,7 +297,8 @@ def sample_efficiency(learners: dict[str, list[Run]], axis: str, reps: int, seed
             "learners": out, "missing": missing}
 
 
-def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, Any]:
+def compute(learners: dict[str, list[Run]], reps: int, seed: int, meta: dict[str, Any]) -> dict[str, Any]:
+    """Every number of the report; meta: the learners (benchmark.style.Learner) by id."""
     from rliable import metrics
 
     per: dict[str, Any] = {}
@@ -388,12 +313,15 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
         ever = [r.summary.rollouts_to_first_success for r in done if r.summary.first_success_update is not None]
         s0 = done[0].summary
         per[learner] = {
-            "display": display_name(s0.algo, s0.algo_config),
+            "display": meta[learner].label, "study": meta[learner].study, "key": meta[learner].key,
+            "position": meta[learner].position, "colour": meta[learner].colour,
             "algo": s0.algo, "kind": s0.kind, "physics": s0.physics or "v0", "protocol": protocol_of(s0),
             "algo_config": {k2: v for k2, v in (s0.algo_config or {}).items() if k2 != "seed"},
             "sources": sorted({r.source for r in runs}),
             "seeds": [r.seed for r in runs], "n_seeds": n, "n_completed": len(done),
             "failed_runs": [{"seed": r.seed, "error": r.error, "path": r.path} for r in runs if r.summary is None],
+            "cpu_kinds": {c: sum((r.cpu or "unknown") == c for r in runs)
+                          for c in sorted({r.cpu or "unknown" for r in runs})},
             "completed_seeds": [r.seed for r in done],
             "final_mean_duration_per_seed": final.tolist(),  # of completed_seeds
             "final_success_per_seed": success.tolist(),  # of seeds
@@ -415,10 +343,6 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int) -> dict[str, A
     order = sorted(per, key=lambda k: -per[k]["iqm_final_mean_duration"]["point"])
     limit = max(p["time_limit"] for p in per.values())
     taus = np.linspace(0.0, limit, PROFILE_POINTS)
-    labels = [per[k]["display"] for k in order]
-    for k in order:  # one label for two learners (same config, named apart): the names tell them apart
-        if labels.count(per[k]["display"]) > 1:
-            per[k]["display"] += f" [{k}]"
     profile = {}
     for learner in order:
         final = np.asarray(per[learner]["final_mean_duration_per_seed"])[:, None]
@@ -462,13 +386,14 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import seaborn as sns
     from rliable import plot_utils
+
+    from benchmark import style
 
     order = rep["order"]
     per = rep["learners"]
     names = {k: per[k]["display"] + ("  (1 seed!)" if per[k]["n_completed"] < 2 else "") for k in order}
-    palette = dict(zip(order, sns.color_palette("colorblind", n_colors=max(len(order), 1))))
+    palette = {k: per[k]["colour"] for k in order}  # benchmark.style: the learner's colour in every figure
     colors = {names[k]: palette[k] for k in order}
     written = {}
 
@@ -522,7 +447,8 @@ def draw(rep: dict[str, Any], out: Path, warns: list[str]) -> dict[str, str]:
         for k in ls:
             c = se["learners"][k]
             label = names[k] + (f" (to {c['x'][-1]:,.0f}: past the axis)" if k in beyond else "")
-            ax.plot(c["x"], c["iqm"], color=palette[k], lw=2, marker=None if se["interpolated"] else "o", ms=3,
+            ax.plot(c["x"], c["iqm"], color=palette[k], ls=style.linestyle(per[k]["position"]), lw=2,
+                    marker=None if se["interpolated"] else "o", ms=3,
                     label=label)
             ax.fill_between(c["x"], c["ci_low"], c["ci_high"], color=palette[k], alpha=0.2)
         limit = max(per[k]["time_limit"] for k in order)
@@ -656,15 +582,20 @@ def report_readme(rep: dict[str, Any]) -> str:
     out += ["Generated by", "", "```bash", rep["command"], "```", "",
             f"Machine: {rep['machine']['platform']}, {rep['machine']['cpu']}, {rep['machine']['cpu_count']} CPUs; "
             f"Python {rep['machine']['python']}; " + ", ".join(f"{k} {v}" for k, v in rep["versions"].items()) + ".",
-            "", "## Inputs", "", "| input | learners | runs | physics | made by | on |", "|---|---|---|---|---|---|"]
+            "", "## Inputs", "", "| study | learners (label: key) | runs | physics | made by | the runs' CPUs |",
+            "|---|---|---|---|---|---|"]
     for src in rep["sources"]:
         ph = sorted({per[k]["physics"] for k in src["learners"]})
-        made = f"`{src['command']}`" if src.get("command") else "run summaries"
-        m = src.get("machine") or {}
-        on = (f"{m.get('cpu_count')} CPUs, Python {m.get('python')}, mujoco {m.get('mujoco')}, torch {m.get('torch')}"
-              + (f", commit {src['code']['commit'][:7]}" if (src.get("code") or {}).get("commit") else "")) if m else "n/a"
-        out.append(f"| `{src['input']}` | {', '.join(per[k]['display'] for k in src['learners'])} | {src['runs']} | "
-                   f"{', '.join(ph)} | {made} | {on} |")
+        made = f"`{src['command']}`" if src.get("command") else "n/a"
+        cpus: dict[str, int] = {}
+        for k in src["learners"]:
+            for c, n in per[k]["cpu_kinds"].items():
+                cpus[c] = cpus.get(c, 0) + n
+        on = ", ".join(f"{n} on {c}" for c, n in sorted(cpus.items(), key=lambda kv: (-kv[1], kv[0]))) or "n/a"
+        learners = ", ".join(f"{per[k]['display']}: `{per[k]['key']}`" for k in src["learners"])
+        out.append(f"| `{src['input']}` ({src['path']}) | {learners} | {src['runs']} | {', '.join(ph)} | {made} | {on} |")
+        if src.get("not_started"):
+            out.append(f"| | not started yet: {', '.join(src['not_started'])} | | | | |")
     protos = {json.dumps(per[k]["protocol"], sort_keys=True) for k in rep["order"]}
     out += [""]
     if len(protos) == 1:
@@ -686,7 +617,8 @@ def report_readme(rep: dict[str, Any]) -> str:
             "The final mean policy is the learner's policy after its last update (an episodic learner's mean, "
             "PPO's policy network), evaluated `eval_rollouts` times and not told to the learner; its duration is "
             "the mean of those evaluations, and it succeeds when every one reached the time limit. IQM: the mean of the middle 50 % of seeds (25 % trimmed mean, "
-            "`rliable.metrics.aggregate_iqm`); intervals: `rliable.library.get_interval_estimates`, "
+            "`rliable.metrics.aggregate_iqm`, which cuts int(0.25 n) of n seeds from each end: none for n <= 3, where "
+            "it is the plain mean, one for n = 4, where it is the median); intervals: `rliable.library.get_interval_estimates`, "
             f"{s['reps']} bootstrap resamples of the seeds (one task: the stratified bootstrap resamples seeds), "
             f"percentile 95 %, seeded ({s['seed']}). The success rate's Wilson interval is the binomial one for "
             "k of n seeds; its bootstrap interval collapses to a point when all or none of the seeds succeed, "
@@ -733,8 +665,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("inputs", nargs="+", help="study JSONs, directories of run summaries, summary JSONs; NAME=PATH names a learner")
-    p.add_argument("--out", type=Path, default=Path("results/report"), help="the report's directory")
+    p.add_argument("inputs", nargs="+", metavar="study=<name>",
+                   help="studies: study=<name> (results/studies/<name>), study=<folder>, or a study folder or study.json")
+    p.add_argument("--learners", nargs="+", default=None, metavar="KEY",
+                   help="only these learners (a key, or <study>:<key> where two studies share it)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the report's directory (a study's own: results/studies/<name>/report)")
     p.add_argument("--readme", type=Path, default=None,
                    help=f"rewrite the {BEGIN} ... {END} block of this file with the comparison table")
     p.add_argument("--readme-block", default=None, metavar="NAME",
@@ -759,11 +695,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     elif args.readme_block is not None:
         raise ConfigError("--readme-block names a block of --readme: give --readme FILE too")
 
-    learners, sources = load_runs(args.inputs)
+    learners, sources, meta = load_runs(args.inputs, args.learners)
+    if not learners:
+        raise ConfigError(f"no learner of {args.inputs} has a run yet")
     warns = check_runs(learners, args.allow_mixed_physics, args.allow_mixed_protocols, args.allow_single_seed)
-    warns += [f"the study {src['path']} is not complete (complete: false): its runs so far" for src in sources
-              if src.get("complete") is False]
-    warns += machine_kinds(sources)
+    warns += [f"the study {src['study']} ({src['path']}) is not complete (complete: false): its runs so far"
+              + (f"; not started yet: {', '.join(src['not_started'])}" if src.get("not_started") else "")
+              for src in sources if src.get("complete") is False]
+    warns += machine_kinds(learners)
+    warns += few_seeds(learners, {k: lr.label for k, lr in meta.items()})
     for w in warns:
         print(f"WARNING: {w}", file=sys.stderr, flush=True)
 
@@ -772,11 +712,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from benchmark.common import machine
 
-    rep = compute(learners, args.reps, args.seed)
+    rep = compute(learners, args.reps, args.seed, meta)
     rep = {"command": "python -m benchmark.report " + shlex.join(argv), "inputs": args.inputs, "out": str(args.out),
            "sources": sources, "warnings": warns,
            "settings": {"reps": args.reps, "seed": args.seed, "confidence": 0.95, "bootstrap": "percentile",
-                        "iqm": "25 % trimmed mean over seeds (rliable.metrics.aggregate_iqm)",
+                        "iqm": "25 % trimmed mean over seeds (rliable.metrics.aggregate_iqm): int(0.25 n) of n seeds "
+                               "cut from each end, so the plain mean for n <= 3 and the median for n = 4",
                         "success": "final_success: the final mean policy reached the time limit in every evaluation",
                         "wilson_z": Z95},
            "versions": {"rliable": _dist_version("rliable"),

@@ -1,13 +1,20 @@
-"""benchmark.figures draws the thesis figures from real (tiny) runs and says what it plotted."""
+"""benchmark.figures draws the thesis figures from study folders (made by hand from committed
+per-run files, so that no training runs here) and run directories, and says what it plotted."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import imageio.v2 as imageio
 import pytest
+from test_report import make_study
 
-from benchmark import figures, study
+from benchmark import figures, style
 
-TINY = ["updates=2", "eval_rollouts=1", "env.time_limit=0.6", "env.num_threads=1", "progress=false"]
+REPO = Path(__file__).resolve().parents[1]
+FIG6_1 = {f"{v}_n{n}": {"from": ("v1_fig6_1", f"{v}_n{n}"), "seeds": [0, 1, 2], "label": f"{v} at N={n}"}
+          for v in ("robust", "lab") for n in (10, 25, 50)}
 
 
 def _png(path):
@@ -16,77 +23,83 @@ def _png(path):
     assert img.std() > 5  # not a blank canvas
 
 
-def test_fig6_1_and_6_2_from_a_study_and_its_runs(tmp_path):
-    outs = []
-    for n in (6, 4):
-        out = tmp_path / f"n{n}.json"
-        study.main(["--algos", "random", "--seeds", "0-1", "--out", str(out), "--runs-dir", str(tmp_path / f"runs{n}"),
-                    "--", f"rollouts_per_update={n}", *TINY])
-        outs.append(out)
-    r = figures.main(["fig6_1", "--studies", *map(str, outs), "--algo", "random", "--out", str(tmp_path / "f1.png")])
+def test_fig6_1_of_a_study_through_the_command_line(tmp_path):
+    folder = make_study(tmp_path / "fig", FIG6_1)
+    p = subprocess.run([sys.executable, "-m", "benchmark.figures", "fig6_1", f"study={folder}",
+                        "--out", str(tmp_path / "f1.png")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
     _png(tmp_path / "f1.png")
     side = json.loads((tmp_path / "f1.json").read_text())
-    assert [g["rollouts_per_update"] for g in side["groups"]] == [4, 6]  # sorted by N
-    assert all(g["n_seeds"] == 2 and len(g["final_mean_durations"]) == 2 for g in side["groups"])
-    assert all(0 < d <= 0.6 for g in side["groups"] for d in g["final_mean_durations"])
-    assert side["command"].startswith("python -m benchmark.figures fig6_1") and r["figure"] == "fig6_1"
+    assert side["command"] == f"python -m benchmark.figures fig6_1 study={folder} --out {tmp_path / 'f1.png'}"
+    assert [(g["rollouts_per_update"], g["variant"]) for g in side["groups"]] == [
+        (10, "lab"), (10, "robust"), (25, "lab"), (25, "robust"), (50, "lab"), (50, "robust")]  # sorted by N
+    assert side["variants"] == ["robust", "lab"] and side["physics"] == "v1"
     for g in side["groups"]:
-        assert g["physics"] == "v1" and g["complete"] is True
+        key = g["learner"]
+        assert g["label"] == FIG6_1[key]["label"]  # the study config's label
+        assert g["colour"] == style.colour(list(FIG6_1).index(key))  # its place in the config
+        runs = [json.loads((folder / key / f"seed{s}.json").read_text()) for s in (0, 1, 2)]
+        assert g["final_mean_durations"] == [r["final_mean_duration"] for r in runs]
+        assert g["seeds_at_limit"] == sum(r["final_success"] for r in runs) and g["n_seeds"] == 3
         lo, hi = g["success_share_wilson95"]
-        assert lo <= g["success_share"] <= hi and (lo, hi) == figures.wilson_interval(g["seeds_at_limit"], 2)
+        assert lo <= g["success_share"] <= hi and (lo, hi) == figures.wilson_interval(g["seeds_at_limit"], 3)
+        assert g["complete"] is True
 
-    figures.main(["curves", "--study", str(outs[0]), "--out", str(tmp_path / "c.png")])
+
+def test_curves_name_and_colour_learners_as_the_report_does(tmp_path):
+    folder = make_study(tmp_path / "s", {
+        "cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1, 2], "label": "CMA-ES, mine"},
+        "ppo": {"from": ("v1_thesis", "ppo"), "seeds": [0, 1], "label": "PPO"},
+        "random": {"from": ("v1_thesis", "random"), "seeds": [0, 1], "label": "random search"}})
+    r = figures.main(["curves", f"study={folder}", "--out", str(tmp_path / "c.png")])
     _png(tmp_path / "c.png")
-    line = json.loads((tmp_path / "c.json").read_text())["lines"][0]
-    assert line["algo"] == "random" and line["n_seeds"] == 2 and line["rollouts"] == [0, 6, 12]
-    per_run = [json.loads((tmp_path / "n6" / "random" / f"seed{k}.json").read_text()) for k in (0, 1)]
-    med = [sorted(r["mean_policy_duration_per_update"][u] for r in per_run) for u in range(3)]
-    assert line["median"] == pytest.approx([(a + b) / 2 for a, b in med])
-    (tmp_path / "n6" / "random" / "seed1.json").unlink()
-    with pytest.raises(SystemExit, match="seed1.json does not exist"):
-        figures.main(["curves", "--study", str(outs[0]), "--out", str(tmp_path / "c2.png")])
+    lines = {ln["learner"]: ln for ln in r["lines"]}
+    assert set(lines) == {"cmaes", "random"}
+    assert r["skipped"] == [{"learner": "ppo", "why": "its seeds were evaluated at different rollout counts "
+                                                      "(a step-based learner's episodes per update vary)"}]
+    assert lines["cmaes"]["label"] == "CMA-ES, mine" and lines["random"]["colour"] == style.PALETTE[2]
+    runs = [json.loads((folder / "cmaes" / f"seed{k}.json").read_text()) for k in (0, 1, 2)]
+    assert lines["cmaes"]["rollouts"] == list(range(0, 501, 25)) and lines["cmaes"]["n_seeds"] == 3
+    med = [sorted(x["mean_policy_duration_per_update"][u] for x in runs)[1] for u in range(21)]
+    assert lines["cmaes"]["median"] == pytest.approx(med)
+    one = figures.main(["curves", f"study={folder}", "--learners", "random", "--out", str(tmp_path / "c1.png")])
+    assert [ln["colour"] for ln in one["lines"]] == [style.PALETTE[2]]  # the same colour in every figure
 
-    run = tmp_path / "runs4" / "random" / "seed0"
+
+def test_fig6_1_refuses_mixed_physics_and_two_learners_of_one_cell(tmp_path):
+    def v0(key, run):
+        if key == "lab_n10":
+            run.pop("physics")
+
+    folder = make_study(tmp_path / "mixed", {k: FIG6_1[k] for k in ("robust_n10", "lab_n10")}, edit=v0)
+    p = subprocess.run([sys.executable, "-m", "benchmark.figures", "fig6_1", f"study={folder}", "--out",
+                        str(tmp_path / "g.png")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert "different physics versions ['v0', 'v1']" in p.stderr
+    twice = make_study(tmp_path / "twice", {"a": FIG6_1["robust_n10"], "b": FIG6_1["robust_n10"]})
+    with pytest.raises(SystemExit):
+        figures.main(["fig6_1", f"study={twice}", "--out", str(tmp_path / "h.png")])
+    r = figures.main(["fig6_1", f"study={twice}", "--learners", "b", "--out", str(tmp_path / "h.png")])
+    assert [g["learner"] for g in r["groups"]] == ["b"] and r["groups"][0]["colour"] == style.PALETTE[1]
+
+
+def test_fig6_2_from_a_run_directory(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    recs = [{"update": u, "index": i, "duration": 0.1 * u + 0.01 * i} for u in (1, 2) for i in range(4)]
+    (run / "rollouts.jsonl").write_text("".join(json.dumps(x) + "\n" for x in recs))
+    (run / "summary.json").write_text(json.dumps({"algo": "random", "seed": 0, "time_limit": 1.0}))
     figures.main(["fig6_2", "--run", str(run), "--out", str(tmp_path / "f2.png")])
     _png(tmp_path / "f2.png")
     panel = json.loads((tmp_path / "f2.json").read_text())["panels"][0]
     assert panel["updates"] == [1, 2] and panel["rollouts_per_update"] == 4
-    lines = [json.loads(x) for x in (run / "rollouts.jsonl").read_text().splitlines()]
-    assert panel["mean_duration_per_update"][0] == pytest.approx(
-        sum(x["duration"] for x in lines if x["update"] == 1) / 4)
+    assert panel["mean_duration_per_update"][0] == pytest.approx(sum(x["duration"] for x in recs[:4]) / 4)
 
 
 def test_wilson_interval_known_values():
     assert figures.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
     assert figures.wilson_interval(0, 60) == pytest.approx((0.0, 0.0602), abs=1e-4)
     assert figures.wilson_interval(60, 60)[1] == 1.0
-
-
-def test_fig6_1_draws_variants_side_by_side_and_refuses_mixed_physics(tmp_path):
-    def fake(name, variant, n, durations, physics="v1"):
-        out = tmp_path / f"{name}.json"
-        seeds = list(range(len(durations)))
-        out.write_text(json.dumps({"protocol": {"time_limit": 10.0, "rollouts_per_update": n, "updates": 20},
-                                   "algos": {"ereps": {"config": {"variant": variant}, "seeds": seeds,
-                                                       "n_seeds": len(seeds), "final_mean_duration_per_seed": durations,
-                                                       "final_success_fraction": sum(d == 10.0 for d in durations)
-                                                       / len(durations)}}}))
-        for s_ in seeds:
-            run = tmp_path / name / "ereps" / f"seed{s_}.json"
-            run.parent.mkdir(parents=True, exist_ok=True)
-            run.write_text(json.dumps({"physics": physics}))
-        return str(out)
-
-    studies = [fake("r10", "robust", 10, [10.0, 3.0]), fake("l10", "lab", 10, [2.0, 2.5]),
-               fake("r25", "robust", 25, [10.0, 10.0])]
-    r = figures.main(["fig6_1", "--studies", *studies, "--out", str(tmp_path / "f.png")])
-    _png(tmp_path / "f.png")
-    assert r["variants"] == ["robust", "lab"] and r["physics"] == "v1"
-    cells = {(g["variant"], g["rollouts_per_update"]): g["seeds_at_limit"] for g in r["groups"]}
-    assert cells == {("robust", 10): 1, ("lab", 10): 0, ("robust", 25): 2}
-    with pytest.raises(SystemExit, match=r"different physics versions \['v0', 'v1'\]"):
-        figures.main(["fig6_1", "--studies", *studies, fake("old", "robust", 50, [1.0], physics="v0"),
-                      "--out", str(tmp_path / "g.png")])
 
 
 def test_fig6_3_and_clear_errors(tmp_path):
@@ -106,25 +119,15 @@ def test_fig6_3_and_clear_errors(tmp_path):
         figures.main(["fig6_2", "--run", str(tmp_path), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match="--out must end in .png"):
         figures.main(["fig6_3", "--evals", str(a), "--out", str(tmp_path / "x.jpg")])
+    with pytest.raises(SystemExit):
+        figures.main(["curves", "study=no_such_study", "--out", str(tmp_path / "x.png")])
 
 
-@pytest.mark.parametrize("name,args", [
-    ("curves", ["--study", "results/train/study.json"]),
-    ("fig6_1", ["--studies", "results/train/fig6_1/n10.json", "results/train/fig6_1/n25.json",
-                "results/train/fig6_1/n50.json"]),
-])
-def test_committed_figures_are_redrawn_from_the_committed_results(name, args, tmp_path, monkeypatch):
-    """The readers of results/ still read the files committed before the one summary schema:
-    the plotted numbers equal the committed figure JSON's."""
-    from pathlib import Path
-
-    repo = Path(__file__).resolve().parents[1]
-    monkeypatch.chdir(repo)
-    figure = "curves" if name.startswith("curves") else name
-    new = figures.main([figure, *args, "--out", str(tmp_path / "f.png")])
-    old = json.loads((repo / "results" / "figures" / f"{name}.json").read_text())
-    key = "lines" if figure == "curves" else "groups"
-    new = json.loads(json.dumps(new[key]))
-    assert [{k: n[k] for k in o} for n, o in zip(new, old[key])] == old[key]  # (new keys added since)
-    if figure == "fig6_1":
-        assert {n["physics"] for n in new} == {"v0"}  # committed before v1: legacy files are v0
+def test_the_committed_fig6_1_is_drawn_from_its_study(tmp_path, monkeypatch):
+    """results/figures/v1/fig6_1.json is what study v1_fig6_1's per-run files draw."""
+    monkeypatch.chdir(REPO)
+    old = json.loads((REPO / "results/figures/v1/fig6_1.json").read_text())
+    assert old["command"] == "python -m benchmark.figures fig6_1 study=v1_fig6_1 --out results/figures/v1/fig6_1.png"
+    new = figures.main(["fig6_1", "study=v1_fig6_1", "--out", str(tmp_path / "f.png")])
+    assert json.loads(json.dumps(new["groups"])) == old["groups"]
+    assert [g["n_seeds"] for g in new["groups"]] == [60] * 6

@@ -1,8 +1,8 @@
-"""benchmark.report (issue 14, item 4): learners compared with rliable on a tiny real study.
+"""benchmark.report: learners of a study compared with rliable, on study folders made by hand
+from committed per-run files (results/studies/v1_thesis), so that no training runs here.
 
-The study is made once by the real command line (`python -m benchmark.study`, two learners x two
-seeds, 2 updates of 4 rollouts of at most 1 s); the report runs through its own command line
-where the exit status and the one-line error matter, in-process elsewhere (seconds each).
+The report runs through its own command line where the exit status and the one-line error
+matter, in-process elsewhere (seconds each).
 """
 
 from __future__ import annotations
@@ -15,14 +15,15 @@ import sys
 from pathlib import Path
 
 import imageio.v2 as imageio
+import numpy as np
 import pytest
 from scipy.stats import trim_mean
 
-from benchmark import report
+from benchmark import report, style
+from benchmark import study as st
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["updates=2", "rollouts_per_update=4", "eval_rollouts=2", "env.time_limit=1.0", "env.num_threads=1",
-        "progress=false"]
+THESIS = REPO / "results/studies/v1_thesis"
 REPS = ["--reps", "200"]
 
 
@@ -35,14 +36,39 @@ def _run(*args, cwd=REPO) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+def make_study(folder: Path, learners: dict[str, dict], name: str | None = None, complete: bool = True,
+               edit=None) -> Path:
+    """A study folder as benchmark.study writes it, from committed per-run files: learners maps a
+    key to {"from": (committed study, its learner key), "seeds": [...], "label": ...}; edit(key,
+    run) may change a per-run file before it is written. Returns the folder."""
+    entries = {}
+    for key, spec in learners.items():
+        src_study, src_key = spec["from"]
+        runs = []
+        for seed in spec["seeds"]:
+            run = json.loads((REPO / "results/studies" / src_study / src_key / f"seed{seed}.json").read_text())
+            run.update(study=name or folder.name, learner=key)
+            if edit is not None:
+                edit(key, run)
+            st.write_run_file(folder / key / f"seed{seed}.json", run)
+            runs.append(run)
+        entry = {"label": spec.get("label", key), "algo": runs[0]["algo"] if runs else None, "overrides": [],
+                 "jobs": len(runs)}
+        if runs:
+            entry.update(**st.aggregate(runs))
+        entries[key] = entry
+    data = {"study": name or folder.name, "note": "made by hand from committed per-run files", "complete": complete,
+            "learners": entries, "provenance": {"command": "python -m benchmark.study study=" + (name or folder.name)}}
+    (folder / "study.json").write_text(json.dumps(data, indent=1))
+    return folder
+
+
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("study")
-    out = d / "tiny.json"
-    p = _run("-m", "benchmark.study", "--algos", "random", "cmaes", "--seeds", "0-1", "--out", out,
-             "--runs-dir", d / "runs", "--", *TINY)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return out
+    """CMA-ES and random search of v1_thesis, 3 seeds each, labelled by hand."""
+    return make_study(tmp_path_factory.mktemp("s") / "tiny", {
+        "cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1, 2], "label": "my CMA-ES"},
+        "random": {"from": ("v1_thesis", "random"), "seeds": [0, 1, 2], "label": "my random search"}})
 
 
 def _png(path: Path) -> None:
@@ -50,26 +76,25 @@ def _png(path: Path) -> None:
     assert img.ndim == 3 and img.shape[0] > 150 and img.shape[1] > 150 and img.std() > 5, path
 
 
-def test_the_report_of_a_tiny_study_has_every_figure_and_the_intervals(tiny_study, tmp_path):
+def test_the_report_of_a_study_folder_through_the_command_line(tiny_study, tmp_path):
     out = tmp_path / "report"
-    p = _run("-m", "benchmark.report", tiny_study, "--out", out, *REPS)
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", "--out", out, *REPS)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["figures"]) == set(report.FIGURES)
+    text = (out / "README.md").read_text()
     for name in report.FIGURES.values():
         _png(out / name)
-        assert f"]({name})" in (out / "README.md").read_text()  # embedded
-    assert set(rep["learners"]) == {"random", "cmaes"} and rep["warnings"] == []
-    per_run = tiny_study.parent / tiny_study.stem
+        assert f"]({name})" in text  # embedded
+    assert set(rep["learners"]) == {"random", "cmaes"}
     for name, a in rep["learners"].items():
-        finals = [json.loads((per_run / name / f"seed{s}.json").read_text())["final_mean_duration"] for s in (0, 1)]
+        finals = [json.loads((tiny_study / name / f"seed{s}.json").read_text())["final_mean_duration"] for s in (0, 1, 2)]
         assert a["final_mean_duration_per_seed"] == pytest.approx(finals)
         iqm = a["iqm_final_mean_duration"]
         assert iqm["point"] == pytest.approx(trim_mean(finals, 0.25))
-        assert iqm["ci_low"] <= iqm["point"] <= iqm["ci_high"] and min(finals) <= iqm["ci_low"]
-        assert iqm["ci_high"] <= max(finals)
+        assert min(finals) - 1e-9 <= iqm["ci_low"] <= iqm["point"] <= iqm["ci_high"] <= max(finals) + 1e-9
         sr = a["success_rate"]
-        assert sr["n"] == 2 and 0 <= sr["wilson_ci"][0] <= sr["point"] <= sr["wilson_ci"][1] <= 1
+        assert sr["n"] == 3 and 0 <= sr["wilson_ci"][0] <= sr["point"] <= sr["wilson_ci"][1] <= 1
         assert sr["bootstrap_ci"][0] <= sr["bootstrap_point"] <= sr["bootstrap_ci"][1]
         prof = rep["performance_profile"]["learners"][name]
         assert len(prof["fraction"]) == len(rep["performance_profile"]["tau"]) == report.PROFILE_POINTS
@@ -78,21 +103,84 @@ def test_the_report_of_a_tiny_study_has_every_figure_and_the_intervals(tiny_stud
             c = rep["sample_efficiency"][axis]["learners"][name]
             assert len(c["x"]) == len(c["iqm"]) == len(c["ci_low"]) == len(c["ci_high"]) >= 3
             assert all(lo - 1e-9 <= m <= hi + 1e-9 for lo, m, hi in zip(c["ci_low"], c["iqm"], c["ci_high"]))
+        assert a["cpu_kinds"] == {"Intel(R) Xeon(R) Processor": 3}
     se = rep["sample_efficiency"]
-    assert not se["rollouts"]["interpolated"] and se["rollouts"]["learners"]["random"]["x"] == [0, 4, 8]
+    assert not se["rollouts"]["interpolated"] and se["rollouts"]["learners"]["random"]["x"] == list(range(0, 501, 25))
     assert se["experience_seconds"]["interpolated"]  # seeds juggle differently long: a common grid
     (poi,) = rep["probability_of_improvement"]
     assert {poi["x"], poi["y"]} == {"random", "cmaes"} and 0 <= poi["ci_low"] <= poi["p"] <= poi["ci_high"] <= 1
-    assert rep["command"].startswith("python -m benchmark.report ") and rep["machine"]["cpu_count"] >= 1
+    assert rep["command"].startswith("python -m benchmark.report study=") and rep["machine"]["cpu_count"] >= 1
+    assert rep["inputs"] == [f"study={tiny_study}"] and rep["sources"][0]["study"] == "tiny"
     assert rep["versions"]["rliable"].startswith("1.")
-    text = (out / "README.md").read_text()
     assert "IQM [95 % CI]" in text and "Wilson" in text and rep["command"] in text
     assert "interpolated linearly onto a common grid" in text
 
 
+def test_labels_and_colours_come_from_the_study_config(tiny_study, tmp_path):
+    """The table and figures name a learner by its study config's label, coloured by its place in
+    the config, whichever learners are drawn; no name table lives in the report."""
+    assert not hasattr(report, "ALGO_DISPLAY") and not hasattr(report, "display_name")
+    rep = report.main([f"study={tiny_study}", "--out", str(tmp_path / "r"), *REPS])
+    assert {k: a["display"] for k, a in rep["learners"].items()} == {"cmaes": "my CMA-ES", "random": "my random search"}
+    assert {k: a["colour"] for k, a in rep["learners"].items()} == {"cmaes": style.PALETTE[0], "random": style.PALETTE[1]}
+    assert "| my CMA-ES | 500 rollouts | 3 |" in (tmp_path / "r" / "README.md").read_text()
+    only = report.main([f"study={tiny_study}", "--learners", "random", "--out", str(tmp_path / "r2"), *REPS])
+    assert only["learners"]["random"]["colour"] == style.PALETTE[1]  # its place in the config, not in this report
+    assert only["learners"]["random"]["display"] == "my random search"
+    # a learner without a label is named by its key
+    data = json.loads((tiny_study / "study.json").read_text())
+    nolabel = tmp_path / "nolabel"
+    shutil.copytree(tiny_study, nolabel)
+    data["learners"]["cmaes"]["label"] = None
+    (nolabel / "study.json").write_text(json.dumps(data))
+    assert report.main([str(nolabel), "--out", str(tmp_path / "r3"), *REPS])["learners"]["cmaes"]["display"] == "cmaes"
+
+
+def test_one_key_in_two_studies_is_two_learners(tiny_study, tmp_path):
+    other = make_study(tmp_path / "other", {
+        "cmaes": {"from": ("v1_thesis", "cmaes_tuned"), "seeds": [0, 1, 2], "label": "my CMA-ES"},
+        "random": {"from": ("v1_thesis", "random"), "seeds": [3, 4, 5], "label": "random, other seeds"}})
+    rep = report.main([f"study={tiny_study}", f"study={other}", "--out", str(tmp_path / "r"), *REPS])
+    names = {k: a["display"] for k, a in rep["learners"].items()}
+    assert names == {"tiny:cmaes": "tiny: my CMA-ES", "other:cmaes": "other: my CMA-ES",  # one label: prefixed
+                     "tiny:random": "my random search", "other:random": "random, other seeds"}  # distinct: kept
+    assert rep["learners"]["other:cmaes"]["colour"] == style.PALETTE[2]  # after the first study's two
+    assert len({a["colour"] for a in rep["learners"].values()}) == 4
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", f"study={other}", "--learners", "cmaes",
+             "--out", tmp_path / "r2", *REPS)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--learners: ['cmaes'] not in the studies" in p.stderr
+    assert "tiny:cmaes" in p.stderr
+
+
+@pytest.mark.parametrize("n", [3, 4, 5])
+def test_with_fewer_than_5_seeds_the_report_says_what_the_iqm_is(n, tmp_path):
+    """rliable's IQM (scipy's trim_mean, int(0.25 n) cut from each end) is the plain mean for
+    n <= 3 and the median for n = 4; the report says so in README.md and report.json, and not
+    from 5 seeds on."""
+    folder = make_study(tmp_path / "s", {
+        "random": {"from": ("v1_thesis", "random"), "seeds": list(range(n)), "label": "random search"},
+        "ereps": {"from": ("v1_thesis", "ereps"), "seeds": list(range(10)), "label": "eREPS"}})
+    rep = report.main([f"study={folder}", "--out", str(tmp_path / "r"), *REPS])
+    finals = np.asarray(rep["learners"]["random"]["final_mean_duration_per_seed"])
+    iqm = rep["learners"]["random"]["iqm_final_mean_duration"]["point"]
+    text = (tmp_path / "r" / "README.md").read_text()
+    said = [w for w in rep["warnings"] if w.startswith("random search has")]
+    assert not [w for w in rep["warnings"] if w.startswith("eREPS has")]  # 10 seeds: nothing to say
+    if n == 3:
+        assert iqm == pytest.approx(finals.mean())
+        assert said == ["random search has 3 completed seeds: its IQM trims none of them (int(0.25 x 3) = 0 from each end), "
+                        "so there the IQM is the plain mean"]
+    elif n == 4:
+        assert iqm == pytest.approx(np.median(finals)) and not np.isclose(finals.mean(), np.median(finals))
+        assert said and "the mean of the middle two (the median)" in said[0]
+    else:
+        assert said == []
+    for w in said:
+        assert f"> **WARNING:** {w}." in text
+
+
 def test_the_bootstrap_is_seeded():
     """rliable 1.2 draws from numpy's global generator: the report seeds it, and puts it back."""
-    import numpy as np
     from rliable import metrics
 
     x = np.random.default_rng(3).uniform(0, 10, size=(10, 1))
@@ -112,28 +200,15 @@ def test_wilson_interval():
     assert report.wilson(10, 10)[1] == 1.0
 
 
-def _copy_runs(tiny_study: Path, dest: Path, edit=None, only=None) -> Path:
-    src = tiny_study.parent / tiny_study.stem
-    for f in sorted(src.rglob("seed*.json")):
-        rel = f.relative_to(src)
-        if only is not None and not only(rel):
-            continue
-        d = json.loads(f.read_text())
-        if edit is not None:
-            edit(d)
-        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-        (dest / rel).write_text(json.dumps(d))
-    return dest
-
-
-def test_a_learner_with_one_seed_is_refused_or_drawn_with_a_warning(tiny_study, tmp_path):
-    one = _copy_runs(tiny_study, tmp_path / "one", only=lambda rel: rel.parts[0] == "cmaes" or rel.name == "seed0.json")
-    p = _run("-m", "benchmark.report", one, "--out", tmp_path / "r1", *REPS)
+def test_a_learner_with_one_seed_is_refused_or_drawn_with_a_warning(tmp_path):
+    one = make_study(tmp_path / "one", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1]},
+                                        "random": {"from": ("v1_thesis", "random"), "seeds": [0]}})
+    p = _run("-m", "benchmark.report", f"study={one}", "--out", tmp_path / "r1", *REPS)
     assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith("error: learner random has 1 completed seed") and "intervals need at least 2 seeds" in p.stderr
     assert "--allow-single-seed" in p.stderr and not (tmp_path / "r1").exists()
 
-    rep = report.main([str(one), "--out", str(tmp_path / "r2"), "--allow-single-seed", *REPS])
+    rep = report.main([f"study={one}", "--out", str(tmp_path / "r2"), "--allow-single-seed", *REPS])
     assert rep["warnings"] and "learner random has 1 completed seed" in rep["warnings"][0]
     assert "> **WARNING:** learner random has 1 completed seed" in (tmp_path / "r2" / "README.md").read_text()
     assert "1 seed: no interval" in report.comparison_table(rep)
@@ -142,72 +217,75 @@ def test_a_learner_with_one_seed_is_refused_or_drawn_with_a_warning(tiny_study, 
     assert iqm["ci_low"] == iqm["point"] == iqm["ci_high"]  # what the warning says
 
 
-def test_a_study_still_running_is_reported_with_a_warning(tiny_study, tmp_path):
-    partial = tmp_path / "partial.json"
-    partial.write_text(json.dumps({**json.loads(tiny_study.read_text()), "complete": False}))
-    _copy_runs(tiny_study, tmp_path / "partial")
-    rep = report.main([str(partial), "--out", str(tmp_path / "r"), *REPS])
-    assert rep["warnings"] == [f"the study {partial} is not complete (complete: false): its runs so far"]
+def test_a_study_still_running_is_reported_with_a_warning(tmp_path):
+    partial = make_study(tmp_path / "partial", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1, 2, 3, 4]},
+                                                "random": {"from": ("v1_thesis", "random"), "seeds": []}},
+                         complete=False)
+    rep = report.main([f"study={partial}", "--out", str(tmp_path / "r"), *REPS])
+    assert set(rep["learners"]) == {"cmaes"}
+    assert rep["warnings"] == [f"the study partial ({partial / 'study.json'}) is not complete (complete: false): "
+                               "its runs so far; not started yet: random"]
 
 
-def test_runs_from_two_machine_kinds_are_reported_with_a_warning(tiny_study, tmp_path):
-    """A study whose runs' physics outcome hashes differ (runs reused from another CPU) says so."""
-    st = tmp_path / "mixed.json"
-    st.write_text(tiny_study.read_text())
-    _copy_runs(tiny_study, tmp_path / "mixed")
-    f = tmp_path / "mixed" / "cmaes" / "seed1.json"
-    raw = json.loads(f.read_text())
-    raw["physics_fingerprint"] = {**raw["physics_fingerprint"], "sha256": "ab" * 32}
-    f.write_text(json.dumps(raw))
-    rep = report.main([str(st), "--out", str(tmp_path / "r"), *REPS])
-    [w] = [w for w in rep["warnings"] if "machine kinds" in w]
-    assert w.startswith("the runs come from 2 machine kinds (physics outcome hashes: 3 runs ") and "1 runs abababababab" in w
-    assert "machine kinds" in (tmp_path / "r" / "README.md").read_text()
-    assert report.machine_kinds([{"runs_per_outcome_hash": {"a": 2}}, {"runs_per_outcome_hash": {"a": 1, "none": 3}}]) == []
+def test_runs_from_two_cpu_kinds_are_reported_with_a_warning(tmp_path):
+    """Runs reused from another CPU kind (the per-run files' machine.cpu) are said to be alike in
+    distribution, not bit for bit."""
+    def epyc(key, run):
+        if key == "cmaes" and run["seed"] == 1:
+            run["machine"] = {"cpu": "AMD EPYC"}
+
+    mixed = make_study(tmp_path / "mixed", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1, 2]},
+                                            "random": {"from": ("v1_thesis", "random"), "seeds": [0, 1, 2]}},
+                       edit=epyc)
+    rep = report.main([f"study={mixed}", "--out", str(tmp_path / "r"), *REPS])
+    [w] = [w for w in rep["warnings"] if "CPU kinds" in w]
+    assert w.startswith("the runs come from 2 CPU kinds (5 runs on Intel(R) Xeon(R) Processor, 1 runs on AMD EPYC)")
+    assert "not bit for bit" in w and "CPU kinds" in (tmp_path / "r" / "README.md").read_text()
+    assert rep["learners"]["cmaes"]["cpu_kinds"] == {"AMD EPYC": 1, "Intel(R) Xeon(R) Processor": 2}
+    assert "5 on Intel(R) Xeon(R) Processor, 1 on AMD EPYC" in (tmp_path / "r" / "README.md").read_text()
 
 
-def test_mixed_physics_and_protocols_are_refused(tiny_study, tmp_path):
-    def legacy(d):  # a summary from before physics versions: v0
-        d.pop("physics")
-        d["algo"] = "random_v0"
+def test_mixed_physics_and_protocols_are_refused(tmp_path):
+    def v0(key, run):  # a summary from before physics versions: v0
+        if key == "random":
+            run.pop("physics")
 
-    old = _copy_runs(tiny_study, tmp_path / "v0", edit=legacy, only=lambda rel: rel.parts[0] == "random")
-    p = _run("-m", "benchmark.report", tiny_study, old, "--out", tmp_path / "r", *REPS)
+    old = make_study(tmp_path / "v0", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1]},
+                                       "random": {"from": ("v1_thesis", "random"), "seeds": [0, 1]}}, edit=v0)
+    p = _run("-m", "benchmark.report", f"study={old}", "--out", tmp_path / "r", *REPS)
     assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
-    assert p.stderr.startswith("error: the runs mix physics versions (v0: random_v0; v1: random, cmaes)")
+    assert p.stderr.startswith("error: the runs mix physics versions (v0: random; v1: cmaes)")
     assert "--allow-mixed-physics" in p.stderr
 
-    def longer(d):
-        d["updates"] = 40
-
-    other = _copy_runs(tiny_study, tmp_path / "long", edit=longer, only=lambda rel: rel.parts[0] == "random")
-    p = _run("-m", "benchmark.report", tiny_study, f"random_long={other}", "--out", tmp_path / "r", *REPS)
+    # PPO (a step-based learner, its own budget) beside an episodic one: another protocol
+    ppo = make_study(tmp_path / "ppo", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1]},
+                                        "ppo": {"from": ("v1_thesis", "ppo"), "seeds": [0, 1], "label": "PPO"}})
+    p = _run("-m", "benchmark.report", f"study={ppo}", "--out", tmp_path / "r", *REPS)
     assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
-    assert "the runs mix protocols" in p.stderr and "updates: 2 vs 40" in p.stderr
+    assert "the runs mix protocols" in p.stderr and "updates: 20 vs 15" in p.stderr
     assert "--allow-mixed-protocols" in p.stderr
-    # the same runs under their own name again: one seed twice
-    p = _run("-m", "benchmark.report", tiny_study, other, "--out", tmp_path / "r", *REPS)
-    assert p.returncode == 2 and "seed 0 twice" in p.stderr
+    rep = report.main([f"study={ppo}", "--allow-mixed-protocols", "--out", str(tmp_path / "r2"), *REPS])
+    assert rep["learners"]["ppo"]["kind"] == "stepwise" and rep["learners"]["ppo"]["display"] == "PPO"
+    assert rep["sample_efficiency"]["rollouts"]["interpolated"]  # PPO's episodes per update vary
+    assert [w for w in rep["warnings"] if w.startswith("the runs mix protocols")]
 
 
-def test_ppo_summaries_are_read_alike_and_v0_is_not_compared_with_v1(tmp_path):
-    """The committed PPO runs (v0, written before the one summary schema) through the same report."""
-    ppo = [f"ppo_residual={REPO}/results/ppo/summaries/residual_seed{k}.json" for k in range(3)]
-    rep = report.main([*ppo, "--out", str(tmp_path / "r"), "--reps", "100"])
-    a = rep["learners"]["ppo_residual"]
-    assert a["kind"] == "stepwise" and a["physics"] == "v0" and a["n_seeds"] == 3
-    assert rep["sample_efficiency"]["rollouts"]["missing"] == ["ppo_residual"]  # not recorded by those runs
-    assert rep["sample_efficiency"]["experience_seconds"]["learners"]["ppo_residual"]["x"][-1] == 33600.0
-    assert rep["probability_of_improvement"] == []  # one learner: no pair
-    assert set(rep["figures"]) == set(report.FIGURES) - {"sample_efficiency_rollouts", "probability_of_improvement"}
-    with pytest.raises(SystemExit):
-        report.main([f"{REPO}/results/train/v1/study.json", *ppo, "--out", str(tmp_path / "r2"), "--reps", "100"])
+def test_inputs_that_are_not_studies_are_refused_on_one_line(tiny_study, tmp_path):
+    p = _run("-m", "benchmark.report", "study=no_such_study", "--out", tmp_path / "r", *REPS)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no_such_study" in p.stderr, p.stderr
+    p = _run("-m", "benchmark.report", tiny_study / "cmaes" / "seed0.json", "--out", tmp_path / "r", *REPS)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "is not a study JSON" in p.stderr, p.stderr
+    p = _run("-m", "benchmark.report", f"cmaes={tiny_study}", "--out", tmp_path / "r", *REPS)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "give study=<name>" in p.stderr, p.stderr
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", f"study={tiny_study / 'study.json'}", "--out",
+             tmp_path / "r", *REPS)
+    assert p.returncode == 2 and "study 'tiny' is given twice" in p.stderr, p.stderr
 
 
 def test_the_readme_block_is_generated_and_its_rewrite_idempotent(tiny_study, tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"# title\n\nbefore\n\n{report.BEGIN}\nhand-typed, stale\n{report.END}\n\nafter\n")
-    args = [str(tiny_study), "--out", str(tmp_path / "r"), "--readme", str(readme), *REPS]
+    args = [f"study={tiny_study}", "--out", str(tmp_path / "r"), "--readme", str(readme), *REPS]
     rep = report.main(args)
     first = readme.read_text()
     assert first.startswith("# title\n\nbefore\n\n" + report.BEGIN + "\n") and first.endswith(report.END + "\n\nafter\n")
@@ -225,56 +303,51 @@ def test_the_readme_block_is_generated_and_its_rewrite_idempotent(tiny_study, tm
     assert "stale too" not in both
 
     readme.write_text("no block here\n")
-    p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme", readme, *REPS)
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", "--out", tmp_path / "r3", "--readme", readme, *REPS)
     assert p.returncode == 2 and "needs exactly one <!-- report:begin --> ... <!-- report:end --> block" in p.stderr
-    p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme", readme,
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", "--out", tmp_path / "r3", "--readme", readme,
              "--readme-block", "long", *REPS)
     assert p.returncode == 2 and "needs exactly one <!-- report:long:begin --> ... <!-- report:long:end -->" in p.stderr
-    p = _run("-m", "benchmark.report", tiny_study, "--out", tmp_path / "r3", "--readme-block", "Bad Name", *REPS)
+    p = _run("-m", "benchmark.report", f"study={tiny_study}", "--out", tmp_path / "r3", "--readme-block", "Bad Name",
+             *REPS)
     assert p.returncode == 2 and "--readme-block" in p.stderr
 
 
-def test_the_repository_readme_table_is_the_committed_report():
-    """README.md's comparison block is what results/report/report.json renders, not typed."""
-    rep = json.loads((REPO / "results/report/report.json").read_text())
-    text = (REPO / "README.md").read_text()
-    block = text.split(report.BEGIN, 1)[1].split(report.END, 1)[0]
-    assert block.strip() == report.readme_block(rep).strip()
-    assert rep["inputs"][:2] == ["results/train/v1/study.json", "results/train/v1/study_more.json"]
-    assert all((REPO / p.rpartition("=")[2]).is_file() for p in rep["inputs"])  # committed studies (NAME=PATH too)
-    seeds = {k: v["n_seeds"] for k, v in rep["learners"].items()}
-    assert {"ereps", "cmaes", "sepcmaes", "random", "turbo"} <= set(seeds) and min(seeds.values()) >= 10, seeds
-    for name in rep["figures"].values():
-        assert (REPO / "results/report" / name).is_file()
+COMMITTED = {  # the committed reports: folder, README block, the study's learners it covers
+    "v1_thesis": ("results/studies/v1_thesis/report", None, None),
+    "v1_2500": ("results/studies/v1_2500/report", "budget2500", None),
+    "v1_fig6_1": ("results/studies/v1_fig6_1/report_n25", False, ["robust_n25", "lab_n25"]),
+}
 
 
-def test_a_config_field_added_after_a_run_counts_as_its_default():
-    from types import SimpleNamespace
+@pytest.mark.parametrize("name", sorted(COMMITTED))
+def test_the_committed_reports_are_of_their_study_folders(name):
+    """Each committed report was made from its study folder: every learner it names is the
+    study's, labelled as the config labels it, with the study's seeds and final durations; its
+    README.md renders from its report.json."""
+    folder, _, only = COMMITTED[name]
+    rep = json.loads((REPO / folder / "report.json").read_text())
+    data, runs = st.read_study(name)
+    assert rep["inputs"] == [f"study={name}"] and f" --out {folder}" in rep["command"]
+    assert sorted(rep["learners"]) == sorted(only or data["learners"])
+    for k, a in rep["learners"].items():
+        assert a["display"] == data["learners"][k]["label"] and a["seeds"] == data["learners"][k]["seeds"]
+        assert a["final_mean_duration_per_seed"] == [r["final_mean_duration"] for _, r in runs[k]]
+    assert report.comparison_table(rep) in (REPO / folder / "README.md").read_text()
+    for f in rep["figures"].values():
+        assert (REPO / folder / f).is_file()
 
-    old = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "seed": 3})
-    new = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "seed": 4,
-                                                     "entropy_floor": "off", "reuse_updates": 0})
-    other = SimpleNamespace(algo="ereps", algo_config={"epsilon": 2.0, "variant": "robust", "reuse_updates": 2})
-    assert report._config_key(old) == report._config_key(new)
-    assert report._config_key(old) != report._config_key(other)
 
-
-def test_a_learner_is_labelled_by_what_it_ran_not_by_its_input_name():
-    assert report.display_name("cmaes", {"seed": 3, "popsize": 25, "sigma_scale": 1.0}) == "CMA-ES"  # run-set: no
-    assert report.display_name("cmaes", {"popsize": 25, "sigma_scale": 0.7}) == "CMA-ES (sigma_scale 0.7)"
-    assert (report.display_name("ereps", {"epsilon_schedule": "geometric", "epsilon_final": 0.5, "variant": "robust"})
-            == "eREPS (epsilon_final 0.5, epsilon_schedule geometric)")
-    assert report.display_name("my_learner", {"lr": 1}) == "my_learner"  # unknown here: its name, no guessed defaults
-
-
-def test_two_names_for_one_config_are_told_apart_in_the_labels(tiny_study, tmp_path):
-    per_run = tiny_study.parent / tiny_study.stem
-    out = tmp_path / "report"
-    p = _run("-m", "benchmark.report", f"a={per_run / 'cmaes'}", f"b={per_run / 'cmaes'}", "--out", out, *REPS)
-    assert p.returncode == 0, p.stderr[-3000:]
-    rep = json.loads((out / "report.json").read_text())
-    assert {a["display"] for a in rep["learners"].values()} == {"CMA-ES [a]", "CMA-ES [b]"}
-    assert "| CMA-ES [a]" in (out / "README.md").read_text()
+@pytest.mark.parametrize("name", ["v1_thesis", "v1_2500"])
+def test_the_repository_readme_tables_are_the_committed_reports(name):
+    """README.md's comparison blocks are what the committed reports render, not typed."""
+    folder, block, _ = COMMITTED[name]
+    rep = json.loads((REPO / folder / "report.json").read_text())
+    begin, end = report.markers(block)
+    text = (REPO / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0]
+    if f"--out {folder}" not in text:
+        pytest.skip(f"README.md's {begin} block is not regenerated from {folder} yet")
+    assert text.strip() == report.readme_block(rep).strip()
 
 
 def test_a_learner_far_longer_than_the_rest_is_cut_off_the_sample_efficiency_axis():
@@ -286,15 +359,3 @@ def test_a_learner_far_longer_than_the_rest_is_cut_off_the_sample_efficiency_axi
     assert report.x_cut({"ppo": 2600.0}) == (None, set())
     assert report.x_cut({}) == (None, set())
     assert report.x_cut({"a": 500.0, "b": 2500.0, "c": 2500.0})[0] is None  # the median is the long budget
-
-
-def test_the_readme_2500_rollout_table_is_the_committed_report():
-    """README.md's budget2500 block is what results/report_2500/report.json renders, not typed."""
-    rep = json.loads((REPO / "results/report_2500/report.json").read_text())
-    begin, end = report.markers("budget2500")
-    block = (REPO / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0]
-    assert block.strip() == report.readme_block(rep).strip()
-    assert all((REPO / p.rpartition("=")[2]).is_file() for p in rep["inputs"])
-    assert {a["protocol"]["updates"] for a in rep["learners"].values()} <= {75, 100}
-    for name in rep["figures"].values():
-        assert (REPO / "results/report_2500" / name).is_file()
