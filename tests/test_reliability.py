@@ -1,7 +1,8 @@
-"""benchmark.reliability (issue 14): the final mean policies' share of fresh rollouts at the limit.
+"""benchmark.reliability: the final mean policies' share of fresh rollouts at the limit.
 
-A tiny real study is made once by the real command line; the command runs through its own command
-line (exit status, one-line errors) on it.
+A study folder is made by hand from committed per-run files (results/studies/v1_thesis; their time
+limit cut to 2 s here, so that the fresh rollouts take seconds); the command runs through its own
+command line (exit status, one-line errors) on it.
 """
 
 from __future__ import annotations
@@ -16,12 +17,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_report import make_study
 
 from benchmark import seeds
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["updates=2", "rollouts_per_update=4", "eval_rollouts=2", "env.time_limit=1.0", "env.num_threads=1",
-        "progress=false"]
 
 
 def _run(*args) -> subprocess.CompletedProcess:
@@ -30,14 +30,15 @@ def _run(*args) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+def _short(key, run):
+    run["time_limit"] = 2.0
+
+
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("study")
-    out = d / "tiny.json"
-    p = _run("-m", "benchmark.study", "--algos", "cmaes", "--seeds", "0-1", "--out", out, "--runs-dir", d / "runs",
-             "--", *TINY)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return out
+    return make_study(tmp_path_factory.mktemp("s") / "tiny", {
+        "cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0, 1]},
+        "ppo": {"from": ("v1_thesis", "ppo"), "seeds": [0]}}, edit=_short)
 
 
 @settings(max_examples=200, deadline=None)
@@ -55,10 +56,13 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     from envs.episodic import JugglingEpisodicEnv
 
     out = tmp_path / "rel.json"
-    p = _run("-m", "benchmark.reliability", tiny_study, "--rollouts", "4", "--num-threads", "1", "--out", out)
+    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--rollouts", "4", "--num-threads", "1",
+             "--out", out)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads(out.read_text())
     assert rep["complete"] and [r["seed"] for r in rep["policies"]] == [0, 1]
+    assert rep["skipped"] == [{"learner": "ppo", "seed": 0, "why": "stepwise run: no parameter vector"}]
+    assert rep["policies"][0]["run_file"] == str(tiny_study / "cmaes" / "seed0.json")
     row = rep["policies"][1]
     summary = json.loads(Path(row["run_file"]).read_text())
     env = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=summary["time_limit"], num_threads=1,
@@ -77,23 +81,49 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     # resumable: a row already in --out (same run file, rollouts, seeds) is kept, not rerun
     rep["policies"][0]["at_limit"] = 999
     out.write_text(json.dumps(rep))
-    p = _run("-m", "benchmark.reliability", tiny_study, "--rollouts", "4", "--out", out)
+    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--learners", "cmaes", "--rollouts", "4",
+             "--out", out)
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(out.read_text())["policies"][0]["at_limit"] == 999
 
 
 def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tmp_path):
-    p = _run("-m", "benchmark.reliability", tiny_study, "--rollouts", "0", "--out", tmp_path / "a.json")
+    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--rollouts", "0", "--out", tmp_path / "a.json")
     assert p.returncode != 0 and "--rollouts must lie in [1, 100000], got 0" in p.stderr
-    p = _run("-m", "benchmark.reliability", tiny_study, "--out", tmp_path / "a.txt")
+    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--out", tmp_path / "a.txt")
     assert p.returncode != 0 and "--out" in p.stderr and ".json" in p.stderr
-    run = json.loads(next((tiny_study.parent / tiny_study.stem).glob("cmaes/seed0.json")).read_text())
-    run["study_overrides"] = ["env.model.ball.mass=0.06"]
-    (tmp_path / "changed" / "cmaes").mkdir(parents=True)
-    (tmp_path / "changed" / "cmaes" / "seed0.json").write_text(json.dumps(run))
-    p = _run("-m", "benchmark.reliability", tmp_path / "changed", "--out", tmp_path / "b.json")
+    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--learners", "sepcmaes", "--out", tmp_path / "a.json")
+    assert p.returncode == 2 and "--learners: ['sepcmaes'] not in the studies" in p.stderr
+
+    def heavier(key, run):
+        run["job_overrides"] = [*run["job_overrides"], "env.model.ball.mass=0.06"]
+
+    changed = make_study(tmp_path / "changed", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0]}}, edit=heavier)
+    p = _run("-m", "benchmark.reliability", f"study={changed}", "--out", tmp_path / "b.json")
     assert p.returncode != 0 and "env.model.ball.mass=0.06" in p.stderr and "change the model" in p.stderr
     assert not (tmp_path / "b.json").exists()
+
+
+def test_the_committed_reliability_files_name_their_study_runs():
+    """Each committed reliability JSON's command names its study and learners, and every row's
+    per-run file is that study's, holding the protocol outcome the row recorded."""
+    import shlex
+
+    from benchmark import study as st_
+
+    for f in sorted((REPO / "results/train/v1/reliability").glob("*.json")):
+        rel = json.loads(f.read_text())
+        if not rel.get("command", "").startswith("python -m benchmark.reliability"):
+            continue
+        args = shlex.split(rel["command"])[3:]
+        name = args[0].removeprefix("study=")
+        keys = args[args.index("--learners") + 1:args.index("--rollouts")]
+        _, runs = st_.read_study(REPO / "results/studies" / name)
+        files = {str(p.relative_to(REPO)): r for k in keys for p, r in runs[k]}
+        assert [row["run_file"] for row in rel["policies"]] == list(files), f
+        for row in rel["policies"]:
+            run = files[row["run_file"]]
+            assert row["protocol_final_success"] == run["final_success"] and row["seed"] == run["seed"], f
 
 
 def test_setup_draws_are_the_set_up_noise_and_one_std_off_keeps_the_others():
