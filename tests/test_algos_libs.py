@@ -227,3 +227,14 @@ def test_command_line_run_killed_and_resumed_equals_an_uninterrupted_run(name, c
     assert lines(cut / "rollouts.jsonl") == lines(full / "rollouts.jsonl")
     assert (cut / "summary.json").read_bytes() == (full / "summary.json").read_bytes()
     assert resumed == summary
+
+
+def test_making_and_using_the_new_learners_imports_no_simulator():
+    # algos sees vectors and returns only; EvoTorch (imported when a PGPE learner is made) brings
+    # gymnasium and ray, not MuJoCo. algos.ppo is step-based and imports TorchRL, so it is stubbed
+    code = ("import sys, types; sys.modules['algos.ppo'] = types.ModuleType('algos.ppo'); import algos, torch; "
+            "algos.make('pgpe', torch.zeros(3), 0.1, popsize=4).ask(); algos.make('lracmaes', torch.zeros(3), 0.1).ask(); "
+            "algos.make('creps', torch.zeros(3), 0.1).ask_contexts(torch.zeros(25, 2)); "
+            "bad = [m for m in ('mujoco', 'envs', 'benchmark', 'dm_control', 'torchrl') if m in sys.modules]; "
+            "assert not bad, bad; assert 'evotorch' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=300)
