@@ -23,11 +23,15 @@ bounds:                           # state the request thread keeps (PROTOCOL.md 
   final_reply_max: 1000           # retry cache of aborted / rejected / failed outcomes: entries (oldest dropped)
   final_reply_ttl: 300.0          # s each of them is answered from the cache
   refused_keys_max: 256           # refused CURVE keys remembered (each logged once while remembered)
+  validate_queue_max: 16          # validates queued or running, all clients (more: busy); executes have their own checker
+  validate_per_client: 4          # of them from one client (its CURVE key, or its connection without CURVE)
+  operator_reasons_max: 16        # operator reasons (mark_corrupted) on one rollout
 home_q: null                      # go_home target (rad); null: the policy's start pose
 curve:
   server_secret_file: null        # this server's .key_secret (python -m envs.hardware.keys DIR server)
   clients_dir: null               # directory of admitted client public keys (*.key): the allow-list
   required: false                 # true: CURVE even on loopback
+  operators_dir: null             # public keys (*.key) that may mark any rollout corrupted; admitted like clients_dir's
 safety:                           # envs.hardware.safety.SafetyConfig (how the defaults were chosen: its docstring)
   joint_margin: 0.05              # rad inside every joint limit
   velocity_limit: [10.0, 10.0, 10.0, 10.0]          # rad/s

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from test_hardware_common import (PY, ROOT, address, expert, free_port, in_thread, make_server, python_env,
                                   raw_call)
 
-from envs.hardware.keys import create, is_loopback, parse_endpoint
+from envs.hardware.keys import create, is_loopback
 from envs.hardware.safety import SafetyChecker
 from envs.hardware.server import CurveConfig, WamServer
 from envs.hardware.transport import Transport
@@ -108,6 +108,7 @@ def test_the_bound_endpoint_is_checked_again_after_binding():
     with pytest.raises(ValueError, match="not loopback, with CURVE off"):
         t.open()
     t.close()
+    from envs.hardware.keys import parse_endpoint
     with pytest.raises(ValueError):
         parse_endpoint("tcp://127.0.0.1:70000")
 
@@ -630,3 +631,239 @@ def server_03(tmp_path_factory):
     srv = make_server(tmp_path_factory.mktemp("fz"), time_limit=0.3)
     yield srv
     srv.stop()
+
+
+# ----------------------------------------------------------------------------- 4. fair and bounded
+def rss_kb(pid) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+class Beats:
+    """Heartbeat arrival times on a thread, for the largest gap over a window."""
+
+    def __init__(self, pub_port):
+        import threading
+
+        from envs.hardware.client import HeartbeatMonitor
+        self.hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub_port}")
+        self.times, self._stop = [], threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        from envs.hardware.client import ServerUnavailable
+        while not self._stop.is_set():
+            try:
+                self.times.append(self.hb.wait(0.2)["time"])  # when the server sent it (its wall clock)
+            except ServerUnavailable:
+                pass
+
+    def gap(self, t0, t1) -> float:
+        """The largest gap between heartbeats the server sent from wall time t0 to t1."""
+        inside = [t for t in self.times if t0 <= t <= t1]
+        return max(b - a for a, b in zip([t0, *inside], [*inside, t1]))
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2)
+        self.hb.close()
+
+
+def slow_body(n_lists=3) -> bytes:
+    """The most parse work that fits in one request: nested empty lists up to the size limit."""
+    import msgpack
+    from envs.hardware import protocol as P
+    body = msgpack.packb({"v": 1, "id": "slow", "call": "status", "args": {"a": [[[] for _ in range(1000)]
+                                                                               for _ in range(n_lists)]}})
+    assert len(body) <= P.MAX_MESSAGE_BYTES, len(body)
+    return body
+
+
+def test_slow_to_parse_and_huge_multipart_messages_during_a_rollout_leave_heartbeat_and_abort_on_time(tmp_path):
+    import msgpack
+    port, pub = free_port(), free_port()
+    # a watchdog and controller deadline with room for this shared test machine's scheduling;
+    # what the test measures (heartbeat gap, abort latency) is asserted at 0.6 and 0.5 s
+    proc = launch(tmp_path, port, pub, "watchdog.timeout=1.0", "backend.call_timeout=2.0")
+    addr = f"tcp://127.0.0.1:{port}"
+    beats = Beats(pub)
+    ctx = zmq.Context()
+    try:
+        rss0 = rss_kb(proc.pid)
+        million = msgpack.packb({"v": 1, "id": "m", "call": "status", "args": {"a": [[]] * 1_000_000}})
+        slow, x15, y512 = slow_body(), b"x" * (15 << 20), b"y" * (512 << 10)
+        socks = []
+        for _ in range(3):
+            s = ctx.socket(zmq.DEALER)
+            s.setsockopt(zmq.LINGER, 0)
+            s.connect(addr)
+            socks.append(s)
+        attacker, huge, many = socks
+        time.sleep(0.2)
+        t, out = start_execute(addr, "fair:1", tl=3.0)
+        t0, w0 = time.monotonic(), time.time()
+        attacker.send(million)  # the issue's 1 MiB of a million empty lists
+        for _ in range(60):  # and a flood of the slowest messages that are small enough to parse
+            attacker.send(slow)
+        huge.send_multipart([x15] * 8, copy=False)  # 8 x 15 MiB: dropped at the first frame
+        many.send_multipart([y512] * 12)  # 12 x 512 KiB: read, refused as a whole
+        time.sleep(max(0.0, 0.6 - (time.monotonic() - t0)))
+        a0 = time.monotonic()
+        rep = raw_call(addr, "abort", timeout=2)
+        abort_latency = time.monotonic() - a0
+        t.join(5)
+        w1 = time.time()
+        time.sleep(0.3)  # the heartbeats sent up to w1 have arrived
+        assert rep["status"] == "ok" and abort_latency < 0.5, abort_latency
+        assert out["value"]["status"] == "aborted" and out["value"]["result"]["by"] == "abort", out["value"]
+        assert beats.gap(w0, w1) < 0.6, beats.gap(w0, w1)
+        assert many.poll(5000)
+        err = P_unpack(many.recv_multipart()[-1])["error"]
+        assert err["field"] == "message" and "12 frames" in err["message"], err
+        assert attacker.poll(5000) and P_unpack(attacker.recv_multipart()[-1])["error"]["field"] == "message"
+        assert rss_kb(proc.pid) - rss0 < 40_000  # the 120 MB message was never read into memory
+    finally:
+        beats.close()
+        ctx.destroy(linger=0)
+        end(proc)
+
+
+def P_unpack(b):
+    from envs.hardware import protocol as P
+    return P.unpack_reply(b)
+
+
+def test_validates_are_bounded_per_client_and_never_delay_an_execute(tmp_path):
+    srv = make_server(tmp_path, time_limit=60.0, validate_per_client=4, validate_queue_max=6)
+    addr = address(srv)
+    ctx = zmq.Context()
+    try:
+        from envs.hardware import protocol as P
+        d = ctx.socket(zmq.DEALER)
+        d.setsockopt(zmq.LINGER, 0)
+        d.connect(addr)
+        for i in range(20):  # 60 s trajectories: seconds of checking each
+            d.send(P.pack({**P.request("validate", params=expert().tolist(), time_limit=60.0), "id": f"v{i}"}))
+        busy = []
+        while len(busy) < 16 and d.poll(5000):
+            rep = P.unpack_reply(d.recv())
+            assert rep["status"] == "busy", rep
+            busy.append(rep)
+        assert len(busy) == 16 and "this client's" in busy[0]["error"]["message"]
+        other = [in_thread(lambda: raw_call(addr, "validate", params=expert().tolist(), time_limit=60.0,
+                                            timeout=60)) for _ in range(3)]
+        time.sleep(0.3)  # two of them fill the queue of 6, the third is busy
+        t0 = time.monotonic()
+        srv.backend.set_measured(SafetyChecker().check_rollout(expert(), 0.5).q[0])
+        rep = raw_call(addr, "execute", rollout_id="v:exec", params=expert().tolist(), seed=1, time_limit=0.5,
+                       timeout=30)
+        assert rep["status"] == "ok" and time.monotonic() - t0 < 2.0, (time.monotonic() - t0, rep["status"])
+        for t, _ in other:
+            t.join(120)
+        statuses = sorted(o["value"]["status"] for _, o in other)
+        assert statuses == ["busy", "ok", "ok"], statuses
+    finally:
+        ctx.destroy(linger=0)
+        srv.stop()
+
+
+def test_no_reply_is_dropped_silently_and_cheap_requests_add_few_journal_lines(tmp_path):
+    from envs.hardware import protocol as P
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, twin=False)
+    addr = f"tcp://127.0.0.1:{port}"
+    ctx = zmq.Context()
+    try:
+        d = ctx.socket(zmq.DEALER)
+        d.setsockopt(zmq.LINGER, 0)
+        d.setsockopt(zmq.SNDHWM, 0)
+        d.connect(addr)
+        for i in range(2000):  # pipelined, read within the ZMTP heartbeat timeout: every reply arrives
+            d.send(P.pack({**P.request("status"), "id": f"s{i}"}))
+        time.sleep(0.5)
+        got = 0
+        while d.poll(2000):
+            d.recv()
+            got += 1
+        assert got == 2000, got
+        st = status(addr)
+        assert st["replies_dropped"] == 0 and st["replies_maybe_lost"] == 0
+        # read later than the ZMTP heartbeat timeout: the server closes the connection (a frozen
+        # client), ZeroMQ drops what it held; every reply not received is counted and logged
+        for i in range(2000):
+            d.send(P.pack({**P.request("status"), "id": f"r{i}"}))
+        time.sleep(2.5)
+        got = 0
+        while d.poll(2000):
+            d.recv()
+            got += 1
+        st = status(addr)
+        assert got + st["replies_maybe_lost"] + st["replies_dropped"] >= 2000, (got, st)
+        if got < 2000:
+            assert "maybe lost" in (tmp_path / "server.log").read_text()
+        for i in range(6000):  # beyond the backlog: dropped, but counted and logged
+            d.send(P.pack({**P.request("status"), "id": f"t{i}"}))
+        time.sleep(3.0)
+        d.close(linger=0)
+        st = wait_for(lambda: (lambda x: x if x["replies_dropped"] + x["replies_maybe_lost"] > st["replies_dropped"]
+                                                   + st["replies_maybe_lost"] else None)(status(addr)), 10,
+                      "undelivered replies to be counted")
+        text = (tmp_path / "server.log").read_text()
+        assert "reply dropped" in text or "maybe lost" in text
+        t0 = time.monotonic()
+        for _ in range(500):
+            raw_call(addr, "abort", timeout=2)  # nothing running: rate-limited journal lines
+        took = time.monotonic() - t0
+        n = sum(e["event"] == "abort_requested" for e in events(tmp_path / "store"))
+        assert n <= 10 + took + 2, (n, took)
+    finally:
+        ctx.destroy(linger=0)
+        end(proc)
+
+
+def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_a_rollout(tmp_path):
+    keys, clients, over = curve_setup(tmp_path, "alice", "bob")
+    create(keys / "op", "op")
+    (keys / "operators").mkdir(mode=0o700)
+    (keys / "operators" / "op.key").write_bytes((keys / "op" / "op.key").read_bytes())
+    port, pub = free_port(), free_port()
+    proc = launch(tmp_path, port, pub, *over, f"curve.operators_dir={keys / 'operators'}",
+                  "bounds.operator_reasons_max=3",
+                  twin=False, check=False)
+    addr = f"tcp://127.0.0.1:{port}"
+    alice, bob, op = (client_for(keys, addr, n, timeout=5) for n in ("alice", "bob", "op"))
+    ctx = zmq.Context()
+    try:
+        wait_for(lambda: _answers(alice), 90, "the server")
+        server_pub = zmq.auth.load_certificate(str(keys / "server" / "server.key"))[0]
+        socks = []
+        t0 = time.monotonic()
+        for _ in range(300):  # 300 random keys, each refused at the handshake
+            s = ctx.socket(zmq.REQ)
+            s.setsockopt(zmq.LINGER, 0)
+            s.curve_serverkey = server_pub
+            s.curve_publickey, s.curve_secretkey = zmq.curve_keypair()
+            s.connect(addr)
+            socks.append(s)
+        time.sleep(2.0)
+        took = time.monotonic() - t0
+        n = sum(e["event"] == "refused_client" for e in events(tmp_path / "store"))
+        assert 1 <= n <= 10 + took + 2, (n, took)
+        rep = alice.call("execute", rollout_id="own:1", params=expert().tolist(), seed=1, time_limit=0.5)
+        assert rep["status"] == "ok" and rep["result"]["client_key"]
+        from envs.hardware.client import ServerError
+        with pytest.raises(ServerError, match="another client"):
+            bob.call("mark_corrupted", rollout_id="own:1", reason="not mine")
+        for i in range(2):
+            assert alice.call("mark_corrupted", rollout_id="own:1", reason=f"mine {i}")["status"] == "ok"
+        assert op.call("mark_corrupted", rollout_id="own:1", reason="operator")["status"] == "ok"
+        with pytest.raises(ServerError, match="3 operator reasons"):
+            alice.call("mark_corrupted", rollout_id="own:1", reason="one too many")
+    finally:
+        for c in (alice, bob, op):
+            c.close()
+        ctx.destroy(linger=0)
+        end(proc)

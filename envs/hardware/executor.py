@@ -70,7 +70,9 @@ class Executor:
         self.wd = watchdog or WatchdogConfig()
         self.abort = threading.Event()
         self._jobs: queue.Queue = queue.Queue()
-        self._checks: queue.Queue = queue.Queue()
+        self._checks: queue.Queue = queue.Queue()  # execute checks: never behind a validate
+        self._validates: queue.Queue = queue.Queue()  # bounded by the service (per client and in all)
+        self.validate_checker = SafetyChecker(checker.cfg, checker.model_cfg, checker.policy_cfg)
         self._stopping = threading.Event()
         self._armed = False
         self._deadline = float("inf")
@@ -82,25 +84,28 @@ class Executor:
         self.set_state = lambda state, rid: None
 
     def start(self) -> None:
-        for name, fn in (("wam-checker", self._check_loop), ("wam-worker", self._work_loop),
+        for name, fn in (("wam-checker", lambda: self._check_loop(self._checks, self.checker)),
+                         ("wam-validator", lambda: self._check_loop(self._validates, self.validate_checker)),
+                         ("wam-worker", self._work_loop),
                          ("wam-watchdog", self._supervise)):
             t = threading.Thread(target=fn, name=name, daemon=True)
             t.start()
             self._threads.append(t)
 
     # ------------------------------------------------------------------ the checker thread
-    def check_async(self, params, time_limit: float, callback) -> None:
-        """callback(traj, None) or callback(None, Rejection | Exception), on the checker thread."""
-        self._checks.put((params, time_limit, callback))
+    def check_async(self, params, time_limit: float, callback, validate: bool = False) -> None:
+        """callback(traj, None) or callback(None, Rejection | Exception), on a checker thread:
+        executes and validates each have their own, so an execute never waits for a validate."""
+        (self._validates if validate else self._checks).put((params, time_limit, callback))
 
-    def _check_loop(self) -> None:
+    def _check_loop(self, jobs: queue.Queue, checker: SafetyChecker) -> None:
         while True:
-            item = self._checks.get()
+            item = jobs.get()
             if item is None:
                 return
             params, tl, callback = item
             try:
-                result = (self.checker.check_rollout(params, tl), None)
+                result = (checker.check_rollout(params, tl), None)
             except Rejection as r:
                 result = (None, r)
             except Exception as e:  # noqa: BLE001 - reported as an internal error
@@ -272,7 +277,8 @@ class Executor:
         result = {"rollout_id": rid, "digest": digest, "seed": seed, "time_limit": tl, "reward_threshold": thr,
                   "duration": duration, "metrics": metrics, "reasons": reasons, "logs": meas["logs"],
                   "mocap": meas["mocap"], "safety": traj.report, "moved_to_start": moved, "wall_time": t_wall,
-                  "server_id": self.server_id, "backend": self.backend.name, "replayed": False, "stored": True}
+                  "server_id": self.server_id, "backend": self.backend.name, "replayed": False, "stored": True,
+                  "client_key": getattr(job, "client", None)}
         # on disk before the reply; if rollouts/ cannot take it, kept in memory and in the fallback
         # directory, the reply says so (stored: false, storage), and the id is executed for good
         rec = store.save_result(rid, {"status": status, "result": result})
@@ -331,6 +337,7 @@ class Executor:
         self._safe_stop(reason)
         self._jobs.put(None)
         self._checks.put(None)
+        self._validates.put(None)
         for t in self._threads:
             t.join(timeout=join_timeout)
         try:

@@ -21,7 +21,11 @@ STATUSES = ("ok", "rejected", "aborted", "corrupted", "operator_abort", "busy", 
 CORRUPTION_REASONS = ("operator", "mocap_lost", "release_not_detected", "ball_count")
 # \A...\Z: `$` would also match before a trailing newline
 ROLLOUT_ID_RE = re.compile(r"\A[A-Za-z0-9._:\-]{1,128}\Z")
-MAX_MESSAGE_BYTES = 1 << 20  # a request is small: anything larger is answered with an error, unparsed
+# A valid request is under 3 KiB (64 parameters as floats, a 500-character reason of 4-byte
+# characters, the ids); parsing is linear in the bytes, and 4 KiB of the worst input (nested
+# empty lists) parses in about 4 ms, so no message can hold the request loop long. Larger
+# messages are answered with an error, unparsed.
+MAX_MESSAGE_BYTES = 4 << 10
 MAX_DEPTH = 6  # nesting of maps and lists in a request (a valid one needs 4: message, args, array map, shape)
 MAX_ARRAY_DIMS = 4
 ARRAY_DTYPES = ("<f8", "<i8", "|b1")
@@ -96,7 +100,7 @@ def _decode_array(obj):
         raise ProtocolError("array", f"array dtype must be one of {list(ARRAY_DTYPES)}")
     if type(shape) is not list or len(shape) > MAX_ARRAY_DIMS or type(data) is not bytes:
         raise ProtocolError("array", f"array shape must be a list of at most {MAX_ARRAY_DIMS} integers and data bytes")
-    if not all(type(s) is int and 0 <= s <= MAX_MESSAGE_BYTES for s in shape):
+    if not all(type(s) is int and 0 <= s <= MAX_MESSAGE_BYTES for s in shape):  # data is in the message
         raise ProtocolError("array", f"array shape must be integers in [0, {MAX_MESSAGE_BYTES}]")
     n = math.prod(shape)
     if n * np.dtype(dtype).itemsize != len(data):
@@ -135,7 +139,9 @@ def unpack(data: bytes) -> dict:
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError("message", f"{len(data)} bytes is more than the {MAX_MESSAGE_BYTES} allowed")
     try:
-        msg = msgpack.unpackb(bytes(data), object_hook=_object_hook, raw=False, strict_map_key=False)
+        msg = msgpack.unpackb(bytes(data), object_hook=_object_hook, raw=False, strict_map_key=False,
+                              max_str_len=MAX_MESSAGE_BYTES, max_bin_len=MAX_MESSAGE_BYTES,
+                              max_array_len=MAX_MESSAGE_BYTES, max_map_len=MAX_MESSAGE_BYTES, max_ext_len=0)
     except ProtocolError:
         raise
     except Exception as e:  # noqa: BLE001 - msgpack raises many types on garbage

@@ -61,7 +61,8 @@ class WamServer:
                  home_q=None, max_time_limit: float | None = None, reward_threshold: float | None = None,
                  tracking_cfg: TrackingConfig | None = None, heartbeat_interval: float = 0.25,
                  watchdog: WatchdogConfig | None = None, final_reply_max: int = 1000,
-                 final_reply_ttl: float = 300.0, refused_keys_max: int = 256, fallback_dir=None):
+                 final_reply_ttl: float = 300.0, refused_keys_max: int = 256, fallback_dir=None,
+                 validate_queue_max: int = 16, validate_per_client: int = 4, operator_reasons_max: int = 16):
         self.backend, self.checker = backend, checker
         self.task = _task(backend, max_time_limit, reward_threshold)
         self.server_id = uuid.uuid4().hex[:12]
@@ -72,7 +73,8 @@ class WamServer:
         self.executor = Executor(backend, checker, self.task, self.store, self.server_id, home, tracking_cfg,
                                  watchdog)
         self.service = RolloutService(self.store, self.executor, self.transport, backend, self.task,
-                                      self.server_id, final_reply_max, final_reply_ttl)
+                                      self.server_id, final_reply_max, final_reply_ttl, validate_queue_max,
+                                      validate_per_client, operator_reasons_max)
         self.executor.liveness = self._liveness
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -88,7 +90,7 @@ class WamServer:
     refused_keys = property(lambda self: self.transport.refused_keys)
 
     def _refused_event(self, key: str) -> None:
-        self.store.event("refused_client", None, client_key=key)
+        self.service.limited.event("refused_client", None, client_key=key[:100])
 
     def _liveness(self) -> list[str]:
         out = []
@@ -186,10 +188,11 @@ def build_server(cfg) -> WamServer:
     tracking = TrackingConfig(**(c.get("tracking_checks") or {}))
     wd = WatchdogConfig(**(c.get("watchdog") or {}))
     bounds = dict(c.get("bounds") or {})
-    kw = {k: bounds.pop(k) for k in ("final_reply_max", "final_reply_ttl", "refused_keys_max") if k in bounds}
+    allowed = ("final_reply_max", "final_reply_ttl", "refused_keys_max", "validate_queue_max", "validate_per_client",
+               "operator_reasons_max")
+    kw = {k: bounds.pop(k) for k in allowed if k in bounds}
     if bounds:
-        raise ValueError(f"unknown bounds fields {sorted(bounds)}; allowed: final_reply_max, final_reply_ttl, "
-                         "refused_keys_max")
+        raise ValueError(f"unknown bounds fields {sorted(bounds)}; allowed: {', '.join(allowed)}")
     noise = b.pop("noise", "none")
     time_limit = float(b.pop("time_limit", 10.0))
     # the one task config: the backend stops and scores at this threshold, the server too

@@ -9,6 +9,12 @@ Bounds (PROTOCOL.md section 4):
     final replies   aborted / rejected-at-start / failed outcomes kept for retries: at most
                     `final_reply_max` entries (the oldest dropped) and `final_reply_ttl` s each
     status          from the store's counters, kept by each event (never a re-read of the file)
+    validates       at most `validate_queue_max` queued or running, `validate_per_client` of one
+                    client (its CURVE key, or its connection): more are answered busy
+    journal lines   that any client can cause cheaply (refused keys, idle aborts, replays):
+                    rate-limited per kind (EventLimiter)
+    operator marks  at most `operator_reasons_max` reasons per rollout; with CURVE only from the
+                    client that ran it or an operator key
 """
 
 from __future__ import annotations
@@ -76,6 +82,8 @@ class Job:
     peers: set = field(default_factory=set)  # open connections of its waiters (transport fds)
     tracked: bool = False  # some waiter's connection is known: the link is watched
     link_lost_since: float | None = None
+    client: str | None = None  # the CURVE key of the client that sent it (None without CURVE)
+    abort_logged: bool = False
 
     def join(self, envelope, req_id, peer) -> None:
         self.waiters.append((envelope, req_id))
@@ -89,12 +97,48 @@ def _error(req_id, code, message, field=None) -> dict:
     return P.reply(req_id, "error", error={"code": code, "field": field, "message": message})
 
 
+class EventLimiter:
+    """Journal lines that any client can cause cheaply (refused keys, aborts with nothing
+    running, replays) pass a token bucket per kind: `burst` lines at once, then `rate` a
+    second; the line that passes after a pause carries how many were left out (`suppressed`)."""
+
+    def __init__(self, store, burst: int = 10, rate: float = 1.0, clock=time.monotonic):
+        self.store, self.burst, self.rate, self.clock = store, burst, rate, clock
+        self._b: dict[str, list] = {}  # kind: [tokens, last, suppressed]
+        self._lock = threading.Lock()
+
+    def event(self, kind: str, rid, **info) -> bool:
+        with self._lock:
+            now = self.clock()
+            b = self._b.setdefault(kind, [float(self.burst), now, 0])
+            b[0] = min(float(self.burst), b[0] + (now - b[1]) * self.rate)
+            b[1] = now
+            if b[0] < 1.0:
+                b[2] += 1
+                return False
+            b[0] -= 1.0
+            suppressed, b[2] = b[2], 0
+        if suppressed:
+            info["suppressed"] = suppressed
+        self.store.event(kind, rid, **info)
+        return True
+
+
 class RolloutService:
     def __init__(self, store, executor, transport, backend, task, server_id: str,
-                 final_reply_max: int = 1000, final_reply_ttl: float = 300.0):
+                 final_reply_max: int = 1000, final_reply_ttl: float = 300.0, validate_queue_max: int = 16,
+                 validate_per_client: int = 4, operator_reasons_max: int = 16):
         self.store, self.executor, self.transport, self.backend = store, executor, transport, backend
         self.task, self.server_id = task, server_id
         self.final = FinalReplies(final_reply_max, final_reply_ttl)
+        for name, v in (("validate_queue_max", validate_queue_max), ("validate_per_client", validate_per_client),
+                        ("operator_reasons_max", operator_reasons_max)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"bounds.{name} must be an integer >= 1, got {v!r}")
+        self.validate_queue_max, self.validate_per_client = validate_queue_max, validate_per_client
+        self.operator_reasons_max = operator_reasons_max
+        self._validating: dict = {}  # client (CURVE key or connection): validates queued or running
+        self.limited = EventLimiter(store)
         self._lock = threading.Lock()
         self._state = {"state": "idle", "rollout_id": None}
         self.current: Job | None = None
@@ -176,6 +220,8 @@ class RolloutService:
                 "max_time_limit": self.task.max_time_limit, "reward_threshold": self.task.reward_threshold,
                 "completed": self.store.completed_count(), "curve": self.transport.use_curve,
                 "storage_fault": self.store.healthy(), "controller_fault": self.backend.health(),
+                "replies_dropped": self.transport.replies_dropped,
+                "replies_maybe_lost": self.transport.replies_maybe_lost, "over_budget": self.transport.over_budget,
                 "watchdog_timeout": self.executor.wd.timeout, "link_timeout": self.executor.wd.link_timeout}
 
     def _call_status(self, envelope, req_id, args) -> dict:
@@ -185,11 +231,16 @@ class RolloutService:
         with self._lock:
             running = self._state.get("rollout_id")
             cur = self.current
+            first = False
             if cur is not None:
                 cur.aborted = True
                 running = running or cur.key
                 self.executor.abort.set()
-        self.store.event("abort_requested", running)
+                first, cur.abort_logged = not cur.abort_logged, True
+        if first:  # one line per aborted job; aborts of nothing (or repeated) are rate-limited
+            self.store.event("abort_requested", running)
+        else:
+            self.limited.event("abort_requested", running)
         return P.reply(req_id, "ok", {"aborting": running})
 
     def _time_limit(self, args) -> float:
@@ -207,7 +258,24 @@ class RolloutService:
         if r is not None:
             return P.reply(req_id, "rejected", error=r.to_dict())
 
+        who = self._client or self._peer or bytes(envelope[0])
+        with self._lock:
+            mine, total = self._validating.get(who, 0), sum(self._validating.values())
+            if mine >= self.validate_per_client or total >= self.validate_queue_max:
+                limit = (f"{mine} of this client's validates are queued (at most {self.validate_per_client})"
+                         if mine >= self.validate_per_client else
+                         f"{total} validates are queued (at most {self.validate_queue_max})")
+                return P.reply(req_id, "busy", error={"code": "busy", "field": None,
+                                                      "message": f"{limit}: retry later"})
+            self._validating[who] = mine + 1
+
         def done(traj, err):
+            with self._lock:
+                left = self._validating.get(who, 1) - 1
+                if left > 0:
+                    self._validating[who] = left
+                else:
+                    self._validating.pop(who, None)
             if isinstance(err, Rejection):
                 rep = P.reply(req_id, "rejected", error=err.to_dict())
             elif err is not None:
@@ -217,7 +285,7 @@ class RolloutService:
                 rep = P.reply(req_id, "ok", {"report": traj.report, "n_steps": traj.n_steps, "move_to_start": move})
             self.transport.reply(envelope, rep)
 
-        self.executor.check_async(args["params"], tl, done)
+        self.executor.check_async(args["params"], tl, done, validate=True)
         return None
 
     def _call_execute(self, envelope, req_id, args) -> dict | None:
@@ -248,7 +316,7 @@ class RolloutService:
                 return _error(req_id, "id_conflict", f"rollout id {rid} was executed with other params, seed or "
                               "time_limit", "args.rollout_id")
             log.info("execute %s: stored result returned, not executed again", rid)
-            self.store.event("replayed", rid)
+            self.limited.event("replayed", rid)
             return P.reply(req_id, stored["status"], {**stored["result"], "replayed": True})
         with self._lock:
             fin = self.final.get(rid, digest)
@@ -271,7 +339,7 @@ class RolloutService:
                 rej = r
             else:
                 rej = None
-                job = Job("execute", rid, digest, seed=seed, time_limit=tl)
+                job = Job("execute", rid, digest, seed=seed, time_limit=tl, client=self._client)
                 job.join(envelope, req_id, self._peer)
                 self.current = job
                 self.executor.abort.clear()
@@ -302,12 +370,25 @@ class RolloutService:
 
     def _call_mark_corrupted(self, envelope, req_id, args) -> dict:
         rid = args["rollout_id"]
+        if self.transport.use_curve:  # only the client that ran it, or an operator's key
+            try:
+                stored = self.store.get(rid)
+            except (IntegrityError, OSError):
+                stored = None  # answered below by mark_corrupted itself
+            owner = None if stored is None else stored["result"].get("client_key")
+            me = self._client
+            operator = me is not None and self.transport.allow.is_operator(me.encode())
+            if stored is not None and not operator and (me is None or me != owner):
+                return _error(req_id, "refused", f"rollout {rid} was run by another client: only it, or an operator "
+                              "key (curve.operators_dir), may mark it corrupted", "args.rollout_id")
         try:
-            stored = self.store.mark_corrupted(rid, args["reason"])
+            stored = self.store.mark_corrupted(rid, args["reason"], self.operator_reasons_max)
         except IntegrityError as e:
             return _error(req_id, "integrity", str(e), "args.rollout_id")
         except OSError as e:
             return _error(req_id, "storage", f"the mark could not be stored: {type(e).__name__}: {e}"[:1000])
+        except ValueError as e:  # the bound on reasons
+            return _error(req_id, "refused", str(e), "args.reason")
         if stored is None:
             return _error(req_id, "unknown_rollout", f"no stored result for rollout id {rid}: only an executed "
                           "rollout can be marked corrupted", "args.rollout_id")

@@ -9,10 +9,15 @@ Framing: a request is `[identity, <envelope frames>, b"", body]` (REQ) or `[iden
 (a DEALER without a delimiter); the reply repeats the request's envelope exactly, so both get
 it. More than one body frame gets an `error` with `field: "envelope"`.
 
-Bounds (PROTOCOL.md section 1, 9): a body over MAX_MESSAGE_BYTES gets an `error` reply;
-beyond `hard_limit_bytes` ZeroMQ drops the connection (never read into memory). Refused CURVE
-keys are kept in a map bounded by `refused_keys_max` (oldest dropped), each logged and put in
-the store's events once while it is in the map.
+Bounds (PROTOCOL.md section 1, 9): a message (all its frames) over MAX_MESSAGE_BYTES gets an
+`error` reply, unparsed; a frame beyond HARD_LIMIT_BYTES makes ZeroMQ drop the connection
+(never read into memory). One loop turn handles requests for at most TURN_BUDGET s, so one
+client's messages cannot hold back the heartbeat, the replies or the watchdog's liveness
+mark; ZeroMQ's ROUTER queues fairly between clients, so another client's abort waits for at
+most one message. A reply that cannot be sent now (the client's pipe is full) waits in a
+backlog of at most REPLY_BACKLOG_MAX per client; a reply to a gone client, or beyond the
+backlog, is dropped, counted (`replies_dropped`) and logged. Refused CURVE keys are kept in
+a map bounded by `refused_keys_max` (oldest dropped), each logged once while in the map.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import queue
 import threading
 import time
 import traceback
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import zmq
@@ -55,7 +60,15 @@ class EscapeControls(logging.Filter):
 for _name in ("envs.hardware.server", "envs.hardware.server.auth"):
     logging.getLogger(_name).addFilter(EscapeControls())
 
-HARD_LIMIT_BYTES = 16 << 20
+HARD_LIMIT_BYTES = 1 << 20  # per frame: ZeroMQ drops a connection that sends a larger one, unread
+TURN_BUDGET = 0.05  # s of request handling per loop turn, then replies, the heartbeat and the liveness mark
+REPLY_BACKLOG_MAX = 1000  # replies per client kept while its pipe is full (it reads late), then dropped
+# Each client (its CURVE key, or its connection without CURVE) is charged the CPU time its
+# requests take on the request loop: a token bucket of CPU seconds, BUDGET_RATE per second up to
+# BUDGET_BURST. A client with an empty bucket gets `busy` replies, unparsed, until it refills,
+# so one client's floods cost the others (and the watchdog's kicks) at most that share.
+BUDGET_RATE = 0.1
+BUDGET_BURST = 0.1
 
 
 @dataclass
@@ -151,6 +164,14 @@ class Transport:
         self.keys_refresh = 0.2  # s between looks at the allow-list's directories
         self.handled = 0
         self.internal_errors = 0
+        self.replies_dropped = 0
+        self.replies_maybe_lost = 0  # sent shortly before their connection closed (ZeroMQ drops its queue)
+        self._fd_of: OrderedDict[bytes, int] = OrderedDict()  # client identity: its connection
+        self._sent_to: dict[int, list] = {}  # connection: [replies sent in the recent burst, last send]
+        self.over_budget = 0  # requests answered busy, unparsed, because their client spent its budget
+        self._budget: OrderedDict = OrderedDict()  # client: [seconds left, last refill]
+        self._backlog: OrderedDict[bytes, deque] = OrderedDict()
+        self._drop_logged = 0.0
 
     # ------------------------------------------------------------------ security
     def _check_security(self) -> bool:
@@ -208,6 +229,7 @@ class Transport:
         r = self.ctx.socket(zmq.ROUTER)
         r.setsockopt(zmq.LINGER, 0)
         r.setsockopt(zmq.MAXMSGSIZE, HARD_LIMIT_BYTES)
+        r.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a reply that cannot go raises instead of vanishing
         r.setsockopt(zmq.HEARTBEAT_IVL, int(self.zmtp_heartbeat * 1000))  # a frozen or vanished peer
         r.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(self.zmtp_timeout * 1000))  # is disconnected
         self._secure(r)
@@ -258,8 +280,9 @@ class Transport:
                     self.allow.refresh()
                 events = dict(poller.poll(10))
                 self._drain_monitor()
+                t_turn = time.monotonic()
                 for _ in range(100):  # bounded per turn: replies and the heartbeat still go out
-                    if self.router not in events:
+                    if self.router not in events or time.monotonic() - t_turn > TURN_BUDGET:
                         break
                     # disconnections first: an fd reused by a new connection is then never taken
                     # for the old one (its accept and first message come after the old one closed)
@@ -270,6 +293,7 @@ class Transport:
                         break
                     self._handle(frames, handler)
                 self._flush()
+                self._send_backlog()
                 now = time.monotonic()
                 if self.pub is not None and now - last_beat >= self.heartbeat_interval:
                     seq += 1
@@ -288,8 +312,27 @@ class Transport:
                 ev = parse_monitor_message(self.monitor.recv_multipart(zmq.NOBLOCK))
             except zmq.Again:
                 return
-            if self._on_disconnect is not None and ev["event"] == zmq.EVENT_DISCONNECTED:
-                self._on_disconnect(int(ev["value"]))
+            if ev["event"] == zmq.EVENT_DISCONNECTED:
+                self._peer_gone(int(ev["value"]))
+                if self._on_disconnect is not None:
+                    self._on_disconnect(int(ev["value"]))
+
+    def _peer_gone(self, fd: int) -> None:
+        """A connection closed (the client left, or stopped answering ZMTP heartbeats because it
+        did not read): ZeroMQ drops what it still held for it. Replies held here are counted as
+        dropped; replies sent to it in the last zmtp_timeout + 1 s are counted as maybe lost."""
+        for ident in [i for i, f in self._fd_of.items() if f == fd]:
+            del self._fd_of[ident]
+            for _ in self._backlog.pop(ident, ()):
+                self._dropped("the client's connection closed")
+        n, last = self._sent_to.pop(fd, (0, 0.0))
+        # a REQ client closes after its last reply: that one counts as delivered; the others of a
+        # burst sent just before the close may have been dropped by ZeroMQ (an upper bound)
+        if n > 1 and time.monotonic() - last <= self.zmtp_timeout + 1.0:
+            self.replies_maybe_lost += n - 1
+            log.warning("a client's connection closed %.1f s after the last of %d replies sent to it: ZeroMQ "
+                        "drops the replies it had not delivered (%d replies maybe lost so far)",
+                        time.monotonic() - last, n, self.replies_maybe_lost)
 
     def _handle(self, zframes, handler) -> None:
         self.handled += 1
@@ -304,6 +347,15 @@ class Transport:
                 client = zframes[-1].get("User-Id")
             except Exception:  # noqa: BLE001
                 client = None
+        total = sum(len(f) for f in zframes[1:])
+        if total > P.MAX_MESSAGE_BYTES:  # the whole message, whatever its frames: answered unparsed
+            identity = zframes[0].bytes
+            envelope = [identity, b""] if len(zframes) > 2 and len(zframes[1]) == 0 else [identity]
+            self._send(envelope, P.reply(None, "error", error={
+                "code": "malformed", "field": "message",
+                "message": f"the message is {total} bytes in {len(zframes) - 1} frames, more than the "
+                           f"{P.MAX_MESSAGE_BYTES} allowed for a whole request"}))
+            return
         frames = [f.bytes for f in zframes]
         identity, rest = frames[0], frames[1:]
         if b"" in rest:
@@ -316,6 +368,31 @@ class Transport:
                 "code": "malformed", "field": "envelope",
                 "message": f"a request is one frame after the envelope, got {len(body)}"}))
             return
+        if peer is not None:
+            self._fd_of.pop(identity, None)
+            self._fd_of[identity] = peer
+            while len(self._fd_of) > 4096:
+                self._fd_of.popitem(last=False)
+        who = client or identity
+        now, cpu = time.monotonic(), time.thread_time()
+        b = self._budget.pop(who, None) or [BUDGET_BURST, now]
+        b[0] = min(BUDGET_BURST, b[0] + (now - b[1]) * BUDGET_RATE)
+        b[1] = now
+        self._budget[who] = b
+        while len(self._budget) > 4096:
+            self._budget.popitem(last=False)
+        if b[0] <= 0:
+            self.over_budget += 1
+            self._send(envelope, P.reply(None, "busy", error={
+                "code": "busy", "field": None,
+                "message": "this client's requests used their share of the server's time: retry later"}))
+            return
+        try:
+            self._handle_body(body[0], envelope, peer, client, handler)
+        finally:
+            b[0] -= time.thread_time() - cpu  # CPU time: a loaded machine does not make a client pay more
+
+    def _handle_body(self, body: bytes, envelope, peer, client, handler) -> None:
         if self.use_curve and not (client and self.allow.admits(client.encode())):
             self.refused((client or "?").encode())
             self._send(envelope, P.reply(None, "error", error={
@@ -323,7 +400,7 @@ class Transport:
                 "message": "this client's CURVE key is not (or no longer) on the server's allow-list"}))
             return
         try:
-            out = handler(body[0], envelope, peer, client)
+            out = handler(body, envelope, peer, client)
         except Exception as e:  # noqa: BLE001 - the catch-all: any input gets an answer
             self.internal_errors += 1
             log.error("internal error on a request (answered, serving on): %s", traceback.format_exc())
@@ -347,10 +424,66 @@ class Transport:
             log.error("reply not encodable: %s", traceback.format_exc())
             data = P.pack(P.reply(msg.get("id") if isinstance(msg.get("id"), str) else None, "error",
                                   error={"code": "internal", "field": None, "message": "reply not encodable"}))
+        ident = envelope[0]
+        if ident in self._backlog:  # keep the order of one client's replies
+            self._queue_reply(ident, envelope, data)
+            return
+        self._try_send(ident, envelope, data)
+
+    def _sent(self, ident: bytes) -> None:
+        fd = self._fd_of.get(ident)
+        if fd is None:
+            return
+        now = time.monotonic()
+        rec = self._sent_to.setdefault(fd, [0, now])
+        if now - rec[1] > self.zmtp_timeout + 1.0:
+            rec[0] = 0
+        rec[0], rec[1] = rec[0] + 1, now
+
+    def _try_send(self, ident: bytes, envelope: list[bytes], data: bytes) -> bool:
         try:
             self.router.send_multipart([*envelope, data], zmq.NOBLOCK)
-        except zmq.ZMQError as e:  # the peer went away: its retry will get the stored result
-            log.info("reply to a gone client dropped (%s)", e)
+            self._sent(ident)
+            return True
+        except zmq.Again:  # the client's pipe is full (it reads late): the reply waits
+            self._queue_reply(ident, envelope, data)
+        except zmq.ZMQError as e:  # the client is gone (EHOSTUNREACH): its retry gets the stored result
+            self._dropped(f"the client is gone ({e})")
+        return False
+
+    def _queue_reply(self, ident: bytes, envelope, data) -> None:
+        q = self._backlog.setdefault(ident, deque())
+        if len(q) >= REPLY_BACKLOG_MAX:
+            self._dropped(f"the client's reply backlog is full ({REPLY_BACKLOG_MAX} replies)")
+            return
+        q.append((envelope, data))
+        while len(self._backlog) > 256:  # clients with a backlog: the oldest one loses it
+            _, old = self._backlog.popitem(last=False)
+            for _ in old:
+                self._dropped("too many clients with a reply backlog")
+
+    def _send_backlog(self) -> None:
+        for ident in list(self._backlog):
+            q = self._backlog[ident]
+            while q:
+                envelope, data = q[0]
+                try:
+                    self.router.send_multipart([*envelope, data], zmq.NOBLOCK)
+                    self._sent(ident)
+                except zmq.Again:
+                    break
+                except zmq.ZMQError as e:
+                    self._dropped(f"the client is gone ({e})")
+                q.popleft()
+            if not q:
+                del self._backlog[ident]
+
+    def _dropped(self, why: str) -> None:
+        self.replies_dropped += 1
+        now = time.monotonic()
+        if now - self._drop_logged >= 1.0:  # at most one line a second, with the running count
+            self._drop_logged = now
+            log.warning("reply dropped: %s (%d replies dropped so far)", why, self.replies_dropped)
 
     def close(self) -> None:
         """Close whatever open() made, each step on its own (open() may have failed half way)."""

@@ -239,7 +239,7 @@ class TwinProcess(LocalWatchdogBackend):
             while True:
                 lost = None
                 try:
-                    while self._conn.poll(0.005):
+                    while self._conn.poll(0.02):
                         rep = self._conn.recv()
                         if rep[0] == seq:
                             return self._answer(rep[1:])
