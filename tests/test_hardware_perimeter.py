@@ -867,3 +867,19 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
             c.close()
         ctx.destroy(linger=0)
         end(proc)
+
+
+def test_a_client_over_its_budget_is_answered_busy_unparsed_and_the_client_retries(tmp_path, monkeypatch):
+    import envs.hardware.transport as T
+    from envs.hardware.client import WamClient
+    monkeypatch.setattr(T, "BUDGET_BURST", 1e-5)
+    monkeypatch.setattr(T, "BUDGET_RATE", 1e-3)
+    srv = make_server(tmp_path)
+    try:
+        c = WamClient(address(srv), request_timeout=5, retries=0, busy_wait=0.05)
+        for _ in range(5):
+            assert c.status()["state"] == "idle"
+        assert srv.transport.over_budget > 0  # some of them were answered busy first, then retried
+        c.close()
+    finally:
+        srv.stop()

@@ -101,6 +101,10 @@ class WamClient:
                 if rep.get("v") != P.PROTOCOL_VERSION:
                     raise ProtocolMismatch(f"server at {self.address} speaks protocol version {rep.get('v')!r}, "
                                            f"this client {P.PROTOCOL_VERSION}")
+                if rep.get("id") is None and rep.get("status") == "busy":
+                    # busy before the server read the request (this client used its share of the
+                    # server's time): retried like any busy, below
+                    rep = {**rep, "id": req["id"]}
                 if rep.get("id") is None and rep.get("status") == "error":
                     raise ServerError(rep)  # the server could not read the request's id
                 if rep.get("id") != req["id"]:
