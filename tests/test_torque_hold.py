@@ -213,3 +213,26 @@ def test_physics_v2_is_the_hold_at_its_converged_step_on_v1s_contacts():
     from envs.config import DEFAULT_PHYSICS, physics_version
 
     assert physics_version(v2, t2) == "v2" and DEFAULT_PHYSICS == "v1"
+
+
+def _command(*args, cwd):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def test_physics_v2_runs_through_evaluate_and_train(tmp_path):
+    out = tmp_path / "ev.json"
+    _command("benchmark.evaluate", "physics=v2", "policy=hand_tuned", "rollouts=2", "duration=0.5", "seed=0",
+             "num_threads=1", f"out={out}", cwd=REPO)
+    ev = json.loads(out.read_text())
+    assert ev["physics"] == "v2" and ev["theta"] == named("hand_tuned", "v2").tolist() and len(ev["durations"]) == 2
+    run = tmp_path / "run"
+    _command("benchmark.train", "algo=random", "seed=0", "rollouts_per_update=2", "updates=1", "eval_rollouts=2",
+             "env.time_limit=0.5", "env.num_threads=1", "env.physics=v2", "progress=false", f"hydra.run.dir={run}",
+             cwd=REPO)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["rollouts_used"] == 2 and "v2" in json.dumps(summary)
