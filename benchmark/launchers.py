@@ -147,7 +147,8 @@ def _local(launcher: Any, threads: int, todo: list, runs: Path, progress: Progre
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
     workers = launcher.workers or max(1, len(os.sched_getaffinity(0)) // threads)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
         futures = {pool.submit(run_job_process, job.spec()): job for job in todo}
         pending = set(futures)
         while pending:
@@ -160,6 +161,8 @@ def _local(launcher: Any, threads: int, todo: list, runs: Path, progress: Progre
                     rc = f"{type(exc).__name__}: {exc}"
                 done(futures[fut], rc)
         progress.running(0)
+    finally:  # on Ctrl-C no queued job starts (the running ones got the terminal's SIGINT too)
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _slurm(launcher: Any, threads: int, todo: list, runs: Path, progress: Progress, done: Callable) -> None:

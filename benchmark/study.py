@@ -378,6 +378,7 @@ def status(job: Job) -> str:
             return "reusable"
         if checkpoint_paths(run_dir):
             return "resumable"
+        return "to run"  # started, killed before its first checkpoint
     return "stale" if res is not None or run_dir.exists() else "to run"
 
 
@@ -412,19 +413,25 @@ def run_job(spec: dict[str, Any]) -> dict[str, Any]:
     if state == "done":
         return json.loads(Path(job.result).read_text())
     error = None
+    log = logging.getLogger("benchmark.study")
     if state != "reusable":
         resume = state == "resumable"
-        if not resume:
-            if run_dir.exists():
-                shutil.rmtree(run_dir)  # another definition's run, or one that never checkpointed
-            run_dir.mkdir(parents=True)
-            write_durable(run_dir / "definition.json",
-                          json.dumps({"definition": job.definition, "overrides": job.overrides}).encode())
-        cfg = compose_train([*job.overrides, *(["resume=true"] if resume else [])])
-        logging.getLogger("benchmark.study").info("%s: %s %s", job.label, "resuming" if resume else "running",
-                                                  shlex.join(job.overrides))
         try:
-            train.run_training(cfg, run_dir)
+            if resume:
+                log.info("%s: resuming %s", job.label, shlex.join(job.overrides))
+                try:
+                    train.run_training(compose_train([*job.overrides, "resume=true"]), run_dir)
+                except ConfigError as exc:  # a checkpoint train refuses to resume (one line names why)
+                    log.info("%s: cannot resume (%s); running it again", job.label, one_line(exc))
+                    resume = False
+            if not resume:
+                if run_dir.exists():
+                    shutil.rmtree(run_dir)  # another definition's run, or one that cannot resume
+                run_dir.mkdir(parents=True)
+                write_durable(run_dir / "definition.json",
+                              json.dumps({"definition": job.definition, "overrides": job.overrides}).encode())
+                log.info("%s: running %s", job.label, shlex.join(job.overrides))
+                train.run_training(compose_train(job.overrides), run_dir)
         except algos.CovarianceCollapseError as exc:
             error = exc
     if error is not None:
@@ -523,6 +530,8 @@ def study_json(name: str, study: StudyConfig, jobs: list[Job], command: str, t0:
         mine = [j for j in jobs if j.learner == key]
         runs = [r for r in (_read_json(Path(j.result)) for j in mine) if r and r.get("definition")
                 in {j.definition for j in mine}]
+        # read through the one schema (per-run files from before it lack keys such as `kind`)
+        runs = [r if r.get("error") else {**r, **TrainSummary.from_dict(r).to_dict()} for r in runs]
         n_done += len(runs)
         entry: dict[str, Any] = {"label": lc.label or key, "algo": lc.algo, "overrides": lc.overrides,
                                  "jobs": len(mine)}
