@@ -284,7 +284,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 _write(out, data)
         finally:
             sim.close()
-    all_families = sorted({c["family"] for c in cells.values()} | set(families))
+    # the families on file and those of this run (not the config's other families, which have no cells here)
+    all_families = sorted({c["family"] for c in cells.values()} | set(only))
     # the verdicts and the figure cover every cell on file, also those of earlier runs' settings
     policies = policies + [p for p in dict.fromkeys(c["policy"] for c in cells.values()) if p not in policies]
     integrators = integrators + [i for i in dict.fromkeys(c["integrator"] for c in cells.values())
