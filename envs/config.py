@@ -389,11 +389,13 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         "task": {"release": _RELEASE_V0},
     },
     # the WAM's own 500 Hz torque loop ([thesis] 5.1): PD + gravity compensation computed from
-    # the state at each 2 ms tick and held over it (envs.torque_hold); v1's contacts (no cheaper
-    # contact model kept the outcome statistics, results/physics_v2/convergence_contacts.json);
-    # 0.5 ms physics steps, 4 per tick: the coarsest step whose outcome statistics agree with the
-    # next finer step for every policy, and that one's with the one after
-    # (results/physics_v2/convergence.json, chosen_step); calibration results/physics_v2/calibration.json
+    # the state at each 2 ms tick and held over it (envs.torque_hold); v1's contacts (18 funnel
+    # panels, condim 3 and condim 4 each moved the outcome statistics: family_agreement in
+    # results/physics_v2/convergence.json); 0.5 ms physics steps, 4 per tick: the coarsest step
+    # whose outcome statistics agree with the next finer step for every policy, and that one's
+    # with the one after (chosen_step there; hand_tuned's mean still drifts by about 1.4 s between
+    # 0.5 and 0.125 ms, within the intervals of each neighbouring pair); the thesis observations
+    # (a)-(d) hold (results/physics_v2/calibration_v2.json)
     "v2": {
         "model": {
             "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
