@@ -236,3 +236,27 @@ def test_physics_v2_runs_through_evaluate_and_train(tmp_path):
              cwd=REPO)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["rollouts_used"] == 2 and "v2" in json.dumps(summary)
+
+
+def test_the_robot_twin_equals_the_simulator_under_v2():
+    """envs.hardware's SimBackend runs the same chunk runner, so the hold inside MuJoCo's step
+    reaches the twin: under v2 its rollout is the simulator's, state for state."""
+    import dataclasses
+
+    from envs.config import task_config
+    from envs.hardware.backends import SimBackend
+    from envs.hardware.safety import SafetyChecker
+
+    model, task = physics_configs("v2")
+    task = dataclasses.replace(task, noise=task_config(noise="default").noise, time_limit=1.2)
+    theta = named("expert_init").numpy().copy()
+    traj = SafetyChecker(model_cfg=model).check_rollout(theta, 1.2)
+    assert traj.dt == 0.002 and traj.n_steps == 600
+    out = SimBackend(model, task, chunk_seconds=0.05).execute(traj, 5, 1.2, early_stop=False)
+    sim = Simulator(model, task, num_threads=1)
+    try:
+        ref = sim.rollout(theta[None], seeds=[5], record=True, early_stop=False)
+    finally:
+        sim.close()
+    np.testing.assert_array_equal(np.asarray(out["logs"]["q"]), sim.ix.state.arm_positions(ref.state[0]))
+    assert out["metrics"]["sim_duration"] == ref.duration[0] and out["metrics"]["catches"] == ref.catches[0]
