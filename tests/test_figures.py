@@ -123,11 +123,18 @@ def test_fig6_3_and_clear_errors(tmp_path):
         figures.main(["curves", "study=no_such_study", "--out", str(tmp_path / "x.png")])
 
 
-def test_the_committed_fig6_1_is_drawn_from_its_study(tmp_path, monkeypatch):
-    """results/figures/v1/fig6_1.json is what study v1_fig6_1's per-run files draw."""
+@pytest.mark.parametrize("name", ["v1/fig6_1", "fig6_1", "curves", "curves_2500"])
+def test_the_committed_figures_are_drawn_from_their_studies(name, tmp_path, monkeypatch):
+    """results/figures/<name>.json is what its command draws from the study folders now."""
+    import shlex
+
     monkeypatch.chdir(REPO)
-    old = json.loads((REPO / "results/figures/v1/fig6_1.json").read_text())
-    assert old["command"] == "python -m benchmark.figures fig6_1 study=v1_fig6_1 --out results/figures/v1/fig6_1.png"
-    new = figures.main(["fig6_1", "study=v1_fig6_1", "--out", str(tmp_path / "f.png")])
-    assert json.loads(json.dumps(new["groups"])) == old["groups"]
-    assert [g["n_seeds"] for g in new["groups"]] == [60] * 6
+    old = json.loads((REPO / "results/figures" / f"{name}.json").read_text())
+    args = shlex.split(old["command"])[3:]
+    assert any(a.startswith("study=") for a in args) and args[args.index("--out") + 1] == f"results/figures/{name}.png"
+    args[args.index("--out") + 1] = str(tmp_path / "f.png")
+    new = figures.main(args)
+    key = "groups" if old["figure"] == "fig6_1" else "lines"
+    assert json.loads(json.dumps(new[key])) == old[key]
+    if name == "v1/fig6_1":
+        assert [g["n_seeds"] for g in new["groups"]] == [60] * 6
