@@ -71,7 +71,7 @@ def test_every_address_form_zeromq_accepts_is_loopback_only_if_it_binds_loopback
             assert is_loopback(ep) is want, ep
             s = ctx.socket(zmq.ROUTER)
             s.setsockopt(zmq.LINGER, 0)
-            s.ipv6 = True
+            s.ipv6 = "[" in ep
             try:
                 s.bind(ep)
                 bound = s.getsockopt(zmq.LAST_ENDPOINT).decode()
@@ -113,19 +113,27 @@ def test_the_bound_endpoint_is_checked_again_after_binding():
         parse_endpoint("tcp://127.0.0.1:70000")
 
 
-pieces = st.sampled_from(["tcp://", "127.0.0.1", "0.0.0.0", "localhost", "[::1]", "[::]", "*", ":", ";", "@",
-                          "lo", "eth0", "0x7f000001", "127.1", "/", "?", "%", " ", "5", "0", "#", "ipc://", "::1"])
+hosts = st.sampled_from(["127.0.0.1", "127.9.9.9", "0.0.0.0", "localhost", "[::1]", "[::]", "*", "lo", "eth0",
+                         "0x7f000001", "127.1", "2130706433", "0", "[::ffff:127.0.0.1]", "[::ffff:0.0.0.0]", "::1"])
+ports = st.one_of(st.integers(20000, 60000).map(str), st.sampled_from(["*", "0", "+40001", "40002x", "-1"]))
+suffixes = st.one_of(st.just(""), st.builds(lambda h, p: f";{h}:{p}", hosts, ports), st.builds("@{}".format, hosts),
+                     st.sampled_from(["/x", "?a", "#", "x", " ", "\n", "%lo"]))
+endpoints = st.one_of(
+    st.builds(lambda h, p, x: f"tcp://{h}:{p}{x}", hosts, ports, suffixes),
+    st.builds(lambda h1, p1, h, p: f"tcp://{h1}:{p1};{h}:{p}", hosts, ports, hosts, ports),
+    st.lists(st.sampled_from(["tcp://", "127.0.0.1", "0.0.0.0", ":", ";", "@", "*", "5", "/"]), min_size=1,
+             max_size=8).map("".join))
 
 
 @settings(**BOUNDED)
-@given(st.lists(pieces, min_size=1, max_size=8).map("".join))
+@given(endpoints)
 def test_fuzz_a_string_called_loopback_binds_only_loopback(s):
     if not is_loopback(s):
         return
     ctx = zmq.Context.instance()
     sock = ctx.socket(zmq.ROUTER)
     sock.setsockopt(zmq.LINGER, 0)
-    sock.ipv6 = True
+    sock.ipv6 = "[" in s
     try:
         sock.bind(s)
     except zmq.ZMQError:
@@ -349,8 +357,8 @@ def test_a_frozen_twin_controller_is_reported_at_once_its_rollout_ends_aborted_a
     proc = launch(tmp_path, port, pub, "watchdog.timeout=0.3", "backend.call_timeout=0.5", f"backend.trip_log={log}")
     addr = f"tcp://127.0.0.1:{port}"
     hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub}")
-    twin = status(addr)["twin_pid"]
     try:
+        twin = status(addr)["twin_pid"]
         t, out = start_execute(addr, "frz:1", tl=3.0)
         time.sleep(0.3)
         t_stop = time.monotonic()
@@ -488,8 +496,9 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
     port, pub = free_port(), free_port()
     proc = launch(tmp_path, port, pub, *over, twin=False, check=False)
     addr = f"tcp://127.0.0.1:{port}"
-    alice, bob = client_for(keys, addr, "alice"), client_for(keys, addr, "bob")
+    clients = []
     try:
+        alice, bob = clients = [client_for(keys, addr, "alice"), client_for(keys, addr, "bob")]
         wait_for(lambda: _answers(alice), 90, "the server")
         (clients / "alice.key").unlink()
         t0 = time.monotonic()
@@ -513,7 +522,7 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
         clients.chmod(0o700)
         wait_for(lambda: _answers(bob), 1.5, "bob to be admitted again")
     finally:
-        for c in (alice, bob):
+        for c in clients:
             c.close()
         end(proc)
 
@@ -834,9 +843,10 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
                   "bounds.operator_reasons_max=3",
                   twin=False, check=False)
     addr = f"tcp://127.0.0.1:{port}"
-    alice, bob, op = (client_for(keys, addr, n, timeout=5) for n in ("alice", "bob", "op"))
     ctx = zmq.Context()
+    clients = []
     try:
+        alice, bob, op = clients = [client_for(keys, addr, n, timeout=5) for n in ("alice", "bob", "op")]
         wait_for(lambda: _answers(alice), 90, "the server")
         server_pub = zmq.auth.load_certificate(str(keys / "server" / "server.key"))[0]
         socks = []
@@ -863,7 +873,7 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
         with pytest.raises(ServerError, match="3 operator reasons"):
             alice.call("mark_corrupted", rollout_id="own:1", reason="one too many")
     finally:
-        for c in (alice, bob, op):
+        for c in clients:
             c.close()
         ctx.destroy(linger=0)
         end(proc)
