@@ -659,6 +659,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise ConfigError(f"seeds = {opts['seeds']} selects no job of study {name!r} (its seeds: {study.seeds})")
     if opts["dry_run"]:
         return {"jobs": len(jobs), "status": dry_run(jobs)}
+    from benchmark.cli import check_writable
+
+    check_writable(out / "study.json", field="out")  # before any job: a result needs a place to land
+    check_writable(runs / "study.log", field="runs")
     command = "python -m benchmark.study " + shlex.join(argv)
     study_path = out / "study.json"
     todo = [j for j in jobs if status(j) != "done"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -152,16 +151,16 @@ def test_one_machine_and_one_envs_sha256():
 
 
 def test_committed_summaries_are_read_by_the_one_schema():
-    """benchmark.study's per-run summaries (results/train) and the PPO study's (results/ppo), all
-    written before the schema, read without loss of the values the tables and figures use."""
-    paths = sorted((REPO / "results" / "train").glob("**/seed*.json")) + sorted(
+    """benchmark.study's per-run summaries (results/studies, many written before the schema) and
+    the PPO study's (results/ppo), read without loss of the values the tables and figures use."""
+    paths = sorted((REPO / "results" / "studies").glob("*/*/seed*.json")) + sorted(
         (REPO / "results" / "ppo").glob("**/summaries/*.json"))
     assert len(paths) > 50
     kinds = set()
     for path in paths:
         raw = json.loads(path.read_text())
         if raw.get("error") or ("shifts" in raw and "final_mean_duration" not in raw):
-            continue  # a failed run, or a benchmark.robustness file (results/train/v1/model_noise/nominal_*)
+            continue  # a failed run, or a benchmark.robustness file
         s = TrainSummary.from_dict(raw)
         kinds.add(s.kind)
         assert s.final_mean_duration == raw["final_mean_duration"] and s.first_success_update == raw[
@@ -171,28 +170,27 @@ def test_committed_summaries_are_read_by_the_one_schema():
             assert s.rollouts_used_per_evaluated_update == [u * raw["rollouts_per_update"] for u in s.evaluated_updates]
         elif "config" in raw:  # the PPO study's summaries from before the schema (results/ppo)
             assert s.algo_config == raw["config"] and s.learner_metrics["envs_sha256_train_ppo"] == raw.get("envs_sha256")
-        else:  # a step-based learner's run in the schema (results/train/v1/study_ppo)
+        else:  # a step-based learner's run in the schema (results/studies/v1_thesis/ppo)
             assert s.algo_config == raw["algo_config"] and s.rollouts_used == raw["rollouts_used"], path
     assert kinds == {"episodic", "stepwise"}
 
 
 def test_study_runs_ppo_beside_the_episodic_learners_with_the_same_summary_keys(tmp_path):
     """The real command line: one study over ereps, cmaes and ppo on a tiny budget."""
-    out = tmp_path / "study.json"
-    proc = subprocess.run([sys.executable, "-m", "benchmark.study", "--algos", "ereps", "cmaes", "ppo", "--seeds", "0",
-                           "--out", str(out), "--runs-dir", str(tmp_path / "runs"), "--", "updates=1",
-                           "eval_rollouts=2", "env.time_limit=0.5", "env.num_threads=1"],
-                          cwd=REPO, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    (tmp_path / "conf" / "study").mkdir(parents=True)
+    (tmp_path / "conf" / "study" / "mixed.yaml").write_text(
+        "seeds: 0\noverrides: [updates=1, eval_rollouts=2, env.time_limit=0.5]\n"
+        "learners: {ereps: {algo: ereps}, cmaes: {algo: cmaes}, ppo: {algo: ppo}}\n")
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "benchmark.study", "study=mixed", f"hydra.searchpath=[file://{tmp_path / 'conf'}]",
+                           f"out={out}", f"runs={tmp_path / 'runs'}"],
+                          cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    per_run = {a: json.loads((tmp_path / "study" / a / "seed0.json").read_text()) for a in ("ereps", "cmaes", "ppo")}
+    per_run = {a: json.loads((out / a / "seed0.json").read_text()) for a in ("ereps", "cmaes", "ppo")}
     assert set(per_run["ppo"]) == set(per_run["ereps"]) == set(per_run["cmaes"]) >= set(TrainSummary.KEYS)
     assert per_run["ppo"]["kind"] == "stepwise" and per_run["ereps"]["kind"] == "episodic"
-    study = json.loads(out.read_text())
-    assert set(study["algos"]["ppo"]) == set(study["algos"]["ereps"])
-    assert study["algos"]["ppo"]["rollouts_used"] == per_run["ppo"]["rollouts_used"] > 0
-    assert study["algos"]["ppo"]["protocol"]["rollouts_per_update"] is None
-    assert study["algos"]["ereps"]["protocol"]["rollouts_per_update"] == 25
-    table = subprocess.run([sys.executable, "-m", "benchmark.study", "--table", str(out)], cwd=REPO,
-                           capture_output=True, text=True, timeout=120)
-    assert table.returncode == 0 and "| ppo | 1 |" in table.stdout, table.stderr
+    study = json.loads((out / "study.json").read_text())
+    assert set(study["learners"]["ppo"]) == set(study["learners"]["ereps"])
+    assert study["learners"]["ppo"]["rollouts_used"] == per_run["ppo"]["rollouts_used"] > 0
+    assert study["learners"]["ppo"]["protocol"]["rollouts_per_update"] is None
+    assert study["learners"]["ereps"]["protocol"]["rollouts_per_update"] == 25

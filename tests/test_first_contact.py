@@ -52,10 +52,9 @@ BAD = {
     "calibrate_range": (["-m", "benchmark.calibrate", "rollouts=2"], ["rollouts", "2", ">= 3"]),
     "convergence_range": (["-m", "benchmark.convergence", "duration=0"], ["duration", "0", "> 0"]),
     "robustness_shift": (["-m", "benchmark.robustness", "shifts=[0.7]"], ["shifts", "0.7", "(-0.5, 0.5)"]),
-    "study_override": (["-m", "benchmark.study", "--algos", "ereps", "--seeds", "0", "--out", "s.json", "--",
-                        "updates=0"], ["updates", "0", "[1, 9999]"]),
-    "figures_missing": (["-m", "benchmark.figures", "curves", "--study", "nope.json", "--out", "c.png"],
-                        ["--study", "nope.json", "does not exist"]),
+    "study_seeds": (["-m", "benchmark.study", "study=smoke", "seeds=0-x"], ["seeds", "'0-x'", "0-9"]),
+    "figures_missing": (["-m", "benchmark.figures", "curves", "study=nope", "--out", "c.png"],
+                        ["study 'nope'", "is not a study JSON"]),
 }
 
 

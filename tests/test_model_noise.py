@@ -255,22 +255,21 @@ def test_a_robust_run_logs_the_draws_evaluates_nominal_and_on_shifted_models(tmp
     assert rob["trained_model_noise"]["kp"]["std"] == 0.02
 
 
-def test_a_study_under_model_noise_keeps_robustness_and_its_own_fingerprint(tmp_path):
+def test_a_study_under_model_noise_keeps_robustness_in_its_per_run_file(tmp_path):
     """benchmark.study under +experiment=robust: the per-run file carries the run's robustness.json
-    (a clean checkout has no run directory), and the study's physics fingerprint is not the
-    nominal one (drawn models change the reference rollouts)."""
-    from benchmark import study
-
-    tiny = ["updates=1", "rollouts_per_update=3", "eval_rollouts=2", "env.time_limit=1.0", "env.num_threads=1",
-            "progress=false"]
-    out = tmp_path / "small.json"
-    res = study.main(["--algos", "random", "--seeds", "0", "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
-                      "--", "+experiment=robust", "robustness.rollouts=2", "robustness.parameters=[ball.mass]", *tiny])
+    (a clean checkout has no run directory), made under drawn models."""
+    conf = tmp_path / "conf" / "study"
+    conf.mkdir(parents=True)
+    (conf / "small.yaml").write_text(
+        "seeds: 0\noverrides: [+experiment=robust, robustness.rollouts=2, 'robustness.parameters=[ball.mass]', "
+        "updates=1, rollouts_per_update=3, eval_rollouts=2, env.time_limit=1.0]\nlearners: {random: {algo: random}}\n")
+    proc = subprocess.run([sys.executable, "-m", "benchmark.study", "study=small", f"hydra.searchpath=[file://{conf.parent}]",
+                           f"out={tmp_path / 'small'}", f"runs={tmp_path / 'runs'}"], cwd=REPO, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     per_run = json.loads((tmp_path / "small" / "random" / "seed0.json").read_text())
     assert set(per_run["robustness"]["shifts"]) == {"ball.mass"} and per_run["robustness"]["rollouts"] == 2
-    nominal = study.physics_fingerprint(study.train.resolve(study.compose_train(
-        ["algo=random", "seed=0", "env.time_limit=1.0", "progress=false"]))[0])
-    assert res["physics_fingerprint"]["sha256"] != nominal["sha256"]
+    assert per_run["robustness"]["trained_model_noise"]["ball_mass"]["std"] > 0  # trained on drawn models
 
 
 # --- refused before any simulation ---------------------------------------------------------------

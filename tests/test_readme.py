@@ -40,9 +40,6 @@ TINY = {"train": ["updates=1", "rollouts_per_update=2", "eval_rollouts=1", "env.
 RUN = ("benchmark.train algo=ereps updates=5", "benchmark.evaluate policy=hand_tuned",
        "benchmark.evaluate params=path/to/theta.json", "benchmark.render policy=hand_tuned")
 SKIP = {
-    "-m hydra/launcher=slurm": "a Slurm cluster",
-    "benchmark.train -m ": "a sweep of full runs (the sweep itself: tests/test_train.py)",
-    "benchmark.study": "a study of many full runs (tests/test_figures.py runs a small one)",
     "benchmark.figures fig6_2": "reads run directories of a study under outputs/",
     "benchmark.figures curves": "reads the study of the block before",
     "benchmark.speed_stepwise": "a 20 s measurement (tests/test_stepwise.py)",
@@ -52,6 +49,8 @@ SKIP = {
     "<the run's dir>": "a placeholder: resume is tested in tests/test_first_contact.py",
     "resume=true": "continues a run that is not there (tests/test_first_contact.py)",
     "pytest": "the test suite itself",
+    "study=mine": "the README's own study (test_the_study_block_is_a_study_the_command_plans)",
+    "study=results/studies/mine": "draws the study of the line before",
     "PYTHONPATH=": "the plug-in block: test_the_plugin_block_runs_outside_the_repository",
     "tensorboard": "a server",
 }
@@ -109,6 +108,9 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
             out += [f"out={tmp_path / Path(a[4:]).name}" for a in extra]
             return [*argv, *TINY[cmd], *out]
         return ["--compose", cmd, *argv[2:]]
+    # study=<name> reads results/studies/<name> where the command runs: the committed one here
+    argv = [f"study={REPO / 'results' / 'studies' / a[6:]}" if a.startswith("study=") and "/" not in a
+            and cmd in ("figures", "report") else a for a in argv]
     if cmd == "figures":
         i = argv.index("--out")
         argv[i + 1] = str(tmp_path / Path(argv[i + 1]).name)
@@ -122,6 +124,12 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
             label, sep, path = a.rpartition("=") if "=results/" in a else ("", "", a)
             return label + sep + str(REPO / path) if path.startswith("results/") else a
         return [at_repo(a) for a in argv] + ["--reps", "200"]
+    if cmd == "study":  # dry runs as they stand; a run into tmp_path; a cluster launch as a dry run
+        if "launcher=" in line and "dry_run=true" not in line:
+            return [*argv, "dry_run=true"]
+        if "dry_run=true" not in line:
+            return [*argv, f"out={tmp_path / 'study'}", f"runs={tmp_path / 'study_runs'}"]
+        return argv
     if cmd == "controller_model":  # two short rollouts per policy and model, into tmp_path
         return [*argv, "--rollouts", "2", "--duration", "0.3", "--out", str(tmp_path / "controller_model.json")]
     raise AssertionError(f"a README command this test does not know how to run: {line}")
@@ -161,6 +169,19 @@ def test_bash_commands_run(tmp_path):
     ran += [c[0] for c in compose]
     assert len(ran) >= 10 and len(compose) >= 5, ran
     assert any("benchmark.train algo=ereps updates=5" in r for r in ran)
+
+
+def test_the_study_block_is_a_study_the_command_plans(tmp_path):
+    """The README's own study (its yaml block), found through hydra.searchpath outside the
+    repository: every job planned, none done."""
+    block = next(b for b in blocks("yaml") if "learners:" in b)
+    (tmp_path / "conf" / "study").mkdir(parents=True)
+    (tmp_path / "conf" / "study" / "mine.yaml").write_text(block)
+    p = subprocess.run([PY, "-m", "benchmark.study", "study=mine", f"hydra.searchpath=[file://{tmp_path / 'conf'}]",
+                        "dry_run=true", f"out={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True, text=True,
+                       env=env(), timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "jobs: 20 to run of 20" in p.stdout
 
 
 def test_the_plugin_block_runs_outside_the_repository(tmp_path):

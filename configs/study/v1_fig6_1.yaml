@@ -1,6 +1,7 @@
 # [thesis] Fig. 6.1 on physics v1: eREPS (variant robust, the default, and variant lab, the group's
 # public code) at N = 10 / 25 / 50 rollouts per update, 20 updates, 60 seeds; the mean policy is
-# evaluated at updates 0 and 20. Drawn by python -m benchmark.figures fig6_1 study=v1_fig6_1.
+# evaluated at updates 0 and 20. Drawn by python -m benchmark.figures fig6_1 study=v1_fig6_1
+#   --out results/figures/v1/fig6_1.png
 note: "Fig. 6.1 on physics v1: eREPS variants robust and lab, N = 10 / 25 / 50 rollouts per update, 20 updates"
 seeds: 0-59
 overrides: [env.physics=v1, eval_every=20]

@@ -1,6 +1,7 @@
 # The thesis protocol on physics v1 ([thesis] 6.1/6.2): 25 rollouts x 20 updates, 10 s cut, from
 # expert_init; PPO: 15 updates x 320 s = 4800 s of experience, at most what 500 rollouts of 10 s
-# hold. The README's headline table: python -m benchmark.report study=v1_thesis --readme README.md
+# hold. The README's headline table: python -m benchmark.report study=v1_thesis --allow-mixed-protocols
+#   --out results/studies/v1_thesis/report --readme README.md
 note: "physics v1: the thesis protocol (25 rollouts x 20 updates, 10 s cut, from expert_init)"
 seeds: 0-19
 overrides: [env.physics=v1]
