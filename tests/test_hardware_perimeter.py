@@ -496,9 +496,9 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
     port, pub = free_port(), free_port()
     proc = launch(tmp_path, port, pub, *over, twin=False, check=False)
     addr = f"tcp://127.0.0.1:{port}"
-    clients = []
+    conns = []
     try:
-        alice, bob = clients = [client_for(keys, addr, "alice"), client_for(keys, addr, "bob")]
+        alice, bob = conns = [client_for(keys, addr, "alice"), client_for(keys, addr, "bob")]
         wait_for(lambda: _answers(alice), 90, "the server")
         (clients / "alice.key").unlink()
         t0 = time.monotonic()
@@ -522,7 +522,7 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
         clients.chmod(0o700)
         wait_for(lambda: _answers(bob), 1.5, "bob to be admitted again")
     finally:
-        for c in clients:
+        for c in conns:
             c.close()
         end(proc)
 
@@ -844,9 +844,9 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
                   twin=False, check=False)
     addr = f"tcp://127.0.0.1:{port}"
     ctx = zmq.Context()
-    clients = []
+    conns = []
     try:
-        alice, bob, op = clients = [client_for(keys, addr, n, timeout=5) for n in ("alice", "bob", "op")]
+        alice, bob, op = conns = [client_for(keys, addr, n, timeout=5) for n in ("alice", "bob", "op")]
         wait_for(lambda: _answers(alice), 90, "the server")
         server_pub = zmq.auth.load_certificate(str(keys / "server" / "server.key"))[0]
         socks = []
@@ -873,7 +873,7 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
         with pytest.raises(ServerError, match="3 operator reasons"):
             alice.call("mark_corrupted", rollout_id="own:1", reason="one too many")
     finally:
-        for c in clients:
+        for c in conns:
             c.close()
         ctx.destroy(linger=0)
         end(proc)
@@ -891,5 +891,47 @@ def test_a_client_over_its_budget_is_answered_busy_unparsed_and_the_client_retri
             assert c.status()["state"] == "idle"
         assert srv.transport.over_budget > 0  # some of them were answered busy first, then retried
         c.close()
+    finally:
+        srv.stop()
+
+
+def test_the_client_journal_cuts_a_torn_tail_before_it_appends(tmp_path):
+    from envs.hardware.env import WamEpisodicEnv
+    from test_hardware_common import env_kwargs
+    srv = make_server(tmp_path)
+    try:
+        journal = tmp_path / "journal"
+        journal.mkdir()
+        (journal / "rollouts.jsonl").write_text('{"rollout_id": "torn')  # the client died mid-line
+        env = WamEpisodicEnv(1, **env_kwargs(srv, tmp_path))
+        env.evaluate(expert(), 1, seed=1)
+        env.close()
+        lines = (journal / "rollouts.jsonl").read_text().splitlines()
+        assert lines and all(json.loads(x)["rollout_id"] for x in lines)
+        assert "torn" in (journal / "rollouts.torn").read_text()
+    finally:
+        srv.stop()
+
+
+def test_a_result_stored_without_an_integrity_check_is_refused_until_an_operator_seals_it(tmp_path):
+    from envs.hardware import protocol as P
+    srv = make_server(tmp_path)
+    addr = address(srv)
+    try:
+        rep = raw_call(addr, "execute", rollout_id="old:1", params=expert().tolist(), seed=1, time_limit=0.5)
+        assert rep["status"] == "ok"
+        f = tmp_path / "store" / "rollouts" / "old~1.msgpack"
+        f.write_bytes(P.pack({"status": rep["status"], "result": rep["result"]}))  # the format before the HMAC
+        again = raw_call(addr, "execute", rollout_id="old:1", params=expert().tolist(), seed=1, time_limit=0.5)
+        assert again["error"]["code"] == "integrity" and srv.backend.executions == 1
+    finally:
+        srv.stop()
+    r = subprocess.run([PY, "-m", "envs.hardware.journal", "seal", str(tmp_path / "store")], cwd=ROOT,
+                       env=python_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "sealed 1 " in r.stdout, r.stderr[-2000:]
+    srv = make_server(tmp_path)
+    try:
+        rep = raw_call(address(srv), "execute", rollout_id="old:1", params=expert().tolist(), seed=1, time_limit=0.5)
+        assert rep["status"] == "ok" and rep["result"]["replayed"] and srv.backend.executions == 0
     finally:
         srv.stop()

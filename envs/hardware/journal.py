@@ -20,7 +20,8 @@ executed, and is never executed again, whether or not its result could be read b
 
 Client (`ClientJournal`, under the env's journal_dir):
     rollouts.jsonl          one line per rollout result received (id, digest, status, metrics,
-                            reasons); a rollout id found here is not sent again
+                            reasons); a rollout id found here is not sent again; a torn last
+                            line is cut before the next append, as on the server
     logs/<id>.msgpack       the logs of that rollout as received
 """
 
@@ -38,7 +39,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from envs.durable import append_line, read_lines, write_durable
+from envs.durable import read_lines, write_durable
 from envs.hardware.keys import check_dir, check_private, make_private_dir
 from envs.hardware.protocol import ROLLOUT_ID_RE, pack, unpack_reply
 
@@ -329,6 +330,23 @@ class RolloutStore:
             except OSError as e:
                 log.error("fallback result of %s stays in %s: %s", rid, f, e)
 
+    def seal_legacy(self) -> list[str]:
+        """Seal the results in rollouts/ written without an integrity check (by a server before
+        the HMAC): each is read, must be a reply with a result, and is written back sealed. For
+        an operator who trusts those files; returns the ids sealed."""
+        done = []
+        with self._lock:
+            for f in sorted(self.rollouts.glob("*.msgpack")):
+                blob = f.read_bytes()
+                if blob.startswith(MAGIC):
+                    continue
+                reply = unpack_reply(blob)
+                if not isinstance(reply.get("result"), dict) or "status" not in reply:
+                    raise ValueError(f"'{f}' is not a stored reply: not sealed")
+                write_private(f, self._seal(reply))
+                done.append(f.name[:-len(".msgpack")].replace("~", ":"))
+        return done
+
     def mark_corrupted(self, rollout_id: str, reason: str, max_reasons: int | None = None) -> dict | None:
         """The operator's mark: the stored reply becomes `corrupted` with "operator: <reason>"
         among its reasons (a replayed execute returns it so), on disk with a `corrupted` event.
@@ -430,12 +448,13 @@ class ClientJournal:
         rid = record["rollout_id"]
         if logs is not None:
             write_durable(self.root / "logs" / _fname(rid), pack(logs))
-        append_line(self.file, record)
+        append_repaired(self.file, [json.dumps(record, sort_keys=True) + "\n"], self.root / "rollouts.torn")
         self._records[rid] = record
 
     def note(self, **info) -> None:
         """A line that is not a result (operator answers, corrupted repeats, reasons)."""
-        append_line(self.root / "events.jsonl", {"wall_time": time.time(), **info})
+        append_repaired(self.root / "events.jsonl", [json.dumps({"wall_time": time.time(), **info}, sort_keys=True)
+                                                     + "\n"], self.root / "events.torn")
 
     def run_id(self, default: str) -> str:
         """The run id kept with this journal: `default` the first time, the stored one after."""
@@ -447,3 +466,20 @@ class ClientJournal:
 
     def __len__(self) -> int:
         return len(self._records)
+
+
+def main(argv=None) -> None:
+    """python -m envs.hardware.journal seal STORE_DIR: seal the results an earlier server wrote
+    without an integrity check (run it with the server stopped, only for files you trust)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m envs.hardware.journal", description=main.__doc__.splitlines()[0])
+    ap.add_argument("command", choices=["seal"])
+    ap.add_argument("store_dir")
+    a = ap.parse_args(argv)
+    ids = RolloutStore(a.store_dir).seal_legacy()
+    print(f"sealed {len(ids)} stored results in {a.store_dir}")
+
+
+if __name__ == "__main__":
+    main()
