@@ -393,9 +393,10 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
     # panels, condim 3 and condim 4 each moved the outcome statistics: family_agreement in
     # results/physics_v2/convergence.json); 0.5 ms physics steps, 4 per tick: the coarsest step
     # whose outcome statistics agree with the next finer step for every policy, and that one's
-    # with the one after (chosen_step there; hand_tuned's mean still drifts by about 1.4 s between
-    # 0.5 and 0.125 ms, within the intervals of each neighbouring pair); the thesis observations
-    # (a)-(d) hold (results/physics_v2/calibration_v2.json)
+    # with the one after (chosen_step there; hand_tuned's mean still falls by about 0.5 s per
+    # halving below 0.5 ms, within the intervals of each neighbouring pair, on two seed sets:
+    # results/physics_v2/convergence_seed100.json); the thesis observations (a)-(d) hold
+    # (results/physics_v2/calibration_v2.json)
     "v2": {
         "model": {
             "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
