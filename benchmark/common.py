@@ -63,6 +63,13 @@ def code_version() -> dict:
             "envs_sha256": envs_sha256()}
 
 
+def definition_hash(definition: dict) -> str:
+    """sha256 of a JSON-able record (sorted keys): a study job's definition (benchmark.study)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(definition, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def _jsonable(x):
     return x.tolist() if hasattr(x, "tolist") else str(x)
 

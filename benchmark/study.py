@@ -31,7 +31,6 @@ child process of the launcher's worker that dies with it (benchmark.launchers).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import re
@@ -44,6 +43,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from benchmark.cli import ConfigError, argparse_command, one_line
+from benchmark.common import definition_hash
 from benchmark.contract import PROTOCOL, TrainSummary
 from benchmark.runlog import to_jsonable
 from envs.durable import write_durable
@@ -311,8 +311,6 @@ def train_definition(cfg) -> dict[str, Any]:
     return {"train": train.fingerprint(resolved), "mujoco": mujoco.__version__}
 
 
-def definition_hash(definition: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(definition, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def learner_overrides(study: StudyConfig, key: str, seed: int) -> list[str]:

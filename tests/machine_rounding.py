@@ -2,11 +2,15 @@
 
 Simulated outcomes and a learner's arithmetic (LAPACK, SIMD routines) round differently in the
 last bits on different CPU kinds, and the chaotic task grows those bits (benchmark.cross_machine).
-The pinned references in tests/data and results/evaluate were made on an Intel Xeon, whose
-physics outcome hash for the default env config is PINNED_KIND (the AMD EPYC's: efc804b79225).
-On that kind the tests compare bit for bit. On another kind they compare what a rounding
-difference leaves alone: seeds, durations, catches and flags exactly, floats to a relative 1e-9
-(the two known kinds differ by about 1e-12), and say so in the failure message.
+A kind is two facts: the physics outcome hash of the default env config (PINNED_PHYSICS is the
+Intel Xeon's that made the references in tests/data and results/evaluate; an AMD EPYC seen here
+gives efc804b79225, another gives the Xeon's) and the BLAS kernel the learners' LAPACK calls run
+on (OpenBLAS's detected architecture: an EPYC whose physics rounds like the Xeon's still samples
+the learners' later updates a last bit apart). The Xeon's BLAS kernel was not recorded with the
+references (PINNED_BLAS is None), so no machine is taken for the pinned kind: every machine
+compares what a rounding difference leaves alone, seeds, durations, catches and flags exactly,
+floats to a relative 1e-9 (the known kinds differ by about 1e-12), and says so in a failure.
+Set PINNED_BLAS on the references' machine to compare there bit for bit.
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ from __future__ import annotations
 import functools
 import math
 
-PINNED_KIND = "eca9f3652484"
+PINNED_PHYSICS = "eca9f3652484"
+PINNED_BLAS = None  # the references' OpenBLAS architecture: not recorded
 
 
 @functools.lru_cache(maxsize=1)
@@ -28,9 +33,18 @@ def machine_kind() -> str:
     return common.physics_fingerprint(OmegaConf.to_container(cfg.env, resolve=True), train.noise_fields(cfg))["sha256"][:12]
 
 
+@functools.lru_cache(maxsize=1)
+def blas_kind() -> str:
+    """The BLAS kernel numpy's LAPACK calls run on (e.g. OpenBLAS 'Haswell', 'SkylakeX', 'Zen')."""
+    import threadpoolctl
+
+    infos = [i for i in threadpoolctl.threadpool_info() if i.get("user_api") == "blas"]
+    return ",".join(f"{i.get('internal_api')}:{i.get('architecture')}" for i in infos) or "unknown"
+
+
 def pinned_rounding() -> bool:
-    """Does this machine round like the one that made the pinned references?"""
-    return machine_kind() == PINNED_KIND
+    """Does this machine round like the one that made the pinned references, physics and learners?"""
+    return machine_kind() == PINNED_PHYSICS and PINNED_BLAS is not None and blas_kind() == PINNED_BLAS
 
 
 def mismatch(a, b, rel: float = 1e-9, path: str = "") -> str | None:
@@ -66,7 +80,7 @@ def assert_same_up_to_rounding(new, ref, exact_keys: tuple[str, ...] = ("duratio
     if pinned_rounding():
         assert new == ref
         return
-    where = f"(machine kind {machine_kind()}, references made on {PINNED_KIND})"
+    where = f"(machine kind {machine_kind()} with BLAS {blas_kind()}, references made on {PINNED_PHYSICS})"
     m = mismatch(new, ref)
     assert m is None, f"differs from the reference beyond rounding {where}: {m}"
     m = mismatch(_outcomes(new, exact_keys), _outcomes(ref, exact_keys), rel=0.0)

@@ -65,7 +65,11 @@ def test_the_pinned_reference_comparison_fails_on_any_change_beyond_rounding(mon
             mr.assert_same_up_to_rounding([{**ref[0], **bad}], ref)
     with pytest.raises(AssertionError):
         mr.assert_same_up_to_rounding(ref + ref, ref)
-    monkeypatch.setattr(mr, "machine_kind", lambda: mr.PINNED_KIND)
+    monkeypatch.setattr(mr, "machine_kind", lambda: mr.PINNED_PHYSICS)
+    monkeypatch.setattr(mr, "PINNED_BLAS", "openblas:Pinned")
+    monkeypatch.setattr(mr, "blas_kind", lambda: "openblas:Other")  # physics alike, learners' BLAS not
+    mr.assert_same_up_to_rounding(rounded, ref)
+    monkeypatch.setattr(mr, "blas_kind", lambda: "openblas:Pinned")
     with pytest.raises(AssertionError):
         mr.assert_same_up_to_rounding(rounded, ref)                               # the pinned kind: bit for bit
     mr.assert_same_up_to_rounding(ref, [dict(ref[0])])
