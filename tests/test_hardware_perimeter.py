@@ -714,7 +714,7 @@ def test_slow_to_parse_and_huge_multipart_messages_during_a_rollout_leave_heartb
         time.sleep(0.2)
         t, out = start_execute(addr, "fair:1", tl=3.0)
         t0, w0 = time.monotonic(), time.time()
-        attacker.send(million)  # the 1 MiB of a million empty lists
+        attacker.send(million)  # 1 MiB of a million empty lists: refused unparsed
         for _ in range(60):  # and a flood of the slowest messages that are small enough to parse
             attacker.send(slow)
         huge.send_multipart([x15] * 8, copy=False)  # 8 x 15 MiB: dropped at the first frame
