@@ -494,7 +494,7 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
     from envs.hardware.client import ServerError, ServerUnavailable
     keys, clients, over = curve_setup(tmp_path, "alice", "bob")
     port, pub = free_port(), free_port()
-    proc = launch(tmp_path, port, pub, *over, twin=False, check=False)
+    proc = launch(tmp_path, port, pub, *over, check=False)
     addr = f"tcp://127.0.0.1:{port}"
     conns = []
     try:
@@ -516,6 +516,16 @@ def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
         assert bob.status()["curve"] is True
         (clients / "alice.key").write_bytes((keys / "alice" / "alice.key").read_bytes())
         wait_for(lambda: _answers(client_for(keys, addr, "alice")), 1.5, "alice to be admitted again")
+        # a rollout of a key that is removed while it runs is aborted
+        slow = client_for(keys, addr, "alice", timeout=20)
+        conns.append(slow)
+        t, out = in_thread(lambda: slow.call("execute", rollout_id="rev:1", params=expert().tolist(), seed=1,
+                                             time_limit=3.0))
+        wait_for(lambda: bob.status()["state"] == "executing", 20, "alice's rollout")
+        (clients / "alice.key").unlink()
+        t_rm = time.monotonic()
+        t.join(5)
+        assert out["value"]["status"] == "aborted" and time.monotonic() - t_rm < 1.5, out
         # clients_dir made writable by others while serving: nobody is admitted
         clients.chmod(0o777)
         wait_for(lambda: not _answers(bob), 1.5, "bob to be refused")

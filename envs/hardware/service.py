@@ -147,6 +147,8 @@ class RolloutService:
         self._client = None  # the CURVE key of that request (request thread only)
         executor.on_done = self._job_done
         executor.set_state = self.set_state
+        if getattr(transport, "allow", None) is not None:
+            transport.allow.on_revoked = self.on_allow_list
 
     # ------------------------------------------------------------------ shared state
     def set_state(self, state: str, rid: str | None) -> None:
@@ -167,6 +169,18 @@ class RolloutService:
             if not cur.peers and cur.link_lost_since is None:
                 cur.link_lost_since = time.monotonic()
                 log.warning("the link to the client of %s is down", cur.key)
+
+    def on_allow_list(self, admitted: set[bytes]) -> None:
+        """The allow-list changed: a motion run for a key that is no longer on it is aborted."""
+        with self._lock:
+            cur = self.current
+            if cur is None or cur.client is None or cur.client.encode() in admitted:
+                return
+            cur.aborted = True
+            self.executor.abort.set()
+            key = cur.key
+        log.warning("the key of the client running %s was removed from the allow-list: aborting it", key)
+        self.store.event("abort_requested", key, by="revoked_key")
 
     def link_lost_for(self) -> float:
         with self._lock:

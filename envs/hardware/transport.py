@@ -89,6 +89,7 @@ class _AllowList:
 
     def __init__(self, dirs: list[str], on_refused):
         self.dirs, self.on_refused = [d for d in dirs if d], on_refused
+        self.on_revoked = None  # (admitted keys) -> None after every change: the service stops a revoked client's motion
         self._lock = threading.Lock()
         self.error: str | None = None
         self.keys: set[bytes] = set()
@@ -121,6 +122,11 @@ class _AllowList:
             self.error = err
         if changed and not initial:
             log.warning("CURVE allow-list re-read: %d keys admitted", len(keys))
+            if self.on_revoked is not None:
+                try:
+                    self.on_revoked(keys)
+                except Exception:  # noqa: BLE001 - a revocation stays a revocation
+                    log.error("acting on a revoked key failed: %s", traceback.format_exc())
 
     def admits(self, key: bytes) -> bool:
         with self._lock:
