@@ -1,7 +1,7 @@
 # The thesis protocol on physics v2 ([thesis] 6.1/6.2): 25 rollouts x 20 updates, 10 s cut, from
 # expert_init; PPO: 15 updates x 320 s = 4800 s of experience, at most what 500 rollouts of 10 s
-# hold. The WAM's own control loop (physics v2, not yet the default). Its report: python -m benchmark.report study=v2_thesis --allow-mixed-protocols
-#   --out results/studies/v2_thesis/report --readme README.md
+# hold; physics v2, the WAM's own 500 Hz torque hold. Its report:
+#   python -m benchmark.report study=v2_thesis --allow-mixed-protocols --out results/studies/v2_thesis/report
 note: "physics v2: the thesis protocol (25 rollouts x 20 updates, 10 s cut, from expert_init)"
 seeds: 0-19
 overrides: [env.physics=v2]
