@@ -3,9 +3,12 @@
 A checked error (a bad config value, an unknown key, an output path that cannot be written, a
 resume without a checkpoint) is printed as ONE line on stderr,
 
-    error: rollouts_per_update must be an int in [2, 1000] (got 0)
+    error: rollouts_per_update must be an int in [2, 500] (got 0)
+    error: unknown key 'algo.epsilonn' (= 2); allowed: algo.name, algo.module, algo.epsilon, ...
 
-naming the field, its value and what it allows; the command exits with status 2 and leaves no
+naming the dotted key, its value and what it allows, whether OmegaConf found it as Hydra
+composed the config (a wrong type, an unknown key: `_omegaconf_line`) or a schema's
+__post_init__ did (benchmark.schemas.build); the command exits with status 2 and leaves no
 half-made run directory (a Hydra run directory that holds only Hydra's own files is removed).
 HYDRA_FULL_ERROR=1 shows the full traceback instead. Any other exception is a bug and keeps
 Hydra's report (its traceback).
@@ -41,8 +44,74 @@ def full_error() -> bool:
     return os.environ.get(FULL_ERROR_ENV, "") not in ("", "0")
 
 
+def unknown_key_message(key: str, value: Any, allowed: list[str], typed: str | None = None) -> str:
+    """The one message of an unknown key, whichever layer finds it (`typed`: the value as the
+    user typed it on the command line)."""
+    return f"unknown key {key!r} (= {typed if typed is not None else repr(value)}); allowed: {', '.join(allowed)}"
+
+
+_KINDS = {"Float": "a float", "Integer": "an int", "String": "a string", "Boolean": "true or false"}
+
+
+def _omegaconf_line(exc: BaseException, override: str = "") -> Optional[str]:
+    """OmegaConf's error (a composed key Hydra could not set) as one line naming the dotted key,
+    the value and what the schema allows; None when it is not one of those."""
+    import re
+
+    from omegaconf import DictConfig
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
+
+    key = getattr(exc, "full_key", None)
+    if not key:
+        return None
+    if isinstance(exc, (ConfigAttributeError, ConfigKeyError)):
+        m = re.search(r"use \+(\S+?)=(.*)$", override)
+        typed = m.group(2) if m else None
+        node = getattr(exc, "parent_node", None)
+        otype = getattr(exc, "object_type", None)
+        head = key.rpartition(".")[0]
+        prefix = f"{head}." if head else ""
+        if otype is not None and dataclasses.is_dataclass(otype):
+            names = [f.name for f in dataclasses.fields(otype)]
+        elif isinstance(node, DictConfig):  # a schema-less node (a plug-in's algo group): its keys
+            names = [str(k) for k in node.keys()]
+        else:
+            return None
+        return unknown_key_message(key, getattr(exc, "value", None), [prefix + n for n in names], typed)
+    if isinstance(exc, ValidationError):
+        text = str(exc).splitlines()[0]
+        m = re.search(r"converted to (\w+)", text)
+        kind = _KINDS.get(m.group(1)) if m else ("true or false" if "valid bool" in text else None)
+        if kind is None:
+            return f"{key}: {text}"
+        otype = getattr(exc, "object_type", None)
+        leaf = key.rpartition(".")[2]
+        if otype is not None and dataclasses.is_dataclass(otype) and "[" not in leaf:
+            hint = get_type_hints(otype).get(leaf)
+            if type(None) in getattr(hint, "__args__", ()):
+                kind += " or null"
+        return f"{key} must be {kind} (got {exc.value!r})"
+    return None
+
+
 def one_line(exc: BaseException) -> str:
-    """The exception as one line (Hydra's composition errors span several lines)."""
+    """The exception as one line (Hydra's composition errors span several lines, and OmegaConf's
+    name the key apart from the message)."""
+    from hydra.errors import ConfigCompositionException
+
+    from algos.validation import ConfigError as LearnerConfigError
+
+    if isinstance(exc, (ConfigError, LearnerConfigError)):  # ours: already the one line
+        return "; ".join(x.strip() for x in str(exc).splitlines() if x.strip()) or type(exc).__name__
+    chain, c = [], exc
+    while c is not None and len(chain) < 8:
+        chain.append(c)
+        c = c.__cause__ or c.__context__
+    head = str(exc) if isinstance(exc, ConfigCompositionException) else ""
+    for c in chain:
+        line = _omegaconf_line(c, head)
+        if line:
+            return line
     cause = exc.__cause__
     if isinstance(cause, (ValueError, TypeError)) and str(cause):  # e.g. hydra.utils.instantiate's wrapper
         return one_line(cause)
@@ -60,7 +129,7 @@ def one_line(exc: BaseException) -> str:
         for line in p.splitlines():
             line = line.strip()
             # OmegaConf's location lines ("full_key: x", "object_type=dict") repeat the field
-            if line and not line.startswith(("full_key:", "object_type=", "reference_type=")):
+            if line and not line.startswith(("full_key:", "object_type=", "reference_type=", "To append")):
                 lines.append(line)
     return "; ".join(dict.fromkeys(lines)) or type(exc).__name__
 
@@ -109,6 +178,11 @@ _hydra_report: Callable[[Callable[[], Any]], Any]
 
 
 def _install_reporter() -> None:
+    """Route Hydra's own error report through `_report`. Hydra reports a composition error (a
+    typo'd override, a value of the wrong type) in hydra._internal.utils.run_and_report, before
+    any code of the command runs, as several lines with `+key` advice and exit status 1; it has
+    no public hook for that report, and composing the config beforehand with the compose API
+    would not cover sweeps, --multirun or the launchers. So the private function is replaced."""
     global _hydra_report
     import hydra._internal.utils as hu
 
@@ -242,51 +316,15 @@ def check_writable(path: str | os.PathLike, field: str = "out", suffixes: Option
     return p
 
 
-def check_keys(cfg: Any, schema: type, prefix: str = "", free: tuple[str, ...] = ()) -> None:
-    """Unknown keys (e.g. a `+key=` override) raise ConfigError naming them and the allowed
-    ones. Dict-typed fields (model, task: checked by envs.config) and `free` fields are not
-    descended into; dataclass-typed fields are."""
-    from omegaconf import DictConfig
+def check_command(cfg: Any, schema: type) -> Any:
+    """A Hydra command's config as its schema (benchmark.schemas.build: every key a field, every
+    range its __post_init__'s), the noise group as benchmark.schemas.NoiseNode."""
+    from benchmark.schemas import NoiseNode, build
 
-    fields = {f.name: f for f in dataclasses.fields(schema)}
-    hints = get_type_hints(schema)
-    unknown = sorted(str(k) for k in cfg.keys() if k not in fields and k != "hydra")
-    if unknown:
-        raise ConfigError(f"unknown key(s) {[prefix + k for k in unknown]}; allowed: "
-                          f"{[prefix + k for k in fields]}")
-    for name in fields:
-        sub = cfg.get(name) if name in cfg else None
-        t = hints.get(name)
-        if name in free or not isinstance(sub, DictConfig):
-            continue
-        if isinstance(t, type) and dataclasses.is_dataclass(t):
-            check_keys(sub, t, prefix=f"{prefix}{name}.")
-
-
-def check_noise(cfg: Any) -> None:
-    """The noise group's keys must be envs.config.NoiseConfig fields, each a finite float >= 0."""
-    import math
-
-    from omegaconf import OmegaConf
-
-    from envs.config import NoiseConfig
-
-    noise = OmegaConf.to_container(cfg.noise, resolve=True) if cfg.get("noise") is not None else {}
-    allowed = [f.name for f in dataclasses.fields(NoiseConfig)]
-    unknown = sorted(k for k in noise if k not in allowed)
-    if unknown:
-        raise ConfigError(f"unknown noise key(s) {['noise.' + k for k in unknown]}; allowed: "
-                          f"{['noise.' + k for k in allowed]}")
-    for k, v in noise.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise ConfigError(f"noise.{k} must be a finite float >= 0 (got {v!r})")
-
-
-def check_command(cfg: Any, schema: type) -> None:
-    """Every key of a Hydra command's config is a field of its schema (noise: NoiseConfig)."""
-    check_keys(cfg, schema, free=("noise",))
-    if "noise" in cfg:
-        check_noise(cfg)
+    built = build(schema, cfg)
+    if cfg.get("noise") is not None:
+        build(NoiseNode, cfg.noise, "noise.")
+    return built
 
 
 class as_config_error:

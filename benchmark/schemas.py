@@ -5,25 +5,130 @@ wrong type fails when Hydra composes the config, and the YAML holds the dataclas
 (tests/test_configs.py checks every file). The training run's and the learners' schemas are
 registered by benchmark.train (TrainConfig, one `algo/schema_<name>` per registered learner); the
 robot server's configs (configs/server.yaml, configs/backend/, configs/env/wam.yaml) belong to
-envs.hardware. Ranges are checked by the commands themselves (one message naming the key).
+envs.hardware. A schema's `__post_init__` checks its ranges; `build` makes the schema from a
+composed config, so that every check runs where the key's dotted path is known and the message
+names it (`robustness.rollouts must be an int in [1, 500] (got 0)`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
+import typing
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Optional, get_type_hints
 
 from hydra.core.config_store import ConfigStore
+
+from benchmark.cli import ConfigError, unknown_key_message
+
+
+# --- the range checks a schema's __post_init__ calls; a message starts with the field's name and
+# `build` prefixes the dotted path of the schema
+
+
+def check_int(obj: Any, name: str, lo: int, hi: Optional[int] = None, allow_none: bool = False) -> None:
+    value = getattr(obj, name)
+    if value is None and allow_none:
+        return
+    span = f"[{lo}, {hi if hi is not None else 'inf'}]"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an int in {span}{' or null' if allow_none else ''} (got {value!r})")
+    if value < lo or (hi is not None and value > hi):
+        raise ValueError(f"{name} must be an int in {span} (got {value})")
+    setattr(obj, name, int(value))
+
+
+def check_number(obj: Any, name: str, *, gt: Optional[float] = None, ge: Optional[float] = None,
+                 allow_none: bool = False) -> None:
+    """A finite number > gt (or >= ge), normalised to float."""
+    value = getattr(obj, name)
+    if value is None and allow_none:
+        return
+    bound = f"> {gt:g}" if gt is not None else f">= {ge:g}"
+    if (isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value)
+            or (gt is not None and not value > gt) or (ge is not None and not value >= ge)):
+        raise ValueError(f"{name} must be a finite float {bound}{' or null' if allow_none else ''} (got {value!r})")
+    setattr(obj, name, float(value))
+
+
+def check_choice(obj: Any, name: str, choices: typing.Sequence[str], allow_none: bool = False) -> None:
+    value = getattr(obj, name)
+    if not (value is None and allow_none) and value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}{' or null' if allow_none else ''} (got {value!r})")
+
+
+def check_bool(obj: Any, name: str) -> None:
+    value = getattr(obj, name)
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false (got {value!r})")
+
+
+def _schema_of(hint: Any) -> Optional[type]:
+    """The dataclass a field holds (`X` or `Optional[X]`), else None."""
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return hint
+    if typing.get_origin(hint) is typing.Union:
+        inner = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(inner) == 1:
+            return _schema_of(inner[0])
+    return None
+
+
+def build(schema: type, data: Any, path: str = "", error: type[Exception] = ConfigError) -> Any:
+    """`schema(**data)`, its nested schemas built the same way: an unknown key, and every
+    ValueError or TypeError of a `__post_init__`, raise `error` with one line that starts with
+    the dotted key (`path` is the schema's own, e.g. "robustness."). `data` is a mapping or a
+    DictConfig (resolved; the `hydra` node is not part of a command's config)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    if isinstance(data, DictConfig):
+        data = {k: v for k, v in OmegaConf.to_container(data, resolve=True).items() if k != "hydra"}
+    fields = [f.name for f in dataclasses.fields(schema) if f.init]
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise error(f"{path.rstrip('.')} must be a mapping of {[path + k for k in fields]} (got {data!r})")
+    for k in data:
+        if k not in fields:
+            raise error(unknown_key_message(f"{path}{k}", data[k], [path + f for f in fields]))
+    hints = get_type_hints(schema)
+    factories = {f.name: f.default_factory for f in dataclasses.fields(schema)}
+    kwargs = {}
+    for k, v in data.items():
+        sub = _schema_of(hints.get(k)) or _schema_of(factories.get(k))  # `model: Any = field(ModelFields)`
+        kwargs[k] = build(sub, v, f"{path}{k}.", error) if sub is not None and isinstance(v, dict) else v
+    try:
+        return schema(**kwargs)
+    except (ValueError, TypeError) as exc:
+        if isinstance(exc, error):
+            raise
+        msg = str(exc)
+        # algos.validation names a learner's field ClassName.field: the user types algo.field
+        msg = msg.removeprefix(f"{schema.__name__}.")
+        if not any(msg.startswith(f) for f in fields):
+            msg = f"{path.rstrip('.') or 'config'}: {msg}" if path else msg
+            raise error(msg) from exc
+        raise error(f"{path}{msg}") from exc
+
+
+def _check_noise(self: Any) -> None:
+    for f in dataclasses.fields(self):
+        check_number(self, f.name, ge=0.0)
 
 
 def noise_node() -> type:
     """envs.config.NoiseConfig's fields as a mutable schema (NoiseConfig is frozen, and a frozen
-    schema would make every command-line override of noise.* fail)."""
+    schema would make every command-line override of noise.* fail); each a finite float >= 0."""
     from envs.config import NoiseConfig
 
     return dataclasses.make_dataclass(
-        "NoiseNode", [(f.name, float, field(default=f.default)) for f in dataclasses.fields(NoiseConfig)])
+        "NoiseNode", [(f.name, float, field(default=f.default)) for f in dataclasses.fields(NoiseConfig)],
+        namespace={"__post_init__": _check_noise})
+
+
+NoiseNode = noise_node()
 
 
 def sparse_node(cls: type, instance: Any = None) -> type:
@@ -101,6 +206,10 @@ class SimEnvConfig:
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
     # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball_mass.std=0.03
     model_noise: Any = field(default_factory=ModelNoiseNode)
+
+    def __post_init__(self) -> None:
+        check_number(self, "time_limit", gt=0.0)
+        check_int(self, "num_threads", 1, allow_none=True)
 
 
 @dataclass
@@ -259,7 +368,7 @@ COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig, "speed
 
 def register() -> None:
     cs = ConfigStore.instance()
-    cs.store(group="noise", name="schema", node=noise_node())
+    cs.store(group="noise", name="schema", node=NoiseNode)
     cs.store(group="env", name="schema_sim", node=SimEnvConfig)
     for path, node in COMMANDS.items():
         cs.store(name=f"{path.removesuffix('.yaml')}_schema", node=node)

@@ -29,10 +29,13 @@ directory that holds one is refused. The command logs each update to the console
 Keys left null take the learner kind's defaults (the episodic learners: the thesis protocol,
 benchmark.trainers.EpisodicTrainer.defaults); a key a learner kind cannot honour
 (Trainer.unsupported: for ppo rollouts_per_update, init.*, out_of_bounds) is refused, naming it.
-Config errors (a typo'd key, an out-of-range value) fail before any rollout: Hydra checks keys
-and types against the dataclasses registered in its ConfigStore (`register_configs`: TrainConfig,
-every registered learner's config), the runner checks ranges, the noise group against
-envs.config.NoiseConfig, and the env group by the env class's signature.
+Config errors (a typo'd key, a value of the wrong type or out of range) fail before any
+rollout, as one line naming the dotted key: Hydra checks keys and types against the dataclasses
+registered in its ConfigStore (`register_configs`: TrainConfig, every registered learner's
+config), and `benchmark.schemas.build` makes those dataclasses from the composed config, so that
+their `__post_init__` checks the ranges. A plug-in learner, registered only once its module is
+imported, gets the same two checks from `learner_fields`; an env group without a schema is
+checked by the env class's signature.
 """
 
 from __future__ import annotations
@@ -40,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import inspect
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -57,7 +59,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 import algos
 from benchmark.cli import hydra_command
 from benchmark.contract import RunSpec, TrainConfigError, Trainer, TrainSummary
-import benchmark.schemas  # noqa: F401  (the noise, env and command schemas)
+from benchmark.schemas import NoiseNode, build, check_bool, check_choice, check_int, check_number
 from benchmark.runlog import RunLog
 from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (re-exported)
 
@@ -84,6 +86,24 @@ class InitConfig:
     std_s: Optional[float] = None  # initial std of the via-point times (s); null: 0.005
     std: Optional[list[float]] = None  # or 21 stds (overrides std_rad / std_s)
 
+    def __post_init__(self) -> None:
+        if self.policy is not None:
+            from envs.policies import POLICIES
+
+            check_choice(self, "policy", sorted(POLICIES), allow_none=True)
+        check_number(self, "std_rad", gt=0.0, allow_none=True)
+        check_number(self, "std_s", gt=0.0, allow_none=True)
+        if self.std is not None:
+            from envs.policy import N_PARAMS
+
+            std = list(self.std) if isinstance(self.std, (list, tuple)) else None
+            if std is None or len(std) != N_PARAMS:
+                raise ValueError(f"std must be null or a list of {N_PARAMS} stds (got {self.std!r})")
+            for i, v in enumerate(std):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < float("inf"):
+                    raise ValueError(f"std[{i}] must be a finite float > 0 (got {v!r})")
+            self.std = [float(v) for v in std]
+
 
 @dataclass
 class RobustnessEvalConfig:
@@ -95,6 +115,13 @@ class RobustnessEvalConfig:
     duration: Optional[float] = None  # s per rollout (null: env.time_limit)
     shifts: list[float] = field(default_factory=lambda: [-0.05, 0.05])  # the issue's +-5 %
     parameters: Optional[list[str]] = None  # null: every benchmark.robustness.PARAMETERS
+
+    def __post_init__(self) -> None:
+        from benchmark.robustness import check_shifts_and_parameters
+
+        check_int(self, "rollouts", 1, MAX_BATCH)
+        check_number(self, "duration", gt=0.0, allow_none=True)
+        self.shifts, self.parameters = check_shifts_and_parameters(self.shifts, self.parameters, "", ValueError)
 
 
 @dataclass
@@ -112,6 +139,17 @@ class TrainConfig:
     keep_checkpoints: Optional[int] = None  # null: keep one checkpoint per update; k: only the last k
     progress: bool = True  # tqdm progress bar
     robustness: Optional[RobustnessEvalConfig] = None  # null: none (+experiment=robust sets it)
+
+    def __post_init__(self) -> None:
+        check_int(self, "seed", 0, 10**11)
+        check_int(self, "rollouts_per_update", 2, MAX_BATCH, allow_none=True)
+        check_int(self, "updates", 1, _MAX_UPDATES)
+        check_int(self, "eval_rollouts", 1, MAX_BATCH)
+        check_int(self, "eval_every", 1, _MAX_UPDATES)
+        check_int(self, "keep_checkpoints", 1, allow_none=True)
+        check_choice(self, "out_of_bounds", ["clip", "error"], allow_none=True)
+        check_bool(self, "resume")
+        check_bool(self, "progress")
 
 
 @dataclass
@@ -150,96 +188,22 @@ def register_configs() -> None:
 register_configs()
 
 
-def _int_in(name: str, value: Any, lo: int, hi: int | None = None, allow_none: bool = False) -> Optional[int]:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TrainConfigError(f"{name} must be an int in [{lo}, {hi if hi is not None else 'inf'}] (got {value!r})")
-    if value < lo or (hi is not None and value > hi):
-        raise TrainConfigError(f"{name} must be an int in [{lo}, {hi if hi is not None else 'inf'}] (got {value})")
-    return int(value)
-
-
-def _positive(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise TrainConfigError(f"{name} must be a finite float > 0 (got {value!r})")
-    return float(value)
-
-
 def _top(cfg: DictConfig) -> dict[str, Any]:
-    """The top-level keys as a plain dict; unknown keys raise TrainConfigError."""
-    top = OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k not in GROUPS]), resolve=True)
-    allowed = [f.name for f in dataclasses.fields(TrainConfig)]
-    unknown = sorted(k for k in top if k not in allowed)
-    if unknown:
-        raise TrainConfigError(f"unknown config key(s) {unknown}; allowed top-level keys: {allowed + list(GROUPS)}")
+    """The top-level keys (the groups apart) as a plain dict."""
     for g in GROUPS:
         if g not in cfg:
             raise TrainConfigError(f"config group '{g}' is missing (configs/{g}/*.yaml)")
-    init = top.get("init") or {}
-    init_allowed = [f.name for f in dataclasses.fields(InitConfig)]
-    bad = sorted(k for k in init if k not in init_allowed)
-    if bad:
-        raise TrainConfigError(f"unknown config key(s) {['init.' + k for k in bad]}; allowed: "
-                               f"{['init.' + k for k in init_allowed]}")
-    return top
-
-
-def _get(top: dict[str, Any], key: str) -> Any:
-    head, _, tail = key.partition(".")
-    return (top.get(head) or {}).get(tail) if tail else top.get(key)
+    return OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k not in GROUPS]), resolve=True)
 
 
 def check_train_config(cfg: DictConfig) -> TrainConfig:
-    """The top-level keys as a TrainConfig; unknown keys and bad values raise TrainConfigError."""
-    top = _top(cfg)
-    tc = TrainConfig(**{k: v for k, v in top.items() if k not in ("init", "robustness")},
-                     init=InitConfig(**(top.get("init") or {})))
-    if top.get("robustness") is not None:
-        tc.robustness = check_robustness_config(top["robustness"])
-    tc.seed = _int_in("seed", tc.seed, 0, 10**11)
-    tc.rollouts_per_update = _int_in("rollouts_per_update", tc.rollouts_per_update, 2, MAX_BATCH, allow_none=True)
-    tc.updates = _int_in("updates", tc.updates, 1, _MAX_UPDATES)
-    tc.eval_rollouts = _int_in("eval_rollouts", tc.eval_rollouts, 1, MAX_BATCH)
-    tc.eval_every = _int_in("eval_every", tc.eval_every, 1, _MAX_UPDATES)
-    tc.keep_checkpoints = _int_in("keep_checkpoints", tc.keep_checkpoints, 1, allow_none=True)
-    if tc.out_of_bounds not in (None, "clip", "error"):
-        raise TrainConfigError(f"out_of_bounds must be one of ['clip', 'error'] (got {tc.out_of_bounds!r})")
-    for name in ("resume", "progress"):
-        if not isinstance(getattr(tc, name), bool):
-            raise TrainConfigError(f"{name} must be true or false (got {getattr(tc, name)!r})")
-    from envs.policies import POLICIES
-
-    if tc.init.policy is not None and tc.init.policy not in POLICIES:
-        raise TrainConfigError(f"init.policy must be one of {sorted(POLICIES)} (got {tc.init.policy!r})")
-    for name in ("std_rad", "std_s"):
-        if getattr(tc.init, name) is not None:
-            setattr(tc.init, name, _positive(f"init.{name}", getattr(tc.init, name)))
-    if tc.init.std is not None:
-        from envs.policy import N_PARAMS
-
-        std = list(tc.init.std)
-        if len(std) != N_PARAMS:
-            raise TrainConfigError(f"init.std must be null or a list of {N_PARAMS} stds (got {len(std)} entries)")
-        tc.init.std = [_positive(f"init.std[{i}]", v) for i, v in enumerate(std)]
-    return tc
+    """The top-level keys as a TrainConfig (its __post_init__ checks them)."""
+    return build(TrainNode, _top(cfg), error=TrainConfigError)  # TrainNode: the groups are allowed keys too
 
 
 def check_robustness_config(rc: dict[str, Any]) -> RobustnessEvalConfig:
-    from benchmark.robustness import check_shifts_and_parameters
-
-    allowed = [f.name for f in dataclasses.fields(RobustnessEvalConfig)]
-    unknown = sorted(k for k in rc if k not in allowed)
-    if unknown:
-        raise TrainConfigError(f"unknown config key(s) {['robustness.' + k for k in unknown]}; allowed: "
-                               f"{['robustness.' + k for k in allowed]}")
-    out = RobustnessEvalConfig(**rc)
-    out.rollouts = _int_in("robustness.rollouts", out.rollouts, 1, MAX_BATCH)
-    if out.duration is not None:
-        out.duration = _positive("robustness.duration", out.duration)
-    out.shifts, out.parameters = check_shifts_and_parameters(out.shifts, out.parameters, "robustness.",
-                                                             TrainConfigError)
-    return out
+    """`robustness` as a RobustnessEvalConfig (its __post_init__ checks it)."""
+    return build(RobustnessEvalConfig, rc, "robustness.", TrainConfigError)
 
 
 def load_algo_module(algo_cfg: DictConfig | dict) -> None:
@@ -266,30 +230,51 @@ def learner_fields(cfg: DictConfig, tc: TrainConfig) -> tuple[str, dict[str, Any
     if name not in algos.registered_names():
         raise TrainConfigError(f"algo.name {name!r} is not a registered learner; registered: "
                                f"{algos.registered_names()} (a plug-in needs algo.module)")
-    fields = {f.name for f in dataclasses.fields(algos.config_class(name))}
-    for key, value in (("seed", tc.seed), ("popsize", tc.rollouts_per_update)):
+    cls = algos.config_class(name)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    for key in RUN_SET:
         if key in algo_cfg:
             top = "seed" if key == "seed" else "rollouts_per_update"
             raise TrainConfigError(f"algo.{key} is set by the run: use the top-level key '{top}' instead")
+    # the learner's ConfigStore schema: for a plug-in (whose yaml cannot name a schema registered
+    # only when its module is imported) the key and type checks Hydra gives the built-in learners
+    from omegaconf.errors import OmegaConfBaseException
+
+    from benchmark.cli import unknown_key_message
+
+    node = algo_node(name)
+    allowed = [f.name for f in dataclasses.fields(node)]
+    for key, value in algo_cfg.items():
+        if key not in allowed:
+            raise TrainConfigError(unknown_key_message(f"algo.{key}", value, [f"algo.{k}" for k in allowed]))
+    try:
+        typed = OmegaConf.merge(OmegaConf.structured(node), {"name": name, **algo_cfg})
+    except OmegaConfBaseException as exc:
+        raise TrainConfigError(_algo_line(exc)) from None
+    typed = OmegaConf.to_container(typed, resolve=True)
+    algo_cfg = {k: typed[k] for k in algo_cfg}  # the yaml's order, the schema's types
+    for key, value in (("seed", tc.seed), ("popsize", tc.rollouts_per_update)):
         if key in fields:
             algo_cfg[key] = value
-    algos.make_config(name, **algo_cfg)  # unknown keys and out-of-range values raise here
+    build(cls, algo_cfg, "algo.", TrainConfigError)  # the ranges: the config dataclass's __post_init__
     return name, algo_cfg
+
+
+def _algo_line(exc: Exception) -> str:
+    """An OmegaConf error of the algo group alone as the one line, its keys under `algo.`."""
+    from benchmark.cli import one_line
+
+    key = getattr(exc, "full_key", None)
+    if key:
+        exc.full_key = f"algo.{key}"
+    return one_line(exc)
 
 
 def noise_fields(cfg: DictConfig) -> dict[str, float]:
     """The noise group as a plain dict of envs.config.NoiseConfig fields, checked."""
-    from envs.config import NoiseConfig
-
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
-    allowed = [f.name for f in dataclasses.fields(NoiseConfig)]
-    unknown = sorted(k for k in noise if k not in allowed)
-    if unknown:
-        raise TrainConfigError(f"unknown noise key(s) {unknown}; allowed: {allowed}")
-    for k, v in noise.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise TrainConfigError(f"noise.{k} must be a finite float >= 0 (got {v!r})")
-    return {k: float(v) for k, v in noise.items()}
+    checked = build(NoiseNode, noise, "noise.", TrainConfigError)
+    return {k: getattr(checked, k) for k in noise}
 
 
 def check_env_config(cfg: DictConfig) -> None:
@@ -309,13 +294,41 @@ def check_env_config(cfg: DictConfig) -> None:
         if unknown:
             raise TrainConfigError(f"unknown env key(s) {unknown} for {target}; allowed: "
                                    f"{[k for k in params if k not in ('population', 'noise', 'seed')]}")
-    tl = cfg.env.get("time_limit")
-    if tl is not None:
-        _positive("env.time_limit", tl)
+    schema = OmegaConf.get_type(cfg.env)
+    if dataclasses.is_dataclass(schema):  # env=sim: benchmark.schemas.SimEnvConfig's checks
+        build(schema, cfg.env, "env.", TrainConfigError)
+        _check_physics(OmegaConf.to_container(cfg.env, resolve=True))
+    elif cfg.env.get("time_limit") is not None:
+        build(_TimeLimit, {"time_limit": cfg.env.time_limit}, "env.", TrainConfigError)
     if "model_noise" in cfg.env:  # the spec alone (the checks that need the model: as the env is built)
         from envs.model_noise import resolve_model_noise
 
         resolve_model_noise(OmegaConf.to_container(cfg.env.model_noise, resolve=True))
+
+
+def _check_physics(env: dict[str, Any]) -> None:
+    """env.physics, env.model.*, env.task.*: envs.config's checks, their keys under `env.`
+    (envs.config names them from the model's root, as the commands that take model.* do)."""
+    from envs.config import ModelConfigError, check_model_config, env_configs
+
+    try:
+        mcfg, _ = env_configs(env.get("physics"), env.get("model"), env.get("task"))
+        check_model_config(mcfg)
+    except ModelConfigError as exc:
+        raise TrainConfigError(f"env.model.{exc}") from None
+    except ValueError as exc:
+        msg = str(exc).replace("'model.", "'env.model.").replace("'task.", "'env.task.")
+        raise TrainConfigError(f"env.{msg}" if msg.startswith("physics ") else msg) from None
+
+
+@dataclass
+class _TimeLimit:
+    """The one key the runner reads from an env group without a schema."""
+
+    time_limit: float
+
+    def __post_init__(self) -> None:
+        check_number(self, "time_limit", gt=0.0)
 
 
 def trainer_class(name: str) -> type[Trainer]:
@@ -345,10 +358,11 @@ def resolve(cfg: DictConfig) -> tuple[DictConfig, type[Trainer]]:
         raise TrainConfigError(f"algo.name {name!r} is not a registered learner; registered: "
                                f"{algos.registered_names()} (a plug-in needs algo.module)")
     cls = trainer_class(name)
-    top = _top(cfg)
+    _top(cfg)
     for key, why in cls.unsupported.items():
-        if _get(top, key) is not None:
-            raise TrainConfigError(f"{key} = {_get(top, key)!r} cannot be honoured by algo={name} ({why}); "
+        value = OmegaConf.select(cfg, key)
+        if value is not None:
+            raise TrainConfigError(f"{key} = {value!r} cannot be honoured by algo={name} ({why}); "
                                    f"leave {key} unset (null)")
     cfg = cfg.copy()
     with open_dict(cfg):

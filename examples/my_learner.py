@@ -4,9 +4,10 @@
 
 The yaml's `module: examples.my_learner` makes benchmark.train import this module, whose
 `@algos.register` decorator adds the learner to the registry under `name: my_cem`. The
-runner sets `popsize` (= rollouts_per_update) and `seed` (= the run seed); every other key of
-the yaml must be a field of the config dataclass, and `__post_init__` checks its range, so a
-typo or a bad value fails before the first rollout.
+runner sets `popsize` (= rollouts_per_update) and `seed` (= the run seed). Every other key of
+the yaml is checked as a built-in learner's is: a field of the config dataclass, of its type
+(the annotations), in its range (`__post_init__`), so that a typo or a bad value fails before
+the first rollout, as one line naming the key (`algo.elite_fraction must be > 0.0 and <= 1.0`).
 
 The learner: the cross-entropy method with a diagonal Gaussian (refit to the best
 `elite_fraction` of each batch, the std smoothed towards the refit by `smoothing`).

@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-import algos
 from benchmark import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,7 +40,7 @@ def test_plugin_is_only_a_file_and_a_config():
 def test_plugin_config_is_validated(tmp_path):
     with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
         cfg = compose("train", overrides=["algo=my_cem", "algo.elite_fraction=1.5", "env.time_limit=1.0"])
-    with pytest.raises(algos.ConfigError, match=r"CemConfig.elite_fraction must be > 0.0 and <= 1.0 \(got 1.5\)"):
+    with pytest.raises(train.TrainConfigError, match=r"^algo.elite_fraction must be > 0.0 and <= 1.0 \(got 1.5\)"):
         train.run_training(cfg, tmp_path)
     with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
         cfg = compose("train", overrides=["algo=my_cem", "algo.module=examples.no_such_module"])

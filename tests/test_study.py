@@ -176,7 +176,7 @@ learners:
     (TINY.replace("overrides: [updates=2", "overrides: [updatez=2"), [], "study.learners.cmaes:"),
     (TINY.replace("overrides: [updates=2", "overrides: [seed=3, updates=2"), [], "sets seed"),
     (TINY.replace("seeds: 0-1", "seeds: 3-1"), [], "study.seeds must list ints"),
-    (TINY, ["launcher.adress=auto"], "unknown key 'launcher.adress'; allowed: ['launcher.name', 'launcher.workers']"),
+    (TINY, ["launcher.adress=auto"], "unknown key 'launcher.adress' (= auto); allowed: launcher.name, launcher.workers"),
     (TINY, ["launcher=kubernetes"], "launcher"),
     (TINY, ["updates=3"], "unknown key 'updates'"),
     (TINY, ["dry_run=maybe"], "dry_run"),

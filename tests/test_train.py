@@ -97,8 +97,8 @@ def test_resume_with_a_different_config_fails(tmp_path):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("algo.epsilon=-1", r"ErepsConfig.epsilon must be > 0.0 \(got -1.0\)"),
-    ("algo.variant=fancy", r"ErepsConfig.variant must be one of \['robust', 'thesis', 'lab'\]"),
+    ("algo.epsilon=-1", r"^algo.epsilon must be > 0.0 \(got -1.0\)"),
+    ("algo.variant=fancy", r"^algo.variant must be one of \['robust', 'thesis', 'lab'\]"),
     ("rollouts_per_update=1", r"rollouts_per_update must be an int in \[2, 500\] \(got 1\)"),
     ("updates=0", r"updates must be an int in \[1, 9999\]"),
     ("init.std_rad=0", r"init.std_rad must be a finite float > 0"),
@@ -118,7 +118,7 @@ def test_typos_fail_at_once_with_a_clear_message(tmp_path):
     cfg = config(*TINY)
     with open_dict(cfg):
         cfg.updatess = 3
-    with pytest.raises(train.TrainConfigError, match=r"unknown config key\(s\) \['updatess'\]; allowed"):
+    with pytest.raises(train.TrainConfigError, match=r"^unknown key 'updatess' \(= 3\); allowed: seed, "):
         train.run_training(cfg, tmp_path)
     cfg = config(*TINY)
     with pytest.raises(ConfigAttributeError, match="Key 'epsilom' not in 'ErepsConfigNode'"):
@@ -144,11 +144,11 @@ def test_typos_fail_at_once_with_a_clear_message(tmp_path):
     assert not (tmp_path / "rollouts.jsonl").exists()
     # on the command line: Hydra's struct check, and the range checks, exit non-zero at once
     proc = cli("updatess=3", check=False)
-    assert proc.returncode != 0 and "Could not override 'updatess'" in proc.stderr
+    assert proc.returncode == 2 and "unknown key 'updatess'" in proc.stderr
     proc = cli("algo=cmaes", "algo.popsize=3", check=False)
-    assert proc.returncode != 0 and "Could not override 'algo.popsize'" in proc.stderr
+    assert proc.returncode == 2 and "unknown key 'algo.popsize'" in proc.stderr
     proc = cli("algo.shrinkage=1.5", f"hydra.run.dir={tmp_path / 'cli'}", check=False)
-    assert proc.returncode != 0 and "ErepsConfig.shrinkage must be >= 0.0 and < 1.0 (got 1.5)" in proc.stderr
+    assert proc.returncode == 2 and "algo.shrinkage must be >= 0.0 and < 1.0 (got 1.5)" in proc.stderr
 
 
 def test_out_of_bounds_samples_are_clipped_and_logged(tmp_path):

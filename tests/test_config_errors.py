@@ -1,0 +1,150 @@
+"""Every config error, Hydra's or the suite's, reaches the user as one line naming the dotted key,
+the value and what is allowed; exit status 2; no run directory left behind.
+
+The error classes run through the real command line (a fresh interpreter, from an empty
+directory); the numeric ranges are fuzzed in process (compose + the checks the command runs),
+since a subprocess per example would take minutes."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from benchmark import train
+
+FAST = ["updates=1", "rollouts_per_update=2", "eval_rollouts=1", "env.time_limit=0.1", "env.num_threads=1",
+        "progress=false"]
+
+# (command, overrides, the line's start, words it must also hold)
+CASES = {
+    # a value of the wrong type: Hydra's ValidationError, with the key it names apart
+    "type": ("train", ["algo.epsilon=abc"], "algo.epsilon must be a float (got 'abc')", []),
+    "type_bool": ("train", ["resume=maybe"], "resume must be true or false (got 'maybe')", []),
+    "type_list": ("train", ["init.std=[a]"], "init.std[0] must be a float (got 'a')", []),
+    # an unknown nested key: the allowed keys, no `+key` advice (with or without the +)
+    "unknown": ("train", ["algo.epsilonn=2"], "unknown key 'algo.epsilonn' (= 2); allowed: algo.name,",
+                ["algo.epsilon,", "algo.shrinkage"]),
+    "unknown_plus": ("train", ["+algo.epsilonn=2"], "unknown key 'algo.epsilonn' (= 2); allowed:", ["algo.epsilon,"]),
+    "unknown_top": ("train", ["+updatess=3"], "unknown key 'updatess' (= 3); allowed: seed,", ["updates,", "noise"]),
+    "unknown_model": ("train", ["env.model.ball.masss=0.1"], "unknown key 'env.model.ball.masss' (= 0.1); allowed:",
+                      ["env.model.ball.mass"]),
+    # out of range: the dataclasses' __post_init__
+    "range_top": ("train", ["rollouts_per_update=1"], "rollouts_per_update must be an int in [2, 500] (got 1)", []),
+    "range_learner": ("train", ["algo.epsilon=-1"], "algo.epsilon must be > 0.0 (got -1.0)", []),
+    "range_nested": ("train", ["+experiment=robust", "robustness.rollouts=0"],
+                     "robustness.rollouts must be an int in [1, 500] (got 0)", []),
+    "range_noise": ("train", ["noise.release_pos_std=-0.1"], "noise.release_pos_std must be a finite float >= 0", []),
+    "range_env": ("train", ["env.time_limit=0"], "env.time_limit must be a finite float > 0 (got 0.0)", []),
+    "range_model": ("train", ["env.model.ball.mass=-1"], "env.model.ball.mass", ["-1", "(0, 1]"]),
+    # a plug-in learner (examples/my_learner.py): the same three checks
+    "plugin_type": ("train", ["algo=my_cem", "algo.elite_fraction=maybe"],
+                    "algo.elite_fraction must be a float (got 'maybe')", []),
+    "plugin_unknown": ("train", ["algo=my_cem", "+algo.csa=maybe"],
+                       "unknown key 'algo.csa' (= 'maybe'); allowed: algo.name, algo.module, algo.elite_fraction", []),
+    "plugin_range": ("train", ["algo=my_cem", "algo.smoothing=0"], "algo.smoothing must be > 0.0 and <= 1.0 (got 0.0)",
+                     []),
+    # the other commands: the same translation of Hydra's errors, the same schema check
+    "evaluate_type": ("evaluate", ["rollouts=abc"], "rollouts must be an int (got 'abc')", []),
+    "render_unknown": ("render", ["camera.zoom=2"], "unknown key 'camera.zoom' (= 2); allowed: camera.lookat,", []),
+    "speed_unknown": ("speed", ["+repeat=2"], "unknown key 'repeat' (= 2); allowed: population,", ["repeats"]),
+    "robustness_model": ("robustness", ["+model_noise.ball_mass.sd=1"],
+                         "unknown key 'model_noise.ball_mass.sd' (= 1); allowed:", ["model_noise.ball_mass.std"]),
+    "convergence_unknown": ("convergence", ["rollout=3"], "unknown key 'rollout' (= 3); allowed: policies,",
+                            ["rollouts"]),
+    "calibrate_noise": ("calibrate", ["noise.init_qpos_std=-1"], "noise.init_qpos_std must be a finite float >= 0", []),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_each_error_class_is_one_line_naming_the_dotted_key(case, tmp_path):
+    command, overrides, start, words = CASES[case]
+    extra = FAST if command == "train" else []
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    p = subprocess.run([sys.executable, "-m", f"benchmark.{command}", *extra, *overrides], cwd=tmp_path,
+                       capture_output=True, text=True, env=env, timeout=300)
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert p.returncode == 2, (p.returncode, p.stderr[-3000:])
+    assert len(lines) == 1, p.stderr[-3000:]
+    assert lines[0].startswith(f"error: {start}"), lines[0]
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert "+" + overrides[-1].lstrip("+").split("=")[0] not in lines[0]  # no Hydra `+key` advice
+    assert list(tmp_path.iterdir()) == [], [str(x) for x in tmp_path.rglob("*")]  # no run directory
+
+
+# --- fuzzed ranges, in process -------------------------------------------------------------
+
+
+def composed(*overrides: str):
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        return compose("train", overrides=[*FAST, *overrides])
+
+
+def refusal(check, cfg) -> str | None:
+    try:
+        check(cfg)
+    except train.TrainConfigError as exc:
+        return str(exc)
+    return None
+
+
+FUZZ = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-2.0, 5.0))
+
+
+@FUZZ
+@given(st.integers(-10, 700))
+def test_rollouts_per_update_is_an_int_in_its_range(n):
+    msg = refusal(train.check_train_config, composed(f"rollouts_per_update={n}"))
+    assert (msg is None) == (2 <= n <= 500), (n, msg)
+    if msg is not None:
+        assert msg == f"rollouts_per_update must be an int in [2, 500] (got {n})"
+
+
+@FUZZ
+@given(st.integers(-10, 10_020))
+def test_updates_and_eval_every_are_ints_in_their_range(n):
+    for key in ("updates", "eval_every"):
+        msg = refusal(train.check_train_config, composed(f"{key}={n}"))
+        assert (msg is None) == (1 <= n <= 9999), (key, n, msg)
+        if msg is not None:
+            assert msg.startswith(f"{key} must be an int in [1, 9999] (got {n})")
+
+
+@FUZZ
+@given(FLOATS)
+def test_time_limit_is_a_finite_float_above_zero(x):
+    msg = refusal(train.check_env_config, composed(f"env.time_limit={x!r}"))
+    assert (msg is None) == (math.isfinite(x) and x > 0), (x, msg)
+    if msg is not None:
+        assert msg.startswith("env.time_limit must be a finite float > 0 (got ")
+
+
+@FUZZ
+@given(FLOATS)
+def test_noise_is_a_finite_float_at_least_zero(x):
+    msg = refusal(train.noise_fields, composed(f"noise.release_vel_std={x!r}"))
+    assert (msg is None) == (math.isfinite(x) and x >= 0), (x, msg)
+    if msg is not None:
+        assert msg.startswith("noise.release_vel_std must be a finite float >= 0 (got ")
+
+
+@FUZZ
+@given(FLOATS)
+def test_a_learner_field_is_checked_under_its_dotted_key(x):
+    cfg = composed(f"algo.epsilon={x!r}")
+
+    def check(c):
+        train.learner_fields(c, train.check_train_config(c))
+
+    msg = refusal(check, cfg)
+    assert (msg is None) == (math.isfinite(x) and x > 0), (x, msg)
+    if msg is not None:
+        assert msg.startswith("algo.epsilon must be ") and "ErepsConfig" not in msg, msg
