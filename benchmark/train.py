@@ -219,17 +219,25 @@ def load_algo_module(algo_cfg: DictConfig | dict) -> None:
         raise TrainConfigError(f"algo.module {module!r} cannot be imported: {exc}") from exc
 
 
-def learner_fields(cfg: DictConfig, tc: TrainConfig) -> tuple[str, dict[str, Any]]:
-    """(name, validated config kwargs) of the algo group; popsize and seed come from the run."""
-    algo_cfg = OmegaConf.to_container(cfg.algo, resolve=True)
-    if not isinstance(algo_cfg, dict) or "name" not in algo_cfg:
+def learner_name(cfg: DictConfig) -> str:
+    """The registered learner the algo group names (a plug-in's module imported first)."""
+    algo_cfg = cfg.get("algo")
+    if not isinstance(algo_cfg, (DictConfig, dict)) or "name" not in algo_cfg:
         raise TrainConfigError("the algo group needs a 'name:' key (configs/algo/<name>.yaml)")
     load_algo_module(algo_cfg)
-    name = algo_cfg.pop("name")
-    algo_cfg.pop("module", None)
+    name = algo_cfg["name"]
     if name not in algos.registered_names():
         raise TrainConfigError(f"algo.name {name!r} is not a registered learner; registered: "
                                f"{algos.registered_names()} (a plug-in needs algo.module)")
+    return name
+
+
+def learner_fields(cfg: DictConfig, tc: TrainConfig) -> tuple[str, dict[str, Any]]:
+    """(name, validated config kwargs) of the algo group; popsize and seed come from the run."""
+    name = learner_name(cfg)
+    algo_cfg = OmegaConf.to_container(cfg.algo, resolve=True)
+    algo_cfg.pop("name")
+    algo_cfg.pop("module", None)
     cls = algos.config_class(name)
     fields = {f.name for f in dataclasses.fields(cls)}
     for key in RUN_SET:
@@ -349,14 +357,7 @@ def trainer_class(name: str) -> type[Trainer]:
 def resolve(cfg: DictConfig) -> tuple[DictConfig, type[Trainer]]:
     """cfg with the learner kind's defaults filled into the keys left null, and its Trainer;
     a key the kind cannot honour (Trainer.unsupported) raises TrainConfigError naming it."""
-    algo_cfg = cfg.get("algo")
-    if not isinstance(algo_cfg, DictConfig) or "name" not in algo_cfg:
-        raise TrainConfigError("the algo group needs a 'name:' key (configs/algo/<name>.yaml)")
-    load_algo_module(algo_cfg)
-    name = algo_cfg.name
-    if name not in algos.registered_names():
-        raise TrainConfigError(f"algo.name {name!r} is not a registered learner; registered: "
-                               f"{algos.registered_names()} (a plug-in needs algo.module)")
+    name = learner_name(cfg)
     cls = trainer_class(name)
     _top(cfg)
     for key, why in cls.unsupported.items():

@@ -128,9 +128,9 @@ def test_kill_and_resume_gives_identical_logs(tmp_path):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("algo.mode=torque", r"PPOConfig.mode = 'torque'; allowed: one of \['residual', 'absolute'\]"),
-    ("algo.gamma=1.5", r"PPOConfig.gamma = 1.5; allowed: \(0, 1\]"),
-    ("algo.control_hz=30", "PPOConfig.control_hz = 30; allowed: a positive integer dividing 500"),
+    ("algo.mode=torque", r"^algo.mode = 'torque'; allowed: one of \['residual', 'absolute'\]"),
+    ("algo.gamma=1.5", r"^algo.gamma = 1.5; allowed: \(0, 1\]"),
+    ("algo.control_hz=30", "^algo.control_hz = 30; allowed: a positive integer dividing 500"),
 
 ])
 def test_bad_ppo_config_fails_before_any_rollout(override, message, tmp_path):
@@ -174,7 +174,7 @@ def test_ppo_refuses_the_robot_env_and_unknown_algo_keys(tmp_path):
 
     with pytest.raises(ConfigCompositionException, match="Could not override 'algo.eval_every'"):
         config(*TINY, "algo.eval_every=5")  # the cadence is the run's top-level eval_every, as for every learner
-    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['gama'\] for learner 'ppo'"):
+    with pytest.raises(train.TrainConfigError, match=r"^unknown key 'algo.gama' \(= 0.9\); allowed: algo.name, "):
         train.run_training(config(*TINY, "+algo.gama=0.9"), tmp_path)  # '+' passes Hydra's schema; the runner's check
 
 
