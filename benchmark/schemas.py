@@ -291,7 +291,7 @@ class ConvergenceConfig:
     """configs/convergence.yaml: python -m benchmark.convergence."""
 
     policies: list[str] = field(default_factory=lambda: [
-        "expert_init", "hand_tuned@v0", "hand_tuned@v1", "results/train/study_5000/ereps/seed0.json"])
+        "expert_init", "hand_tuned@v0", "hand_tuned@v1", "results/studies/v0_budget/ereps_5000/seed0.json"])
     rollouts: int = 100
     duration: float = 10.0
     seed: int = 0

@@ -8,7 +8,7 @@ defaults:
   - convergence_schema   # benchmark.schemas.ConvergenceConfig
   - noise: default
   - _self_
-policies: [expert_init, hand_tuned@v0, hand_tuned@v1, results/train/study_5000/ereps/seed0.json]  # names or saved vectors
+policies: [expert_init, hand_tuned@v0, hand_tuned@v1, results/studies/v0_budget/ereps_5000/seed0.json]  # names or saved vectors
 rollouts: 100
 duration: 10.0          # s per rollout (the learning cut)
 seed: 0
