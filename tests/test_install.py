@@ -62,7 +62,11 @@ def test_wheel_installs_and_its_commands_run_outside_the_repository(tmp_path):
     assert "mean duration" in ev.stdout and json.loads((work / "e.json").read_text())["theta"] == summary["final_mean"]
     bad = run(venv / "bin" / "juggling-evaluate", "rollouts=0", cwd=work, check=False)
     assert bad.returncode == 2 and bad.stderr.strip() == "error: rollouts must be an int >= 1 (got 0)"
-    rep = run(venv / "bin" / "juggling-report", "nothing.json", cwd=work, check=False)
-    assert rep.returncode == 2 and rep.stderr.strip() == "error: nothing.json does not exist", rep.stderr
+    rep = run(venv / "bin" / "juggling-report", "study=nothing", "--out", "rep", cwd=work, check=False)
+    assert rep.returncode == 2 and rep.stderr.strip().startswith("error: study 'nothing':"), rep.stderr
+    assert len(rep.stderr.strip().splitlines()) == 1 and not (work / "rep").exists()
+    # the study configs ship with the package: a committed study is planned outside the repository
+    dry = run(venv / "bin" / "juggling-study", "study=smoke", "dry_run=true", cwd=work, check=False)
+    assert dry.returncode == 0 and "jobs: 4 to run of 4" in dry.stdout, dry.stderr
     for script in ("juggling-render", "juggling-speed", "juggling-study", "juggling-figures", "juggling-report"):
         assert (venv / "bin" / script).exists(), script
