@@ -284,6 +284,12 @@ def argparse_command(main: Callable[..., Any]) -> Callable[..., Any]:
                 fail(exc.code)
             raise
 
+    def console() -> None:
+        """The installed script: a console entry point exits with what it returns, so it returns
+        nothing (the command's result dict is for in-process callers)."""
+        entry()
+
+    entry.console = console
     return entry
 
 
