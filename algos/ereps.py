@@ -285,7 +285,7 @@ def _raise_until(ess_gap, eta: float) -> float:
     return math.exp(scipy.optimize.brentq(ess_gap, lo, hi, xtol=1e-12, maxiter=500))
 
 
-# --- remedies (issue 14): importance-weighted E-step, entropy floor ------------------------------
+# --- remedies for premature convergence: importance-weighted E-step, entropy floor -----------------
 
 
 def weights_kl_to(w: np.ndarray, log_q: np.ndarray) -> float:

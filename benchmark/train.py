@@ -381,8 +381,8 @@ def fingerprint(cfg: DictConfig) -> dict[str, Any]:
     c.get("env", {}).pop("num_threads", None)  # results do not depend on the thread count
     from benchmark.schemas import model_noise_is_none
 
-    # the keys added by model noise (issue 15), left at their defaults, are not in the fingerprint:
-    # so the runs checkpointed before them resume (and their fingerprints stay the same)
+    # model noise left at its default (none) is not in the fingerprint: a run on the nominal model
+    # has the fingerprint, and so the job definition, of one whose config has no model_noise key
     if "model_noise" in c.get("env", {}) and model_noise_is_none(c["env"]["model_noise"]):
         c["env"].pop("model_noise")
     if c.get("robustness", 0) is None:

@@ -26,7 +26,8 @@ from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, Rollo
                                initial_state, noise_seed)
 from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
 
-# STATE_SPEC, MetricAccumulator and initial_state live in envs.physics_loop (imported here for old callers)
+# STATE_SPEC, MetricAccumulator and initial_state live in envs.physics_loop; re-exported here so that
+# `from envs.simulate import ...` reaches the whole rollout API in one place
 __all__ = ["Simulator", "RolloutResult", "METRIC_KEYS", "STATE_SPEC", "MetricAccumulator", "initial_state",
            "default_num_threads", "DEFAULT_CHUNK_SECONDS"]
 
