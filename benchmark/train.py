@@ -108,20 +108,20 @@ class InitConfig:
 @dataclass
 class RobustnessEvalConfig:
     """`robustness`: at the end of the run, the final mean policy on the nominal model and on
-    benchmark.robustness's shifted models (one parameter scaled by 1 + shift), written to
+    envs.model_shift's shifted models (one parameter scaled by 1 + shift), written to
     <run dir>/robustness.json. Episodic learners on the simulation only."""
 
     rollouts: int = 30  # rollouts per model, seeds benchmark.seeds.robustness_seed(seed, 0..rollouts-1)
     duration: Optional[float] = None  # s per rollout (null: env.time_limit)
     shifts: list[float] = field(default_factory=lambda: [-0.05, 0.05])  # the issue's +-5 %
-    parameters: Optional[list[str]] = None  # null: every benchmark.robustness.PARAMETERS
+    parameters: Optional[list[str]] = None  # null: every envs.model_shift.PARAMETERS
 
     def __post_init__(self) -> None:
-        from benchmark.robustness import check_shifts_and_parameters
+        from envs.model_shift import check_shifts_and_parameters
 
         check_int(self, "rollouts", 1, MAX_BATCH)
         check_number(self, "duration", gt=0.0, allow_none=True)
-        self.shifts, self.parameters = check_shifts_and_parameters(self.shifts, self.parameters, "", ValueError)
+        self.shifts, self.parameters = check_shifts_and_parameters(self.shifts, self.parameters)
 
 
 @dataclass

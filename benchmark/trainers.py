@@ -169,13 +169,13 @@ class EpisodicTrainer(Trainer):
         return np.asarray(res["duration"], dtype=np.float64).reshape(-1)
 
     def robustness(self, rc) -> dict[str, Any]:
-        """The final mean policy on the nominal model and on benchmark.robustness's shifted
-        models (train's `robustness`, a benchmark.train.RobustnessEvalConfig), with the env's
-        set-up noise and no model noise; seeds benchmark.seeds.robustness_seed."""
+        """The final mean policy on the nominal model and on envs.model_shift's shifted models
+        (train's `robustness`, a benchmark.train.RobustnessEvalConfig), with the env's set-up
+        noise and no model noise; seeds benchmark.seeds.robustness_seed."""
         import dataclasses
 
-        from benchmark.robustness import shifted_evaluation
         from benchmark.seeds import robustness_seed
+        from envs.model_shift import shifted_evaluation
 
         sim = getattr(self.env, "sim", None)
         if sim is None:
@@ -188,7 +188,7 @@ class EpisodicTrainer(Trainer):
         ev = shifted_evaluation(theta, sim.model_cfg, task_cfg, rc.parameters, rc.shifts, seeds,
                                 num_threads=sim.num_threads)
         return {"what": "the final mean policy on the nominal model and on one-parameter shifted models "
-                        "(benchmark.train robustness; benchmark.robustness.shifted)",
+                        "(benchmark.train robustness; envs.model_shift.shifted)",
                 "algo": self.run.algo, "seed": self.run.seed, "theta": theta.tolist(),
                 "physics": getattr(self.env, "physics", None), "trained_model_noise": dataclasses.asdict(sim.model_noise),
                 "noise": self.run.noise, "rollouts": rc.rollouts, "duration": duration, "seeds": seeds,

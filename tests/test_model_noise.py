@@ -324,7 +324,7 @@ def test_the_commands_take_the_preset_shorthand_and_refuse_a_typo_at_compose():
 
     import benchmark.train  # noqa: F401  (registers the train and learner schemas)
     from benchmark.cli import preset_shorthand
-    from benchmark.robustness import CONFIG_DIR
+    from benchmark.train import CONFIG_DIR
 
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         for name in ("evaluate", "speed", "robustness"):
@@ -434,14 +434,13 @@ def test_the_step_env_outputs_each_episodes_model():
 def test_robustness_shifts_and_parameters_have_one_check_for_train_and_the_command():
     import pytest
 
-    from benchmark.cli import ConfigError
     from benchmark.contract import TrainConfigError
-    from benchmark.robustness import PARAMETERS, check_shifts_and_parameters
     from benchmark.train import check_robustness_config
+    from envs.model_shift import PARAMETERS, check_shifts_and_parameters
 
     assert check_shifts_and_parameters([-0.05, 0.05], None) == ([-0.05, 0.05], list(PARAMETERS))
     for shifts in ([], [0.5], [True], ["0.1"]):
-        with pytest.raises(ConfigError, match=r"^shifts must be a non-empty list of numbers in \(-0.5, 0.5\)"):
+        with pytest.raises(ValueError, match=r"^shifts must be a non-empty list of numbers in \(-0.5, 0.5\)"):
             check_shifts_and_parameters(shifts, None)
     with pytest.raises(TrainConfigError, match=r"^robustness.shifts must be a non-empty list"):
         check_robustness_config({"shifts": [0.7]})
