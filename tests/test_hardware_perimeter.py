@@ -60,10 +60,13 @@ ADDRESS_FORMS = [
     ("tcp://127.0.0.1:{p}?a", False), ("tcp://127.0.0.1:+{p}", False), ("tcp://127.0.0.1:-1", False),
     ("tcp://192.0.2.10:{p}", False), ("TCP://127.0.0.1:{p}", False), ("tcp:// 127.0.0.1:{p}", False),
     ("ws://127.0.0.1:{p}", False), ("tcp://127.0.0.1:{p}\n", False), ("udp://127.0.0.1:{p}", False),
+    # a relative ipc path: ZeroMQ creates the socket file in the working directory
+    ("ipc://wam-{p}.sock", False), ("ipc://127.0.0.1:{p}", False), ("ipc://*", False),
 ]
 
 
-def test_every_address_form_zeromq_accepts_is_loopback_only_if_it_binds_loopback(tmp_path):
+def test_every_address_form_zeromq_accepts_is_loopback_only_if_it_binds_loopback(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the relative ipc forms that ZeroMQ binds make their files here
     ctx = zmq.Context()
     try:
         for form, want in ADDRESS_FORMS:
@@ -95,6 +98,17 @@ def test_every_address_form_zeromq_accepts_is_loopback_only_if_it_binds_loopback
         ctx.term()
 
 
+def test_a_relative_ipc_path_is_refused_and_no_socket_file_is_made(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for ep in ("ipc://wam.sock", "ipc://127.0.0.1:5555", "ipc://[::]#0.0.0.0", "ipc://./w", "ipc://*", "ipc://@w"):
+        assert not is_loopback(ep), ep
+        with pytest.raises(ValueError, match="not one this server accepts"):
+            WamServer(make_backend(), SafetyChecker(), tmp_path / "s", bind=ep, pub_bind=None)
+        with pytest.raises(ValueError, match="not one this server accepts"):
+            WamServer(make_backend(), SafetyChecker(), tmp_path / "s", bind="tcp://127.0.0.1:*", pub_bind=ep)
+    assert not [p for p in tmp_path.rglob("*") if p.is_socket()]
+
+
 def make_backend():
     from envs.config import task_config
     from envs.hardware.backends import SimBackend
@@ -121,13 +135,15 @@ suffixes = st.one_of(st.just(""), st.builds(lambda h, p: f";{h}:{p}", hosts, por
 endpoints = st.one_of(
     st.builds(lambda h, p, x: f"tcp://{h}:{p}{x}", hosts, ports, suffixes),
     st.builds(lambda h1, p1, h, p: f"tcp://{h1}:{p1};{h}:{p}", hosts, ports, hosts, ports),
+    st.builds(lambda h, x: f"ipc://{h}{x}", hosts, suffixes),
     st.lists(st.sampled_from(["tcp://", "127.0.0.1", "0.0.0.0", ":", ";", "@", "*", "5", "/"]), min_size=1,
              max_size=8).map("".join))
 
 
 @settings(**BOUNDED)
-@given(endpoints)
-def test_fuzz_a_string_called_loopback_binds_only_loopback(s):
+@given(s=endpoints)
+def test_fuzz_a_string_called_loopback_binds_only_loopback(tmp_path, monkeypatch, s):
+    monkeypatch.chdir(tmp_path)  # an ipc form that ZeroMQ binds makes its socket file here
     if not is_loopback(s):
         return
     ctx = zmq.Context.instance()

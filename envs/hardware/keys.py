@@ -171,11 +171,13 @@ def load_allow_list(directory: str | Path, allow_empty: bool = False) -> set[byt
 # anything after the port digits, '@...', hex and decimal IPv4, interface names) and binds what
 # its own parser reads; a check that parses differently can be bypassed. So a bind address must
 # match one of these exactly, and the endpoint ZeroMQ reports after binding is checked again.
+# An ipc path must be absolute: ZeroMQ creates the socket file relative to the server's working
+# directory otherwise, so a typo (ipc://127.0.0.1:5555 for tcp://) would create a file there.
 _PORT = r"(?P<port>\*|[0-9]{1,5})"
 _TCP_RE = re.compile(r"\Atcp://(?:(?P<v4>[0-9]{1,3}(?:\.[0-9]{1,3}){3})|\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<star>\*)"
                      r"|(?P<name>[A-Za-z0-9](?:[A-Za-z0-9-]{0,62})(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}))*))"
                      r":" + _PORT + r"\Z")
-_IPC_RE = re.compile(r"\Aipc://[\x21-\x7e]{1,100}\Z")
+_IPC_RE = re.compile(r"\Aipc://(?=/)[\x21-\x7e]{1,100}\Z")
 _INPROC_RE = re.compile(r"\Ainproc://[A-Za-z0-9._:-]{1,100}\Z")
 
 
@@ -193,7 +195,8 @@ def parse_endpoint(endpoint) -> dict:
     if m is None:
         raise ValueError(f"bind address {endpoint!r} is not one this server accepts: tcp://<IPv4>:<port>, "
                          "tcp://[<IPv6>]:<port>, tcp://<host or interface name>:<port>, tcp://*:<port> (port "
-                         "digits or *), ipc://<path> or inproc://<name>; nothing after the port, no ';' or '@'")
+                         "digits or *), ipc://<absolute path> or inproc://<name>; nothing after the port, "
+                         "no ';' or '@'")
     port = m.group("port")
     if port != "*" and not 0 <= int(port) <= 65535:
         raise ValueError(f"bind address {endpoint!r}: port {port} is not in 0..65535")
@@ -212,7 +215,8 @@ def parse_endpoint(endpoint) -> dict:
 
 def is_loopback(endpoint) -> bool:
     """True only for an address of parse_endpoint's forms that can reach nothing beyond this
-    machine: tcp to a 127.0.0.0/8 or ::1 literal (or ::ffff:127.x.x.x), tcp://localhost, ipc:// and inproc://.
+    machine: tcp to a 127.0.0.0/8 or ::1 literal (or ::ffff:127.x.x.x), tcp://localhost,
+    ipc://<absolute path> and inproc://.
     Everything else (a wildcard, another address, an interface name, a form this server does
     not accept) is False, so it needs CURVE. The server checks the bound endpoint too."""
     try:
