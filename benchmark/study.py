@@ -2,6 +2,7 @@
 
     python -m benchmark.study study=v1_thesis                       # every job, on this machine
     python -m benchmark.study study=v1_thesis seeds=0-4 dry_run=true  # which jobs are done
+    python -m benchmark.study study=v2_thesis learners=ereps,cmaes seeds=0-9  # a part of it
     python -m benchmark.study study=v1_thesis launcher=slurm launcher.partition=cpu
     python -m benchmark.study study=v1_thesis launcher=ray launcher.address=auto
 
@@ -108,7 +109,7 @@ class RayLauncher:
 
 
 LAUNCHERS = {"local": LocalLauncher, "slurm": SlurmLauncher, "ray": RayLauncher}
-COMMAND_KEYS = ("study", "launcher", "seeds", "out", "runs", "dry_run")
+COMMAND_KEYS = ("study", "launcher", "seeds", "learners", "out", "runs", "dry_run")
 
 
 def parse_seeds(text: Any, field_name: str = "seeds") -> list[int]:
@@ -194,6 +195,25 @@ def study_names(searchpath: Optional[list[str]] = None) -> list[str]:
     return sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.yaml")})
 
 
+def parse_learners(value: Any, known: list[str]) -> list[str]:
+    """`learners=ereps,cmaes` (or a list): a selection of the study's learner keys."""
+    items = value if isinstance(value, (list, tuple)) else str(value).split(",")
+    keys = [str(k).strip() for k in items if str(k).strip()]
+    bad = [k for k in keys if k not in known]
+    if not keys or bad:
+        raise ConfigError(f"learners = {value!r} must name learners of the study: a comma list of {known}")
+    return keys
+
+
+def _quoted_list(arg: str) -> str:
+    """`seeds=0,3` and `learners=ereps,cmaes` as one string each (Hydra reads a bare comma list
+    as a sweep, which a study command does not do)."""
+    key, eq, value = arg.partition("=")
+    if eq and key in ("seeds", "learners") and "," in value and value[:1] not in "[\"'":
+        return f"{key}='{value}'"
+    return arg
+
+
 def _override_value(args: list[str], key: str) -> Optional[str]:
     for a in args:
         if a.startswith(f"{key}="):
@@ -225,7 +245,7 @@ def load(args: list[str]) -> tuple[str, StudyConfig, Any, dict[str, Any]]:
                               "(a training override belongs in the study config's overrides)")
     try:
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            cfg = compose("studies", overrides=args)
+            cfg = compose("studies", overrides=[_quoted_list(a) for a in args])
     except (HydraException, OmegaConfBaseException) as exc:
         text = one_line(exc)
         m = re.search(r"Could not override '([\w.]+)'", text)
@@ -255,11 +275,13 @@ def load(args: list[str]) -> tuple[str, StudyConfig, Any, dict[str, Any]]:
     if lname not in LAUNCHERS:
         raise ConfigError(f"launcher must be one of {sorted(LAUNCHERS)} (got {lname!r})")
     launcher = build(LAUNCHERS[lname], launcher, "launcher.")
-    rest = {k: data.get(k) for k in ("seeds", "out", "runs", "dry_run")}
+    rest = {k: data.get(k) for k in ("seeds", "learners", "out", "runs", "dry_run")}
     if not isinstance(rest["dry_run"], bool):
         raise ConfigError(f"dry_run must be true or false (got {rest['dry_run']!r})")
     if rest["seeds"] is not None:
         rest["seeds"] = parse_seeds(rest["seeds"])
+    if rest["learners"] is not None:
+        rest["learners"] = parse_learners(rest["learners"], list(study.learners))
     return name, study, launcher, rest
 
 
@@ -619,7 +641,7 @@ def dry_run(jobs: list[Job]) -> dict[str, int]:
     return counts
 
 
-HELP = """usage: python -m benchmark.study study=<name> [seeds=0-4] [out=DIR] [runs=DIR] [dry_run=true]
+HELP = """usage: python -m benchmark.study study=<name> [seeds=0-4] [learners=a,b] [out=DIR] [runs=DIR] [dry_run=true]
        [launcher=local|slurm|ray] [launcher.<field>=<value> ...] ["hydra.searchpath=[file://DIR]"]
 
 Runs a study (configs/study/<name>.yaml: learners x seeds x benchmark.train overrides) as
@@ -652,9 +674,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out = Path(opts["out"]) if opts["out"] else DEFAULT_OUT / name
     runs = Path(opts["runs"]) if opts["runs"] else DEFAULT_RUNS / name
     t0 = time.time()
-    jobs = plan(name, study, opts["seeds"], out, runs)
+    # the study JSON summarises every job of the study there is a result for; the selection
+    # (seeds, learners) says which of them this command runs
+    all_jobs = plan(name, study, None, out, runs)
+    jobs = [j for j in all_jobs if (opts["seeds"] is None or j.seed in opts["seeds"])
+            and (opts["learners"] is None or j.learner in opts["learners"])]
     if not jobs:
-        raise ConfigError(f"seeds = {opts['seeds']} selects no job of study {name!r} (its seeds: {study.seeds})")
+        raise ConfigError(f"seeds = {opts['seeds']}, learners = {opts['learners']} select no job of study "
+                          f"{name!r} (its seeds: {study.seeds}; its learners: {list(study.learners)})")
     if opts["dry_run"]:
         return {"jobs": len(jobs), "status": dry_run(jobs)}
     from benchmark.cli import check_writable
@@ -665,14 +692,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     study_path = out / "study.json"
     todo = [j for j in jobs if status(j) != "done"]
     outcome = launchers.launch(launcher, study.threads, jobs, todo, runs,
-                               on_finish=lambda: write_study(study_path, study_json(name, study, jobs, command, t0),
+                               on_finish=lambda: write_study(study_path, study_json(name, study, all_jobs, command, t0),
                                                              force=True))
-    data = study_json(name, study, jobs, command, t0)
+    data = study_json(name, study, all_jobs, command, t0)
     write_study(study_path, data, force=bool(outcome.ran))
     for f in outcome.failed:
         print(f"FAILED {f.job.label}: exit status {f.status}; log {f.log}", file=sys.stderr)
-    print(f"study JSON: {study_path} ({sum(1 for j in jobs if status(j) == 'done')}/{len(jobs)} jobs done"
-          f"{', complete' if data['complete'] else ''})")
+    selected = f" ({sum(1 for j in jobs if status(j) == 'done')}/{len(jobs)} selected)" if len(jobs) < len(all_jobs) else ""
+    print(f"study JSON: {study_path} ({sum(1 for j in all_jobs if status(j) == 'done')}/{len(all_jobs)} jobs done"
+          f"{selected}{', complete' if data['complete'] else ''})")
     if outcome.failed:
         raise SystemExit(1)
     return data

@@ -180,6 +180,7 @@ learners:
     (TINY, ["launcher=kubernetes"], "launcher"),
     (TINY, ["updates=3"], "unknown key 'updates'"),
     (TINY, ["dry_run=maybe"], "dry_run"),
+    (TINY, ["learners=cmaes,ppo"], "learners = 'cmaes,ppo' must name learners of the study: a comma list of ['cmaes', 'random']"),
 ])
 def test_a_bad_study_config_fails_in_one_line_before_any_job(tmp_path, text, args, message):
     conf = write_study(tmp_path / "conf", "tiny", text)
@@ -188,6 +189,20 @@ def test_a_bad_study_config_fails_in_one_line_before_any_job(tmp_path, text, arg
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
+
+
+def test_a_selection_runs_its_jobs_and_the_study_json_counts_the_whole_study(tmp_path):
+    conf = write_study(tmp_path / "conf", "tiny", TINY)
+    out, runs = tmp_path / "out", tmp_path / "runs"
+    proc = cli(conf, f"out={out}", f"runs={runs}", "learners=random", "seeds=0,1")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert sorted(p.name for p in out.glob("*/seed*.json")) == ["seed0.json", "seed1.json"]
+    assert not (out / "cmaes").exists() and "(2/4 jobs done (2/2 selected))" in proc.stdout
+    data = json.loads((out / "study.json").read_text())
+    assert not data["complete"] and data["learners"]["random"]["seeds"] == [0, 1]
+    assert data["learners"]["cmaes"]["jobs"] == 2 and "seeds" not in data["learners"]["cmaes"]
+    dry = cli(conf, f"out={out}", f"runs={runs}", "dry_run=true")
+    assert dry.returncode == 0 and "jobs: 2 to run, 2 done of 4" in dry.stdout, dry.stdout
 
 
 def test_unknown_study_names_the_known_ones(tmp_path):
