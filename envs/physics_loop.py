@@ -1,7 +1,7 @@
 """The one physics loop of the juggling task: every way of running it goes through this module.
 
 The simulator (envs.simulate), the step-based env (envs.stepwise), the dm_control task
-(envs.juggling) and the robot twin (envs.hardware.backends.SimBackend) share:
+(envs.juggling) and the robot twin (envs.hardware.backends.sim.SimBackend) share:
 
   initial_state     the set-up at t = 0 for a rollout seed (noise drawn in a fixed order)
   noise_seed        the seed a rollout's set-up is drawn with: None when the task has no noise

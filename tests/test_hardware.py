@@ -19,7 +19,10 @@ from test_hardware_common import (DATA, PY, ROOT, address, env_kwargs, expert, f
 from envs.config import task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.hardware import protocol as P
-from envs.hardware.backends import NotConfigured, SimBackend, WamBackend, WamController
+from envs.hardware.backends.base import NotConfigured
+from envs.hardware.backends.controller import WamController
+from envs.hardware.backends.sim import SimBackend
+from envs.hardware.backends.wam import WamBackend
 from envs.hardware.env import CorruptedTooOften, SafetyRejected, WamEpisodicEnv
 from envs.hardware.operator import OperatorAbort
 from envs.hardware.safety import CHECKS, Rejection, SafetyChecker

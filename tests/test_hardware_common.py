@@ -15,7 +15,7 @@ import zmq
 
 from envs.config import task_config
 from envs.hardware import protocol as P
-from envs.hardware.backends import SimBackend
+from envs.hardware.backends.sim import SimBackend
 from envs.hardware.client import WamClient
 from envs.hardware.safety import SafetyChecker, safety_config
 from envs.hardware.server import CurveConfig, WamServer

@@ -25,7 +25,8 @@ from test_hardware_common import (in_thread, PY, ROOT, address, expert, free_por
 from envs.config import task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.hardware import protocol as P
-from envs.hardware.backends import Aborted, SimBackend
+from envs.hardware.backends.base import Aborted
+from envs.hardware.backends.sim import SimBackend
 from envs.hardware.client import HeartbeatMonitor, ProtocolMismatch, ServerUnavailable
 from envs.hardware.env import WamEpisodicEnv
 from envs.hardware.executor import WatchdogConfig
@@ -293,7 +294,7 @@ def test_a_worker_that_misses_its_deadline_has_the_arm_stopped(tmp_path):
 
 
 def test_the_worker_deadline_covers_the_motion_and_the_wait_for_the_release(tmp_path):
-    from envs.hardware.backends import WamBackend
+    from envs.hardware.backends.wam import WamBackend
     from envs.hardware.tracking import ReplaySource
     from test_hardware import PerfectTracker
     from test_hardware_common import DATA

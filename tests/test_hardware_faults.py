@@ -306,7 +306,7 @@ def test_curve_admits_listed_clients_and_refuses_and_logs_others(tmp_path):
 def test_non_loopback_bind_requires_curve_keys(tmp_path):
     assert is_loopback("tcp://127.0.0.1:5555") and is_loopback("tcp://localhost:1") and is_loopback("tcp://[::1]:1")
     assert not is_loopback("tcp://0.0.0.0:5555") and not is_loopback("tcp://*:5555") and not is_loopback("tcp://10.1.2.3:1")
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
     from envs.hardware.safety import SafetyChecker
     for bind in ("tcp://0.0.0.0:5999", "tcp://*:5999", "tcp://192.168.1.10:5999"):
         with pytest.raises(ValueError, match="requires CURVE keys"):

@@ -111,7 +111,7 @@ def test_a_relative_ipc_path_is_refused_and_no_socket_file_is_made(tmp_path, mon
 
 def make_backend():
     from envs.config import task_config
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
     return SimBackend(task_cfg=task_config(noise="default", time_limit=1.0))
 
 
@@ -436,7 +436,7 @@ def test_every_call_to_a_wam_controller_has_a_deadline(tmp_path):
     import threading
 
     from envs.config import task_config
-    from envs.hardware.backends import WamBackend
+    from envs.hardware.backends.wam import WamBackend
     from envs.hardware.tracking import ReplaySource
     from test_hardware import PerfectTracker
     from test_hardware_common import DATA

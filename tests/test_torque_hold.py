@@ -244,7 +244,7 @@ def test_the_robot_twin_equals_the_simulator_under_v2():
     import dataclasses
 
     from envs.config import task_config
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
     from envs.hardware.safety import SafetyChecker
 
     model, task = physics_configs("v2")

@@ -1,4 +1,4 @@
-# The MuJoCo twin behind the protocol (envs.hardware.backends.SimBackend).
+# The MuJoCo twin behind the protocol (envs.hardware.backends.sim.SimBackend).
 name: sim
 noise: default          # none | default | a dict of NoiseConfig fields; must equal the client env's
 time_limit: 10.0        # s: the longest rollout a client may ask for

@@ -1,7 +1,7 @@
-# The real WAM (envs.hardware.backends.WamBackend): the seam where a lab's real-time controller
+# The real WAM (envs.hardware.backends.wam.WamBackend): the seam where a lab's real-time controller
 # receives the whole checked, sampled trajectory. Refuses to run until `controller` is set.
 name: wam
-controller: null        # "<module>:<Class>", a subclass of envs.hardware.backends.WamController
+controller: null        # "<module>:<Class>", a subclass of envs.hardware.backends.controller.WamController
 controller_args: {}     # keyword arguments of that class
 time_limit: 130.0       # s: the longest rollout a client may ask for (thesis evaluation: 120 s)
 release_timeout: 30.0   # s: wait this long for the mocap to see the launcher ball fall (it starts the rollout)

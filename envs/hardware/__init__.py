@@ -14,10 +14,10 @@ _LAZY = {
     "WamServer": ("envs.hardware.server", "WamServer"),
     "WamClient": ("envs.hardware.client", "WamClient"),
     "SafetyChecker": ("envs.hardware.safety", "SafetyChecker"),
-    "SimBackend": ("envs.hardware.backends", "SimBackend"),
-    "WamBackend": ("envs.hardware.backends", "WamBackend"),
-    "WamController": ("envs.hardware.backends", "WamController"),
-    "TwinProcess": ("envs.hardware.twin_process", "TwinProcess"),
+    "SimBackend": ("envs.hardware.backends.sim", "SimBackend"),
+    "WamBackend": ("envs.hardware.backends.wam", "WamBackend"),
+    "WamController": ("envs.hardware.backends.controller", "WamController"),
+    "TwinProcess": ("envs.hardware.backends.twin_process", "TwinProcess"),
 }
 
 

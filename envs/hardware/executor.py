@@ -13,7 +13,7 @@ Three threads, none of them the request loop:
 
 `shutdown()` stops the arm first, then ends the threads: whatever ends the server, the arm
 stops before it. A kill -9 or SIGSTOP ends the kicks, and the robot side's own watchdog
-stops the arm (the WamController's hooks; for the twin envs.hardware.twin_process).
+stops the arm (the WamController's hooks; for the twin envs.hardware.backends.twin_process).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.hardware import protocol as P
-from envs.hardware.backends import Aborted, Backend, ControllerLost, OperatorStopped, ReleaseNotDetected
+from envs.hardware.backends.base import Aborted, Backend, ControllerLost, OperatorStopped, ReleaseNotDetected
 from envs.hardware.journal import StorageError
 from envs.hardware.safety import Rejection, SafetyChecker
 from envs.hardware.tracking import Track, TrackingConfig, corruption_reasons, juggling_duration

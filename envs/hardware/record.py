@@ -23,7 +23,7 @@ def main(argv=None) -> None:
                      help="both balls untracked between these times (s)")
     a = ap.parse_args(argv)
     from envs.config import task_config
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
     from envs.hardware.safety import SafetyChecker
     from envs.policies import named
 

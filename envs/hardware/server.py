@@ -28,7 +28,7 @@ import uuid
 import numpy as np
 
 from envs.hardware import protocol as P
-from envs.hardware.backends import Backend
+from envs.hardware.backends.base import Backend
 from envs.hardware.executor import Executor, Task, WatchdogConfig
 from envs.hardware.journal import RolloutStore
 from envs.hardware.safety import SafetyChecker
@@ -174,7 +174,9 @@ def build_server(cfg) -> WamServer:
     from omegaconf import OmegaConf
 
     from envs.config import model_config, task_config
-    from envs.hardware.backends import SimBackend, WamBackend, load_controller, make_tracking
+    from envs.hardware.backends.controller import load_controller
+    from envs.hardware.backends.sim import SimBackend
+    from envs.hardware.backends.wam import WamBackend, make_tracking
     from envs.hardware.safety import safety_config
     from envs.policy import PolicyConfig
 
@@ -203,7 +205,7 @@ def build_server(cfg) -> WamServer:
         process, trip_log = b.pop("process", False), b.pop("trip_log", None)
         call_timeout = float(b.pop("call_timeout", 1.0))
         if process:  # the twin's controller in its own process: its watchdog survives the server
-            from envs.hardware.twin_process import TwinProcess
+            from envs.hardware.backends.twin_process import TwinProcess
             backend = TwinProcess(model_cfg, task_cfg, trip_log=trip_log, call_timeout=call_timeout, **sim)
         else:
             backend = SimBackend(model_cfg, task_cfg, trip_log=trip_log, **sim)

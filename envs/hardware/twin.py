@@ -26,7 +26,7 @@ from tensordict import TensorDict
 def measure(rollouts: int, time_limit: float, noise: str, seed: int = 0, std: float = 0.005) -> dict:
     from envs.config import task_config
     from envs.episodic import JugglingEpisodicEnv
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
     from envs.hardware.env import WamEpisodicEnv
     from envs.hardware.safety import SafetyChecker
     from envs.hardware.server import WamServer

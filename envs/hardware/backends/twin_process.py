@@ -23,7 +23,8 @@ import time
 
 import numpy as np
 
-from envs.hardware.backends import Aborted, ControllerLost, LocalWatchdogBackend, StopSignal, Watchdog
+from envs.hardware.backends.base import Aborted, ControllerLost
+from envs.hardware.backends.watchdog import LocalWatchdogBackend, StopSignal, Watchdog
 
 ALIVE_PERIOD = 0.01  # s between the child's signs of life
 
@@ -54,7 +55,7 @@ class _Flag:
 
 
 def _child(conn, sim_kwargs, shared, parent_pid, trip_log):
-    from envs.hardware.backends import SimBackend
+    from envs.hardware.backends.sim import SimBackend
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C goes to the whole group: the server decides
     kick, timeout, stop, abort, q, counts, arm_gen, alive = shared
