@@ -1,7 +1,7 @@
-"""Crash-safe files, shared by the training log (benchmark/runlog.py), the robot adapter's
-journals (envs/hardware/journal.py) and the figures: a file is either the old one or the new one,
-never a torn mix, and it is on disk before the call returns; a JSON-lines file is appended one
-fsynced line at a time and read back without the torn last line a crash may leave."""
+"""Crash-safe files, shared by the training log (benchmark/runlog.py), the robot adapter's client
+journal (envs/hardware/client/journal.py) and the figures: a file is either the old one or the
+new one, never a torn mix, and it is on disk before the call returns; a JSON-lines file is
+appended one fsynced line at a time and read back without the torn last line a crash may leave."""
 
 from __future__ import annotations
 

@@ -23,10 +23,10 @@ from envs.hardware.backends.base import NotConfigured
 from envs.hardware.backends.controller import WamController
 from envs.hardware.backends.sim import SimBackend
 from envs.hardware.backends.wam import WamBackend
-from envs.hardware.env import CorruptedTooOften, SafetyRejected, WamEpisodicEnv
-from envs.hardware.operator import OperatorAbort
+from envs.hardware.client.env import CorruptedTooOften, SafetyRejected, WamEpisodicEnv
+from envs.hardware.client.operator import OperatorAbort
 from envs.hardware.safety import CHECKS, Rejection, SafetyChecker
-from envs.hardware.server import WamServer, build_server
+from envs.hardware.server.server import WamServer, build_server
 from envs.hardware.tracking import ReplaySource, Track, corruption_reasons, frame_from_natnet, juggling_duration
 from envs.policy import LOWER, UPPER
 
@@ -555,7 +555,7 @@ def test_twin_reports_a_120hz_mocap_duration_beside_the_500hz_one(tmp_path):
 
 
 def test_twin_study_command_reports_equality():
-    from envs.hardware.twin import measure
+    from envs.hardware.tools.twin import measure
 
     res = measure(3, 0.6, "default", seed=1)
     assert res["all_equal"] and res["max_abs_duration_difference"] == 0.0

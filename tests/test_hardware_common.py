@@ -16,9 +16,9 @@ import zmq
 from envs.config import task_config
 from envs.hardware import protocol as P
 from envs.hardware.backends.sim import SimBackend
-from envs.hardware.client import WamClient
+from envs.hardware.client.client import WamClient
 from envs.hardware.safety import SafetyChecker, safety_config
-from envs.hardware.server import CurveConfig, WamServer
+from envs.hardware.server.server import CurveConfig, WamServer
 from envs.policies import expert_init, hand_tuned
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -27,13 +27,13 @@ from envs.episodic import JugglingEpisodicEnv
 from envs.hardware import protocol as P
 from envs.hardware.backends.base import Aborted
 from envs.hardware.backends.sim import SimBackend
-from envs.hardware.client import HeartbeatMonitor, ProtocolMismatch, ServerUnavailable
-from envs.hardware.env import WamEpisodicEnv
-from envs.hardware.executor import WatchdogConfig
+from envs.hardware.client.client import HeartbeatMonitor, ProtocolMismatch, ServerUnavailable
+from envs.hardware.client.env import WamEpisodicEnv
 from envs.hardware.keys import create
 from envs.hardware.safety import SafetyChecker
-from envs.hardware.server import CurveConfig, WamServer, build_server
-from envs.hardware.service import FinalReplies
+from envs.hardware.server.executor import WatchdogConfig
+from envs.hardware.server.server import CurveConfig, WamServer, build_server
+from envs.hardware.server.service import FinalReplies
 
 
 def events(store: Path):
@@ -169,9 +169,9 @@ def test_strict_types_and_anchored_ids():
                        ("rollout_id", "x\n"), ("rollout_id", "a" * 129), ("params", "x"), ("params", [0.0] * 65)):
         with pytest.raises(P.ProtocolError, match=f"args.{arg}"):
             P.check_request({**ok, "args": {**ok["args"], arg: value}})
-    from envs.hardware.journal import _fname
+    from envs.hardware.journal_files import rollout_file_name
     with pytest.raises(ValueError):
-        _fname("r:1\n")
+        rollout_file_name("r:1\n")
 
 
 # ----------------------------------------------------------------------------- 2. the watchdog
@@ -383,7 +383,7 @@ def test_reward_threshold_0_5_every_duration_equals_the_simulators(tmp_path):
     assert torch.equal(got, sims[0.5])
     assert not torch.equal(sims[0.5], sims[0.6])  # the threshold matters for this batch: the test can fail
     # the twin's own numbers are at 0.5 too: sim_duration equals the reward of every stored rollout
-    from envs.hardware.journal import RolloutStore
+    from envs.hardware.server.journal import RolloutStore
     store = RolloutStore(tmp_path / "store")
     ids = store.completed_ids()
     assert len(ids) == n
@@ -448,11 +448,11 @@ def test_server_bounds_hold_over_twice_their_size(tmp_path, monkeypatch):
                 srv.transport.refused(f"key{i}".encode())
         assert srv.refused_keys == [f"key{i}" for i in range(4, 8)]
         # status from the counters: never re-reads events.jsonl, and stays right
-        import envs.hardware.journal as J
+        import envs.hardware.server.journal as J
 
         def no_reads(*a, **k):
             raise AssertionError("status re-read events.jsonl")
-        monkeypatch.setattr(J, "read_lines", no_reads)
+        monkeypatch.setattr(J, "_read_events", no_reads)
         before = raw_call(addr, "status")["result"]["completed"]
         for i in range(2):
             srv.backend.set_measured(SafetyChecker().check_rollout(expert(), 0.5).q[0])  # at the start pose
@@ -463,15 +463,37 @@ def test_server_bounds_hold_over_twice_their_size(tmp_path, monkeypatch):
         srv.stop()
 
 
-def test_no_import_circle_between_backends_and_tracking():
+def _imports(path: Path) -> list[str]:
     import ast
 
-    for mod, other in (("tracking", "backends"), ("protocol", "server"), ("transport", "service"),
-                       ("service", "executor")):
-        tree = ast.parse((ROOT / "envs" / "hardware" / f"{mod}.py").read_text())
-        names = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module] + \
-                [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-        assert not [n for n in names if n.endswith(f"hardware.{other}")], (mod, other)
+    tree = ast.parse(path.read_text())
+    return [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module] + \
+           [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+
+
+def test_the_layout_is_the_architecture_and_the_simulated_world_imports_no_hardware():
+    hw = ROOT / "envs" / "hardware"
+    parts = ("client", "server", "backends", "tools")
+
+    def part(name):  # the subpackage an import names, or None (a shared module, or not envs.hardware)
+        bits = name.split(".")
+        return bits[2] if bits[:2] == ["envs", "hardware"] and len(bits) > 2 and bits[2] in parts else None
+
+    # the shared modules import neither side; each side imports the shared ones, the server the backends
+    may_import = {"shared": set(), "client": {"client"}, "backends": {"backends"},
+                  "server": {"server", "backends"}, "tools": set(parts)}
+    for where, allowed in may_import.items():
+        files = sorted(hw.glob("*.py")) if where == "shared" else sorted((hw / where).glob("*.py"))
+        assert files, where
+        for f in files:
+            bad = [n for n in _imports(f) if part(n) is not None and part(n) not in allowed]
+            assert not bad, (f, bad)
+    for mod, other in (("server/transport", "envs.hardware.server.service"),
+                       ("server/service", "envs.hardware.server.executor")):
+        assert other not in _imports(hw / f"{mod}.py"), (mod, other)
+    # the simulated world (its Gymnasium registrations included) never imports the robot adapter
+    for f in sorted((ROOT / "envs").glob("*.py")):
+        assert not [n for n in _imports(f) if n == "envs.hardware" or n.startswith("envs.hardware.")], f
 
 
 # ----------------------------------------------------------------------------- 5. keys, validation latency
@@ -531,7 +553,7 @@ def test_validate_of_a_130_s_trajectory_leaves_abort_and_heartbeat_on_time(tmp_p
 # ----------------------------------------------------------------------------- the commands
 def test_bench_latency_and_record_commands(tmp_path):
     out = tmp_path / "latency.json"
-    r = subprocess.run([PY, "-m", "envs.hardware.bench_latency", "--no-before", "--repeats", "1", "--out", str(out)],
+    r = subprocess.run([PY, "-m", "envs.hardware.tools.bench_latency", "--no-before", "--repeats", "1", "--out", str(out)],
                        cwd=ROOT, env=python_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -539,7 +561,7 @@ def test_bench_latency_and_record_commands(tmp_path):
     assert run["validate_status"] == "ok" and run["abort_ok"] and "before" not in res
     assert run["abort_latency_s"] < 0.5 and run["max_heartbeat_gap_s"] < 0.6 and res["machine"]["cpu_count"] >= 1
     rec = tmp_path / "rec.jsonl"
-    r = subprocess.run([PY, "-m", "envs.hardware.record", str(rec), "--seed", "11", "--duration", "0.5"],
+    r = subprocess.run([PY, "-m", "envs.hardware.tools.record", str(rec), "--seed", "11", "--duration", "0.5"],
                        cwd=ROOT, env=python_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert len(rec.read_text().splitlines()) == 60  # 0.5 s at 120 Hz

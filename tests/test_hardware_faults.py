@@ -19,10 +19,10 @@ from test_hardware_common import (in_thread, address, env_kwargs, expert, free_p
 
 from envs.episodic import JugglingEpisodicEnv
 from envs.hardware import protocol as P
-from envs.hardware.client import HeartbeatMonitor, ProtocolMismatch, ServerUnavailable, WamClient
-from envs.hardware.env import RolloutAborted, WamEpisodicEnv
+from envs.hardware.client.client import HeartbeatMonitor, ProtocolMismatch, ServerUnavailable, WamClient
+from envs.hardware.client.env import RolloutAborted, WamEpisodicEnv
 from envs.hardware.keys import create, is_loopback
-from envs.hardware.server import CurveConfig, WamServer
+from envs.hardware.server.server import CurveConfig, WamServer
 
 
 def events(tmp_path, name="store"):

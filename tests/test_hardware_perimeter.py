@@ -22,8 +22,8 @@ from test_hardware_common import (PY, ROOT, address, expert, free_port, in_threa
 
 from envs.hardware.keys import create, is_loopback
 from envs.hardware.safety import SafetyChecker
-from envs.hardware.server import CurveConfig, WamServer
-from envs.hardware.transport import Transport
+from envs.hardware.server.server import CurveConfig, WamServer
+from envs.hardware.server.transport import Transport
 
 BOUNDED = dict(max_examples=150, deadline=timedelta(seconds=5), derandomize=True, database=None,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -238,7 +238,7 @@ def start_execute(addr, rid, tl=1.0, seed=1):
 
 
 def test_a_store_made_unwritable_mid_rollout_keeps_the_rollout_and_never_executes_it_again(tmp_path):
-    from envs.hardware.client import HeartbeatMonitor
+    from envs.hardware.client.client import HeartbeatMonitor
     port, pub = free_port(), free_port()
     proc = launch(tmp_path, port, pub, "bounds.final_reply_ttl=0.5")
     addr = f"tcp://127.0.0.1:{port}"
@@ -367,7 +367,7 @@ def trips(path: Path) -> list[dict]:
 
 
 def test_a_frozen_twin_controller_is_reported_at_once_its_rollout_ends_aborted_and_motions_wait_for_it(tmp_path):
-    from envs.hardware.client import HeartbeatMonitor
+    from envs.hardware.client.client import HeartbeatMonitor
     port, pub = free_port(), free_port()
     log = tmp_path / "trips.jsonl"
     proc = launch(tmp_path, port, pub, "watchdog.timeout=0.3", "backend.call_timeout=0.5", f"backend.trip_log={log}")
@@ -407,7 +407,7 @@ def test_a_frozen_twin_controller_is_reported_at_once_its_rollout_ends_aborted_a
 
 
 def test_a_killed_twin_controller_is_reported_at_once_and_no_motion_is_accepted(tmp_path):
-    from envs.hardware.client import HeartbeatMonitor
+    from envs.hardware.client.client import HeartbeatMonitor
     port, pub = free_port(), free_port()
     proc = launch(tmp_path, port, pub, "backend.call_timeout=0.5")
     addr = f"tcp://127.0.0.1:{port}"
@@ -501,13 +501,13 @@ def curve_setup(tmp_path, *names):
 
 
 def client_for(keys, addr, name, timeout=0.5):
-    from envs.hardware.client import WamClient
+    from envs.hardware.client.client import WamClient
     return WamClient(addr, request_timeout=timeout, retries=0, server_public_key=str(keys / "server" / "server.key"),
                      client_secret_key=str(keys / name / f"{name}.key_secret"))
 
 
 def test_a_key_removed_from_clients_dir_is_revoked_within_a_second(tmp_path):
-    from envs.hardware.client import ServerError, ServerUnavailable
+    from envs.hardware.client.client import ServerError, ServerUnavailable
     keys, clients, over = curve_setup(tmp_path, "alice", "bob")
     port, pub = free_port(), free_port()
     proc = launch(tmp_path, port, pub, *over, check=False)
@@ -682,14 +682,14 @@ class Beats:
     def __init__(self, pub_port):
         import threading
 
-        from envs.hardware.client import HeartbeatMonitor
+        from envs.hardware.client.client import HeartbeatMonitor
         self.hb = HeartbeatMonitor(f"tcp://127.0.0.1:{pub_port}")
         self.times, self._stop = [], threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
     def _run(self):
-        from envs.hardware.client import ServerUnavailable
+        from envs.hardware.client.client import ServerUnavailable
         while not self._stop.is_set():
             try:
                 self.times.append(self.hb.wait(0.2)["time"])  # when the server sent it (its wall clock)
@@ -890,7 +890,7 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
         assert 1 <= n <= 10 + took + 2, (n, took)
         rep = alice.call("execute", rollout_id="own:1", params=expert().tolist(), seed=1, time_limit=0.5)
         assert rep["status"] == "ok" and rep["result"]["client_key"]
-        from envs.hardware.client import ServerError
+        from envs.hardware.client.client import ServerError
         with pytest.raises(ServerError, match="another client"):
             bob.call("mark_corrupted", rollout_id="own:1", reason="not mine")
         for i in range(2):
@@ -906,8 +906,8 @@ def test_pre_auth_keys_are_rate_limited_and_only_the_owner_or_an_operator_marks_
 
 
 def test_a_client_over_its_budget_is_answered_busy_unparsed_and_the_client_retries(tmp_path, monkeypatch):
-    import envs.hardware.transport as T
-    from envs.hardware.client import WamClient
+    import envs.hardware.server.transport as T
+    from envs.hardware.client.client import WamClient
     monkeypatch.setattr(T, "BUDGET_BURST", 1e-5)
     monkeypatch.setattr(T, "BUDGET_RATE", 1e-3)
     srv = make_server(tmp_path)
@@ -922,7 +922,7 @@ def test_a_client_over_its_budget_is_answered_busy_unparsed_and_the_client_retri
 
 
 def test_the_client_journal_cuts_a_torn_tail_before_it_appends(tmp_path):
-    from envs.hardware.env import WamEpisodicEnv
+    from envs.hardware.client.env import WamEpisodicEnv
     from test_hardware_common import env_kwargs
     srv = make_server(tmp_path)
     try:
@@ -952,7 +952,7 @@ def test_a_result_stored_without_an_integrity_check_is_refused_until_an_operator
         assert again["error"]["code"] == "integrity" and srv.backend.executions == 1
     finally:
         srv.stop()
-    r = subprocess.run([PY, "-m", "envs.hardware.journal", "seal", str(tmp_path / "store")], cwd=ROOT,
+    r = subprocess.run([PY, "-m", "envs.hardware.server.journal", "seal", str(tmp_path / "store")], cwd=ROOT,
                        env=python_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "sealed 1 " in r.stdout, r.stderr[-2000:]
     srv = make_server(tmp_path)

@@ -9,8 +9,9 @@ A `Track` holds frames in the mocap's clock, shifted so that t = 0 is the start 
 trajectory (the detected release, [thesis] 5.4). The reward is computed from these timestamps,
 never from message arrival times (`juggling_duration`).
 
-`python -m envs.hardware.record OUT.jsonl` writes frames of a simulated rollout in the replay
-format (how tests/data/hardware was made); it lives there so that this module imports no backend.
+`python -m envs.hardware.tools.record OUT.jsonl` writes frames of a simulated rollout in the
+replay format (how tests/data/hardware was made); it lives there so that this module imports
+no backend.
 """
 
 from __future__ import annotations

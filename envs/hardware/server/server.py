@@ -1,20 +1,17 @@
-"""The robot-side server of the WAM protocol (spec: envs/hardware/PROTOCOL.md).
+"""`WamServer`, the robot-side server of the WAM protocol (spec: envs/hardware/PROTOCOL.md).
 
     python -m envs.hardware.server backend=sim            # the MuJoCo twin, loopback
     python -m envs.hardware.server backend=wam backend.controller=mylab.wam:Controller \\
         bind=tcp://10.0.0.5:5555 pub_bind=tcp://10.0.0.5:5556 \\
         curve.server_secret_file=keys/server.key_secret curve.clients_dir=keys/clients
 
-Three parts (ARCHITECTURE.md):
-    envs.hardware.transport   sockets, CURVE, framing, heartbeat, link probes; a catch-all
-                              around every message (the request loop never ends on input)
-    envs.hardware.service     requests, the store, retries, de-duplication, the shared state
-    envs.hardware.executor    safety checks (their own thread), the backend (the worker) and
-                              the watchdog's supervisor
-Every execute is checked by envs.hardware.safety before anything moves, its result is on disk
-(journal.RolloutStore) before the reply is sent, and a repeated rollout id returns the stored
-result unexecuted. Any exit of the server stops the arm first (Executor.shutdown); a kill -9 or
-SIGSTOP is caught by the robot side's watchdog.
+It joins three parts: transport.py (sockets, CURVE, framing, heartbeat, link probes; a
+catch-all around every message), service.py (requests, the store, retries, de-duplication,
+the shared state) and executor.py (safety checks on their own threads, the backend on the
+worker, the watchdog's supervisor). Every execute is checked by envs.hardware.safety before
+anything moves, its result is on disk (journal.RolloutStore) before the reply is sent, and a
+repeated rollout id returns the stored result unexecuted. Any exit of the server stops the arm
+first (Executor.shutdown); a kill -9 or SIGSTOP is caught by the robot side's watchdog.
 """
 
 from __future__ import annotations
@@ -29,12 +26,12 @@ import numpy as np
 
 from envs.hardware import protocol as P
 from envs.hardware.backends.base import Backend
-from envs.hardware.executor import Executor, Task, WatchdogConfig
-from envs.hardware.journal import RolloutStore
 from envs.hardware.safety import SafetyChecker
-from envs.hardware.service import RolloutService
+from envs.hardware.server.executor import Executor, Task, WatchdogConfig
+from envs.hardware.server.journal import RolloutStore
+from envs.hardware.server.service import RolloutService
+from envs.hardware.server.transport import CurveConfig, Transport
 from envs.hardware.tracking import TrackingConfig
-from envs.hardware.transport import CurveConfig, Transport
 
 log = logging.getLogger("envs.hardware.server")
 
@@ -239,7 +236,7 @@ def main() -> None:
     # private to its user, whatever umask it was started with; the store also sets its modes
     os.umask(0o077)
 
-    @hydra.main(version_base="1.3", config_path="../../configs", config_name="server")
+    @hydra.main(version_base="1.3", config_path="../../../configs", config_name="server")
     def _run(cfg) -> None:
         logging.basicConfig(level=getattr(logging, str(cfg.get("log_level", "INFO")).upper()),
                             format="%(asctime)s %(name)s %(levelname)s %(message)s")

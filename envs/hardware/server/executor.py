@@ -29,8 +29,8 @@ import numpy as np
 
 from envs.hardware import protocol as P
 from envs.hardware.backends.base import Aborted, Backend, ControllerLost, OperatorStopped, ReleaseNotDetected
-from envs.hardware.journal import StorageError
 from envs.hardware.safety import Rejection, SafetyChecker
+from envs.hardware.server.journal import StorageError
 from envs.hardware.tracking import Track, TrackingConfig, corruption_reasons, juggling_duration
 
 log = logging.getLogger("envs.hardware.server")

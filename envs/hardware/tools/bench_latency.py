@@ -1,7 +1,7 @@
-"""Abort latency and heartbeat gap while the server validates a 130 s trajectory (issue 11).
+"""Abort latency and heartbeat gap while the server validates a 130 s trajectory.
 
-    python -m envs.hardware.bench_latency --out results/hardware/latency.json
-    python -m envs.hardware.bench_latency --before-ref 760adb5 --repeats 5 --out ...
+    python -m envs.hardware.tools.bench_latency --out results/hardware/latency.json
+    python -m envs.hardware.tools.bench_latency --before-ref 760adb5 --repeats 5 --out ...
 
 For each code tree ("before": the commit `--before-ref`, exported with `git archive` into a
 temporary directory; "after": this checkout) it starts the real command line,
@@ -16,7 +16,6 @@ same machine, with the same interpreter; the JSON names the machine, the commits
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import socket
@@ -31,7 +30,9 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-ROOT = Path(__file__).resolve().parents[2]
+from envs.hardware.tools import write_result
+
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _free_port() -> int:
@@ -163,7 +164,7 @@ def export_tree(ref: str, dest: Path) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m envs.hardware.bench_latency", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m envs.hardware.tools.bench_latency", description=__doc__.splitlines()[0])
     ap.add_argument("--before-ref", default=None,
                     help="the commit to measure as 'before' (default: the merge base of HEAD and main)")
     ap.add_argument("--no-before", action="store_true", help="measure this checkout only")
@@ -174,7 +175,7 @@ def main(argv=None) -> None:
         raise SystemExit("--repeats must be >= 1")
     import mujoco
 
-    res = {"command": "python -m envs.hardware.bench_latency " + " ".join(argv if argv is not None else sys.argv[1:]),
+    res = {"command": "python -m envs.hardware.tools.bench_latency " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                        "cpu_count": os.cpu_count(), "python": platform.python_version(), "pyzmq": zmq.pyzmq_version(),
                        "libzmq": zmq.zmq_version(), "mujoco": mujoco.__version__,
@@ -192,11 +193,7 @@ def main(argv=None) -> None:
             res["before"].update(measure_tree(d / "before", a.repeats, d))
         res["after"].update(measure_tree(ROOT, a.repeats, d))
     res["machine"]["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
-    text = json.dumps(res, indent=1)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(text + "\n")
-    print(text)
+    write_result(res, a.out)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Frames of a simulated rollout in the mocap replay format (how tests/data/hardware was made).
 
-    python -m envs.hardware.record OUT.jsonl [--seed S --rate 120 --duration 2 --occlude 0.5 0.7 --drop-ball 1]
+    python -m envs.hardware.tools.record OUT.jsonl [--seed S --rate 120 --duration 2 --occlude 0.5 0.7 --drop-ball 1]
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from envs.hardware.tracking import Track, subsample, write_replay
 
 
 def main(argv=None) -> None:
-    rec = ap = argparse.ArgumentParser(prog="python -m envs.hardware.record",
+    rec = ap = argparse.ArgumentParser(prog="python -m envs.hardware.tools.record",
                                       description="frames of a simulated rollout, in the replay format")
     rec.add_argument("out")
     rec.add_argument("--seed", type=int, default=0)

@@ -31,9 +31,9 @@ from torchrl.envs import EnvBase
 
 from envs.config import TaskConfig, task_config
 from envs.hardware import protocol as P
-from envs.hardware.client import ProtocolMismatch, ServerError, WamClient
-from envs.hardware.journal import ClientJournal
-from envs.hardware.operator import OperatorAbort, make_operator
+from envs.hardware.client.client import ProtocolMismatch, ServerError, WamClient
+from envs.hardware.client.journal import ClientJournal
+from envs.hardware.client.operator import OperatorAbort, make_operator
 from envs.hardware.safety import Rejection, SafetyChecker, safety_config
 from envs.hardware.tracking import Track, juggling_duration
 from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig
@@ -117,7 +117,7 @@ class WamEpisodicEnv(EnvBase):
             if self.operator.mode == "auto" and self.server.get("backend") != "sim":
                 raise ValueError("operator=auto is for the sim twin only; on the robot use terminal or scripted")
             if heartbeat_address:
-                from envs.hardware.client import HeartbeatMonitor
+                from envs.hardware.client.client import HeartbeatMonitor
                 hb = HeartbeatMonitor(heartbeat_address, server_public_key, client_secret_key)
                 try:
                     beat = hb.wait(timeout=max(2.0, request_timeout))

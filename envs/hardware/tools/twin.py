@@ -1,8 +1,8 @@
 """Measure the twin: env=wam against the sim backend over loopback vs the simulation env.
 
-    python -m envs.hardware.twin --rollouts 25 --time-limit 10 --noise default --out results/hardware/twin.json
+    python -m envs.hardware.tools.twin --rollouts 25 --time-limit 10 --noise default --out results/hardware/twin.json
 
-Runs `--rollouts` exploration samples around the hand-tuned policy (std 0.005) through
+Runs `--rollouts` exploration samples around expert_init (std 0.005) through
 WamEpisodicEnv -> loopback ZeroMQ -> WamServer(SimBackend), and the same thetas and seeds
 through JugglingEpisodicEnv; reports whether every metric is equal, and the wall time per
 rollout of each path (the protocol's overhead: safety checks, logs, fsync, msgpack).
@@ -11,7 +11,6 @@ rollout of each path (the protocol's overhead: safety checks, logs, fsync, msgpa
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
@@ -22,14 +21,16 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from envs.hardware.tools import write_result
+
 
 def measure(rollouts: int, time_limit: float, noise: str, seed: int = 0, std: float = 0.005) -> dict:
     from envs.config import task_config
     from envs.episodic import JugglingEpisodicEnv
     from envs.hardware.backends.sim import SimBackend
-    from envs.hardware.env import WamEpisodicEnv
+    from envs.hardware.client.env import WamEpisodicEnv
     from envs.hardware.safety import SafetyChecker
-    from envs.hardware.server import WamServer
+    from envs.hardware.server.server import WamServer
     from envs.policies import expert_init
     from envs.policy import LOWER, UPPER
 
@@ -68,7 +69,7 @@ def measure(rollouts: int, time_limit: float, noise: str, seed: int = 0, std: fl
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m envs.hardware.twin", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m envs.hardware.tools.twin", description=__doc__.splitlines()[0])
     ap.add_argument("--rollouts", type=int, default=25)
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--noise", default="default", choices=["none", "default"])
@@ -79,16 +80,12 @@ def main(argv=None) -> None:
         raise SystemExit("--rollouts must be >= 1 and --time-limit > 0")
     res = measure(a.rollouts, a.time_limit, a.noise, a.seed)
     import mujoco
-    out = {"command": f"python -m envs.hardware.twin --rollouts {a.rollouts} --time-limit {a.time_limit} "
+    out = {"command": f"python -m envs.hardware.tools.twin --rollouts {a.rollouts} --time-limit {a.time_limit} "
                       f"--noise {a.noise} --seed {a.seed}",
            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "mujoco": mujoco.__version__,
                        "torch": torch.__version__},
            **res}
-    text = json.dumps(out, indent=1)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(text + "\n")
-    print(text)
+    write_result(out, a.out)
 
 
 if __name__ == "__main__":

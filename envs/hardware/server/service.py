@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.hardware import protocol as P
-from envs.hardware.journal import IntegrityError
 from envs.hardware.safety import Rejection
+from envs.hardware.server.journal import IntegrityError
 
 log = logging.getLogger("envs.hardware.server")
 

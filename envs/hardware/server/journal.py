@@ -1,28 +1,17 @@
-"""Durable records on both sides of the protocol: everything is on disk (fsync) before it counts.
+"""The server's store (`RolloutStore`, under server.store_dir, made 0700, files 0600, whatever the
+umask): everything is on disk (fsync) before it counts.
 
-Server (`RolloutStore`, under server.store_dir, made 0700, files 0600, whatever the umask):
-    rollouts/<id>.msgpack   the full reply of each executed rollout (logs included), with an
-                            HMAC-SHA256 under integrity.key: written to a temporary file,
-                            fsynced, renamed and the directory fsynced, before the reply is sent;
-                            an execute with a stored id returns it unexecuted once the HMAC holds
-    events.jsonl            one fsynced line per event: started, completed, aborted, corrupted,
-                            rejected, failed, interrupted (a started id with no result after a
-                            restart), ...; a torn last line (a crash or a full disk mid-write) is
-                            cut off (kept in events.torn) when the store opens and before every
-                            append, so no event is ever appended onto it
+    rollouts/<id>.msgpack   each executed rollout's full reply, with an HMAC-SHA256 under
+                            integrity.key; written and fsynced before the reply is sent
+    events.jsonl            one fsynced line per event (started, completed, aborted, ...); a
+                            torn last line is cut off (kept in events.torn) before every append
     fallback                where a result goes when rollouts/ cannot take it (read-only, full):
-                            `fallback_dir/<hash of the store path>/`, moved into rollouts/ when a
-                            later server opens the store; the result is also kept in memory
+                            `fallback_dir/<hash of the store path>/`, moved into rollouts/ later
 
-Crash-only: the `started` line is on disk before anything moves (a store that cannot write it
-refuses the motion); an id with a `completed` line, a stored, a fallback or a kept result is
-executed, and is never executed again, whether or not its result could be read back.
+Crash-only: the `started` line is on disk before anything moves, and a rollout id with a
+completed, stored, fallback or kept result is never executed again.
 
-Client (`ClientJournal`, under the env's journal_dir):
-    rollouts.jsonl          one line per rollout result received (id, digest, status, metrics,
-                            reasons); a rollout id found here is not sent again; a torn last
-                            line is cut before the next append, as on the server
-    logs/<id>.msgpack       the logs of that rollout as received
+    python -m envs.hardware.server.journal seal STORE_DIR   (results of a store without HMACs)
 """
 
 from __future__ import annotations
@@ -39,13 +28,13 @@ import time
 from collections import deque
 from pathlib import Path
 
-from envs.durable import read_lines, write_durable
+from envs.hardware.journal_files import (FILE_MODE, append_repaired, repair_tail, rollout_file_name, write_all,
+                                         write_private)
 from envs.hardware.keys import check_dir, check_private, make_private_dir
-from envs.hardware.protocol import ROLLOUT_ID_RE, pack, unpack_reply
+from envs.hardware.protocol import pack, unpack_reply
 
 log = logging.getLogger("envs.hardware.server")
 
-FILE_MODE = 0o600
 MAGIC = b"WAMR1\n"  # a stored result: MAGIC, 64 hex digits of HMAC-SHA256, "\n", the msgpack reply
 PENDING_MAX = 10000  # journal lines kept in memory while events.jsonl cannot be written
 
@@ -56,102 +45,6 @@ class StorageError(OSError):
 
 class IntegrityError(ValueError):
     """A stored result whose HMAC does not hold (edited, truncated, or not written by this store)."""
-
-
-def _fname(rollout_id: str) -> str:
-    # ids match [A-Za-z0-9._:-]: '~' never occurs in one, so this map is one-to-one; anything
-    # else (a newline, a slash) never becomes a file name
-    if not isinstance(rollout_id, str) or not ROLLOUT_ID_RE.fullmatch(rollout_id):
-        raise ValueError(f"invalid rollout id {rollout_id!r}: must match {ROLLOUT_ID_RE.pattern}")
-    return rollout_id.replace(":", "~") + ".msgpack"
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        n = os.write(fd, view)
-        view = view[n:]
-
-
-def write_private(path: Path, data: bytes) -> None:
-    """Atomically replace `path` with `data`, mode 0600 from the first byte: a temporary file,
-    fsync, rename, fsync of the directory. On any failure the temporary file is removed."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
-        try:
-            os.fchmod(fd, FILE_MODE)
-            _write_all(fd, data)
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def repair_tail(path: Path, torn_to: Path | None = None) -> int:
-    """Cut a torn last line (no final newline) off a JSON-lines file; returns the bytes cut.
-    The cut bytes are appended to `torn_to` (best effort) for a human to look at."""
-    try:
-        fd = os.open(path, os.O_RDWR)
-    except FileNotFoundError:
-        return 0
-    try:
-        return _repair_fd(fd, torn_to)
-    finally:
-        os.close(fd)
-
-
-def _repair_fd(fd: int, torn_to: Path | None) -> int:
-    size = os.fstat(fd).st_size
-    if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
-        return 0
-    pos, keep = size, 0
-    while pos > 0:
-        step = min(65536, pos)
-        chunk = os.pread(fd, step, pos - step)
-        i = chunk.rfind(b"\n")
-        if i >= 0:
-            keep = pos - step + i + 1
-            break
-        pos -= step
-    torn = os.pread(fd, size - keep, keep)
-    if torn_to is not None:
-        try:
-            tfd = os.open(torn_to, os.O_WRONLY | os.O_CREAT | os.O_APPEND, FILE_MODE)
-            try:
-                _write_all(tfd, json.dumps({"wall_time": time.time(), "offset": keep,
-                                            "torn": torn.decode(errors="replace")}).encode() + b"\n")
-            finally:
-                os.close(tfd)
-        except OSError:
-            pass
-    os.ftruncate(fd, keep)
-    os.fsync(fd)
-    log.warning("events journal: cut a torn last line of %d bytes at offset %d", size - keep, keep)
-    return size - keep
-
-
-def append_repaired(path: Path, lines: list[str], torn_to: Path | None = None) -> None:
-    """Append whole lines (each ending in a newline) after cutting a torn tail, then fsync."""
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, FILE_MODE)
-    try:
-        _repair_fd(fd, torn_to)
-        _write_all(fd, "".join(lines).encode())
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _read_events(path: Path) -> list[dict]:
@@ -230,7 +123,7 @@ class RolloutStore:
             else:
                 try:
                     os.fchmod(fd, FILE_MODE)
-                    _write_all(fd, secrets.token_hex(32).encode())
+                    write_all(fd, secrets.token_hex(32).encode())
                     os.fsync(fd)
                 finally:
                     os.close(fd)
@@ -255,7 +148,7 @@ class RolloutStore:
 
     # ------------------------------------------------------------------ results
     def path(self, rollout_id: str) -> Path:
-        return self.rollouts / _fname(rollout_id)
+        return self.rollouts / rollout_file_name(rollout_id)
 
     def is_executed(self, rollout_id: str) -> bool:
         with self._lock:
@@ -269,7 +162,7 @@ class RolloutStore:
         if kept is not None:
             return kept
         unreadable = None
-        for p in (self.path(rollout_id), self.fallback / _fname(rollout_id)):
+        for p in (self.path(rollout_id), self.fallback / rollout_file_name(rollout_id)):
             try:
                 blob = p.read_bytes()
             except FileNotFoundError:
@@ -303,7 +196,7 @@ class RolloutStore:
             rec = {"stored": False, "error": err, "kept": "memory", "fallback_path": None}
             if isinstance(result.get("result"), dict):
                 result["result"].update(stored=False, storage=rec)
-            fb = self.fallback / _fname(rollout_id)
+            fb = self.fallback / rollout_file_name(rollout_id)
             try:
                 write_private(fb, self._seal(result))
                 rec.update(kept="memory and fallback", fallback_path=str(fb))
@@ -408,7 +301,7 @@ class RolloutStore:
                     res = {k: v for k, v in reply["result"].items() if k != "storage"}
                     self.put(rid, {**reply, "result": {**res, "stored": True}})
                     try:
-                        (self.fallback / _fname(rid)).unlink()
+                        (self.fallback / rollout_file_name(rid)).unlink()
                     except OSError:
                         pass
             except OSError as e:
@@ -432,48 +325,12 @@ class RolloutStore:
         return [e["rollout_id"] for e in _read_events(self.events) if e.get("event") == "completed"]
 
 
-class ClientJournal:
-    """The client's journal: results received, so a restarted client does not ask again."""
-
-    def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
-        (self.root / "logs").mkdir(parents=True, exist_ok=True)
-        self.file = self.root / "rollouts.jsonl"
-        self._records = {r["rollout_id"]: r for r in read_lines(self.file) if "rollout_id" in r}
-
-    def get(self, rollout_id: str) -> dict | None:
-        return self._records.get(rollout_id)
-
-    def put(self, record: dict, logs: dict | None = None) -> None:
-        rid = record["rollout_id"]
-        if logs is not None:
-            write_durable(self.root / "logs" / _fname(rid), pack(logs))
-        append_repaired(self.file, [json.dumps(record, sort_keys=True) + "\n"], self.root / "rollouts.torn")
-        self._records[rid] = record
-
-    def note(self, **info) -> None:
-        """A line that is not a result (operator answers, corrupted repeats, reasons)."""
-        append_repaired(self.root / "events.jsonl", [json.dumps({"wall_time": time.time(), **info}, sort_keys=True)
-                                                     + "\n"], self.root / "events.torn")
-
-    def run_id(self, default: str) -> str:
-        """The run id kept with this journal: `default` the first time, the stored one after."""
-        f = self.root / "run_id"
-        if f.exists():
-            return f.read_text().strip()
-        write_durable(f, default.encode())
-        return default
-
-    def __len__(self) -> int:
-        return len(self._records)
-
-
 def main(argv=None) -> None:
-    """python -m envs.hardware.journal seal STORE_DIR: seal the results an earlier server wrote
+    """python -m envs.hardware.server.journal seal STORE_DIR: seal the results an earlier server wrote
     without an integrity check (run it with the server stopped, only for files you trust)."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m envs.hardware.journal", description=main.__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m envs.hardware.server.journal", description=main.__doc__.splitlines()[0])
     ap.add_argument("command", choices=["seal"])
     ap.add_argument("store_dir")
     a = ap.parse_args(argv)
