@@ -18,7 +18,7 @@ assignment), GAE lambda 0.95, batches of whole episodes (num_envs x 500 steps, e
 begins with fresh episodes), 4 epochs, minibatches of 2000 steps, lr 3e-4, clip 0.2.
 The initial action std (`init_std`, in action units) is small because a random residual of
 0.05 rad per 20 ms already drops the balls within about a second (measured in
-benchmark.speed_stepwise: 261 episodes in 500 steps of 32 envs with uniform actions).
+benchmark.analysis.speed_stepwise: 261 episodes in 500 steps of 32 envs with uniform actions).
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, wa
 the previous fit's hyperparameters, at every refit_every-th tell only, on a marginal likelihood
 written out in torch (mll="direct": GPyTorch's value and gradient at about half the cost). The
 next ask reuses the tell's GP (and its prediction caches) when its training rows are the same,
-which gives the same asks as rebuilding it from the state. `python -m benchmark.learner_cost`
+which gives the same asks as rebuilding it from the state. `python -m benchmark.analysis.learner_cost`
 measures the share of ask + tell in an update's wall time (results/learner_cost.json).
 
 Randomness: BoTorch and GPyTorch draw from torch's global generator. Every ask and tell draws
@@ -88,7 +88,7 @@ class TurboConfig:
     """The GP's domain: x0 +- box_sigmas * sigma0 per coordinate, scaled to [0, 1]^d; > 0."""
     length_init: float = 0.1
     """Initial (and after a restart) trust-region side, in units of the box (0.1 of a 6-sigma0 box:
-    +-0.6 sigma0; on the synthetic juggling-like returns of benchmark.learner_cost 0.4 and 0.2 did
+    +-0.6 sigma0; on the synthetic juggling-like returns of benchmark.analysis.learner_cost 0.4 and 0.2 did
     worse); in [length_min, length_max]."""
     length_min: float = 0.0078125
     """A region with a side below this restarts (TuRBO: 0.5**7); > 0."""
@@ -119,7 +119,7 @@ class TurboConfig:
     fit_maxiter: int = 10
     """L-BFGS-B iterations per GP fit; >= 1. Each fit starts from the last one's hyperparameters,
     so they keep converging over the updates; 10 is about 13 likelihood evaluations, and 30 did
-    no better on the synthetic returns of benchmark.learner_cost."""
+    no better on the synthetic returns of benchmark.analysis.learner_cost."""
     mll: str = "direct"
     """The loss L-BFGS-B minimises in a fit (both this GP's exact marginal log likelihood, through
     botorch.fit.fit_gpytorch_mll): direct: written out in torch for this GP (Matern-5/2 ARD,
@@ -129,7 +129,7 @@ class TurboConfig:
     """The hyperparameters are fitted at every refit_every-th tell (and at a region's first); at
     the others the GP is only conditioned on the new data with the last fit's hyperparameters (no
     L-BFGS-B), the fit being most of an update's cost; 1: fit at every tell (before issue 14's
-    cost work). On the synthetic returns of benchmark.learner_cost (10 seeds) 2, 3 and 4 did
+    cost work). On the synthetic returns of benchmark.analysis.learner_cost (10 seeds) 2, 3 and 4 did
     as well as 1 within the seeds' spread, at about half the cost of an update; >= 1."""
     ei_restarts: int = 2
     """acquisition=ei: optimize_acqf num_restarts; >= 1."""

@@ -260,7 +260,7 @@ class RenderConfig:
 
 @dataclass
 class SpeedConfig:
-    """configs/speed.yaml: python -m benchmark.speed."""
+    """configs/speed.yaml: python -m benchmark.analysis.speed."""
 
     population: int = 25
     perturbation: float = 0.002
@@ -272,7 +272,7 @@ class SpeedConfig:
     repeats: int = 5
     stepwise_rollouts: int = 5
     stepwise_repeats: int = 3
-    stepwise_module: Optional[str] = "benchmark.speed_stepwise"
+    stepwise_module: Optional[str] = "benchmark.analysis.speed_stepwise"
     out: str = "results/speed.json"
     physics: str = "v1"  # the physics version; the batch is near that version's hand_tuned
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
@@ -288,7 +288,7 @@ def _contacts(tc: float, ratio: float = 1.0, **extra) -> dict:
 
 @dataclass
 class ConvergenceConfig:
-    """configs/convergence.yaml: python -m benchmark.convergence."""
+    """configs/convergence.yaml: python -m benchmark.analysis.convergence."""
 
     policies: list[str] = field(default_factory=lambda: [
         "expert_init", "hand_tuned@v0", "hand_tuned@v1", "results/studies/v0_budget/ereps_5000/seed0.json"])
@@ -315,7 +315,7 @@ class ConvergenceConfig:
 
 @dataclass
 class CalibrateConfig:
-    """configs/calibrate.yaml: python -m benchmark.calibrate."""
+    """configs/calibrate.yaml: python -m benchmark.analysis.calibrate."""
 
     base: dict[str, Any] = field(default_factory=lambda: {
         "physics_version": "v0", "physics": {"timestep": 0.0005, "substeps": 4, "integrator": "Euler"}})
@@ -341,7 +341,7 @@ class CalibrateConfig:
 
 @dataclass
 class RobustnessConfig:
-    """configs/robustness.yaml: python -m benchmark.robustness."""
+    """configs/robustness.yaml: python -m benchmark.analysis.robustness."""
 
     policy: str = "hand_tuned"
     params: Optional[str] = None

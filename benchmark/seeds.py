@@ -11,7 +11,7 @@ rollouts of the suite share a seed:
 - learning episode `index` (in start order) of update u of a step-based learner:
   10^12 + seed * 10^9 + u * 10^5 + index, past every seed above (an update may start up to
   10^5 episodes);
-- fresh rollout j of a final mean policy (benchmark.reliability): 5 * 10^11 + seed * 10^5 + j,
+- fresh rollout j of a final mean policy (benchmark.analysis.reliability): 5 * 10^11 + seed * 10^5 + j,
   j < 10^5: past every episodic seed of run seeds below 5 * 10^4, below every step-based one.
 """
 
@@ -43,7 +43,7 @@ _RELIABILITY_OFFSET = 5 * 10**11
 
 
 def reliability_seed(seed: int, index: int) -> int:
-    """Seed of fresh rollout `index` of run `seed`'s final mean policy (benchmark.reliability)."""
+    """Seed of fresh rollout `index` of run `seed`'s final mean policy (benchmark.analysis.reliability)."""
     if not 0 <= int(index) < RELIABILITY_ROLLOUTS_MAX:
         raise ValueError(f"reliability rollout index must lie in [0, {RELIABILITY_ROLLOUTS_MAX}), got {index}")
     return _RELIABILITY_OFFSET + int(seed) * RELIABILITY_ROLLOUTS_MAX + int(index)

@@ -1,4 +1,4 @@
-# python -m benchmark.calibrate [rollouts=60] [out=results/calibration.json]
+# python -m benchmark.analysis.calibrate [rollouts=60] [out=results/calibration.json]
 # Contact and launcher parameters searched on a grid (every combination of `axes`) at a
 # converged physics step, each candidate scored against what the thesis reports:
 #   (a) expert_init under default noise makes 1 to 3 catches on average, >= 1/3 of rollouts >= 2

@@ -1,4 +1,4 @@
-# python -m benchmark.convergence [families=...] [rollouts=100] [out=results/convergence.json]
+# python -m benchmark.analysis.convergence [families=...] [rollouts=100] [out=results/convergence.json]
 # Do outcome statistics of the juggling simulation depend on the integration step? For every
 # contact family x integrator x (physics step, substeps) and every policy: `rollouts` noisy
 # rollouts (seeds seed .. seed + rollouts - 1), mean duration and mean catches with bootstrap

@@ -30,7 +30,7 @@ out_of_bounds: null       # clip | error: samples outside envs.policy's paramete
 resume: false             # continue the run in hydra.run.dir from its last checkpoint
 keep_checkpoints: null    # null: keep one checkpoint per update; k: only the last k
 progress: true            # tqdm progress bar
-# at the end, the final mean on the nominal and benchmark.robustness's shifted models, into
+# at the end, the final mean on the nominal and envs.model_shift's shifted models, into
 # <run dir>/robustness.json (benchmark.train.RobustnessEvalConfig; +experiment=robust sets it)
 robustness: null
 

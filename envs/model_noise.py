@@ -132,7 +132,7 @@ _COUNT = {"kp": 4, "kd": 4}  # scalars drawn per field (one uniform each, in thi
 N_UNIFORMS = sum(_COUNT.get(f, 1) for f in FIELDS)
 
 # The presets. [facts] = ../shared/facts/wam-juggling-facts.md, [thesis] = Ploeger 2020,
-# [ours] = chosen here (no source gives a range; the widths follow benchmark.robustness's
+# [ours] = chosen here (no source gives a range; the widths follow benchmark.analysis.robustness's
 # +-2 / +-5 / +-10 % shifts, under which the nominal policies lose most of their juggling).
 MODEL_NOISE_PRESETS: dict[str, ModelNoiseConfig] = {
     "none": ModelNoiseConfig(),

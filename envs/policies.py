@@ -42,7 +42,7 @@ def expert_init() -> torch.Tensor:
 def hand_tuned(physics: str | None = None) -> torch.Tensor:
     """A policy found for one physics version (default: the newest) that juggles there.
 
-    Found offline by `python -m benchmark.tune_hand_tuned --physics P` (CMA-ES from
+    Found offline by `python -m benchmark.analysis.tune_hand_tuned --physics P` (CMA-ES from
     `expert_init()`, a long-horizon noisy objective); the vector, the search's budget and its
     command are in envs/hand_tuned_<P>.json (v0: envs/hand_tuned.json). The physics is a
     model's, so a vector tuned on one version is a different policy on another.

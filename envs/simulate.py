@@ -32,7 +32,7 @@ __all__ = ["Simulator", "RolloutResult", "METRIC_KEYS", "STATE_SPEC", "MetricAcc
            "default_num_threads", "DEFAULT_CHUNK_SECONDS"]
 
 # 0.2 s: early stopping wastes half a chunk per rollout on average, and a chunk's Python work
-# (~50 us) is 1 % of its simulation; 0.1-0.5 s measured alike within the noise (benchmark.speed)
+# (~50 us) is 1 % of its simulation; 0.1-0.5 s measured alike within the noise (benchmark.analysis.speed)
 DEFAULT_CHUNK_SECONDS = 0.2
 _CONTROL_BLOCK_STEPS = 1250  # 2.5 s at 500 Hz: controls are not computed far past a likely drop
 

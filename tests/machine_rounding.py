@@ -1,7 +1,7 @@
 """Which floating-point rounding this machine has, for the tests that pin committed results.
 
 Simulated outcomes and a learner's arithmetic (LAPACK, SIMD routines) round differently in the
-last bits on different CPU kinds, and the chaotic task grows those bits (benchmark.cross_machine).
+last bits on different CPU kinds, and the chaotic task grows those bits (benchmark.analysis.cross_machine).
 A kind is two facts: the physics outcome hash of the default env config (PINNED_PHYSICS is the
 Intel Xeon's that made the references in tests/data and results/evaluate; an AMD EPYC seen here
 gives efc804b79225, another gives the Xeon's) and the BLAS kernel the learners' LAPACK calls run

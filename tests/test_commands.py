@@ -82,7 +82,7 @@ def test_gymnasium_ids_work_from_a_fresh_interpreter():
 
 def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
     out = tmp_path / "speed.json"
-    run("benchmark.speed", "population=3", "duration=0.6", "threads=[1,2]", "repeats=1", "stepwise_rollouts=1",
+    run("benchmark.analysis.speed", "population=3", "duration=0.6", "threads=[1,2]", "repeats=1", "stepwise_rollouts=1",
         "stepwise_repeats=1", "stepwise_module=null", "runs=2", f"out={out}", tmp_path=tmp_path)
     r = json.loads(out.read_text())
     for t in ("1", "2"):
@@ -102,7 +102,7 @@ def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
 
 def test_speed_benchmark_runs_any_physics_version_and_field(tmp_path):
     out = tmp_path / "speed.json"
-    run("benchmark.speed", "population=2", "duration=0.3", "threads=[1]", "repeats=1", "stepwise_rollouts=0",
+    run("benchmark.analysis.speed", "population=2", "duration=0.3", "threads=[1]", "repeats=1", "stepwise_rollouts=0",
         "stepwise_module=null", "runs=1", "physics=v0", "model.ball.mass=0.06", f"out={out}", tmp_path=tmp_path)
     r = json.loads(out.read_text())
     assert r["physics"] == "v0+custom" and r["config"]["model"]["ball"]["mass"] == 0.06

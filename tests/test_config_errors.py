@@ -53,12 +53,13 @@ CASES = {
     # the other commands: the same translation of Hydra's errors, the same schema check
     "evaluate_type": ("evaluate", ["rollouts=abc"], "rollouts must be an int (got 'abc')", []),
     "render_unknown": ("render", ["camera.zoom=2"], "unknown key 'camera.zoom' (= 2); allowed: camera.lookat,", []),
-    "speed_unknown": ("speed", ["+repeat=2"], "unknown key 'repeat' (= 2); allowed: population,", ["repeats"]),
-    "robustness_model": ("robustness", ["+model_noise.ball_mass.sd=1"],
+    "speed_unknown": ("analysis.speed", ["+repeat=2"], "unknown key 'repeat' (= 2); allowed: population,", ["repeats"]),
+    "robustness_model": ("analysis.robustness", ["+model_noise.ball_mass.sd=1"],
                          "unknown key 'model_noise.ball_mass.sd' (= 1); allowed:", ["model_noise.ball_mass.std"]),
-    "convergence_unknown": ("convergence", ["rollout=3"], "unknown key 'rollout' (= 3); allowed: policies,",
+    "convergence_unknown": ("analysis.convergence", ["rollout=3"], "unknown key 'rollout' (= 3); allowed: policies,",
                             ["rollouts"]),
-    "calibrate_noise": ("calibrate", ["noise.init_qpos_std=-1"], "noise.init_qpos_std must be a finite float >= 0", []),
+    "calibrate_noise": ("analysis.calibrate", ["noise.init_qpos_std=-1"],
+                        "noise.init_qpos_std must be a finite float >= 0", []),
 }
 
 

@@ -132,7 +132,7 @@ def test_seed_formulas_are_one_module_and_never_collide():
     episodes = {seeds.episode_seed(s, u, i) for s in range(3) for u in range(0, 4) for i in range(1000)}
     assert not (learn & evals) and not (learn & episodes) and not (evals & episodes)
     # no second copy of a formula in benchmark/ (the lines that used to repeat them)
-    for path in (REPO / "benchmark").glob("*.py"):
+    for path in (REPO / "benchmark").rglob("*.py"):
         if path.name != "seeds.py":
             text = path.read_text()
             assert "def rollout_seed" not in text and "def eval_seed" not in text, path
@@ -140,7 +140,7 @@ def test_seed_formulas_are_one_module_and_never_collide():
 
 
 def test_one_machine_and_one_envs_sha256():
-    for path in (REPO / "benchmark").glob("*.py"):
+    for path in (REPO / "benchmark").rglob("*.py"):
         text = path.read_text()
         if path.name != "common.py":
             assert "def machine(" not in text and "hashlib" not in text, path
@@ -160,7 +160,7 @@ def test_committed_summaries_are_read_by_the_one_schema():
     for path in paths:
         raw = json.loads(path.read_text())
         if raw.get("error") or ("shifts" in raw and "final_mean_duration" not in raw):
-            continue  # a failed run, or a benchmark.robustness file
+            continue  # a failed run, or a benchmark.analysis.robustness file
         s = TrainSummary.from_dict(raw)
         kinds.add(s.kind)
         assert s.final_mean_duration == raw["final_mean_duration"] and s.first_success_update == raw[

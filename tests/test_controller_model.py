@@ -1,4 +1,4 @@
-"""benchmark.controller_model: the WAM's held 500 Hz torque against the PD in the step, outcomes and cost."""
+"""benchmark.analysis.controller_model: the WAM's held 500 Hz torque against the PD in the step, outcomes and cost."""
 
 import dataclasses
 import json
@@ -9,7 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from benchmark.controller_model import pd_torque, zoh_model, zoh_rollouts
+from benchmark.analysis.controller_model import pd_torque, zoh_model, zoh_rollouts
 from envs.config import physics_configs, resolve_task_config
 from envs.policies import hand_tuned
 from envs.simulate import Simulator
@@ -58,7 +58,7 @@ def test_torque_zoh_with_one_substep_is_the_simulator():
 
 def test_command_line_writes_both_models_with_intervals(tmp_path):
     out = tmp_path / "c.json"
-    p = subprocess.run([sys.executable, "-m", "benchmark.controller_model", "--policies", "expert_init",
+    p = subprocess.run([sys.executable, "-m", "benchmark.analysis.controller_model", "--policies", "expert_init",
                         "--rollouts", "3", "--duration", "0.5", "--out", str(out)], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -68,7 +68,7 @@ def test_command_line_writes_both_models_with_intervals(tmp_path):
         lo, hi = row[model]["duration_ci95"]
         assert lo <= row[model]["mean_duration"] <= hi and len(row[model]["durations"]) == 3
     assert r["physics"] == "v1" and r["substeps"] == 2 and isinstance(row["agree_within_ci95"], bool)
-    bad = subprocess.run([sys.executable, "-m", "benchmark.controller_model", "--rollouts", "1"], cwd=REPO,
+    bad = subprocess.run([sys.executable, "-m", "benchmark.analysis.controller_model", "--rollouts", "1"], cwd=REPO,
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--rollouts must be >= 2" in bad.stderr
 
@@ -94,7 +94,7 @@ def test_the_python_reference_hold_is_the_native_hold_up_to_its_gravity_compensa
 
 
 def test_cost_mode_times_configurations_side_by_side(tmp_path):
-    from benchmark.controller_model import main
+    from benchmark.analysis.controller_model import main
 
     out = tmp_path / "cost.json"
     r = main(["--cost", "--configs", "v1", "v1,controller.loop=torque_hold,funnel.n_panels=18", "--rollouts", "1",

@@ -1,4 +1,4 @@
-"""benchmark.cross_machine: a committed evaluation rerun here and compared rollout by rollout."""
+"""benchmark.analysis.cross_machine: a committed evaluation rerun here and compared rollout by rollout."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def test_a_rerun_matches_its_reference_and_a_changed_one_does_not(tmp_path):
     d["peak_acc_g"] = [a + 1e-9 for a in d["peak_acc_g"]]
     changed.write_text(json.dumps(d))
     out = tmp_path / "cmp.json"
-    p = _run("-m", "benchmark.cross_machine", ref, changed, "--out", out)
+    p = _run("-m", "benchmark.analysis.cross_machine", ref, changed, "--out", out)
     assert p.returncode == 0, p.stderr[-2000:]
     same, other = json.loads(out.read_text())["comparisons"]
     assert same["same_outcomes"] and same["durations_equal"] == same["catches_equal"] == 3
@@ -39,11 +39,11 @@ def test_a_reference_that_is_not_an_evaluation_is_refused_on_one_line(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"durations": [1.0], "catches": [1], "peak_acc_g": [1.0], "full_length": 0,
                                "mean_duration": 1.0, "command": "python -m benchmark.train algo=ereps"}))
-    p = _run("-m", "benchmark.cross_machine", bad, "--out", tmp_path / "o.json")
+    p = _run("-m", "benchmark.analysis.cross_machine", bad, "--out", tmp_path / "o.json")
     assert p.returncode == 2 and "its command is 'python -m benchmark.train algo=ereps'" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     (tmp_path / "nope.json").write_text("{}")
-    p = _run("-m", "benchmark.cross_machine", tmp_path / "nope.json", "--out", tmp_path / "o.json")
+    p = _run("-m", "benchmark.analysis.cross_machine", tmp_path / "nope.json", "--out", tmp_path / "o.json")
     assert p.returncode == 2 and "no durations, catches" in p.stderr
     assert not (tmp_path / "o.json").exists()
 

@@ -18,6 +18,7 @@ import site
 import subprocess
 import sys
 import sysconfig
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -38,6 +39,9 @@ def test_wheel_installs_and_its_commands_run_outside_the_repository(tmp_path):
     dist = tmp_path / "dist"
     run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", dist, REPO)
     wheel = next(dist.glob("juggling_bench-*.whl"))
+    # the investigations ship as the subpackage benchmark.analysis (juggling-speed is one of them)
+    shipped = set(zipfile.ZipFile(wheel).namelist())
+    assert {"benchmark/analysis/__init__.py", "benchmark/analysis/speed.py"} <= shipped, sorted(shipped)[:50]
     venv = tmp_path / "venv"
     run(sys.executable, "-m", "venv", "--without-pip", venv)
     vpy = venv / "bin" / "python"

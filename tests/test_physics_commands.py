@@ -1,4 +1,4 @@
-"""benchmark.convergence, benchmark.calibrate and benchmark.robustness through their command lines."""
+"""benchmark.analysis's convergence, calibrate and robustness through their command lines."""
 
 import json
 import subprocess
@@ -19,7 +19,7 @@ def _run(args, cwd=ROOT, ok=True):
 
 def test_convergence_writes_cells_and_verdicts_and_resumes(tmp_path):
     out = tmp_path / "conv.json"
-    args = ["benchmark.convergence", "rollouts=3", "duration=0.3", "steps=[[0.002,1],[0.001,2]]",
+    args = ["benchmark.analysis.convergence", "rollouts=3", "duration=0.3", "steps=[[0.002,1],[0.001,2]]",
             "integrators=[Euler]", "only=[v0]", "policies=[expert_init]", f"out={out}",
             f"figure={tmp_path / 'conv.png'}", f"hydra.run.dir={tmp_path}"]
     first = _run(args)
@@ -37,10 +37,10 @@ def test_convergence_writes_cells_and_verdicts_and_resumes(tmp_path):
 
 
 def test_convergence_takes_the_controller_as_a_family_axis_and_names_the_chosen_step(tmp_path):
-    from benchmark.convergence import chosen_steps
+    from benchmark.analysis.convergence import chosen_steps
 
     out = tmp_path / "conv.json"
-    _run(["benchmark.convergence", "rollouts=2", "duration=0.2", "steps=[[0.001,2],[0.0005,4]]",
+    _run(["benchmark.analysis.convergence", "rollouts=2", "duration=0.2", "steps=[[0.001,2],[0.0005,4]]",
           "integrators=[Euler]", "+families.hold={physics_version: v1, controller: {loop: torque_hold}}",
           "only=[hold]", "policies=[expert_init]", f"out={out}", "figure=null", f"hydra.run.dir={tmp_path}"])
     data = json.loads(out.read_text())
@@ -55,7 +55,7 @@ def test_convergence_takes_the_controller_as_a_family_axis_and_names_the_chosen_
     assert chosen_steps(verd(True, True, False), ["f"], ["Euler"], steps) == {"f|Euler": [0.001, 2]}
     assert chosen_steps(verd(True, False, True), ["f"], ["Euler"], steps) == {"f|Euler": None}
 
-    from benchmark.convergence import family_agreement
+    from benchmark.analysis.convergence import family_agreement
 
     def cell(mean):
         return {"ci_duration": (mean - 0.1, mean + 0.1), "ci_catches": (mean, mean + 0.5)}
@@ -67,7 +67,7 @@ def test_convergence_takes_the_controller_as_a_family_axis_and_names_the_chosen_
 
 def test_calibrate_scores_a_candidate(tmp_path):
     out = tmp_path / "cal.json"
-    _run(["benchmark.calibrate", "rollouts=3", "duration=1.0", "acc_seconds=0.5",
+    _run(["benchmark.analysis.calibrate", "rollouts=3", "duration=1.0", "acc_seconds=0.5",
           "axes=[{field: contact.solref, values: [[0.01, 1.0]]}, {field: task.release.time, values: [-0.17]}]", f"out={out}",
           f"hydra.run.dir={tmp_path}"])
     data = json.loads(out.read_text())
@@ -80,7 +80,7 @@ def test_calibrate_scores_a_candidate(tmp_path):
 
 def test_robustness_reports_kept_fractions(tmp_path):
     out = tmp_path / "rob.json"
-    _run(["benchmark.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05,0.05]",
+    _run(["benchmark.analysis.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05,0.05]",
           "parameters=[ball.mass,controller.kp]", f"out={out}", f"hydra.run.dir={tmp_path}"])
     data = json.loads(out.read_text())
     assert data["physics"] == "v0" and set(data["shifts"]) == {"ball.mass", "controller.kp"}
@@ -90,7 +90,7 @@ def test_robustness_reports_kept_fractions(tmp_path):
 
 
 def test_a_shift_below_the_contact_limit_is_refused_before_simulating(tmp_path):
-    p = _run(["benchmark.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05]",
+    p = _run(["benchmark.analysis.robustness", "physics=v0", "rollouts=2", "duration=0.5", "shifts=[-0.05]",
               "parameters=[contact.timeconst]", f"out={tmp_path / 'r.json'}", f"hydra.run.dir={tmp_path}"], ok=False)
     assert p.returncode != 0 and "ball.solref[0]" in p.stderr and not (tmp_path / "r.json").exists()
 
@@ -113,7 +113,7 @@ def test_physics_fields_from_the_command_line(tmp_path):
 
 
 def test_convergence_imports_cells_of_side_by_side_runs(tmp_path):
-    from benchmark.convergence import import_cells
+    from benchmark.analysis.convergence import import_cells
 
     def cell(fam, pol, dt, sub, **extra):
         return {"family": fam, "policy": pol, "timestep": dt, "substeps": sub, **extra}

@@ -42,8 +42,8 @@ RUN = ("benchmark.train algo=ereps updates=5", "benchmark.evaluate policy=hand_t
 SKIP = {
     "benchmark.figures fig6_2": "reads run directories of a study under outputs/",
     "benchmark.figures curves": "reads the study of the block before",
-    "benchmark.speed_stepwise": "a 20 s measurement (tests/test_stepwise.py)",
-    "benchmark.learner_cost": "a measurement of about a minute (tests/test_turbo.py runs it tiny)",
+    "benchmark.analysis.speed_stepwise": "a 20 s measurement (tests/test_stepwise.py)",
+    "benchmark.analysis.learner_cost": "a measurement of about a minute (tests/test_turbo.py runs it tiny)",
     "envs.hardware": "the robot server and its twin (tests/test_hardware*.py)",
     "env=wam": "needs the robot server (tests/test_hardware.py)",
     "<the run's dir>": "a placeholder: resume is tested in tests/test_first_contact.py",
@@ -97,7 +97,7 @@ def _argv(line: str, tmp_path: Path) -> list[str] | None:
     line = re.sub(r" \[([\w.]+=[^\]\s]+)\]", r" \1", line)  # [key=value]: an optional override, included
     argv = shlex.split(line)
     assert argv[0] == "-m", line
-    cmd = argv[1].removeprefix("benchmark.")
+    cmd = argv[1].removeprefix("benchmark.").removeprefix("analysis.")  # a Hydra command: its config name
     argv = [a.replace("path/to/theta.json", str(tmp_path / "theta.json")).replace("path/to/run", str(tmp_path / "run"))
             for a in argv]
     if cmd in ("train", "evaluate", "render", "speed", "convergence", "calibrate", "robustness"):

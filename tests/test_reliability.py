@@ -1,4 +1,4 @@
-"""benchmark.reliability: the final mean policies' share of fresh rollouts at the limit.
+"""benchmark.analysis.reliability: the final mean policies' share of fresh rollouts at the limit.
 
 A study folder is made by hand from committed per-run files (results/studies/v1_thesis; their time
 limit cut to 2 s here, so that the fresh rollouts take seconds); the command runs through its own
@@ -56,7 +56,7 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     from envs.episodic import JugglingEpisodicEnv
 
     out = tmp_path / "rel.json"
-    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--rollouts", "4", "--num-threads", "1",
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--rollouts", "4", "--num-threads", "1",
              "--out", out)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads(out.read_text())
@@ -81,25 +81,26 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     # resumable: a row already in --out (same run file, rollouts, seeds) is kept, not rerun
     rep["policies"][0]["at_limit"] = 999
     out.write_text(json.dumps(rep))
-    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--learners", "cmaes", "--rollouts", "4",
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "cmaes", "--rollouts", "4",
              "--out", out)
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(out.read_text())["policies"][0]["at_limit"] == 999
 
 
 def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tmp_path):
-    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--rollouts", "0", "--out", tmp_path / "a.json")
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--rollouts", "0", "--out", tmp_path / "a.json")
     assert p.returncode != 0 and "--rollouts must lie in [1, 100000], got 0" in p.stderr
-    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--out", tmp_path / "a.txt")
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--out", tmp_path / "a.txt")
     assert p.returncode != 0 and "--out" in p.stderr and ".json" in p.stderr
-    p = _run("-m", "benchmark.reliability", f"study={tiny_study}", "--learners", "sepcmaes", "--out", tmp_path / "a.json")
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "sepcmaes",
+             "--out", tmp_path / "a.json")
     assert p.returncode == 2 and "--learners: ['sepcmaes'] not in the studies" in p.stderr
 
     def heavier(key, run):
         run["job_overrides"] = [*run["job_overrides"], "env.model.ball.mass=0.06"]
 
     changed = make_study(tmp_path / "changed", {"cmaes": {"from": ("v1_thesis", "cmaes"), "seeds": [0]}}, edit=heavier)
-    p = _run("-m", "benchmark.reliability", f"study={changed}", "--out", tmp_path / "b.json")
+    p = _run("-m", "benchmark.analysis.reliability", f"study={changed}", "--out", tmp_path / "b.json")
     assert p.returncode != 0 and "env.model.ball.mass=0.06" in p.stderr and "change the model" in p.stderr
     assert not (tmp_path / "b.json").exists()
 
@@ -113,7 +114,9 @@ def test_the_committed_reliability_files_name_their_study_runs():
 
     for f in sorted((REPO / "results/train/v1/reliability").glob("*.json")):
         rel = json.loads(f.read_text())
-        if not rel.get("command", "").startswith("python -m benchmark.reliability"):
+        # a committed file keeps the command it was made with, under either module path
+        made_by = ("python -m benchmark.reliability", "python -m benchmark.analysis.reliability")
+        if not rel.get("command", "").startswith(made_by):
             continue
         args = shlex.split(rel["command"])[3:]
         name = args[0].removeprefix("study=")
@@ -174,7 +177,7 @@ def test_noise_attribution_reproduces_each_failure_and_reruns_it_with_each_group
                                              "first_seed": first, "durations": d.tolist(),
                                              "share_at_limit": 1 - failed / 8}]}))
     out = tmp_path / "attr.json"
-    p = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "0", "--num-threads", "1", "--out", out)
+    p = _run("-m", "benchmark.analysis.noise_attribution", rel, "--min-share", "0", "--num-threads", "1", "--out", out)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads(out.read_text())
     assert rep["complete"] and rep["statistics"]["rollouts"] == 8 and rep["statistics"]["failed"] == failed
@@ -182,9 +185,10 @@ def test_noise_attribution_reproduces_each_failure_and_reruns_it_with_each_group
     assert c["unchanged"]["durations"] == [x for x in d.tolist() if x < 1.65] and c["unchanged"]["rescued"] == 0
     assert all(len(c[g]["durations"]) == failed for g in ("init_qpos", "release_pos", "release_vel", "release_time"))
     assert len(rep["draw_names"]) == 11 and f"The {failed} failed set-ups again" in rep["table"]
-    again = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "0", "--out", out)  # resumed: nothing rerun
+    # resumed: nothing rerun
+    again = _run("-m", "benchmark.analysis.noise_attribution", rel, "--min-share", "0", "--out", out)
     assert again.returncode == 0 and json.loads(out.read_text())["counterfactuals"] == rep["counterfactuals"]
-    bad = _run("-m", "benchmark.noise_attribution", rel, "--min-share", "1.5", "--out", out)
+    bad = _run("-m", "benchmark.analysis.noise_attribution", rel, "--min-share", "1.5", "--out", out)
     assert bad.returncode == 2 and "--min-share must lie in [0, 1)" in bad.stderr
-    bad = _run("-m", "benchmark.noise_attribution", run, "--out", tmp_path / "x.json")
-    assert bad.returncode == 2 and "not a benchmark.reliability JSON" in bad.stderr
+    bad = _run("-m", "benchmark.analysis.noise_attribution", run, "--out", tmp_path / "x.json")
+    assert bad.returncode == 2 and "not a benchmark.analysis.reliability JSON" in bad.stderr

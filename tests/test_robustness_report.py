@@ -1,4 +1,4 @@
-"""benchmark.robustness_report: robustness per training condition, from study files and robustness JSONs."""
+"""benchmark.analysis.robustness_report: robustness per training condition, from study files and robustness JSONs."""
 
 import json
 import subprocess
@@ -24,13 +24,13 @@ def test_report_over_a_study_and_a_directory_through_the_command_line(tmp_path):
     for s, (nom, kp) in enumerate([(10.0, (0.4, 0.9)), (10.0, (0.8, 0.9)), (2.0, (1.0, 1.0))]):
         (runs / f"seed{s}.json").write_text(json.dumps({"final_success": nom == 10.0, "final_mean_duration": nom,
                                                         "robustness": _rob(nom, {"controller.kp": kp})}))
-    # condition 2: a directory of benchmark.robustness files
+    # condition 2: a directory of benchmark.analysis.robustness files
     nom_dir = tmp_path / "nominal"
     nom_dir.mkdir()
     for s, kp in enumerate([(0.6, 0.7), (0.3, 0.2)]):
         (nom_dir / f"seed{s}.json").write_text(json.dumps(_rob(10.0, {"controller.kp": kp})))
     out = tmp_path / "report.json"
-    p = subprocess.run([sys.executable, "-m", "benchmark.robustness_report", f"randomised={study}:cmaes_small",
+    p = subprocess.run([sys.executable, "-m", "benchmark.analysis.robustness_report", f"randomised={study}:cmaes_small",
                         f"nominal={nom_dir}", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     rep = json.loads(out.read_text())
@@ -44,13 +44,13 @@ def test_report_over_a_study_and_a_directory_through_the_command_line(tmp_path):
 
     assert c["randomised"]["policy_files"] == [str(runs / f"seed{s}.json") for s in range(3)]
 
-    bad = subprocess.run([sys.executable, "-m", "benchmark.robustness_report", f"x={tmp_path / 'none'}", "--out",
+    bad = subprocess.run([sys.executable, "-m", "benchmark.analysis.robustness_report", f"x={tmp_path / 'none'}", "--out",
                           str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "neither STUDY:LEARNER (a study's learner) nor a directory" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "benchmark.robustness_report", f"x={study}:ereps_small", "--out",
+    bad = subprocess.run([sys.executable, "-m", "benchmark.analysis.robustness_report", f"x={study}:ereps_small", "--out",
                           str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "has no learner 'ereps_small'" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "benchmark.robustness_report", f"nominal={nom_dir}", "--keep", "2",
+    bad = subprocess.run([sys.executable, "-m", "benchmark.analysis.robustness_report", f"nominal={nom_dir}", "--keep", "2",
                           "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--keep must lie in (0, 1]" in bad.stderr
 
@@ -66,7 +66,7 @@ def test_the_committed_reports_are_their_commands_output(tmp_path):
         assert args[0] == f"randomised=v1_model_noise:{algo}_small"
         out = tmp_path / f"{algo}.json"
         args[args.index("--out") + 1] = str(out)
-        p = subprocess.run([sys.executable, "-m", "benchmark.robustness_report", *args], cwd=REPO,
+        p = subprocess.run([sys.executable, "-m", "benchmark.analysis.robustness_report", *args], cwd=REPO,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 0, p.stderr
         assert json.loads(out.read_text())["conditions"] == committed["conditions"]

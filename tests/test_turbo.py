@@ -285,7 +285,7 @@ def test_the_hydra_config_composes_with_its_schema():
 
 
 def test_learner_cost_writes_its_json(tmp_path):
-    from benchmark import learner_cost
+    from benchmark.analysis import learner_cost
 
     out = tmp_path / "cost.json"
     result = learner_cost.main(["--algos", "turbo:n_candidates=20", "random", "--updates", "2", "--popsize", "4",

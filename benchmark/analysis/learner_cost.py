@@ -1,4 +1,4 @@
-"""What a learner update costs against the rollouts it learns from: `python -m benchmark.learner_cost`.
+"""What a learner update costs against the rollouts it learns from: `python -m benchmark.analysis.learner_cost`.
 
 Issue 14's target: a learner update (ask + tell) costs under 5 % of the wall time of the
 rollouts it learns from. For each learner this times ask() and tell() over `--updates` updates
@@ -15,8 +15,8 @@ to a target 6 sigma0 away from x0 (z = (theta - x0) / sigma0, ||z*|| = 6):
 clip(10 - ||z - z*||^2 / 8 + N(0, 0.5^2), 0, 10). A learner's cost depends on the returns
 only through its own arithmetic (ties, the GP fit's iterations), not on how they were made.
 
-    python -m benchmark.learner_cost --algos turbo cmaes ereps --out results/learner_cost.json
-    python -m benchmark.learner_cost --algos turbo:acquisition=ei --out results/learner_cost_ei.json
+    python -m benchmark.analysis.learner_cost --algos turbo cmaes ereps --out results/learner_cost.json
+    python -m benchmark.analysis.learner_cost --algos turbo:acquisition=ei --out results/learner_cost_ei.json
 
 The machine is shared: its load average is recorded, and the simulator and the learners are
 timed in the same process, one after the other.
@@ -168,7 +168,7 @@ def main(argv=None) -> dict:
         print(f"{name}: " + ", ".join(f"{v:.2%} of the batch of {k}" for k, v in s.items()))
     result = {"what": "wall time of a learner update (ask + tell) against a batch of learning rollouts "
                       "(issue 14: under 5 %)",
-              "command": "python -m benchmark.learner_cost " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "command": "python -m benchmark.analysis.learner_cost " + " ".join(argv if argv is not None else sys.argv[1:]),
               "machine": start, "load_average_at_end": list(__import__("os").getloadavg()),
               "returns": "synthetic: clip(10 - ||z - z*||^2 / 8 + N(0, 0.5^2), 0, 10), z = (theta - x0) / sigma0, "
                          "||z*|| = 6",

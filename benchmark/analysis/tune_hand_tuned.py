@@ -6,7 +6,7 @@ with the noise-free set-up's duration (`--noise-free-weight`, so the vector jugg
 chosen vector, the search's budget and its history to envs/hand_tuned.json, which
 `envs.policies.hand_tuned()` reads.
 
-    python -m benchmark.tune_hand_tuned --iterations 150 --time-limit 10
+    python -m benchmark.analysis.tune_hand_tuned --iterations 150 --time-limit 10
 
 This is a tool of the benchmark's authors, not a learner of the benchmark: the learners start
 from `expert_init()`, never from this vector.
@@ -113,7 +113,7 @@ def main(argv=None) -> None:
         "theta": selection[chosen]["theta"], "physics": args.physics, "time_limit": args.time_limit,
         "chosen": chosen, "selection": selection,
         "rollouts_used": rollouts, "iterations": args.iterations, "wall_seconds": time.time() - t0,
-        "command": "python -m benchmark.tune_hand_tuned " + " ".join(
+        "command": "python -m benchmark.analysis.tune_hand_tuned " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
         "machine": machine(),
         "history": history}, indent=1))

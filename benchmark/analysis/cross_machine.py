@@ -1,4 +1,4 @@
-"""Does this machine simulate the same physics as another? `python -m benchmark.cross_machine`.
+"""Does this machine simulate the same physics as another? `python -m benchmark.analysis.cross_machine`.
 
 The physics fingerprint's outcome hash (benchmark.common.physics_fingerprint) is bit-exact, and
 so it differs between CPU kinds; benchmark.study reuses a per-run file made on any machine by its
@@ -9,7 +9,7 @@ holds its own command: policy, rollouts, seeds, time limit, noise) and compares 
 rollout: durations and catches (the outcomes a learner sees) and the peak acceleration (a float
 of the whole trajectory, whose last bits show the machines' rounding).
 
-    python -m benchmark.cross_machine results/train/v1/reliability/hand_tuned_10s.json \
+    python -m benchmark.analysis.cross_machine results/train/v1/reliability/hand_tuned_10s.json \
         results/train/v1/reliability/expert_init_10s.json --out results/cross_machine_v1.json
 
 The JSON records both machines; `same_outcomes` is true where every rollout's duration and

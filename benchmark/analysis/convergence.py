@@ -1,4 +1,4 @@
-"""Does the simulation's outcome depend on the integration step? `python -m benchmark.convergence`
+"""Does the simulation's outcome depend on the integration step? `python -m benchmark.analysis.convergence`
 
 For every contact family x integrator x (physics.timestep, physics.substeps) of
 configs/convergence.yaml and every policy, `rollouts` noisy rollouts of `duration` s (the same
@@ -38,8 +38,6 @@ from omegaconf import DictConfig, OmegaConf
 from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
 from benchmark.schemas import ConvergenceConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
-
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 
 
 def bootstrap_ci(x: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -294,8 +292,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     steps = sorted({(float(dt), int(sub)) for dt, sub in steps} |
                    {(float(c["timestep"]), int(c["substeps"])) for c in cells.values()}, key=lambda x: -x[0])
     data.update({
-        "what": "outcome statistics of the juggling simulation against the physics step (benchmark.convergence)",
-        "command": "python -m benchmark.convergence " + " ".join(sys.argv[1:]),
+        "what": "outcome statistics of the juggling simulation against the physics step (benchmark.analysis.convergence)",
+        "command": "python -m benchmark.analysis.convergence " + " ".join(sys.argv[1:]),
         "machine": machine(), "noise": noise, "rollouts": int(cfg.rollouts), "duration": float(cfg.duration),
         "seed": int(cfg.seed), "steps": steps, "integrators": integrators, "policies": policies,
         "families": [f for f in all_families if f in families] + [f for f in all_families if f not in families],

@@ -1,9 +1,9 @@
-"""Which part of the set-up noise makes good policies drop: `python -m benchmark.noise_attribution`.
+"""Which part of the set-up noise makes good policies drop: `python -m benchmark.analysis.noise_attribution`.
 
-    python -m benchmark.noise_attribution results/train/v1/reliability/study.json \
+    python -m benchmark.analysis.noise_attribution results/train/v1/reliability/study.json \
         --min-share 0.8 --out results/train/v1/reliability/noise_attribution.json
 
-Takes benchmark.reliability JSONs (every final mean policy's fresh rollouts, their seeds and
+Takes benchmark.analysis.reliability JSONs (every final mean policy's fresh rollouts, their seeds and
 durations; each row names the study's per-run file its policy comes from, results/studies/<study>/
 <learner>/seed<N>.json) and the policies among them that reach the time limit in at least
 --min-share but not all of their rollouts. Every rollout's set-up noise is a fixed sequence of standard-normal draws
@@ -80,10 +80,10 @@ def statistics_of(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def counterfactuals(row: dict[str, Any], run: dict[str, Any], envs: dict[str, Any],
                     num_threads: int | None) -> dict[str, Any]:
     """Part 2 for one policy: its failed rollouts rerun unchanged and with each group off (on
-    benchmark.reliability.env_for's envs, one per physics, noise and time limit, shared)."""
+    benchmark.analysis.reliability.env_for's envs, one per physics, noise and time limit, shared)."""
     from types import SimpleNamespace
 
-    from benchmark.reliability import env_for
+    from benchmark.analysis.reliability import env_for
 
     limit = float(row["time_limit"])
     seeds = [row["first_seed"] + j for j, d in enumerate(row["durations"]) if d < limit - 1e-9]
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("inputs", nargs="+", type=Path, help="benchmark.reliability JSONs")
+    ap.add_argument("inputs", nargs="+", type=Path, help="benchmark.analysis.reliability JSONs")
     ap.add_argument("--min-share", type=float, default=0.8,
                     help="policies reaching the limit in at least this share (and not in all) of their rollouts")
     ap.add_argument("--learners", nargs="*", default=None, help="only these learners (default: all)")
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             rel = json.loads(path.read_text())
             policies = rel["policies"]
         except (OSError, ValueError, KeyError, TypeError):
-            raise ConfigError(f"{path}: not a benchmark.reliability JSON (no 'policies')") from None
+            raise ConfigError(f"{path}: not a benchmark.analysis.reliability JSON (no 'policies')") from None
         rows += [r for r in policies if args.min_share <= r["share_at_limit"] < 1.0
                  and (args.learners is None or r["learner"] in args.learners)]
     if not rows:
@@ -155,16 +155,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         try:
             old = json.loads(args.out.read_text())["counterfactuals"]
         except (ValueError, KeyError):
-            raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.noise_attribution JSON") from None
+            raise ConfigError(f"--out = {str(args.out)!r} exists and is not a "
+                              "benchmark.analysis.noise_attribution JSON") from None
     rep: dict[str, Any] = {
-        "what": "which set-up noise component the good policies' failed rollouts come from (benchmark.noise_attribution)",
-        "command": "python -m benchmark.noise_attribution " + " ".join(argv), "machine": machine(),
+        "what": "which set-up noise component the good policies' failed rollouts come from "
+                "(benchmark.analysis.noise_attribution)",
+        "command": "python -m benchmark.analysis.noise_attribution " + " ".join(argv), "machine": machine(),
         "inputs": [str(p) for p in args.inputs], "min_share": args.min_share, "tail": TAIL,
         "draw_names": draw_names(),
         "policies": [{"run_file": r["run_file"], "learner": r["learner"], "seed": r["seed"],
                       "share_at_limit": r["share_at_limit"]} for r in rows],
         "statistics": statistics_of(rows), "counterfactuals": {}, "complete": False}
-    envs: dict[str, Any] = {}  # benchmark.reliability.env_for's, built when first needed
+    envs: dict[str, Any] = {}  # benchmark.analysis.reliability.env_for's, built when first needed
     try:
         for r in rows:
             key = f"{r['run_file']}@{r['first_seed']}"

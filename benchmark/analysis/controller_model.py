@@ -1,9 +1,9 @@
 """The controller model, its outcomes and its cost: the PD inside MuJoCo's step against the
 WAM's held 500 Hz torque.
 
-    python -m benchmark.controller_model [--policies expert_init hand_tuned <params file> ...]
+    python -m benchmark.analysis.controller_model [--policies expert_init hand_tuned <params file> ...]
         [--rollouts 100] [--physics v1] [--out results/controller_model.json]
-    python -m benchmark.controller_model --cost --configs v1 v1,controller.loop=torque_hold v2 ...
+    python -m benchmark.analysis.controller_model --cost --configs v1 v1,controller.loop=torque_hold v2 ...
         [--policy hand_tuned@v1] [--rollouts 10] [--rounds 3] [--profile-seconds 3]
         [--out results/physics_v2/cost.json]
 
@@ -17,7 +17,7 @@ of it, `controller.loop` (envs.config):
                and held over the tick's physics steps (envs.torque_hold, inside MuJoCo's step).
 The outcome mode runs both on the same noisy set-ups (seeds 0 .. rollouts-1) of one physics
 version: mean duration and mean catches with bootstrap 95 % intervals, and whether the two agree
-within them (benchmark.convergence.agrees). `zoh_rollouts` is an independent reference of the
+within them (benchmark.analysis.convergence.agrees). `zoh_rollouts` is an independent reference of the
 hold, one Python call per tick (gravity compensation MuJoCo's, from every step's configuration).
 
 The cost mode runs each configuration (a physics version, then dotted ModelConfig fields:
@@ -46,7 +46,7 @@ import numpy as np
 
 from benchmark.cli import argparse_command, check_writable
 from benchmark.common import machine, resolve_theta, write_json
-from benchmark import convergence
+from benchmark.analysis import convergence
 from envs.config import DEFAULT_PHYSICS, physics_configs, resolve_task_config
 from envs.physics_loop import ChunkRunner, MetricAccumulator, RolloutCursor
 from envs.policy import PolicyConfig, control_sequence
@@ -67,7 +67,7 @@ def zoh_model(model: mujoco.MjModel) -> mujoco.MjModel:
     return zoh
 
 
-RESAMPLES = 2000  # bootstrap resamples (benchmark.convergence's default)
+RESAMPLES = 2000  # bootstrap resamples (benchmark.analysis.convergence's default)
 
 
 def pd_torque(ctrl_tick: np.ndarray, q: np.ndarray, qd: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
@@ -111,7 +111,7 @@ def zoh_rollouts(sim: Simulator, theta: np.ndarray, seeds: list[int], duration: 
 
 
 def summarise(durations: np.ndarray, catches: np.ndarray) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(this command's record, benchmark.convergence's cell): the same bootstrap intervals."""
+    """(this command's record, benchmark.analysis.convergence's cell): the same bootstrap intervals."""
     cell = convergence.summarise(durations, catches.astype(float), RESAMPLES)
     return {"mean_duration": cell["mean_duration"], "duration_ci95": list(cell["ci_duration"]),
             "mean_catches": cell["mean_catches"], "catches_ci95": list(cell["ci_catches"]),
@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if args.rounds < 1:
             raise SystemExit(f"--rounds must be >= 1, got {args.rounds}")
         result = {"what": "cost per simulated second of physics configurations, side by side (interleaved rounds)",
-                  "command": "python -m benchmark.controller_model " + " ".join(argv),
+                  "command": "python -m benchmark.analysis.controller_model " + " ".join(argv),
                   **cost(args.configs, args.policy, rollouts, args.rounds, args.duration, args.profile_seconds),
                   "machine": machine()}
         for r in result["configs"]:
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sim.close()
         hold.close()
     result = {"what": "PD inside MuJoCo's step against the WAM's held 500 Hz torque, same physics otherwise",
-              "command": "python -m benchmark.controller_model " + " ".join(argv), "physics": args.physics,
+              "command": "python -m benchmark.analysis.controller_model " + " ".join(argv), "physics": args.physics,
               "timestep": model_cfg.physics.timestep, "substeps": model_cfg.physics.substeps,
               "rollouts": rollouts, "duration": args.duration, "noise": "default",
               "policies": rows, "all_agree": all(r["agree_within_ci95"] for r in rows), "machine": machine()}

@@ -1,6 +1,6 @@
-"""How reliably a study's final mean policies juggle: `python -m benchmark.reliability`.
+"""How reliably a study's final mean policies juggle: `python -m benchmark.analysis.reliability`.
 
-    python -m benchmark.reliability study=v1_thesis --learners ereps cmaes --rollouts 100 \
+    python -m benchmark.analysis.reliability study=v1_thesis --learners ereps cmaes --rollouts 100 \
         --num-threads 1 --out results/train/v1/reliability/study.json
 
 The protocol counts a seed as a success when its final mean policy reached the time limit in
@@ -54,7 +54,7 @@ def _check_reconstructible(run: Any) -> None:
     overrides = run.summary.learner_metrics.get("job_overrides") or []  # the per-run file's
     touched = [o for o in overrides if o.lstrip("+~").startswith(ENV_CHANGING)]
     if touched:
-        raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.reliability "
+        raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.analysis.reliability "
                           "runs the run's physics version, noise and time limit only")
 
 
@@ -161,10 +161,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             for row in json.loads(args.out.read_text()).get("policies", []):
                 old[(row["run_file"], row["rollouts"], row["first_seed"])] = row
         except (ValueError, KeyError, AttributeError):
-            raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.reliability JSON") from None
+            raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.analysis.reliability JSON") from None
     report: dict[str, Any] = {
-        "what": "final mean policies' share of fresh noisy rollouts at the time limit (benchmark.reliability)",
-        "command": "python -m benchmark.reliability " + " ".join(argv), "machine": machine(),
+        "what": "final mean policies' share of fresh noisy rollouts at the time limit (benchmark.analysis.reliability)",
+        "command": "python -m benchmark.analysis.reliability " + " ".join(argv), "machine": machine(),
         "rollouts_per_policy": args.rollouts, "skipped": skipped, "policies": [], "complete": False}
     envs: dict[str, Any] = {}  # one per (physics, noise, time limit), built when first needed
     try:

@@ -1,8 +1,8 @@
-"""Calibrate the contact model to the thesis's observations: `python -m benchmark.calibrate`.
+"""Calibrate the contact model to the thesis's observations: `python -m benchmark.analysis.calibrate`.
 
 Every combination of the `axes` of configs/calibrate.yaml (contact time constant and damping
 ratio, ball-on-funnel sliding and rolling friction, the launcher) is built on `base` (a
-converged physics step, benchmark.convergence) and scored against physical facts, never
+converged physics step, benchmark.analysis.convergence) and scored against physical facts, never
 against a learning result:
 
   (a) expert_init under default noise makes 1 to 3 catches on average, and at least a third of
@@ -41,7 +41,6 @@ from benchmark.cli import ConfigError, check_command, check_writable, hydra_comm
 from benchmark.schemas import CalibrateConfig  # noqa: E402,F401  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 CATCH_RANGE = (1.0, 3.0)
 MIN_SHARE_TWO = 1.0 / 3.0
 MAX_REBOUND = 0.02
@@ -180,8 +179,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         _write(out, data)
     chosen = choose(candidates) if cfg.choose else None
     data.update({
-        "what": "contact and launcher calibration against the thesis's observations (benchmark.calibrate)",
-        "command": "python -m benchmark.calibrate " + " ".join(sys.argv[1:]),
+        "what": "contact and launcher calibration against the thesis's observations (benchmark.analysis.calibrate)",
+        "command": "python -m benchmark.analysis.calibrate " + " ".join(sys.argv[1:]),
         "machine": machine(), "noise": noise, "physics_version": version, "base": base, "axes": axes,
         "hold_time_s": hold,
         "targets": {"a": f"mean catches in {list(CATCH_RANGE)}, share >= 2 catches >= {MIN_SHARE_TWO:.3f}",

@@ -1,7 +1,7 @@
 """Speed of the episodic env against raw MuJoCo and against per-step dm_control, in one run.
 
-    python -m benchmark.speed                     # writes results/speed.json, prints a table
-    python -m benchmark.speed threads=[1] repeats=1 stepwise_rollouts=2 out=/tmp/speed.json
+    python -m benchmark.analysis.speed                     # writes results/speed.json, prints a table
+    python -m benchmark.analysis.speed threads=[1] repeats=1 stepwise_rollouts=2 out=/tmp/speed.json
 
 For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s each:
   (a) env        JugglingEpisodicEnv.step: one rollout per vector, early stop at a drop.
@@ -33,7 +33,7 @@ and `stepwise_bound` is b_counted/c.
                  model per rollout), `wall_ratio` = a(drawn) / a(nominal) (early stop: the drawn
                  models drop at other times, so this also counts the changed durations) and
                  `per_sim_second_ratio` (a's wall seconds per simulated second, drawn / nominal).
-    python -m benchmark.speed model_noise=small threads=[1,2] stepwise_rollouts=0 out=results/speed_model_noise.json
+    python -m benchmark.analysis.speed model_noise=small threads=[1,2] stepwise_rollouts=0 out=results/speed_model_noise.json
 """
 
 from __future__ import annotations
@@ -295,7 +295,8 @@ def run_once(cfg: DictConfig) -> dict:
     model_noise = model_noise_choice(cfg, model_cfg)
     thetas = batch(cfg.population, cfg.perturbation, cfg.seed, cfg.physics)
     seeds = np.arange(cfg.seed, cfg.seed + cfg.population)
-    result = {"command": " ".join(["python -m benchmark.speed", *sys.argv[1:]]), "config": OmegaConf.to_container(cfg, resolve=True),
+    result = {"command": " ".join(["python -m benchmark.analysis.speed", *sys.argv[1:]]),
+              "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "physics": version, "episodic": {}}
     if model_noise is not None:
         result["model_noise"] = dataclasses.asdict(model_noise)

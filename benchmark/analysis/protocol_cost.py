@@ -1,11 +1,11 @@
-"""What the thesis protocol costs on each physics version: `python -m benchmark.protocol_cost`.
+"""What the thesis protocol costs on each physics version: `python -m benchmark.analysis.protocol_cost`.
 
 Runs `benchmark.train` (eREPS, the thesis protocol: 20 updates of 25 rollouts and 10 evaluations
 each, 10 s cut) once per physics version and repeat, interleaved (v0, v1, v0, v1, ...) so that
 the shared machine's load falls on both alike, and reports each run's wall time, the simulated
 seconds it stepped and the ratio of the medians (v1 / v0). results/protocol_cost.json.
 
-    python -m benchmark.protocol_cost --repeats 2 --versions v0 v1 --out results/protocol_cost.json
+    python -m benchmark.analysis.protocol_cost --repeats 2 --versions v0 v1 --out results/protocol_cost.json
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def main(argv=None) -> dict:
              for v in args.versions}
     base = args.versions[0]
     result = {"what": "wall time of the thesis protocol (benchmark.train algo=ereps) per physics version, "
-                      "interleaved runs on one machine", "command": "python -m benchmark.protocol_cost " +
+                      "interleaved runs on one machine", "command": "python -m benchmark.analysis.protocol_cost " +
               " ".join(argv if argv is not None else sys.argv[1:]), "machine": machine(), "runs": runs,
               "median_wall_seconds": med, "median_wall_per_experience_second": per_s,
               "ratio_to_" + base: {v: med[v] / med[base] for v in args.versions},

@@ -1,6 +1,6 @@
-"""What training under drawn models buys: `python -m benchmark.robustness_report`.
+"""What training under drawn models buys: `python -m benchmark.analysis.robustness_report`.
 
-    python -m benchmark.robustness_report \
+    python -m benchmark.analysis.robustness_report \
         randomised=v1_model_noise:cmaes_small \
         nominal=results/train/v1/model_noise/nominal_cmaes \
         --out results/train/v1/model_noise/report_cmaes.json
@@ -8,7 +8,7 @@
 Each NAME=SOURCE is one condition: STUDY:LEARNER, a learner of a benchmark.study study (STUDY: a
 study name, results/studies/<name>, or a study folder; read with benchmark.study.read_study)
 whose per-run files carry the run's `robustness` (train's end-of-run evaluation,
-+experiment=robust), or a directory of benchmark.robustness JSONs (seed<s>.json: a policy per
++experiment=robust), or a directory of benchmark.analysis.robustness JSONs (seed<s>.json: a policy per
 file, e.g. the final means of a nominal study). Per condition, over its policies: the nominal mean
 duration (median), for every parameter and shift the median fraction of it kept, the worst kept
 per policy, and the share of policies that keep at least `--keep` (default 0.5: half the nominal
@@ -112,8 +112,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         juggling = [r for r in results if r["nominal_mean_duration"] >= args.min_nominal]
         if juggling:
             conds[f"{name}, nominal >= {args.min_nominal:g} s"] = summarise(juggling, args.keep)
-    report = {"what": "one-parameter robustness of trained policies per training condition (benchmark.robustness_report)",
-              "command": "python -m benchmark.robustness_report " + " ".join(argv), "machine": machine(),
+    report = {"what": "one-parameter robustness of trained policies per training condition "
+                      "(benchmark.analysis.robustness_report)",
+              "command": "python -m benchmark.analysis.robustness_report " + " ".join(argv), "machine": machine(),
               "conditions": conds}
     report["table"] = table(report)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,8 +1,8 @@
 """Throughput of the step-based env against raw MuJoCo stepping of the same work.
 
-    python -m benchmark.speed_stepwise [--batch 32] [--control-hz 50] [--threads N] [--seconds 20]
+    python -m benchmark.analysis.speed_stepwise [--batch 32] [--control-hz 50] [--threads N] [--seconds 20]
 
-writes results/speed_stepwise.json. `measure()` is what benchmark.speed calls.
+writes results/speed_stepwise.json. `measure()` is what benchmark.analysis.speed calls.
 
 Method: the env (`JugglingStepEnv`, TorchRL `step_and_maybe_reset`, so finished sub-envs are reset
 as a collector does) runs blocks of control steps with a fixed action (zero residual around
@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
 
     mach = machine()
     res = measure(args.batch, args.control_hz, args.threads, args.seconds, args.mode, args.action)
-    doc = {"command": "python -m benchmark.speed_stepwise " + " ".join(sys.argv[1:] if argv is None else argv),
+    doc = {"command": "python -m benchmark.analysis.speed_stepwise " + " ".join(sys.argv[1:] if argv is None else argv),
            "machine": mach, "stepwise": res}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")

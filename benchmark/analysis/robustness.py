@@ -1,9 +1,9 @@
-"""How much of its juggling does a policy keep when the model moves? `python -m benchmark.robustness`
+"""How much of its juggling does a policy keep when the model moves? `python -m benchmark.analysis.robustness`
 
-One model parameter at a time is scaled by 1 + s for every s in `shifts` (controller gains,
-the funnel's sliding friction, ball mass and radius, the contacts' time constant, the
-launcher's release height); each shifted model runs `rollouts` noisy rollouts with the seeds of
-the nominal model's. Reported per parameter and shift: the mean duration and the fraction of the
+One model parameter at a time is scaled by 1 + s for every s in `shifts` (envs.model_shift:
+controller gains, the funnel's sliding friction, ball mass and radius, the contacts' time
+constant, the launcher's release height); each shifted model runs `rollouts` noisy rollouts with
+the seeds of the nominal model's. Reported per parameter and shift: the mean duration and the fraction of the
 nominal mean it keeps. JSON (the command, the machine, the physics version) and a figure.
 """
 
@@ -76,8 +76,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     ev = shifted_evaluation(theta, model_cfg, task_cfg, parameters, shifts, seeds, cfg.num_threads,
                             model_noise, report)
     nominal, rows = ev["nominal_mean_duration"], ev["shifts"]
-    result = {"what": "mean duration kept under one-parameter model shifts (benchmark.robustness)",
-              "command": "python -m benchmark.robustness " + " ".join(sys.argv[1:]), "machine": machine(),
+    result = {"what": "mean duration kept under one-parameter model shifts (benchmark.analysis.robustness)",
+              "command": "python -m benchmark.analysis.robustness " + " ".join(sys.argv[1:]), "machine": machine(),
               "policy": name, "theta": theta.tolist(), "physics": physics, "noise": noise,
               **({} if model_noise.is_none else {"model_noise": dataclasses.asdict(model_noise)}),
               "rollouts": int(cfg.rollouts), "duration": float(cfg.duration), "seed": int(cfg.seed),
