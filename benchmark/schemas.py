@@ -201,7 +201,7 @@ class SimEnvConfig:
     time_limit: float = 10.0  # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
     reward_threshold: float = 0.6  # m: a ball below this has dropped ([thesis])
     num_threads: Optional[int] = None  # C threads per batch (null: every CPU this process may use)
-    physics: str = "v1"  # the physics version (envs.config.PHYSICS_VERSIONS)
+    physics: str = "v2"  # the physics version (envs.config.PHYSICS_VERSIONS)
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields, e.g. env.model.ball.mass=0.057
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
     # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball_mass.std=0.03
@@ -223,7 +223,7 @@ class EvaluateConfig:
     seed: int = 0  # rollout k uses seed + k
     num_threads: Optional[int] = None
     out: Optional[str] = None  # JSON path (null: evaluate.json in the run directory)
-    physics: str = "v1"  # the physics version; hand_tuned is that version's
+    physics: str = "v2"  # the physics version; hand_tuned is that version's
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
@@ -252,7 +252,7 @@ class RenderConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     out: Optional[str] = None  # .mp4 or .gif (null: rollout.mp4 in the run directory)
     frame_at: Optional[float] = None  # also save one PNG frame at this time (s)
-    physics: str = "v1"
+    physics: str = "v2"
     model: Any = field(default_factory=ModelFields)
     task: Any = field(default_factory=TaskFields)
     noise: Any = None
@@ -274,7 +274,7 @@ class SpeedConfig:
     stepwise_repeats: int = 3
     stepwise_module: Optional[str] = "benchmark.analysis.speed_stepwise"
     out: str = "results/speed.json"
-    physics: str = "v1"  # the physics version; the batch is near that version's hand_tuned
+    physics: str = "v2"  # the physics version; the batch is near that version's hand_tuned
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)

@@ -3,9 +3,9 @@
 Nothing here imports the learners (`algos`) or the runner (`benchmark`).
 
     from envs import JugglingEpisodicEnv          # TorchRL, one rollout per batch element and step
-    gymnasium.make("envs:JugglingEpisodic-v1")    # Gymnasium, one step per episode (physics v1)
-    gymnasium.make("envs:JugglingContextualEpisodic-v1")  # the same, reset reports the measured release
-    gymnasium.make("envs:Juggling-v1")            # Gymnasium, step-based (envs.stepwise)
+    gymnasium.make("envs:JugglingEpisodic-v2")    # Gymnasium, one step per episode (physics v2)
+    gymnasium.make("envs:JugglingContextualEpisodic-v2")  # the same, reset reports the measured release
+    gymnasium.make("envs:Juggling-v2")            # Gymnasium, step-based (envs.stepwise)
 
 The TorchRL classes are imported lazily, so `import envs.config` stays light.
 """
@@ -41,15 +41,19 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 
 
 # one step per episode: the action is theta, the reward the juggling duration (s); the id's
-# version is the physics version (envs.config.PHYSICS_VERSIONS): -v1 converged and calibrated,
-# -v0 the first model, kept to reproduce its results
+# version is the physics version (envs.config.PHYSICS_VERSIONS): -v2 the WAM's held 500 Hz
+# torque (the default), -v1 the PD inside the physics step, -v0 the first model; v1 and v0 stay
+# to reproduce their results
+_register("JugglingEpisodic-v2", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v2"})
 _register("JugglingEpisodic-v1", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v1"})
 _register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v0"})
 # the same task with the set-up as the robot measures it: reset's observation is ball 2's measured
 # release (envs.contextual), the action theta for it
+_register("JugglingContextualEpisodic-v2", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v2"})
 _register("JugglingContextualEpisodic-v1", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v1"})
 _register("JugglingContextualEpisodic-v0", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v0"})
 # step-based: joint targets or residuals at a control rate, the binary step reward
+_register("Juggling-v2", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v2"})
 _register("Juggling-v1", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v1"})
 _register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v0"})
 

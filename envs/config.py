@@ -109,14 +109,14 @@ class ControllerConfig:
     #   torque_hold  [thesis] 5.1's 500 Hz torque loop: the torque (PD + gravity compensation,
     #                clipped) is computed from the state at the start of each control tick and held
     #                over the tick's physics steps (envs.torque_hold, a MuJoCo actuator plugin)
-    loop: str = "pd_in_step"
+    loop: str = "torque_hold"
 
 
 # [thesis] 5.2: the balls are sand-filled and do not bounce. [ours] The source model's direct
 # contact parameters (ball (-160000, -200), funnel (-16000, -300), floor (-16000, -200)) are
 # underdamped (damping ratio 0.34-0.42): a ball dropped 1 m onto the floor rebounds 0.145 m.
 # So every ball contact uses MuJoCo's (time constant, damping ratio) form at critical damping.
-# Physics v1 ([calibration] results/calibration.json, `python -m benchmark.calibrate`: the
+# Physics v1 ([calibration] results/calibration.json, `python -m benchmark.analysis.calibrate`: the
 # candidate of 24 whose scores meet the thesis's observations (a)-(d) with expert_init's mean
 # catches nearest 2): a 15 ms time constant; a 1 m drop then rebounds 0.8 mm from the floor and
 # 2 mm in the funnel, and outcomes converge at 1 ms steps ([convergence] results/convergence.json).
@@ -224,22 +224,24 @@ NOISE_PRESETS: dict[str, NoiseConfig] = {
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    # [convergence] 1 ms: every policy's outcome statistics agree with 0.5 ms (and 0.5 with
-    # 0.25); at 2 ms they do not. v0 and the source model: 2 ms, one step per control step.
-    timestep: float = 0.001
+    # [convergence] v2 (the WAM's held torque): 0.5 ms, the coarsest step whose outcome
+    # statistics agree with 0.25 ms for every policy (and 0.25 with 0.125 ms); at 1 ms they do
+    # not. v1 (the PD inside the step): 1 ms. v0 and the source model: 2 ms, one step per tick.
+    timestep: float = 0.0005
     integrator: str = "Euler"  # [facts] source model uses Euler
     gravity: float = -9.81  # [facts]
     # [ours] the constraint solver's warm start. Off: every committed result was taken with it
-    # off. On, a juggling step is cheaper (fewer Newton iterations; `python -m benchmark.speed
+    # off. On, a juggling step is cheaper (fewer Newton iterations; `python -m benchmark.analysis.speed
     # warmstart=true`) and trajectories differ within the solver's tolerance, which over seconds
     # of contact changes outcomes. Either way a rollout split into chunks is bit-identical to one
     # stepped without a break (envs/simulate.py carries the warm start from chunk to chunk).
     warmstart: bool = False
     # [thesis] 5.1: the WAM's controller is a 500 Hz loop. `substeps` physics steps make one
     # control step: the reference (q_ref, qd_ref) is held over them (a zero-order hold of the
-    # set-point) while the PD + gravity compensation inside MuJoCo's step acts at the physics
-    # rate. The control period is timestep x substeps (v1: 1 ms x 2; v0: 2 ms x 1).
-    substeps: int = 2
+    # set-point); the torque is held too (controller.loop=torque_hold) or recomputed by the PD
+    # inside every physics step (pd_in_step). The control period is timestep x substeps
+    # (v2: 0.5 ms x 4; v1: 1 ms x 2; v0: 2 ms x 1).
+    substeps: int = 4
     # the contact solver (MuJoCo's <option> defaults; v0 and v1 use them): friction cone
     # (pyramidal | elliptic), algorithm (Newton | CG | PGS), its iteration cap and tolerance
     cone: str = "pyramidal"
@@ -359,7 +361,7 @@ class TaskConfig:
 _RELEASE_V0 = {"height": 3.0, "x": 0.90, "y": 0.07, "time": -0.17, "velocity": (0.0, 0.0, 0.0)}
 PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
     # the first model: contacts at the 2 ms step's limit (4 ms time constant), the reference
-    # and the PD both at 2 ms; juggles only at this step (benchmark.convergence)
+    # and the PD both at 2 ms; juggles only at this step (benchmark.analysis.convergence)
     "v0": {
         "model": {
             "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.004, 1.0), "condim": 6,
@@ -393,9 +395,10 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
     # panels, condim 3 and condim 4 each moved the outcome statistics: family_agreement in
     # results/physics_v2/convergence.json); 0.5 ms physics steps, 4 per tick: the coarsest step
     # whose outcome statistics agree with the next finer step for every policy, and that one's
-    # with the one after (chosen_step there; hand_tuned's mean still falls by about 0.5 s per
-    # halving below 0.5 ms, within the intervals of each neighbouring pair, on two seed sets:
-    # results/physics_v2/convergence_seed100.json); the thesis observations (a)-(d) hold
+    # with the one after (chosen_step there; on two more seed sets too, convergence_seed100.json
+    # and convergence_v2_seed200.json, where v2's hand_tuned gives 8.83 s at 0.5 ms and 8.61 s at
+    # 0.25 ms; v1's hand_tuned, marginal on v2, falls by about 0.5 s per halving, within the
+    # intervals of each pair); the thesis observations (a)-(d) hold
     # (results/physics_v2/calibration_v2.json)
     "v2": {
         "model": {
@@ -410,7 +413,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         "task": {"release": _RELEASE_V0},
     },
 }
-DEFAULT_PHYSICS = "v1"  # the dataclass defaults above are this version's values
+DEFAULT_PHYSICS = "v2"  # the dataclass defaults above are this version's values
 
 
 def physics_configs(version: str = DEFAULT_PHYSICS, model: dict | None = None,

@@ -19,7 +19,7 @@ The action is theta for that set-up: the same 21 parameters, the same rollouts, 
 reward. JugglingContextualEpisodicEnv (TorchRL) reports the contexts of the next batch's seeds
 at reset ("context" [N, 7]) and with every step's output (the contexts the rollouts ran with);
 `contexts(seeds)` gives them for any seeds, and `evaluate` also takes one theta per rollout.
-The Gymnasium view is JugglingContextualEpisodicGymEnv, id "JugglingContextualEpisodic-v1".
+The Gymnasium view is JugglingContextualEpisodicGymEnv, id "JugglingContextualEpisodic-v2" (v1, v0 for the older physics).
 
 Default measurement noise ([ours], an assumption: no figure for it is known): the robot fits the
 ball's free flight between release and start (0.17 s, about 20 frames of a 120 Hz motion-capture

@@ -12,6 +12,7 @@ stepping this environment with it is the episodic rollout of theta, one Python c
 from __future__ import annotations
 
 import collections
+import copy
 
 import numpy as np
 from dm_control import mujoco as dm_mujoco
@@ -20,7 +21,7 @@ from dm_control.suite import base
 from dm_env import specs
 
 from envs.config import ModelConfig, TaskConfig
-from envs.model import BALL_NAMES, FUNNEL_SITE, JOINT_NAMES, Indices, build_mjcf, build_model
+from envs.model import BALL_NAMES, FUNNEL_SITE, JOINT_NAMES, Indices, build_model
 from envs.policy import PolicyConfig, control_sequence
 from envs.physics_loop import STATE_SPEC, MetricAccumulator, dropped, initial_state, juggling_reward, noise_seed
 
@@ -144,7 +145,9 @@ def load(model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = Non
     """The juggling environment, dm_control suite style (one control step = one physics step)."""
     model_cfg = model_cfg or ModelConfig()
     task_cfg = task_cfg or TaskConfig()
-    physics = Physics.from_xml_string(build_mjcf(model_cfg))
+    # from the compiled model, not the MJCF: build_model loads the torque-hold plugin and sets
+    # the gains it reads (a copy, since build_model's models are shared)
+    physics = Physics.from_model(dm_mujoco.wrapper.MjModel(copy.copy(build_model(model_cfg))))
     task = JugglingTask(model_cfg, task_cfg, policy_cfg or PolicyConfig(), random=random)
     dt = float(physics.model.opt.timestep)
     return control.Environment(physics, task, time_limit=task_cfg.time_limit, control_timestep=dt,

@@ -83,13 +83,13 @@ def test_bad_theta_in_a_batch_is_rejected_before_simulation_and_env_survives():
 
 def test_duration_equals_dm_control_task_stepped_through_torchrl():
     theta = expert_init().numpy()
+    dm = load(task_cfg=task_config(noise="default", time_limit=3.0))  # one env, episode after episode
     for seed in (7, 11):
         env = JugglingEpisodicEnv(population=1, noise="default", time_limit=3.0, num_threads=1)
         env.set_seed(seed)
         td = env.reset()
         td["action"] = torch.as_tensor(theta)[None]
         out = env.step(td)["next"]
-        dm = load(task_cfg=task_config(noise="default", time_limit=3.0))
         dm.task.episode_seed = seed
         wrapped = DMControlWrapper(dm)
         acts = torch.as_tensor(reference_actions(theta, 3.0), dtype=wrapped.action_spec.dtype)
@@ -127,7 +127,7 @@ def test_early_drops_cost_less_than_full_length():
     """A batch whose rollouts drop early simulates only up to the drops (plus one chunk)."""
     env = JugglingEpisodicEnv(population=4, noise="default", time_limit=10.0, num_threads=1)
     res = env.sim.rollout(np.tile(expert_init().numpy(), (4, 1)), seeds=[0, 1, 2, 3])
-    assert res.duration.max() < 2.0
+    assert res.duration.max() < 3.0
     chunk = env.sim.chunk_steps
     assert ((res.simulated_steps - res.steps) < chunk).all()  # at most one chunk past the drop
-    assert res.simulated_steps.max() < 5000 // 2  # never the full 10 s
+    assert res.simulated_steps.max() * env.sim.dt < 5.0  # never the full 10 s

@@ -245,7 +245,7 @@ def test_a_robust_run_logs_the_draws_evaluates_nominal_and_on_shifted_models(tmp
     recs = [json.loads(x) for x in (tmp_path / "rollouts.jsonl").read_text().splitlines()]
     assert len(recs) == 3 and all(set(r["model"]) == set(FIELDS) for r in recs)
     assert len({r["model"]["ball_mass"] for r in recs}) == 3 and len(recs[0]["model"]["kp"]) == 4
-    mc, tc = physics_configs("v1")
+    mc, tc = physics_configs("v2")  # the default physics, which the run uses
     d = draw(resolve_model_noise("small"), recs[1]["seed"], mc, tc)
     assert recs[1]["model"] == json.loads(json.dumps(d.record()))
     rob = json.loads((tmp_path / "robustness.json").read_text())

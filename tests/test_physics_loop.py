@@ -128,7 +128,7 @@ def test_substeps_hold_the_reference_over_a_control_tick():
     ({"ball": {"mass": -0.05}}, "ball.mass"),
     ({"ball": {"radius": 0.0}}, "ball.radius"),
     ({"ball": {"solref": (0.0, 1.0)}}, "ball.solref[0]"),
-    ({"funnel": {"solref": (0.0015, 1.0)}}, "funnel.solref[0]"),
+    ({"funnel": {"solref": (0.0009, 1.0)}}, "funnel.solref[0]"),  # below 2 x the 0.5 ms step
     ({"ball": {"solref": (0.01, -1.0)}}, "ball.solref[1]"),
     ({"physics": {"substeps": 0}}, "physics.substeps"),
     ({"physics": {"integrator": "euler"}}, "physics.integrator"),

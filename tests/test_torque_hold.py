@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs.config import physics_configs, resolve_task_config, _replace_nested
+from envs.config import ModelConfig, TaskConfig, physics_configs, resolve_task_config, _replace_nested
 from envs.model import Indices, build_model
 from envs.policies import named
 from envs.policy import control_sequence
@@ -212,7 +212,9 @@ def test_physics_v2_is_the_hold_at_its_converged_step_on_v1s_contacts():
     assert (v2.ball, v2.funnel, v2.floor, t2.release) == (v1.ball, v1.funnel, v1.floor, t1.release)
     from envs.config import DEFAULT_PHYSICS, physics_version
 
-    assert physics_version(v2, t2) == "v2" and DEFAULT_PHYSICS == "v1"
+    assert physics_version(v2, t2) == "v2" and DEFAULT_PHYSICS == "v2"
+    # the dataclass defaults are the default version's values, so ModelConfig() is v2's model
+    assert ModelConfig() == v2 and TaskConfig() == t2
 
 
 def _command(*args, cwd):
