@@ -87,6 +87,35 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     assert json.loads(out.read_text())["policies"][0]["at_limit"] == 999
 
 
+def test_policies_run_on_another_physics_and_keep_their_own_apart(tiny_study, tmp_path):
+    """--physics v2 runs v1-learned policies on v2 (rows keep trained_physics); --seeds keeps
+    some seeds; a row of one physics is never reused for another."""
+    from envs.episodic import JugglingEpisodicEnv
+
+    out = tmp_path / "cross.json"
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "cmaes", "--seeds", "1",
+             "--physics", "v2", "--rollouts", "3", "--num-threads", "1", "--out", out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (row,) = json.loads(out.read_text())["policies"]
+    assert (row["seed"], row["physics"], row["trained_physics"]) == (1, "v2", "v1")
+    summary = json.loads(Path(row["run_file"]).read_text())
+    env = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=summary["time_limit"], num_threads=1,
+                              physics="v2")
+    try:
+        d = env.evaluate(np.asarray(summary["final_mean"]), rollouts=3, seed=seeds.reliability_seed(1, 0),
+                         duration=summary["time_limit"])["duration"]
+    finally:
+        env.close()
+    assert row["durations"] == pytest.approx(d.tolist())
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "cmaes", "--seeds", "1",
+             "--rollouts", "3", "--num-threads", "1", "--out", out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (own,) = json.loads(out.read_text())["policies"]
+    assert own["physics"] == own["trained_physics"] == "v1"
+    p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--physics", "v9", "--out", out)
+    assert p.returncode == 2 and "--physics must be one of ['v0', 'v1', 'v2'], got 'v9'" in p.stderr
+
+
 def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tmp_path):
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--rollouts", "0", "--out", tmp_path / "a.json")
     assert p.returncode != 0 and "--rollouts must lie in [1, 100000], got 0" in p.stderr

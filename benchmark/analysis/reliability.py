@@ -19,8 +19,9 @@ would show, averaged over its own evaluation noise) beside the protocol's observ
 Inputs as for benchmark.report: studies of benchmark.study (`study=<name>`, `study=<folder>` or a
 study.json; benchmark.study.read_study), `--learners` to keep some of their learners (a key, or
 <study>:<key>); a row's `learner` is the learner's key (<study>:<key> where two studies share it).
-Runs that change the model or task (env.model.* / env.task.* / model noise in their job's
-overrides) are refused, and step-based runs (a network policy) skipped, with a message.
+`--physics v2` runs every policy on another physics version than the one it was learned on (each
+row keeps `trained_physics`), `--seeds 0-9` keeps some seeds. Runs that change the model or task
+(env.model.* / env.task.* / model noise in their job's overrides) are refused, and step-based runs (a network policy) skipped, with a message.
 Resumable: --out is rewritten after every policy and a policy already in it (same per-run file,
 rollouts and seeds) is not run again.
 """
@@ -39,6 +40,8 @@ import numpy as np
 from benchmark.cli import ConfigError, argparse_command, check_writable
 from benchmark.common import machine, wilson_interval
 from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
+from benchmark.study import parse_seeds
+from envs.config import PHYSICS_VERSIONS
 from envs.durable import write_durable
 
 THRESHOLDS = (0.9, 0.99)
@@ -58,9 +61,10 @@ def _check_reconstructible(run: Any) -> None:
                           "runs the run's physics version, noise and time limit only")
 
 
-def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
-    """`rollouts` fresh rollouts of the run's final mean on `env` (the run's physics, noise and
-    time limit: env_for); env.evaluate does not advance the env's seed, so envs are shared."""
+def measure(run: Any, rollouts: int, env: Any, physics: str | None = None) -> dict[str, Any]:
+    """`rollouts` fresh rollouts of the run's final mean on `env` (the run's noise and time limit,
+    and its physics unless `physics` names another: env_for); env.evaluate does not advance the
+    env's seed, so envs are shared."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
     durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
@@ -69,7 +73,8 @@ def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
     p = at / rollouts
     lo, hi = wilson_interval(at, rollouts)
     k = int(s.eval_rollouts)
-    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, "physics": s.physics or "v0",
+    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, "physics": physics or s.physics or "v0",
+            "trained_physics": s.physics or "v0",
             "time_limit": float(s.time_limit), "rollouts": rollouts, "first_seed": first,
             "at_limit": at, "share_at_limit": p, "wilson_95": [lo, hi],
             "mean_duration": float(durations.mean()), "durations": durations.tolist(),
@@ -78,15 +83,17 @@ def measure(run: Any, rollouts: int, env: Any) -> dict[str, Any]:
             "p_pass_all_k": p ** k}
 
 
-def env_for(s: Any, envs: dict[str, Any], num_threads: int | None) -> Any:
-    """The simulated env of s's physics, noise and time limit (s: a run summary, or anything with
-    those three fields), from `envs` (built and added on first use; the caller closes them)."""
+def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str | None = None) -> Any:
+    """The simulated env of s's physics (or `physics`), noise and time limit (s: a run summary, or
+    anything with those three fields), from `envs` (built and added on first use; the caller
+    closes them)."""
     from envs.episodic import JugglingEpisodicEnv
 
-    key = json.dumps([s.physics or "v0", s.noise, float(s.time_limit)], sort_keys=True)
+    physics = physics or s.physics or "v0"
+    key = json.dumps([physics, s.noise, float(s.time_limit)], sort_keys=True)
     if key not in envs:
         envs[key] = JugglingEpisodicEnv(population=1, noise=dict(s.noise), time_limit=float(s.time_limit),
-                                        num_threads=num_threads, physics=s.physics or "v0")
+                                        num_threads=num_threads, physics=physics)
     return envs[key]
 
 
@@ -94,6 +101,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     shares = [r["share_at_limit"] for r in rows]
     out: dict[str, Any] = {"seeds": [r["seed"] for r in rows], "n": len(rows),
                            "median_share_at_limit": statistics.median(shares),
+                           "mean_duration": float(np.mean([r["mean_duration"] for r in rows])),
                            "share_at_limit_per_seed": shares,
                            "expected_protocol_success_rate": float(np.mean([r["p_pass_all_k"] for r in rows])),
                            "observed_protocol_success_rate": float(np.mean([r["protocol_final_success"]
@@ -106,13 +114,14 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def table(learners: dict[str, dict[str, Any]]) -> str:
     head = ("| learner | seeds | policies >= 90 % at the limit | >= 99 % | median share | protocol success "
-            "(observed) | mean p^k (expected) |\n|---|---|---|---|---|---|---|\n")
+            "(observed) | mean p^k (expected) | mean duration (s) |\n|---|---|---|---|---|---|---|---|\n")
     rows = []
     for name, c in learners.items():
         a, b = c["policies_at_least_0.9"], c["policies_at_least_0.99"]
         rows.append(f"| {name} | {c['n']} | {a['count']}/{c['n']} [{a['wilson_95'][0]:.0%}, {a['wilson_95'][1]:.0%}] | "
                     f"{b['count']}/{c['n']} | {c['median_share_at_limit']:.2f} | "
-                    f"{c['observed_protocol_success_rate']:.0%} | {c['expected_protocol_success_rate']:.0%} |")
+                    f"{c['observed_protocol_success_rate']:.0%} | {c['expected_protocol_success_rate']:.0%} | "
+                    f"{c['mean_duration']:.2f} |")
     return head + "\n".join(rows) + "\n"
 
 
@@ -134,6 +143,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="only these learners (a key, or <study>:<key> where two studies share it)")
     ap.add_argument("--rollouts", type=int, default=100,
                     help=f"fresh rollouts per policy (1 to {RELIABILITY_ROLLOUTS_MAX})")
+    ap.add_argument("--seeds", default=None, metavar="0-9", help="only these seeds (e.g. 0-9 or 0,3)")
+    ap.add_argument("--physics", default=None, metavar="VERSION",
+                    help="run every policy on this physics version (default: each run's own), e.g. the "
+                         "policies learned on v1 on v2")
     ap.add_argument("--num-threads", type=int, default=None, help="simulation threads (default: every CPU)")
     ap.add_argument("--out", type=Path, required=True, help="the JSON (rewritten after every policy; resumable)")
     args = ap.parse_args(argv)
@@ -141,11 +154,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise ConfigError(f"--rollouts must lie in [1, {RELIABILITY_ROLLOUTS_MAX}], got {args.rollouts}")
     if args.num_threads is not None and args.num_threads < 1:
         raise ConfigError(f"--num-threads must be >= 1, got {args.num_threads}")
+    if args.physics is not None and args.physics not in PHYSICS_VERSIONS:
+        raise ConfigError(f"--physics must be one of {sorted(PHYSICS_VERSIONS)}, got {args.physics!r}")
+    seeds = None if args.seeds is None else set(parse_seeds(args.seeds, "--seeds"))
     check_writable(args.out, field="--out", suffixes=(".json",))
     learners, _, _ = load_runs(args.inputs, args.learners)
     runs, skipped = [], []
     for name, rs in learners.items():
         for r in rs:
+            if seeds is not None and r.seed not in seeds:
+                continue
             if r.summary is None:
                 skipped.append({"learner": name, "seed": r.seed, "why": f"the run failed: {r.error}"})
             elif r.summary.kind != "episodic" or r.summary.final_mean is None:
@@ -159,7 +177,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.out.is_file():
         try:
             for row in json.loads(args.out.read_text()).get("policies", []):
-                old[(row["run_file"], row["rollouts"], row["first_seed"])] = row
+                old[(row["run_file"], row["rollouts"], row["first_seed"], row["physics"])] = row
         except (ValueError, KeyError, AttributeError):
             raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.analysis.reliability JSON") from None
     report: dict[str, Any] = {
@@ -169,11 +187,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     envs: dict[str, Any] = {}  # one per (physics, noise, time limit), built when first needed
     try:
         for r in runs:
-            key = (r.path, args.rollouts, reliability_seed(r.seed, 0))
-            row = old.get(key) or measure(r, args.rollouts, env_for(r.summary, envs, args.num_threads))
+            key = (r.path, args.rollouts, reliability_seed(r.seed, 0), args.physics or r.summary.physics or "v0")
+            row = old.get(key) or measure(r, args.rollouts, env_for(r.summary, envs, args.num_threads, args.physics),
+                                          args.physics)
             report["policies"].append(row)
             _write(args.out, report)
-            print(f"{r.learner} seed {r.seed}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
+            print(f"{r.learner} seed {r.seed} on {row['physics']}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
                   f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
     finally:
         for env in envs.values():
