@@ -40,7 +40,11 @@ def server(tmp_path):
 
 # ----------------------------------------------------------------------------- the twin
 def test_twin_step_and_evaluate_equal_the_simulation_env(server, tmp_path):
-    """Same theta and seeds: every key of env=wam (sim backend) equals env=sim, bit for bit."""
+    """Same theta and seeds: every key of env=wam (sim backend) equals env=sim, bit for bit, under
+    the default physics (v2: the WAM's held 500 Hz torque) through the server and its client."""
+    from envs.config import physics_configs
+
+    assert server.backend.model_cfg == physics_configs("v2")[0]
     th = torch.as_tensor(thetas(5, std=0.004, seed=1))
     wam = WamEpisodicEnv(5, seed=40, **env_kwargs(server, tmp_path, heartbeat_address=f"tcp://127.0.0.1:{server.pub_port}"))
     sim = JugglingEpisodicEnv(5, noise="default", seed=40, time_limit=1.5)
