@@ -116,10 +116,10 @@ def one_line(exc: BaseException) -> str:
     if isinstance(cause, (ValueError, TypeError)) and str(cause):  # e.g. hydra.utils.instantiate's wrapper
         return one_line(cause)
     text = str(exc).split("Config search path:")[0]
-    if "Available options in" in text:  # Hydra's group options, minus the ConfigStore schemas
+    if "Available options in" in text:  # Hydra lists a group's options one a line
         head, _, opts = text.partition("Available options in")
         group, _, names = opts.partition(":")
-        names = [n.strip() for n in names.splitlines() if n.strip() and not n.strip().startswith("schema")]
+        names = [n.strip() for n in names.splitlines() if n.strip()]
         text = f"{head.strip()} Available options in{group}: {', '.join(names)}"
     parts = [text]
     if cause is not None and str(cause) and str(cause) not in parts[0]:

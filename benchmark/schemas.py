@@ -3,7 +3,7 @@
 BenchMARL's pattern: each YAML's defaults list names its schema, so a typo'd key or a value of the
 wrong type fails when Hydra composes the config, and the YAML holds the dataclass's defaults
 (tests/test_configs.py checks every file). The training run's and the learners' schemas are
-registered by benchmark.train (TrainConfig, one `algo/schema_<name>` per registered learner); the
+registered by benchmark.train (TrainConfig, one `algo_<name>_schema` per registered learner); the
 robot server's configs (configs/server.yaml, configs/backend/, configs/env/wam.yaml) belong to
 envs.hardware. A schema's `__post_init__` checks its ranges; `build` makes the schema from a
 composed config, so that every check runs where the key's dotted path is known and the message
@@ -368,8 +368,10 @@ COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig, "speed
 
 def register() -> None:
     cs = ConfigStore.instance()
-    cs.store(group="noise", name="schema", node=NoiseNode)
-    cs.store(group="env", name="schema_sim", node=SimEnvConfig)
+    # top-level entries that configs/noise/*.yaml and configs/env/sim.yaml extend (`/<name>@_here_`),
+    # so that they are no options of their groups
+    cs.store(name="noise_schema", node=NoiseNode)
+    cs.store(name="env_sim_schema", node=SimEnvConfig)
     for path, node in COMMANDS.items():
         cs.store(name=f"{path.removesuffix('.yaml')}_schema", node=node)
 

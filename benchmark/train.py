@@ -178,11 +178,13 @@ def algo_node(name: str) -> type:
 
 def register_configs() -> None:
     """Hydra's ConfigStore: `train_schema` (configs/train.yaml's defaults list names it) and
-    `algo/schema_<name>` for every registered learner (named by configs/algo/<name>.yaml)."""
+    `algo_<name>_schema` for every registered learner (configs/algo/<name>.yaml extends it with
+    `/algo_<name>_schema@_here_`). The schemas are top-level entries, not options of the algo
+    group, so that `--help` lists only the learners a user can choose."""
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainNode)
     for name in algos.registered_names():
-        cs.store(group="algo", name=f"schema_{name}", node=algo_node(name))
+        cs.store(name=f"algo_{name}_schema", node=algo_node(name))
 
 
 register_configs()

@@ -149,3 +149,13 @@ def test_a_learner_field_is_checked_under_its_dotted_key(x):
     assert (msg is None) == (math.isfinite(x) and x > 0), (x, msg)
     if msg is not None:
         assert msg.startswith("algo.epsilon must be ") and "ErepsConfig" not in msg, msg
+
+
+def test_help_lists_the_options_a_user_chooses_and_no_schema(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "benchmark.train", "--help"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    groups = p.stdout.split("== Configuration groups ==")[1].split("== Config ==")[0]
+    algo = next(line for line in groups.splitlines() if line.startswith("algo: "))
+    assert {"ereps", "cmaes", "ppo", "my_cem"} <= set(algo.removeprefix("algo: ").split(", ")), algo
+    assert "schema" not in groups, groups

@@ -136,8 +136,8 @@ def test_every_yaml_with_a_dataclass_names_its_schema():
         raw = OmegaConf.to_container(OmegaConf.load(CONFIGS / path))
         if raw.get("module"):  # a plug-in's learner is registered only when its module is imported
             continue
-        names = [d for d in raw.get("defaults", []) if isinstance(d, str)]
-        assert any(n.endswith("schema") or n.startswith("schema") for n in names), path
+        names = [d.removeprefix("/").removesuffix("@_here_") for d in raw.get("defaults", []) if isinstance(d, str)]
+        assert any(n.endswith("_schema") for n in names), path
 
 
 def test_a_typo_in_a_yaml_fails_when_hydra_composes_it(tmp_path):

@@ -108,13 +108,13 @@ def test_every_registered_learner_runs_the_one_loop_and_writes_the_one_schema(na
 def test_every_registered_learner_has_a_trainer_a_config_group_and_a_schema():
     from hydra.core.config_store import ConfigStore
 
-    store = ConfigStore.instance().repo["algo"]
+    store = ConfigStore.instance().repo
     assert {"ereps", "cmaes", "sepcmaes", "random", "ppo"} <= set(REGISTERED)
     for name in REGISTERED:
         assert issubclass(train.trainer_class(name), Trainer)
         assert (REPO / "configs" / "algo" / f"{name}.yaml").is_file(), name
-        assert f"schema_{name}.yaml" in store, name
-        assert f"schema_{name}" in (REPO / "configs" / "algo" / f"{name}.yaml").read_text()
+        assert f"algo_{name}_schema.yaml" in store, name
+        assert f"/algo_{name}_schema@_here_" in (REPO / "configs" / "algo" / f"{name}.yaml").read_text()
 
 
 def test_resume_checks_the_fingerprint_for_ppo_too(tmp_path):

@@ -1,6 +1,6 @@
 # CMA-ES via pycma: algos.cmaes.CmaesConfig (popsize = rollouts_per_update, seed = run seed)
 defaults:
-  - schema_cmaes   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_cmaes_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: cmaes
 sigma_scale: 1.0      # initial step size, a factor on the initial stds (1: the protocol's), in (0, 100]

@@ -3,7 +3,7 @@
 # envs.contextual.JugglingContextualEpisodicEnv) phi is the standardised measured release; on the
 # plain env phi = 0 and it runs as eREPS with the same remedies
 defaults:
-  - schema_creps   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_creps_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: creps
 epsilon: 1.0              # KL bound over (context, theta), > 0

@@ -1,6 +1,6 @@
 # eREPS ([thesis] 4.3): algos.ereps.ErepsConfig (popsize and seed come from the run config)
 defaults:
-  - schema_ereps   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_ereps_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: ereps
 epsilon: 2.0          # KL bound ([thesis]: 2)

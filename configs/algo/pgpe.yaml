@@ -1,7 +1,7 @@
 # PGPE with ClipUp via EvoTorch's functional API: algos.pgpe.PgpeConfig (popsize = rollouts_per_update, seed = run seed)
 # symmetric sampling needs an even rollouts_per_update (e.g. 24 or 26), or symmetric: false
 defaults:
-  - schema_pgpe   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_pgpe_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: pgpe
 sigma_scale: 1.0            # initial stdev, a factor on the initial stds (1: the protocol's), in (0, 100]

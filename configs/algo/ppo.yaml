@@ -5,7 +5,7 @@
 # experience with these values (top-level rollouts_per_update, init.* and out_of_bounds do not
 # apply to PPO and are refused).
 defaults:
-  - schema_ppo   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_ppo_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: ppo
 # --- the step env (envs.stepwise.JugglingStepEnv); time_limit, reward_threshold from env=sim

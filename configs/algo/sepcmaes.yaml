@@ -1,6 +1,6 @@
 # separable CMA-ES (diagonal covariance) via pycma: algos.cmaes.SepCmaesConfig (popsize = rollouts_per_update, seed = run seed)
 defaults:
-  - schema_sepcmaes   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_sepcmaes_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: sepcmaes
 sigma_scale: 1.0      # initial step size, a factor on the initial stds (1: the protocol's), in (0, 100]

@@ -1,7 +1,7 @@
 # TuRBO-1 Bayesian optimisation on BoTorch: algos.turbo.TurboConfig (popsize = rollouts_per_update, seed = run seed)
 #   python -m benchmark.train algo=turbo +experiment=thesis
 defaults:
-  - schema_turbo   # its config dataclass (benchmark.train.register_configs): a typo fails at once
+  - /algo_turbo_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_
 name: turbo
 box_sigmas: 6.0         # the GP's domain: x0 +- box_sigmas * sigma0, scaled to [0, 1]^21

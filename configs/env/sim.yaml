@@ -1,7 +1,7 @@
 # The simulated episodic env (envs.episodic.JugglingEpisodicEnv). The runner adds population,
 # noise (the noise group) and seed.
 defaults:
-  - schema_sim   # benchmark.schemas.SimEnvConfig
+  - /env_sim_schema@_here_   # benchmark.schemas.SimEnvConfig
   - _self_
 _target_: envs.JugglingEpisodicEnv
 time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)

@@ -1,6 +1,6 @@
 # envs.config.NoiseConfig() defaults: set-up noise of each rollout (std devs)
 defaults:
-  - schema   # envs.config.NoiseConfig's fields (benchmark.schemas)
+  - /noise_schema@_here_   # envs.config.NoiseConfig's fields (benchmark.schemas)
   - _self_
 release_pos_std: 0.002    # m, per axis
 release_vel_std: 0.01     # m/s, per axis

@@ -1,6 +1,6 @@
 # the noise-free simulation
 defaults:
-  - schema   # envs.config.NoiseConfig's fields (benchmark.schemas)
+  - /noise_schema@_here_   # envs.config.NoiseConfig's fields (benchmark.schemas)
   - _self_
 release_pos_std: 0.0
 release_vel_std: 0.0
