@@ -215,16 +215,19 @@ def test_unknown_study_names_the_known_ones(tmp_path):
 
 
 def test_every_committed_study_is_exactly_what_its_config_defines():
-    """dry_run's answer for every committed study: every job done (its per-run file carries the
-    definition today's config gives), and the study JSON aggregates exactly those files."""
+    """dry_run's answer for every committed study: every job with a per-run file done (the file
+    carries the definition today's config gives), the others still to run only in a study whose
+    JSON says it is not complete, and the study JSON aggregates exactly those files."""
     committed = sorted(p.parent.name for p in (REPO / "results" / "studies").glob("*/study.json"))
     assert len(committed) >= 10 and set(committed) <= set(study.study_names())
     for name in committed:
         _, cfg, _, _ = study.load([f"study={name}"])
         jobs = study.plan(name, cfg, None, REPO / "results" / "studies" / name, REPO / "outputs" / "studies" / name)
-        states = {j.label: study.status(j) for j in jobs}
-        assert set(states.values()) == {"done"}, (name, {k: v for k, v in states.items() if v != "done"})
+        states = {j.label: study.status(j) if Path(j.result).exists() else "no file" for j in jobs}
         data = json.loads((REPO / "results" / "studies" / name / "study.json").read_text())
+        allowed = {"done"} if data["complete"] else {"done", "no file"}
+        assert set(states.values()) <= allowed and "done" in states.values(), \
+            (name, {k: v for k, v in states.items() if v != "done"})
         again = study.study_json(name, cfg, jobs, data["provenance"]["command"], time.time())
         assert study.results_of(again) == study.results_of(data), name
 
