@@ -65,10 +65,6 @@ from benchmark.seeds import MAX_BATCH, eval_seed, rollout_seed  # noqa: F401  (r
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")  # the package `configs` (pkg://configs)
 logger = logging.getLogger("benchmark.train")
-# tests: a simulated kill (os._exit) right after this update's checkpoint, or in the middle of the
-# update (its rollouts logged, no checkpoint yet)
-CRASH_ENV = "BENCH_CRASH_AFTER_UPDATE"
-CRASH_MID_ENV = "BENCH_CRASH_IN_UPDATE"
 _MAX_UPDATES = 9999
 GROUPS = ("algo", "env", "noise")
 RUN_SET = ("seed", "popsize")  # learner config fields the run sets (seed, rollouts_per_update)
@@ -528,8 +524,6 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
             for update in range(start, tc.updates + 1):
                 t0 = time.time()
                 res = trainer.learn(update, log)
-                if os.environ.get(CRASH_MID_ENV) == str(update):
-                    os._exit(75)
                 state["rollouts_used"] += res.rollouts
                 state["experience_seconds"] += res.experience_seconds
                 log.scalars(update, {**res.scalars, "charts/rollouts_used": state["rollouts_used"],
@@ -542,8 +536,6 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
                 log.save_checkpoint(update, {"trainer": trainer.state_dict(), "counters": state, "fingerprint": fp})
                 bar.update(1)
                 bar.set_postfix(**res.progress, eval_policy_s=f"{state['history'][-1]['mean_duration']:.2f}")
-                if os.environ.get(CRASH_ENV) == str(update):
-                    os._exit(75)  # a simulated kill, right after this update's checkpoint
             bar.close()
             summary = _summary(run, tc, trainer, state)
             robust = None

@@ -20,6 +20,7 @@ from omegaconf import open_dict
 from omegaconf.errors import ConfigAttributeError
 
 import algos
+import crash
 from benchmark import train
 from benchmark.runlog import RunLog
 
@@ -205,21 +206,20 @@ def lines(path: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(x).items() if k != "wall_time"} for x in path.read_text().splitlines()]
 
 
-@pytest.mark.parametrize("name,crash", [("lracmaes", "BENCH_CRASH_AFTER_UPDATE"),
-                                        ("pgpe", "BENCH_CRASH_IN_UPDATE")])
-def test_command_line_run_killed_and_resumed_equals_an_uninterrupted_run(name, crash, tmp_path):
+@pytest.mark.parametrize("name,where", [("lracmaes", crash.AFTER_UPDATE), ("pgpe", crash.IN_UPDATE)])
+def test_command_line_run_killed_and_resumed_equals_an_uninterrupted_run(name, where, tmp_path):
     full, cut = tmp_path / "full", tmp_path / "cut"
     # the real command: asks and tells through benchmark.train, killed in or after update 2
     proc = subprocess.run([sys.executable, "-m", "benchmark.train", f"algo={name}", "seed=2", *TINY,
                            f"hydra.run.dir={cut}"], cwd=REPO, capture_output=True, text=True,
-                          env={**os.environ, crash: "2"}, timeout=300)
+                          env=crash.killed(where, 2), timeout=300)
     assert proc.returncode == 75, proc.stdout + proc.stderr
     records = lines(cut / "rollouts.jsonl")
     assert [(r["update"], r["index"]) for r in records] == [(u, i) for u in (1, 2) for i in range(4)]
     assert len({r["duration"] for r in records}) > 1  # returns that differ reached the learner
     done, state = RunLog(cut, resume=True).load_checkpoint()
     assert state["trainer"]["learner"]["learner"] == name
-    assert state["trainer"]["learner"]["num_updates"] == done == (2 if crash == "BENCH_CRASH_AFTER_UPDATE" else 1)
+    assert state["trainer"]["learner"]["num_updates"] == done == (2 if where == crash.AFTER_UPDATE else 1)
     # resumed, and an uninterrupted run of the same config
     resumed = train.run_training(config(f"algo={name}", "seed=2", *TINY, "resume=true"), cut)
     summary = train.run_training(config(f"algo={name}", "seed=2", *TINY), full)

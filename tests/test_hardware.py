@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+import crash
 from test_hardware_common import (DATA, PY, ROOT, address, env_kwargs, expert, free_port, make_server, python_env,
                                   raw_call, start_server_process, thetas, twin_state)
 
@@ -81,7 +82,7 @@ def test_benchmark_train_env_wam_equals_env_sim_and_resumes_without_reexecuting(
                     "env.operator_script=[" + ",".join(["y"] * answers) + "]"]  # resume needs the same config
     try:
         crashed = subprocess.run([PY, "-m", "benchmark.train", *wam],
-                                 cwd=ROOT, env={**python_env(), "BENCH_CRASH_IN_UPDATE": "2"}, capture_output=True, text=True,
+                                 cwd=ROOT, env=crash.killed(crash.IN_UPDATE, 2, python_env()), capture_output=True, text=True,
                                  timeout=300)
         assert crashed.returncode == 75, crashed.stderr[-3000:]
         done_before = raw_call(f"tcp://127.0.0.1:{port}", "status")["result"]["executions"]

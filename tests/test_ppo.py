@@ -16,6 +16,7 @@ from hydra import compose, initialize_config_dir
 import algos
 from algos.ppo import PPOConfig
 from algos.validation import ConfigError
+import crash
 from benchmark import train
 from benchmark.contract import TrainSummary
 from benchmark.seeds import episode_seed, eval_seed
@@ -116,8 +117,8 @@ def test_kill_and_resume_gives_identical_logs(tmp_path):
                               capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=300)
 
     assert cli(f"hydra.run.dir={full}").returncode == 0
-    # killed inside update 2 (its episodes logged, no checkpoint): the one loop's crash hook, as the episodic runs'
-    killed = cli(f"hydra.run.dir={cut}", env={train.CRASH_MID_ENV: "2"})
+    # killed inside update 2 (its episodes logged, no checkpoint), as the episodic runs are
+    killed = cli(f"hydra.run.dir={cut}", env=crash.killed(crash.IN_UPDATE, 2))
     assert killed.returncode == 75, killed.stderr
     assert not (cut / "summary.json").exists() and {r["update"] for r in lines(cut / "rollouts.jsonl")} == {1, 2}
     done = cli(f"hydra.run.dir={cut}", "resume=true")

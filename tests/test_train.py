@@ -14,6 +14,7 @@ from omegaconf import open_dict
 from omegaconf.errors import ConfigAttributeError
 
 import algos
+import crash
 from benchmark import train
 from benchmark.runlog import RunLog
 
@@ -72,13 +73,13 @@ def _strip_wall(records: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "wall_time"} for r in records]
 
 
-@pytest.mark.parametrize("name,crash", [("ereps", "BENCH_CRASH_IN_UPDATE"), ("cmaes", "BENCH_CRASH_AFTER_UPDATE")])
-def test_kill_and_resume_gives_identical_logs(name, crash, tmp_path):
+@pytest.mark.parametrize("name,where", [("ereps", crash.IN_UPDATE), ("cmaes", crash.AFTER_UPDATE)])
+def test_kill_and_resume_gives_identical_logs(name, where, tmp_path):
     args = [f"algo={name}", "seed=1", "rollouts_per_update=8", "updates=4", "eval_rollouts=2",
             "env.time_limit=2.0", "progress=false"]
     full, cut = tmp_path / "full", tmp_path / "cut"
     cli(*args, f"hydra.run.dir={full}")
-    killed = cli(*args, f"hydra.run.dir={cut}", env={crash: "2"}, check=False)
+    killed = cli(*args, f"hydra.run.dir={cut}", env=crash.killed(where, 2), check=False)
     assert killed.returncode == 75, killed.stderr
     assert not (cut / "summary.json").exists()
     # killed in update 2 (its rollouts logged, no checkpoint) or right after its checkpoint
@@ -87,7 +88,7 @@ def test_kill_and_resume_gives_identical_logs(name, crash, tmp_path):
     assert _strip_wall(lines(cut / "rollouts.jsonl")) == _strip_wall(lines(full / "rollouts.jsonl"))
     assert (cut / "summary.json").read_bytes() == (full / "summary.json").read_bytes()
     resumed_from = json.loads((cut / "timing.json").read_text())["resumed_from_update"]
-    assert resumed_from == (1 if crash == "BENCH_CRASH_IN_UPDATE" else 2)
+    assert resumed_from == (1 if where == crash.IN_UPDATE else 2)
 
 
 def test_resume_with_a_different_config_fails(tmp_path):

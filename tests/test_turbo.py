@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import algos
+import crash
 from algos.turbo import Turbo, TurboConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -251,12 +252,11 @@ def test_a_killed_run_resumes_to_identical_rollouts(tmp_path):
     # rollouts were logged (before its checkpoint), so the resumed run redoes update 2 from the
     # checkpoint of update 1: a GP rebuilt from the checkpoint asks, and update 3 follows.
     # (Killed right after a checkpoint is tests/test_train.py's other case, the same code path.)
-    crash = "BENCH_CRASH_IN_UPDATE"
     args = ["algo=turbo", "seed=1", "rollouts_per_update=6", "updates=3", "eval_rollouts=2",
             "env.time_limit=1.0", "env.num_threads=1", "algo.n_candidates=50", "progress=false"]
     full, cut = tmp_path / "full", tmp_path / "cut"
     _train_in_process(args, full)  # the uninterrupted run, in this process (one launch fewer)
-    killed = _cli(*args, f"hydra.run.dir={cut}", env={crash: "2"}, check=False)
+    killed = _cli(*args, f"hydra.run.dir={cut}", env=crash.killed(crash.IN_UPDATE, 2), check=False)
     assert killed.returncode == 75, killed.stderr
     assert not (cut / "summary.json").exists() and len(_lines(cut / "rollouts.jsonl")) == 12
     _cli(*args, f"hydra.run.dir={cut}", "resume=true")
