@@ -20,7 +20,7 @@ from benchmark.cli import as_config_error, check_command, check_writable, hydra_
 from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
 from benchmark.schemas import EvaluateConfig
 from envs.episodic import JugglingEpisodicEnv, check_evaluate_args
-from envs.policy import validate
+from envs.policy import PolicyParameterError
 
 
 def check(cfg: DictConfig) -> None:
@@ -36,7 +36,6 @@ def evaluate(cfg: DictConfig) -> dict:
     check(cfg)
     with as_config_error():
         theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
-        theta = validate(theta)
     noise, noise_name = noise_choice(cfg)
     with as_config_error():  # physics, model.* and task.* are checked by the env's configs
         env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
@@ -45,7 +44,8 @@ def evaluate(cfg: DictConfig) -> dict:
                                   model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
     try:
         physics = env.physics
-        m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
+        with as_config_error(PolicyParameterError):  # the env checks theta before the first rollout
+            m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
     finally:
         env.close()
     d = m["duration"]

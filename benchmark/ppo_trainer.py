@@ -59,9 +59,8 @@ def evaluate_policy(agent: PPOAgent, env: JugglingStepEnv, episodes: int, seed: 
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     durations = []
-    core = env.core
     b = env.batch_size[0]
-    core.next_seed = seed
+    env.set_seed(seed)
     if b < episodes:
         raise ValueError(f"evaluate_policy needs an env of batch >= episodes ({episodes}), got {b}")
     while len(durations) < episodes:
@@ -135,8 +134,8 @@ class PPOTrainer(Trainer):
         self.run = run
         self.pcfg = pcfg = PPOConfig(**run.algo_config)
         torch.manual_seed(pcfg.seed)
-        # one torch thread: the networks are tiny and MuJoCo's C threads do the parallel work; two
-        # intra-op threads competing with them made a PPO update 8x slower on this 2-core machine
+        # one torch thread: the networks are tiny and MuJoCo's C threads do the parallel work; intra-op
+        # threads competing with them slow an update several times
         torch.set_num_threads(1)
         self.env = make_env(pcfg, run, pcfg.num_envs)
         self.eval_env = make_env(pcfg, run, run.eval_rollouts, nominal_model=True)

@@ -2,23 +2,26 @@
 
 One update: the learner asks `rollouts_per_update` vectors theta; they run as one batch (one
 step of the env's `_target_`, e.g. envs.JugglingEpisodicEnv or the real WAM's
-envs.hardware.WamEpisodicEnv) with the seeds benchmark.seeds.rollout_seed(seed, update, i);
-the learner is told the durations. Evaluations run the learner's mean.
+envs.hardware.WamEpisodicEnv); the learner is told the durations. The trainer sets the env's
+seed to benchmark.seeds.rollout_seed(seed, update, 0) before the step (TorchRL's set_seed), and
+the env gives rollout i seed + i and reports it. Evaluations run the learner's mean.
 
-Samples outside envs.policy's parameter box (LOWER, UPPER) are handled by `out_of_bounds`:
+Samples outside the env's parameter box (its action spec) are handled by `out_of_bounds`:
 "clip" (default) executes the projection onto the box, logs the executed theta with clipped=true
 and tells the learner the sample it asked for with the return of its projection (pycma requires
 its own samples back; for eREPS this keeps the update a fit to its own search distribution);
-"error" stops the run with the env's message naming the batch index and the parameter.
+"error" passes the sample on, and the env stops the run with its message naming the batch
+index and the parameter. theta is validated by the env alone.
 
 Contextual learners (those with `ask_contexts`, e.g. algos.creps) on an env that reports
 contexts (envs.contextual.JugglingContextualEpisodicEnv, `env._target_=envs.contextual.
-JugglingContextualEpisodicEnv`): each rollout's measured release is standardised by the env's
-nominal release and spread, phi = (context - env.context_nominal) / env.context_scale, and the
-learner asks one theta per phi and is told (phi, theta, duration); rollouts.jsonl adds each
-rollout's context; evaluations run the mean policy mu + K phi at each evaluation rollout's own
-context. Any other pairing runs the plain path: an ordinary learner ignores the contexts (the
-rollouts are the plain task's), and a contextual learner on the plain env sees phi = 0.
+JugglingContextualEpisodicEnv`): the env's reset reports the measured releases of the next
+step's rollouts, each standardised by the env's nominal release and spread, phi = (context -
+env.context_nominal) / env.context_scale; the learner asks one theta per phi and is told (phi,
+theta, duration); rollouts.jsonl adds each rollout's context; evaluations run the mean policy
+mu + K phi at each evaluation rollout's own context. Any other pairing runs the plain path: an
+ordinary learner ignores the contexts (the rollouts are the plain task's), and a contextual
+learner on the plain env sees phi = 0.
 """
 
 from __future__ import annotations
@@ -77,18 +80,15 @@ class EpisodicTrainer(Trainer):
                                           "out_of_bounds": "clip"}
 
     def __init__(self, run: RunSpec):
-        from envs.policy import LOWER, UPPER
-
         self.run = run
         self.init = dict(run.init)
-        # one torch thread: the learners' algebra is 21-D, where intra-op threads are pure overhead
-        # (a 21 x 21 Cholesky: 6 us on one thread, 2-16 ms on two on this busy 2-core machine, which
-        # made an eREPS update cost 5.6 % of its rollouts' wall time); MuJoCo's C threads do the
-        # parallel work. The results are the same bits (tests/test_contract.py's fixtures).
+        # one torch thread: the learners' algebra is 21-D, where intra-op threads cost more than
+        # they save (a 21 x 21 Cholesky takes microseconds on one thread and milliseconds when two
+        # contend with MuJoCo's C threads, which do the parallel work). The results are the same
+        # bits (tests/test_contract.py's fixtures).
         torch.set_num_threads(1)
-        # and one BLAS thread for numpy/scipy: scipy's L-BFGS-B (the eREPS dual, 1-D) woke
-        # OpenBLAS's threads at every iteration, 11 ms a call on this loaded machine (an eREPS
-        # update 0.32 s, 16 % of the first batch; 0.07 s on one thread). Same bits.
+        # and one BLAS thread for numpy/scipy: scipy's L-BFGS-B (the eREPS dual, 1-D) would wake
+        # OpenBLAS's threads at every iteration. Same bits.
         one_blas_thread()
         x0, sigma0 = initial_distribution(self.init)
         self.learner = algos.make(run.algo, x0, sigma0, **run.algo_config)
@@ -96,39 +96,38 @@ class EpisodicTrainer(Trainer):
         if self.learner.popsize != n:
             raise TrainConfigError(f"learner {run.algo!r} asks {self.learner.popsize} samples per update, but "
                              f"rollouts_per_update is {n}: give its config a popsize field")
-        self.env = hydra.utils.instantiate(run.env, population=n, noise=run.noise, seed=rollout_seed(run.seed, 1, 0),
-                                           _convert_="all")  # plain dicts, not DictConfig
+        # plain dicts, not DictConfig; the env's seed is set before every batch (learn)
+        self.env = hydra.utils.instantiate(run.env, population=n, noise=run.noise, _convert_="all")
         task_cfg = getattr(self.env, "task_cfg", None)
         self.time_limit = float(task_cfg.time_limit if task_cfg is not None else run.env["time_limit"])
         self.num_threads = getattr(self.env, "num_threads", None)
-        self.lower, self.upper = torch.as_tensor(LOWER), torch.as_tensor(UPPER)
+        self.box = self.env.action_spec_unbatched  # the parameter box the env enforces
         self.clipped_samples = 0
         self.contextual = hasattr(self.learner, "ask_contexts") and hasattr(self.env, "contexts")
 
-    def _phi(self, seeds, **kwargs) -> tuple[np.ndarray, torch.Tensor]:
-        """(contexts [n, c], standardised phi [n, c]) of the rollouts with these seeds."""
-        ctx = self.env.contexts(seeds, **kwargs)
-        phi = (ctx - self.env.context_nominal) / self.env.context_scale
-        return ctx, torch.as_tensor(phi, dtype=torch.float64)
+    def _phi(self, ctx: np.ndarray) -> torch.Tensor:
+        """The standardised contexts phi [n, c] of measured contexts [n, c]."""
+        return torch.as_tensor((ctx - self.env.context_nominal) / self.env.context_scale, dtype=torch.float64)
 
     def _project(self, theta: torch.Tensor) -> torch.Tensor:
+        """theta ([21] or [n, 21]) projected onto the env's box with out_of_bounds=clip, else as it is."""
         if self.run.out_of_bounds == "clip":
-            return torch.minimum(torch.maximum(theta, self.lower), self.upper)
+            return self.box.project(theta)
         return theta
 
     def learn(self, update: int, log) -> UpdateResult:
         from tensordict import TensorDict
 
         n = self.run.rollouts_per_update
-        if self.contextual:
-            self.env.set_seed(rollout_seed(self.run.seed, update, 0))
-            contexts, phi = self._phi(self.env.next_seeds())
+        self.env.set_seed(rollout_seed(self.run.seed, update, 0))
+        if self.contextual:  # the contexts of the rollouts the next step runs
+            contexts = self.env.reset()["context"].numpy()
+            phi = self._phi(contexts)
             asked = self.learner.ask_contexts(phi)
         else:
             asked = self.learner.ask()
         executed = self._project(asked)
         clipped = (executed != asked).any(dim=1)
-        self.env.set_seed(rollout_seed(self.run.seed, update, 0))
         out = self.env.step(TensorDict({"action": executed.clone()}, batch_size=[n]))["next"]
         durations = out["duration"].reshape(n).to(torch.float64)
         catches = out["catches"].reshape(n)
@@ -163,7 +162,8 @@ class EpisodicTrainer(Trainer):
         theta = self.learner.mean
         if self.contextual:  # the mean policy at each evaluation rollout's own context
             first = eval_seed(self.run.seed, update)
-            theta = self.learner.policy(self._phi(range(first, first + self.run.eval_rollouts), **nominal)[1])
+            theta = self.learner.policy(self._phi(self.env.contexts(range(first, first + self.run.eval_rollouts),
+                                                                    **nominal)))
         res = self.env.evaluate(self._project(theta), self.run.eval_rollouts,
                                 seed=eval_seed(self.run.seed, update), **nominal)
         return np.asarray(res["duration"], dtype=np.float64).reshape(-1)

@@ -189,13 +189,11 @@ class JugglingContextualEpisodicEnv(JugglingEpisodicEnv):
         seeds = list(range(seed, seed + rollouts)) if isinstance(rollouts, int) and rollouts > 0 else []
         if th.ndim == 2 and th.shape[0] != 1:
             from envs.episodic import check_evaluate_args
-            from envs.policy import validate_batch
 
             check_evaluate_args(rollouts, seed, duration)
             if th.shape[0] != rollouts:
                 raise ValueError(f"theta must be [21] or [rollouts={rollouts}, 21] (got shape {list(th.shape)})")
-            thetas = validate_batch(th, self.sim.policy_cfg)
-            res = self.sim.rollout(thetas, seeds=seeds, duration=duration, nominal_model=nominal_model)
+            res = self.sim.rollout(th, seeds=seeds, duration=duration, nominal_model=nominal_model)
             out = {**res.metrics(), "seeds": np.asarray([-1 if noise_seed(self.sim.task_cfg, s) is None else s
                                                          for s in seeds])}
             if res.model is not None:

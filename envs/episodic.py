@@ -30,7 +30,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.config import DEFAULT_PHYSICS, ModelConfig, TaskConfig, env_configs, physics_version, resolve_task_config
-from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate_batch
+from envs.policy import N_PARAMS, PolicyConfig, box
 from envs.physics_loop import noise_seed
 from envs.model_noise import RECORD_WIDTHS
 from envs.simulate import DEFAULT_CHUNK_SECONDS, METRIC_KEYS, Simulator
@@ -52,13 +52,17 @@ def check_evaluate_args(rollouts, seed=0, duration=None) -> None:
         raise ValueError(f"duration must be a finite number of seconds > 0 (got {duration!r})")
 
 
-def set_episodic_specs(env: EnvBase, n: int, model_keys: bool = False) -> None:
+def set_episodic_specs(env: EnvBase, n: int, model_keys: bool = False,
+                       policy_cfg: PolicyConfig | None = None) -> None:
     """The specs of every episodic juggling env (simulated or real): theta [n, 21] float64 in the
-    parameter box; observations OBS_KEYS [n, 1] float64 and seed [n, 1] int64; reward [n, 1];
-    with `model_keys` (model noise) the ("model", name) draws [n, width] float64."""
+    parameter box the env enforces (envs.policy.box of its policy config; a learner's sample
+    outside is projected with `env.action_spec_unbatched.project`); observations OBS_KEYS [n, 1]
+    float64 and seed [n, 1] int64; reward [n, 1]; with `model_keys` (model noise) the
+    ("model", name) draws [n, width] float64."""
     f64 = torch.float64
-    env.action_spec = Bounded(low=torch.as_tensor(LOWER).expand(n, N_PARAMS).clone(),
-                              high=torch.as_tensor(UPPER).expand(n, N_PARAMS).clone(),
+    lower, upper = box(policy_cfg or PolicyConfig())
+    env.action_spec = Bounded(low=torch.as_tensor(lower).expand(n, N_PARAMS).clone(),
+                              high=torch.as_tensor(upper).expand(n, N_PARAMS).clone(),
                               shape=(n, N_PARAMS), dtype=f64)
     obs = {k: Unbounded(shape=(n, 1), dtype=f64) for k in OBS_KEYS}
     obs["seed"] = Unbounded(shape=(n, 1), dtype=torch.int64)
@@ -135,7 +139,7 @@ class JugglingEpisodicEnv(EnvBase):
                              model_noise=model_noise)
         self.population = population
         self._next_seed = int(seed)
-        set_episodic_specs(self, population, model_keys=self.sim.randomised)
+        set_episodic_specs(self, population, model_keys=self.sim.randomised, policy_cfg=self.sim.policy_cfg)
 
     # the simulator's configs, for users and loggers
     @property
@@ -171,12 +175,13 @@ class JugglingEpisodicEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         theta = tensordict.get("action")
         arr = theta.detach().cpu().numpy().astype(np.float64)
-        # every vector is checked before any simulation; the error names the batch index
-        validate_batch(arr, self.sim.policy_cfg)
         n = arr.shape[0]
         seeds = np.arange(self._next_seed, self._next_seed + n, dtype=np.int64)
+        # the simulator checks every vector before any simulation (the error names the batch
+        # index); a noise-free task ignores the seeds for the set-up. The seeds advance once the
+        # batch has run, so a refused batch leaves them where they were.
+        res = self.sim.rollout(arr, seeds=seeds.tolist())
         self._next_seed += n
-        res = self.sim.rollout(arr, seeds=seeds.tolist())  # a noise-free task ignores the seeds for the set-up
         return episodic_step_output(self, res.metrics(), seeds, res.model)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -193,11 +198,10 @@ class JugglingEpisodicEnv(EnvBase):
         """
         check_evaluate_args(rollouts, seed, duration)
         th = np.asarray(theta.detach().cpu() if torch.is_tensor(theta) else theta, dtype=np.float64)
-        thetas = validate_batch(np.tile(th.reshape(1, -1), (rollouts, 1)), self.sim.policy_cfg)
         raw = list(range(seed, seed + rollouts))
         seeds = [noise_seed(self.sim.task_cfg, s) for s in raw]
         # the raw seeds: the simulator applies noise_seed for the set-up and draws the models from them
-        res = self.sim.rollout(thetas, seeds=raw, duration=duration, nominal_model=nominal_model)
+        res = self.sim.rollout_repeated(th.reshape(-1), seeds=raw, duration=duration, nominal_model=nominal_model)
         out = {**res.metrics(), "seeds": np.asarray([-1 if s is None else s for s in seeds])}
         if res.model is not None:
             out["model"] = res.model

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.config import TaskConfig, env_configs, resolve_task_config
-from envs.policy import LOWER, N_PARAMS, UPPER, PolicyConfig, validate
+from envs.policy import N_PARAMS, PolicyConfig, box
 from envs.physics_loop import noise_seed
 from envs.simulate import METRIC_KEYS, Simulator
 
@@ -35,8 +35,8 @@ class JugglingEpisodicGymEnv(gym.Env):
         model_cfg, task_cfg = env_configs(physics, model, task, model_cfg, task_cfg)
         cfg = resolve_task_config(task_cfg, noise, time_limit, reward_threshold)
         self.sim = Simulator(model_cfg, cfg, policy_cfg, num_threads=num_threads)
-        self.action_space = gym.spaces.Box(low=np.asarray(LOWER), high=np.asarray(UPPER),
-                                           shape=(N_PARAMS,), dtype=np.float64)
+        lower, upper = box(self.sim.policy_cfg)  # the box the simulator enforces
+        self.action_space = gym.spaces.Box(low=lower, high=upper, shape=(N_PARAMS,), dtype=np.float64)
         hi = np.array([cfg.time_limit, np.inf, np.inf, 1.0, N_PARAMS], dtype=np.float64)
         self.observation_space = gym.spaces.Box(low=np.zeros(len(METRIC_KEYS)), high=hi, dtype=np.float64)
         self._next_seed = 0
@@ -48,11 +48,9 @@ class JugglingEpisodicGymEnv(gym.Env):
         return np.zeros(len(METRIC_KEYS), dtype=np.float64), {}
 
     def step(self, action):
-        theta = validate(np.asarray(action, dtype=np.float64), self.sim.policy_cfg)
-        seed = self._next_seed
+        seed = noise_seed(self.sim.task_cfg, self._next_seed)
+        res = self.sim.rollout_repeated(np.asarray(action, dtype=np.float64), seeds=[seed])  # checks theta
         self._next_seed += 1
-        seed = noise_seed(self.sim.task_cfg, seed)
-        res = self.sim.rollout(theta[None], seeds=[seed])
         obs = np.array([float(getattr(res, k)[0]) for k in METRIC_KEYS], dtype=np.float64)
         info = {k: float(v) for k, v in zip(METRIC_KEYS, obs)}
         info["seed"] = seed  # None: the noise-free set-up

@@ -109,6 +109,15 @@ class ViaPoints:
     clipped: list[str] = field(default_factory=list)
 
 
+def box(cfg: PolicyConfig = PolicyConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) [21] of the parameter box `validate` enforces under `cfg`: the joint values
+    within cfg.joint_range, the times within their PARAMS bounds (LOWER, UPPER for the default)."""
+    lower, upper = LOWER.copy(), UPPER.copy()
+    for i in JOINT_IDX:
+        lower[i], upper[i] = cfg.joint_range[int(PARAMS[i].name[-1])]
+    return lower, upper
+
+
 def validate(theta, cfg: PolicyConfig = PolicyConfig(), index: int | None = None) -> np.ndarray:
     """Check one 21-vector; returns it as float64. Raises PolicyParameterError naming the field."""
     where = "" if index is None else f"batch element {index}: "
@@ -159,13 +168,14 @@ def validate_batch(thetas, cfg: PolicyConfig = PolicyConfig()) -> np.ndarray:
     return arr
 
 
-def to_viapoints(theta, cfg: PolicyConfig = PolicyConfig(), warn: bool = True) -> ViaPoints:
+def to_viapoints(theta, cfg: PolicyConfig = PolicyConfig(), warn: bool = True, checked: bool = False) -> ViaPoints:
     """The full stroke and cyclic via-point sets of a 21-vector (Appendix A constraints).
 
     Joint values within `safety_margin` of a limit are clipped to limit -+ margin; each clip is
-    listed in `ViaPoints.clipped` and, with warn=True, reported as a warning.
+    listed in `ViaPoints.clipped` and, with warn=True, reported as a warning. checked: theta is
+    validate()'s result already (envs.simulate.Simulator checks its batch once).
     """
-    th = validate(theta, cfg)
+    th = theta if checked else validate(theta, cfg)
     sq = np.zeros((5, 4))
     sq[0] = cfg.stroke_q0
     for k, vp in enumerate((1, 2, 3)):

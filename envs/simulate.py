@@ -24,7 +24,7 @@ from envs.model import Indices, build_model
 from envs.model_noise import ModelDraw, ModelNoiseConfig, ModelPool, check_against_model, draw, resolve_model_noise, stack_records
 from envs.physics_loop import (STATE_SPEC, ChunkRunner, MetricAccumulator, RolloutCursor, control_times,
                                initial_state, noise_seed)
-from envs.policy import PolicyConfig, reference, to_viapoints, validate_batch
+from envs.policy import PolicyConfig, reference, to_viapoints, validate, validate_batch
 
 # STATE_SPEC, MetricAccumulator and initial_state live in envs.physics_loop; re-exported here so that
 # `from envs.simulate import ...` reaches the whole rollout API in one place
@@ -140,6 +140,8 @@ class Simulator:
                 nominal_model: bool = False) -> RolloutResult:
         """Simulate each row of `thetas` [N, 21] for up to `duration` s (default: the time limit).
 
+        The batch is validated here (envs.policy.validate_batch: the error names the row), before
+        anything is simulated; the envs pass theta on unchecked, so a vector is checked once.
         seeds: one int per rollout (noise draws), or None for the noise-free set-up; a task
             without noise ignores them for the set-up (`envs.physics_loop.noise_seed`). With
             model noise each rollout with a seed runs on the model drawn from it (`draw_model`),
@@ -147,7 +149,19 @@ class Simulator:
         record: keep the full state and sensor trajectories (for rendering and tests).
         nominal_model: run every rollout on the nominal model, model noise or not (evaluations).
         """
-        thetas = validate_batch(thetas, self.policy_cfg)
+        return self._rollout(validate_batch(thetas, self.policy_cfg), seeds, duration, record, initial_states,
+                             early_stop, nominal_model)
+
+    def rollout_repeated(self, theta, seeds, duration: float | None = None,
+                         nominal_model: bool = False) -> RolloutResult:
+        """`rollout` of one 21-vector once per seed (an evaluation); theta is validated once, and
+        an error names the parameter (no batch row)."""
+        th = validate(theta, self.policy_cfg)
+        return self._rollout(np.tile(th, (len(seeds), 1)), list(seeds), duration, nominal_model=nominal_model)
+
+    def _rollout(self, thetas: np.ndarray, seeds=None, duration: float | None = None, record: bool = False,
+                 initial_states: np.ndarray | None = None, early_stop: bool = True,
+                 nominal_model: bool = False) -> RolloutResult:
         n = thetas.shape[0]
         duration = self.task_cfg.time_limit if duration is None else float(duration)
         if not duration > 0:
@@ -157,7 +171,7 @@ class Simulator:
             seeds = [None] * n
         elif len(seeds) != n:
             raise ValueError(f"seeds must have one entry per rollout ({n}), got {len(seeds)}")
-        vps = [to_viapoints(th, self.policy_cfg, warn=False) for th in thetas]
+        vps = [to_viapoints(th, self.policy_cfg, warn=False, checked=True) for th in thetas]
         draws = models = delays = None
         if self._model_pool is not None and not nominal_model:
             draws = [self.draw_model(s) for s in seeds]

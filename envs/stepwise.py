@@ -137,7 +137,7 @@ class StepCore:
         self.q_centre = 0.5 * (self.q_low + self.q_high)
         self.q_half = 0.5 * (self.q_high - self.q_low)
         self.reference_theta = _reference_theta(reference, pc, physics)
-        vp = to_viapoints(self.reference_theta, pc, warn=False)
+        vp = to_viapoints(self.reference_theta, pc, warn=False, checked=True)  # validated by _reference_theta
         # the reference at every physics step of an episode (and one past the end), as the episodic env
         q, qd = spline_reference(vp, control_times(0, n_phys, self.dt, self.sim.substeps))
         self.ref_q, self.ref_qd = np.ascontiguousarray(q), np.ascontiguousarray(qd)

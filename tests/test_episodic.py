@@ -131,3 +131,46 @@ def test_early_drops_cost_less_than_full_length():
     chunk = env.sim.chunk_steps
     assert ((res.simulated_steps - res.steps) < chunk).all()  # at most one chunk past the drop
     assert res.simulated_steps.max() * env.sim.dt < 5.0  # never the full 10 s
+
+
+def test_theta_is_validated_once_on_its_way_to_the_simulator(monkeypatch):
+    """A step checks each row once, an evaluation its one vector once (envs.simulate.Simulator)."""
+    import envs.policy
+    import envs.simulate
+
+    calls = []
+    real = envs.policy.validate
+
+    def counting(theta, cfg=envs.policy.PolicyConfig(), index=None):
+        calls.append(index)
+        return real(theta, cfg, index)
+
+    monkeypatch.setattr(envs.policy, "validate", counting)
+    monkeypatch.setattr(envs.simulate, "validate", counting)
+    env = JugglingEpisodicEnv(population=3, time_limit=0.1, num_threads=1)
+    try:
+        td = env.reset()
+        td["action"] = _batch(3)
+        env.step(td)
+        assert calls == [0, 1, 2]
+        calls.clear()
+        env.evaluate(hand_tuned(), rollouts=4, seed=0)
+        assert calls == [None]
+    finally:
+        env.close()
+
+
+def test_the_trainers_clip_and_seed_through_the_env_alone():
+    """benchmark/trainers.py and ppo_trainer.py take the box from the env's action spec and seed
+    the env through set_seed: no import of envs.policy's bounds, no write to an env's counter."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "benchmark"
+    for name in ("trainers.py", "ppo_trainer.py"):
+        tree = ast.parse((root / name).read_text())
+        imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+        assert not imported & {"LOWER", "UPPER", "box", "validate", "validate_batch"}, (name, imported)
+        written = {t.attr for n in ast.walk(tree) if isinstance(n, (ast.Assign, ast.AugAssign))
+                   for t in (n.targets if isinstance(n, ast.Assign) else [n.target]) if isinstance(t, ast.Attribute)}
+        assert not written & {"next_seed", "_next_seed"}, (name, written)

@@ -132,7 +132,7 @@ class WamEpisodicEnv(EnvBase):
         except BaseException:
             self.client.close()
             raise
-        set_episodic_specs(self, population)  # the same specs as JugglingEpisodicEnv
+        set_episodic_specs(self, population, policy_cfg=self.policy_cfg)  # the same specs as JugglingEpisodicEnv
 
     @property
     def task_cfg(self) -> TaskConfig:
