@@ -338,15 +338,22 @@ def test_the_committed_reports_are_of_their_study_folders(name):
         assert (REPO / folder / f).is_file()
 
 
-@pytest.mark.parametrize("name", ["v1_thesis", "v1_2500"])
+README_TABLES = {"v1_thesis": "README.md", "v1_2500": "results/README.md"}  # where each report's table is
+
+
+@pytest.mark.parametrize("name", sorted(README_TABLES))
 def test_the_repository_readme_tables_are_the_committed_reports(name):
-    """README.md's comparison blocks are what the committed reports render, not typed."""
+    """The READMEs' comparison blocks (README.md's, results/README.md's) are what the committed
+    reports render, not typed."""
     folder, block, _ = COMMITTED[name]
     rep = json.loads((REPO / folder / "report.json").read_text())
     begin, end = report.markers(block)
-    text = (REPO / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0]
+    readme = README_TABLES[name]
+    body = (REPO / readme).read_text()
+    assert body.count(begin) == 1 and body.count(end) == 1, f"{readme} has no one {begin} block"
+    text = body.split(begin, 1)[1].split(end, 1)[0]
     if f"--out {folder}" not in text:
-        pytest.skip(f"README.md's {begin} block is not regenerated from {folder} yet")
+        pytest.skip(f"{readme}'s {begin} block is not regenerated from {folder} yet")
     assert text.strip() == report.readme_block(rep).strip()
 
 
