@@ -19,29 +19,19 @@ from omegaconf import DictConfig, OmegaConf
 from benchmark.cli import as_config_error, check_command, check_writable, hydra_command
 from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
 from benchmark.schemas import EvaluateConfig
-from envs.episodic import JugglingEpisodicEnv, check_evaluate_args
+from envs.episodic import JugglingEpisodicEnv
 from envs.policy import PolicyParameterError
 
 
-def check(cfg: DictConfig) -> None:
-    """Keys (unknown ones refused) and ranges, with JugglingEpisodicEnv.evaluate's messages."""
-    check_command(cfg, EvaluateConfig)
-    with as_config_error():
-        check_evaluate_args(cfg.rollouts, cfg.seed, cfg.duration)
-        if cfg.num_threads is not None and not (isinstance(cfg.num_threads, int) and cfg.num_threads >= 1):
-            raise ValueError(f"num_threads must be null or an int >= 1 (got {cfg.num_threads!r})")
-
-
 def evaluate(cfg: DictConfig) -> dict:
-    check(cfg)
+    check_command(cfg, EvaluateConfig)  # every key and range (EvaluateConfig.__post_init__)
     with as_config_error():
         theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
     noise, noise_name = noise_choice(cfg)
-    with as_config_error():  # physics, model.* and task.* are checked by the env's configs
-        env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
-                                  num_threads=cfg.num_threads, physics=cfg.physics,
-                                  model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),
-                                  model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
+    env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
+                              num_threads=cfg.num_threads, physics=cfg.physics,
+                              model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),
+                              model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
     try:
         physics = env.physics
         with as_config_error(PolicyParameterError):  # the env checks theta before the first rollout
@@ -49,11 +39,9 @@ def evaluate(cfg: DictConfig) -> dict:
     finally:
         env.close()
     d = m["duration"]
-    drawn = {}  # with model_noise only: the spec and each rollout's drawn model (none: the keys of before)
+    drawn = {}  # with model_noise only: the spec and each rollout's drawn model
     if "model" in m:
-        import dataclasses
-
-        drawn = {"model_noise": dataclasses.asdict(env.model_noise),
+        drawn = {"model_noise": env.model_noise.as_dict(),
                  "models": {k: v.reshape(len(d), -1).tolist() for k, v in m["model"].items()}}
     return {
         "policy": name, "theta": theta.tolist(), "physics": physics,

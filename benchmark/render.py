@@ -32,11 +32,8 @@ from envs.simulate import STATE_SPEC, Simulator  # noqa: E402
 def render_rollout(theta: np.ndarray, duration: float, noise: str | dict, seed: int, fps: int, width: int,
                    height: int, camera: dict, physics: str | None = None, model: dict | None = None,
                    task: dict | None = None) -> tuple[list[np.ndarray], np.ndarray, dict]:
-    """Frames (RGB uint8) at `fps` of one rollout, their times, and the rollout's metrics."""
-    if not duration > 0:
-        raise ValueError(f"duration must be > 0 s, got {duration}")
-    if not (isinstance(fps, int) and 1 <= fps <= 500):
-        raise ValueError(f"fps must be an integer in [1, 500], got {fps!r}")
+    """Frames (RGB uint8) at `fps` of one rollout, their times, and the rollout's metrics (the
+    arguments as RenderConfig checks them)."""
     model_cfg, task_cfg = env_configs(physics, model, task)
     task_cfg = dataclasses.replace(task_cfg, noise=task_config(noise=noise).noise, time_limit=duration)
     sim = Simulator(model_cfg, task_cfg, num_threads=1)
@@ -75,25 +72,9 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
         raise ValueError(f"out must end in .mp4 or .gif, got '{path.name}'")
 
 
-def check(cfg: DictConfig) -> None:
-    """Keys (unknown ones refused) and ranges, before anything is simulated."""
-    check_command(cfg, RenderConfig)
-    with as_config_error():
-        if not (isinstance(cfg.duration, (int, float)) and not isinstance(cfg.duration, bool) and cfg.duration > 0):
-            raise ValueError(f"duration must be a number of seconds > 0 (got {cfg.duration!r})")
-        if not (isinstance(cfg.fps, int) and 1 <= cfg.fps <= 500):
-            raise ValueError(f"fps must be an int in [1, 500] (got {cfg.fps!r})")
-        for k in ("width", "height"):
-            if not (isinstance(cfg[k], int) and 16 <= cfg[k] <= 4096):
-                raise ValueError(f"{k} must be an int in [16, 4096] (got {cfg[k]!r})")
-        if cfg.frame_at is not None and not (0 <= float(cfg.frame_at) <= float(cfg.duration)):
-            raise ValueError(f"frame_at must be null or in [0, duration = {cfg.duration}] s (got {cfg.frame_at!r})")
-        env_configs(cfg.physics, OmegaConf.to_container(cfg.model), OmegaConf.to_container(cfg.task))
-
-
 @hydra_command("render")
 def main(cfg: DictConfig) -> None:
-    check(cfg)
+    check_command(cfg, RenderConfig)  # every key and range, before anything is simulated
     out = check_writable(output_path(cfg.out, "rollout.mp4"), suffixes=(".mp4", ".gif"))  # before simulating
     with as_config_error():
         theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)

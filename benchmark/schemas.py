@@ -1,13 +1,13 @@
-"""The dataclasses behind the YAML files under configs/, registered in Hydra's ConfigStore.
+"""The dataclasses behind the product's YAML files under configs/, registered in Hydra's ConfigStore.
 
-BenchMARL's pattern: each YAML's defaults list names its schema, so a typo'd key or a value of the
-wrong type fails when Hydra composes the config, and the YAML holds the dataclass's defaults
-(tests/test_configs.py checks every file). The training run's and the learners' schemas are
-registered by benchmark.train (TrainConfig, one `algo_<name>_schema` per registered learner); the
-robot server's configs (configs/server.yaml, configs/backend/, configs/env/wam.yaml) belong to
-envs.hardware. A schema's `__post_init__` checks its ranges; `build` makes the schema from a
+Each YAML's defaults list names its schema, so a typo'd key or a value of the wrong type fails
+when Hydra composes the config, and the YAML holds the dataclass's defaults (tests/test_configs.py
+checks every file). A schema's `__post_init__` checks its ranges; `build` makes the schema from a
 composed config, so that every check runs where the key's dotted path is known and the message
-names it (`robustness.rollouts must be an int in [1, 500] (got 0)`).
+names it (`robustness.rollouts must be an int in [1, 500] (got 0)`). The training run's and the
+learners' schemas are registered by benchmark.train, the investigations' by
+benchmark.analysis.schemas, the robot server's (configs/server.yaml, configs/backend/,
+configs/env/wam.yaml) by envs.hardware.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import re
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional, get_type_hints
@@ -65,6 +66,47 @@ def check_bool(obj: Any, name: str) -> None:
         raise ValueError(f"{name} must be true or false (got {value!r})")
 
 
+_KIND = {str: "a string", int: "an int", float: "a number", bool: "true or false"}
+
+
+def _typed(name: str, value: Any, hint: Any) -> Any:
+    """`value` checked against the annotation `hint` (str, int, float, bool, list[str], dict,
+    Optional[...]; anything else is taken as it is): ValueError naming the field otherwise. An
+    int is taken for a float, a number for a string (YAML reads `seeds: 5` as an int)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) != 1:
+            return value
+        hint = inner[0]
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is list:
+        if not isinstance(value, list) or (args == (str,) and not all(isinstance(v, str) for v in value)):
+            raise ValueError(f"{name} must be a list{' of strings' if args == (str,) else ''} (got {value!r})")
+        return list(value)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{name} must be a mapping (got {value!r})")
+        return value
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint is str and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)
+    if hint in _KIND and (not isinstance(value, hint) or (hint in (int, float) and isinstance(value, bool))):
+        raise ValueError(f"{name} must be {_KIND[hint]} (got {value!r})")
+    return value
+
+
+def check_types(obj: Any) -> None:
+    """Every field of the dataclass `obj` against its annotation (`_typed`), for a config that
+    Hydra composes without a ConfigStore schema (benchmark.study's study and launcher configs)."""
+    hints = get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        setattr(obj, f.name, _typed(f.name, getattr(obj, f.name), hints[f.name]))
+
+
 def _schema_of(hint: Any) -> Optional[type]:
     """The dataclass a field holds (`X` or `Optional[X]`), else None."""
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
@@ -93,12 +135,22 @@ def build(schema: type, data: Any, path: str = "", error: type[Exception] = Conf
     for k in data:
         if k not in fields:
             raise error(unknown_key_message(f"{path}{k}", data[k], [path + f for f in fields]))
+    for f in dataclasses.fields(schema):
+        if f.init and f.name not in data and f.default is dataclasses.MISSING \
+                and f.default_factory is dataclasses.MISSING:
+            raise error(f"{path}{f.name} is required")
     hints = get_type_hints(schema)
     factories = {f.name: f.default_factory for f in dataclasses.fields(schema)}
     kwargs = {}
     for k, v in data.items():
         sub = _schema_of(hints.get(k)) or _schema_of(factories.get(k))  # `model: Any = field(ModelFields)`
-        kwargs[k] = build(sub, v, f"{path}{k}.", error) if sub is not None and isinstance(v, dict) else v
+        values = typing.get_args(hints.get(k)) if typing.get_origin(hints.get(k)) is dict else ()
+        if sub is not None and isinstance(v, dict):
+            kwargs[k] = build(sub, v, f"{path}{k}.", error)
+        elif len(values) == 2 and _schema_of(values[1]) is not None and isinstance(v, dict):  # dict[str, X]
+            kwargs[k] = {key: build(values[1], item, f"{path}{k}.{key}.", error) for key, item in v.items()}
+        else:
+            kwargs[k] = v
     try:
         return schema(**kwargs)
     except (ValueError, TypeError) as exc:
@@ -107,10 +159,12 @@ def build(schema: type, data: Any, path: str = "", error: type[Exception] = Conf
         msg = str(exc)
         # algos.validation names a learner's field ClassName.field: the user types algo.field
         msg = msg.removeprefix(f"{schema.__name__}.")
-        if not any(msg.startswith(f) for f in fields):
-            msg = f"{path.rstrip('.') or 'config'}: {msg}" if path else msg
-            raise error(msg) from exc
-        raise error(f"{path}{msg}") from exc
+        if any(msg.startswith(f) for f in fields):
+            raise error(f"{path}{msg}") from exc
+        if path:  # a key quoted inside the message ("unknown key 'model.ball.x'") gets the path too
+            quoted = re.sub(r"'(%s)([.\[])" % "|".join(map(re.escape, fields)), rf"'{path}\1\2", msg)
+            msg = quoted if quoted != msg else f"{path.rstrip('.')}: {msg}"
+        raise error(msg) from exc
 
 
 def _check_noise(self: Any) -> None:
@@ -160,7 +214,7 @@ TaskFields = _sparse("TaskConfig")
 @dataclass
 class DistNode:
     """One envs.model_noise parameter: std (a normal factor, truncated at +-2 std) or low, high
-    (uniform; latency_ms in ms); null keeps the preset's."""
+    (uniform; controller.latency_ms in ms); null keeps the preset's."""
 
     kind: Optional[str] = None  # normal | uniform (null: from the keys given, else the preset's)
     std: Optional[float] = None
@@ -168,18 +222,37 @@ class DistNode:
     high: Optional[float] = None
 
 
+def _noise_group(name: str, tree: dict[str, Any]) -> type:
+    fields = []
+    for key, sub in tree.items():
+        node = DistNode if sub is None else _noise_group(f"{name}_{key}", sub)
+        fields.append((key, node, field(default_factory=node)))
+    return dataclasses.make_dataclass(name, fields)
+
+
 def model_noise_node() -> type:
-    """envs.model_noise's spec as a schema: `preset` and one DistNode per parameter, so that
-    env.model_noise.ball_mass.std=0.03 sets one field and a typo fails at compose.
+    """envs.model_noise's spec as a schema: `preset` and one DistNode per parameter, nested by its
+    dotted name (env.model_noise.ball.mass.std=0.03 sets one field; a typo fails at compose).
     `env.model_noise=small` is short for env.model_noise.preset=small (benchmark.cli)."""
     from envs.model_noise import FIELDS
 
-    fields = [("preset", str, field(default="none"))]
-    fields += [(name, DistNode, field(default_factory=DistNode)) for name in FIELDS]
-    return dataclasses.make_dataclass("ModelNoiseNode", fields)
+    tree: dict[str, Any] = {}
+    for name in FIELDS:
+        *groups, leaf = name.split(".")
+        node = tree
+        for g in groups:
+            node = node.setdefault(g, {})
+        node[leaf] = None
+    group = _noise_group("ModelNoiseNode", tree)
+    return dataclasses.make_dataclass("ModelNoiseNode", [("preset", str, field(default="none"))] + [
+        (f.name, f.type, field(default_factory=f.default_factory)) for f in dataclasses.fields(group)])
 
 
 ModelNoiseNode = model_noise_node()
+
+
+def _unset(tree: Any) -> bool:
+    return tree is None or (isinstance(tree, dict) and all(_unset(v) for v in tree.values()))
 
 
 def model_noise_is_none(spec: Any) -> bool:
@@ -188,9 +261,24 @@ def model_noise_is_none(spec: Any) -> bool:
         return True
     if not isinstance(spec, dict):
         return False
-    rest = {k: v for k, v in spec.items() if k != "preset"}
-    return spec.get("preset", "none") in (None, "none") and all(
-        v is None or (isinstance(v, dict) and all(x is None for x in v.values())) for v in rest.values())
+    return spec.get("preset", "none") in (None, "none") and _unset({k: v for k, v in spec.items() if k != "preset"})
+
+
+def _plain(node: Any) -> Any:
+    """A built schema node (a dataclass) as the plain dict envs takes; dicts and None as they are."""
+    return dataclasses.asdict(node) if dataclasses.is_dataclass(node) else node
+
+
+def check_physics(obj: Any, model_noise: bool = True) -> None:
+    """`physics`, `model.*`, `task.*` (and `model_noise`) of a command's schema: envs.config's and
+    envs.model_noise's checks, which name the field under `model.` / `task.` / `model_noise.`."""
+    from envs.config import env_configs
+
+    model_cfg, _ = env_configs(obj.physics, _plain(getattr(obj, "model", None)), _plain(getattr(obj, "task", None)))
+    if model_noise and hasattr(obj, "model_noise"):
+        from envs.model_noise import check_against_model, resolve_model_noise
+
+        check_against_model(resolve_model_noise(_plain(obj.model_noise)), model_cfg)
 
 
 @dataclass
@@ -204,12 +292,14 @@ class SimEnvConfig:
     physics: str = "v2"  # the physics version (envs.config.PHYSICS_VERSIONS)
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields, e.g. env.model.ball.mass=0.057
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
-    # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball_mass.std=0.03
+    # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball.mass.std=0.03
     model_noise: Any = field(default_factory=ModelNoiseNode)
 
     def __post_init__(self) -> None:
         check_number(self, "time_limit", gt=0.0)
+        check_number(self, "reward_threshold", gt=0.0)
         check_int(self, "num_threads", 1, allow_none=True)
+        check_physics(self)
 
 
 @dataclass
@@ -229,6 +319,13 @@ class EvaluateConfig:
     model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
     noise: Any = None  # the noise group
 
+    def __post_init__(self) -> None:
+        from envs.episodic import check_evaluate_args  # JugglingEpisodicEnv.evaluate's checks, its messages
+
+        check_evaluate_args(self.rollouts, self.seed, self.duration)
+        check_int(self, "num_threads", 1, allow_none=True)
+        check_physics(self)
+
 
 @dataclass
 class CameraConfig:
@@ -236,6 +333,11 @@ class CameraConfig:
     distance: float = 2.4
     azimuth: float = 120.0
     elevation: float = -8.0
+
+    def __post_init__(self) -> None:
+        if len(self.lookat) != 3:
+            raise ValueError(f"lookat must be a list of 3 floats (got {self.lookat!r})")
+        check_number(self, "distance", gt=0.0)
 
 
 @dataclass
@@ -257,113 +359,20 @@ class RenderConfig:
     task: Any = field(default_factory=TaskFields)
     noise: Any = None
 
-
-@dataclass
-class SpeedConfig:
-    """configs/speed.yaml: python -m benchmark.analysis.speed."""
-
-    population: int = 25
-    perturbation: float = 0.002
-    duration: float = 10.0
-    seed: int = 0
-    threads: list[int] = field(default_factory=lambda: [1, 2])
-    warmstart: bool = False
-    runs: int = 3
-    repeats: int = 5
-    stepwise_rollouts: int = 5
-    stepwise_repeats: int = 3
-    stepwise_module: Optional[str] = "benchmark.analysis.speed_stepwise"
-    out: str = "results/speed.json"
-    physics: str = "v2"  # the physics version; the batch is near that version's hand_tuned
-    model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
-    task: Any = field(default_factory=TaskFields)  # TaskConfig fields
-    model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
-    noise: Any = None
-
-
-def _contacts(tc: float, ratio: float = 1.0, **extra) -> dict:
-    ball = {"solref": [tc, ratio], **extra.get("ball", {})}
-    return {"ball": ball, "funnel": {"solref": [tc, ratio]}, "floor": {"solref": [tc, ratio]}}
-
-
-@dataclass
-class ConvergenceConfig:
-    """configs/convergence.yaml: python -m benchmark.analysis.convergence."""
-
-    policies: list[str] = field(default_factory=lambda: [
-        "expert_init", "hand_tuned@v0", "hand_tuned@v1", "results/studies/v0_budget/ereps_5000/seed0.json"])
-    rollouts: int = 100
-    duration: float = 10.0
-    seed: int = 0
-    bootstrap: int = 2000
-    steps: list[Any] = field(default_factory=lambda: [[0.002, 1], [0.001, 2], [0.0005, 4], [0.00025, 8]])
-    integrators: list[str] = field(default_factory=lambda: ["Euler", "implicitfast"])
-    families: dict[str, Any] = field(default_factory=lambda: {
-        "v0": {"physics_version": "v0"},
-        "tc10": {"physics_version": "v0", **_contacts(0.01)},
-        "tc20": {"physics_version": "v0", **_contacts(0.02)},
-        "v1": {"physics_version": "v1"},
-        "mr": {"physics_version": "v0", "ball": {"solref": [-160000, -200]},
-               "funnel": {"solref": [-16000, -300]}, "floor": {"solref": [-16000, -200]}},
-    })
-    only: Optional[list[str]] = None
-    num_threads: Optional[int] = None
-    out: str = "results/convergence.json"
-    figure: Optional[str] = "results/convergence.png"
-    noise: Any = None
-
-
-@dataclass
-class CalibrateConfig:
-    """configs/calibrate.yaml: python -m benchmark.analysis.calibrate."""
-
-    base: dict[str, Any] = field(default_factory=lambda: {
-        "physics_version": "v0", "physics": {"timestep": 0.0005, "substeps": 4, "integrator": "Euler"}})
-    axes: list[Any] = field(default_factory=lambda: [
-        {"field": "contact.solref", "values": [[0.01, 1.0], [0.0125, 1.0], [0.015, 1.0], [0.0175, 1.0],
-                                               [0.0125, 1.5], [0.015, 1.5]]},
-        {"field": "funnel.friction", "values": [[1.0, 0.005, 0.0001], [0.7, 0.005, 0.0001]]},
-        {"field": "ball.friction", "values": [[0.0001, 0.0001, 0.05], [0.0001, 0.0001, 0.005]]},
-        {"field": "task.release.time", "values": [-0.17]},
-    ])
-    rollouts: int = 60
-    duration: float = 10.0
-    seed: int = 0
-    acc_policies: list[str] = field(default_factory=lambda: ["expert_init", "hand_tuned@v0"])
-    acc_seconds: float = 5.0
-    settle_tolerance: float = 0.005
-    hold_time: Optional[float] = None
-    choose: bool = True
-    num_threads: Optional[int] = None
-    out: str = "results/calibration.json"
-    noise: Any = None
-
-
-@dataclass
-class RobustnessConfig:
-    """configs/robustness.yaml: python -m benchmark.analysis.robustness."""
-
-    policy: str = "hand_tuned"
-    params: Optional[str] = None
-    physics: Optional[str] = None
-    rollouts: int = 30
-    duration: float = 10.0
-    seed: int = 0
-    shifts: list[float] = field(default_factory=lambda: [-0.10, -0.05, -0.02, 0.02, 0.05, 0.10])
-    parameters: list[str] = field(default_factory=lambda: [
-        "controller.kp", "controller.kd", "funnel.friction", "ball.mass", "ball.radius",
-        "contact.timeconst", "task.release.height"])
-    num_threads: Optional[int] = None
-    out: Optional[str] = None
-    figure: Optional[str] = None
-    model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
-    noise: Any = None
+    def __post_init__(self) -> None:
+        check_number(self, "duration", gt=0.0)
+        check_int(self, "seed", 0)
+        check_int(self, "fps", 1, 500)
+        check_int(self, "width", 16, 4096)
+        check_int(self, "height", 16, 4096)
+        check_number(self, "frame_at", ge=0.0, allow_none=True)
+        if self.frame_at is not None and self.frame_at > self.duration:
+            raise ValueError(f"frame_at must be null or in [0, duration = {self.duration:g}] s (got {self.frame_at!r})")
+        check_physics(self)
 
 
 #: config file (relative to configs/) -> its schema, for the commands and tests/test_configs.py
-COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig, "speed.yaml": SpeedConfig,
-            "convergence.yaml": ConvergenceConfig, "calibrate.yaml": CalibrateConfig,
-            "robustness.yaml": RobustnessConfig}
+COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig}
 
 
 def register() -> None:

@@ -303,28 +303,8 @@ def check_env_config(cfg: DictConfig) -> None:
     schema = OmegaConf.get_type(cfg.env)
     if dataclasses.is_dataclass(schema):  # env=sim: benchmark.schemas.SimEnvConfig's checks
         build(schema, cfg.env, "env.", TrainConfigError)
-        _check_physics(OmegaConf.to_container(cfg.env, resolve=True))
     elif cfg.env.get("time_limit") is not None:
         build(_TimeLimit, {"time_limit": cfg.env.time_limit}, "env.", TrainConfigError)
-    if "model_noise" in cfg.env:  # the spec alone (the checks that need the model: as the env is built)
-        from envs.model_noise import resolve_model_noise
-
-        resolve_model_noise(OmegaConf.to_container(cfg.env.model_noise, resolve=True))
-
-
-def _check_physics(env: dict[str, Any]) -> None:
-    """env.physics, env.model.*, env.task.*: envs.config's checks, their keys under `env.`
-    (envs.config names them from the model's root, as the commands that take model.* do)."""
-    from envs.config import ModelConfigError, check_model_config, env_configs
-
-    try:
-        mcfg, _ = env_configs(env.get("physics"), env.get("model"), env.get("task"))
-        check_model_config(mcfg)
-    except ModelConfigError as exc:
-        raise TrainConfigError(f"env.model.{exc}") from None
-    except ValueError as exc:
-        msg = str(exc).replace("'model.", "'env.model.").replace("'task.", "'env.task.")
-        raise TrainConfigError(f"env.{msg}" if msg.startswith("physics ") else msg) from None
 
 
 @dataclass
@@ -371,6 +351,35 @@ def resolve(cfg: DictConfig) -> tuple[DictConfig, type[Trainer]]:
     return cfg, cls
 
 
+#: the keys under which a fingerprint holds env.model_noise's fields (benchmark.study hashes the
+#: fingerprint into a job's definition, and the committed studies' definitions are these keys'
+#: hashes); a field without one is held under its dotted name, and only when it is set
+MODEL_NOISE_KEYS = {"controller.kp": "kp", "controller.kd": "kd", "funnel.friction": "funnel_friction",
+                    "ball.friction": "rolling_friction", "ball.mass": "ball_mass", "ball.radius": "ball_radius",
+                    "contact.timeconst": "contact_timeconst", "task.release.height": "release_height",
+                    "controller.latency_ms": "latency_ms"}
+
+
+def canonical_model_noise(spec: dict[str, Any]) -> dict[str, Any]:
+    """env.model_noise as the fingerprint holds it: the preset and, under MODEL_NOISE_KEYS, every
+    field's {kind, std, low, high} (None where unset), whichever way the spec spells the fields
+    (nested or flat dotted names, or the fingerprint's own keys)."""
+    from envs.model_noise import FIELDS, flat_spec
+
+    dotted = {key: name for name, key in MODEL_NOISE_KEYS.items()}
+    flat = flat_spec({k: v for k, v in spec.items() if k != "preset"})
+    flat = {dotted.get(k, k): v for k, v in flat.items()}
+    out: dict[str, Any] = {"preset": spec.get("preset")}
+    for name in [*FIELDS, *sorted(set(flat) - set(FIELDS))]:
+        dist = flat.get(name) or {}
+        entry = {k: dist.get(k) for k in ("kind", "std", "low", "high")} if isinstance(dist, dict) else dist
+        if name in MODEL_NOISE_KEYS:
+            out[MODEL_NOISE_KEYS[name]] = entry
+        elif entry and (not isinstance(entry, dict) or any(v is not None for v in entry.values())):
+            out[name] = entry
+    return out
+
+
 def fingerprint(cfg: DictConfig) -> dict[str, Any]:
     """The parts of the (resolved) config that determine the run's results (for resume checks)."""
     c = OmegaConf.to_container(cfg, resolve=True)
@@ -383,6 +392,8 @@ def fingerprint(cfg: DictConfig) -> dict[str, Any]:
     # has the fingerprint, and so the job definition, of one whose config has no model_noise key
     if "model_noise" in c.get("env", {}) and model_noise_is_none(c["env"]["model_noise"]):
         c["env"].pop("model_noise")
+    elif isinstance(c.get("env", {}).get("model_noise"), dict):
+        c["env"]["model_noise"] = canonical_model_noise(c["env"]["model_noise"])
     if c.get("robustness", 0) is None:
         c.pop("robustness")
     if c.get("algo", {}).get("module", "") is None:

@@ -190,7 +190,7 @@ class EpisodicTrainer(Trainer):
         return {"what": "the final mean policy on the nominal model and on one-parameter shifted models "
                         "(benchmark.train robustness; envs.model_shift.shifted)",
                 "algo": self.run.algo, "seed": self.run.seed, "theta": theta.tolist(),
-                "physics": getattr(self.env, "physics", None), "trained_model_noise": dataclasses.asdict(sim.model_noise),
+                "physics": getattr(self.env, "physics", None), "trained_model_noise": sim.model_noise.as_dict(),
                 "noise": self.run.noise, "rollouts": rc.rollouts, "duration": duration, "seeds": seeds,
                 "parameters": list(rc.parameters), **ev}
 

@@ -7,7 +7,7 @@
 #   (d) the 99th percentile of the funnel's acceleration <= 10 g (the thesis: up to 8 g)
 # Resumable: candidates already in `out` (same rollouts and seed) are not run again.
 defaults:
-  - calibrate_schema   # benchmark.schemas.CalibrateConfig
+  - calibrate_schema   # benchmark.analysis.schemas.CalibrateConfig
   - noise: default
   - _self_
 base:                   # every candidate: this physics version with these ModelConfig overrides

@@ -5,7 +5,7 @@
 # 95 % intervals. A setting is converged when, for every policy, its intervals overlap those of
 # the next finer step (durations widened by one 2 ms tick). Resumable: cells already in `out` are skipped.
 defaults:
-  - convergence_schema   # benchmark.schemas.ConvergenceConfig
+  - convergence_schema   # benchmark.analysis.schemas.ConvergenceConfig
   - noise: default
   - _self_
 policies: [expert_init, hand_tuned@v0, hand_tuned@v1, results/studies/v0_budget/ereps_5000/seed0.json]  # names or saved vectors

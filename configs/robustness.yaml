@@ -3,7 +3,7 @@
 # rollouts per shifted model (the same seeds as the nominal one): the mean duration kept,
 # as a fraction of the nominal model's. JSON + a figure.
 defaults:
-  - robustness_schema   # benchmark.schemas.RobustnessConfig
+  - robustness_schema   # benchmark.analysis.schemas.RobustnessConfig
   - noise: default
   - _self_
 policy: hand_tuned      # a named policy (ignored when params is set)

@@ -3,7 +3,7 @@
 # task through TorchRL's DMControlWrapper, all in one run (ratios are what to compare: the
 # machine is shared and noisy).
 defaults:
-  - speed_schema   # benchmark.schemas.SpeedConfig (Hydra ConfigStore)
+  - speed_schema   # benchmark.analysis.schemas.SpeedConfig (Hydra ConfigStore)
   - noise: default   # the set-up noise group: none | default (configs/noise/)
   - _self_
 population: 25          # vectors near hand_tuned() in the batch

@@ -276,55 +276,62 @@ class ModelConfig:
 
 
 class ModelConfigError(ValueError):
-    """A model field is out of its physical range: the message names the field and the range."""
+    """A model field is out of its physical range: the message names the field (from the
+    ModelConfig; `model.` before it where the config comes from overrides), its value and the
+    allowed range."""
 
 
-def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> None:
+def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False, unit: str = "",
+                 why: str = "") -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (value > lo if lo_open else value >= lo) and value <= hi
     if not ok:
-        raise ModelConfigError(f"{name} = {value!r} is out of range: allowed {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        raise ModelConfigError(f"{name} = {value!r} is out of range: allowed {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+                               + (f" {unit}" if unit else "") + (f" ({why})" if why else ""))
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ModelConfigError(f"{name} = {value!r} is out of range: allowed an integer in [{lo}, {hi}]")
+
+
+def _check_choice(name: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise ModelConfigError(f"{name} = {value!r} is not allowed: allowed one of {list(choices)}")
 
 
 def _check_solref(name: str, solref: tuple, timestep: float) -> None:
     if len(solref) != 2:
-        raise ModelConfigError(f"{name} must be (time constant s, damping ratio), got {solref!r}")
+        raise ModelConfigError(f"{name} = {solref!r} is not allowed: allowed (time constant s, damping ratio)")
     tc, ratio = solref
     if isinstance(tc, (int, float)) and tc < 0:  # MuJoCo's direct (-stiffness, -damping) form
-        _check_range(f"{name}[1] (direct damping, negative)", -ratio, 0.0, 1e9)
+        _check_range(f"{name}[1]", ratio, -1e9, 0.0, why="a direct solref's -damping")
         return
     # MuJoCo silently raises a time constant below 2 timesteps to 2 timesteps: refuse instead
-    _check_range(f"{name}[0] (time constant, s; >= 2 x physics.timestep = {2 * timestep:g})", tc,
-                 2 * timestep - 1e-12, 1.0)
-    _check_range(f"{name}[1] (damping ratio)", ratio, 0.0, 100.0, lo_open=True)
+    _check_range(f"{name}[0]", tc, 2 * timestep - 1e-12, 1.0, unit="s",
+                 why=f"a time constant >= 2 x physics.timestep = {2 * timestep:g} s")
+    _check_range(f"{name}[1]", ratio, 0.0, 100.0, lo_open=True, why="a damping ratio")
 
 
 def check_model_config(cfg: "ModelConfig") -> None:
     """Refuse physically meaningless values before any model is built (names the field)."""
     ph = cfg.physics
-    _check_range("physics.timestep (s)", ph.timestep, 0.0, 0.01, lo_open=True)
-    if isinstance(ph.substeps, bool) or not isinstance(ph.substeps, int) or not 1 <= ph.substeps <= 64:
-        raise ModelConfigError(f"physics.substeps = {ph.substeps!r} is out of range: allowed an integer in [1, 64]")
-    if cfg.controller.loop not in CONTROLLER_LOOPS:
-        raise ModelConfigError(f"controller.loop = {cfg.controller.loop!r}: allowed {list(CONTROLLER_LOOPS)}")
-    if ph.integrator not in INTEGRATORS:
-        raise ModelConfigError(f"physics.integrator = {ph.integrator!r}: allowed {list(INTEGRATORS)}")
-    if ph.cone not in CONES:
-        raise ModelConfigError(f"physics.cone = {ph.cone!r}: allowed {list(CONES)}")
-    if ph.solver not in SOLVERS:
-        raise ModelConfigError(f"physics.solver = {ph.solver!r}: allowed {list(SOLVERS)}")
-    if isinstance(ph.iterations, bool) or not isinstance(ph.iterations, int) or not 1 <= ph.iterations <= 1000:
-        raise ModelConfigError(f"physics.iterations = {ph.iterations!r} is out of range: allowed an integer in [1, 1000]")
+    _check_range("physics.timestep", ph.timestep, 0.0, 0.01, lo_open=True, unit="s")
+    _check_int("physics.substeps", ph.substeps, 1, 64)
+    _check_choice("controller.loop", cfg.controller.loop, CONTROLLER_LOOPS)
+    _check_choice("physics.integrator", ph.integrator, INTEGRATORS)
+    _check_choice("physics.cone", ph.cone, CONES)
+    _check_choice("physics.solver", ph.solver, SOLVERS)
+    _check_int("physics.iterations", ph.iterations, 1, 1000)
     _check_range("physics.tolerance", ph.tolerance, 0.0, 1e-2)
-    _check_range("physics.gravity (m/s^2)", ph.gravity, -20.0, 0.0)
+    _check_range("physics.gravity", ph.gravity, -20.0, 0.0, unit="m/s^2")
     b = cfg.ball
-    _check_range("ball.mass (kg)", b.mass, 0.0, 1.0, lo_open=True)
-    _check_range("ball.radius (m)", b.radius, 0.0, 0.1, lo_open=True)
-    if b.condim not in (1, 3, 4, 6):
-        raise ModelConfigError(f"ball.condim = {b.condim!r}: allowed one of [1, 3, 4, 6]")
+    _check_range("ball.mass", b.mass, 0.0, 1.0, lo_open=True, unit="kg")
+    _check_range("ball.radius", b.radius, 0.0, 0.1, lo_open=True, unit="m")
+    _check_choice("ball.condim", b.condim, (1, 3, 4, 6))
     for name, fr in (("ball.friction", b.friction), ("funnel.friction", cfg.funnel.friction)):
         if len(fr) != 3:
-            raise ModelConfigError(f"{name} must be (sliding, torsional, rolling), got {fr!r}")
+            raise ModelConfigError(f"{name} = {fr!r} is not allowed: allowed (sliding, torsional, rolling)")
         for k, v in enumerate(fr):
             _check_range(f"{name}[{k}]", v, 0.0, 10.0)
     for name, sr in (("ball.solref", b.solref), ("funnel.solref", cfg.funnel.solref),
@@ -335,8 +342,8 @@ def check_model_config(cfg: "ModelConfig") -> None:
         for k, v in enumerate(vec):
             _check_range(f"{name}[{k}]", v, 0.0, 1e5)
     for k, v in enumerate(c.torque_limit):
-        _check_range(f"controller.torque_limit[{k}] (N m)", v, 0.0, 1e4, lo_open=True)
-    _check_range("arm.frictionloss (N m)", cfg.arm.frictionloss, 0.0, 100.0)
+        _check_range(f"controller.torque_limit[{k}]", v, 0.0, 1e4, lo_open=True, unit="N m")
+    _check_range("arm.frictionloss", cfg.arm.frictionloss, 0.0, 100.0, unit="N m")
 
 
 @dataclass(frozen=True)
@@ -351,6 +358,94 @@ class TaskConfig:
     # resting spot after it had been farther than `catch_leave_distance` (hysteresis)
     catch_distance: float = 0.05
     catch_leave_distance: float = 0.12
+
+
+# --- perturbable parameters ---------------------------------------------------------------
+@dataclass(frozen=True)
+class Perturbable:
+    """A parameter that robustness shifts (envs.model_shift) and model noise (envs.model_noise)
+    scale, named by its dotted config field: `ball.mass` is ModelConfig().ball.mass and
+    `task.release.height` TaskConfig().release.height. A shift or a draw changes the fields
+    through `scaled`, the field overrides of env.model.* / env.task.*; a drawn model gets the
+    values in the arrays envs.model.Perturbation writes."""
+
+    name: str
+    what: str
+    unit: str
+    fields: tuple[str, ...] = ()  # the fields it scales together (default: the one its name names)
+    component: int | None = None  # of a tuple field, the one component it scales (None: all)
+    per_component: bool = False  # one factor per component (the per-joint gains) instead of one
+
+    @property
+    def paths(self) -> tuple[str, ...]:
+        return self.fields or (self.name,)
+
+
+#: the perturbable parameters, in the order a model draw takes its uniforms (a new one goes last,
+#: so that the draws of the others stay what they are)
+PERTURBABLE: tuple[Perturbable, ...] = (
+    Perturbable("controller.kp", "the PD gains of the 500 Hz joint controller, one factor per joint", "N m/rad",
+                per_component=True),
+    Perturbable("controller.kd", "the D gains, one factor per joint", "N m s/rad", per_component=True),
+    Perturbable("funnel.friction", "the funnel's sliding friction coefficient (it sets the ball-funnel contact's: "
+                "a contact takes the larger of its two geoms' coefficients)", "", component=0),
+    Perturbable("ball.friction", "the ball's rolling friction coefficient (likewise the contact's)", "", component=2),
+    Perturbable("ball.mass", "both balls' mass (their inertia scales with it)", "kg"),
+    Perturbable("ball.radius", "both balls' radius (inertia and collision bounds too)", "m"),
+    Perturbable("contact.timeconst", "the time constant of every ball, funnel and floor contact (solref[0]; a "
+                "direct (-stiffness, -damping) solref has none and is kept)", "s",
+                fields=("ball.solref", "funnel.solref", "floor.solref"), component=0),
+    Perturbable("task.release.height", "the launcher's height (the second ball's release)", "m"),
+)
+PERTURBABLE_BY_NAME: dict[str, Perturbable] = {p.name: p for p in PERTURBABLE}
+
+
+def perturbable(name: str) -> Perturbable:
+    """The parameter of this name; ValueError listing the allowed names."""
+    if name not in PERTURBABLE_BY_NAME:
+        raise ValueError(f"unknown parameter {name!r}; allowed: {list(PERTURBABLE_BY_NAME)}")
+    return PERTURBABLE_BY_NAME[name]
+
+
+def _field(model_cfg: "ModelConfig", task_cfg: "TaskConfig", path: str) -> Any:
+    obj: Any = task_cfg if path.startswith("task.") else model_cfg
+    for key in path.removeprefix("task.").split("."):
+        obj = getattr(obj, key)
+    return obj
+
+
+def nominal_value(model_cfg: "ModelConfig", task_cfg: "TaskConfig", name: str) -> float | tuple[float, ...]:
+    """The value of parameter `name` that a draw scales and records: its first field's (its
+    component, if it has one; every component, per_component)."""
+    p = perturbable(name)
+    value = _field(model_cfg, task_cfg, p.paths[0])
+    return value[p.component] if p.component is not None else value
+
+
+def scaled(model_cfg: "ModelConfig", task_cfg: "TaskConfig", name: str,
+           factor: float | tuple[float, ...]) -> tuple["ModelConfig", "TaskConfig"]:
+    """(ModelConfig, TaskConfig) with parameter `name` scaled by `factor` (one per component for
+    a per_component parameter, or one for all), through the field overrides of env.model.* /
+    env.task.*; a component <= 0 (a direct solref's) is kept."""
+    p = perturbable(name)
+    overrides: dict[str, dict[str, Any]] = {"model": {}, "task": {}}
+    for path in p.paths:
+        value = _field(model_cfg, task_cfg, path)
+        if isinstance(value, tuple):
+            fs = tuple(factor) if isinstance(factor, (tuple, list)) else (factor,) * len(value)
+            new = tuple(v * f if (p.component is None or k == p.component) and v > 0 else v
+                        for k, (v, f) in enumerate(zip(value, fs)))
+        else:
+            new = value * factor
+        root, *keys = (["task"] + path.removeprefix("task.").split(".")) if path.startswith("task.") \
+            else (["model"] + path.split("."))
+        node = overrides[root]
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+        node[keys[-1]] = new
+    mcfg = _replace_nested(model_cfg, overrides["model"], "model") if overrides["model"] else model_cfg
+    tcfg = _replace_nested(task_cfg, overrides["task"], "task") if overrides["task"] else task_cfg
+    return mcfg, tcfg
 
 
 # --- physics versions ----------------------------------------------------------------------
@@ -421,7 +516,7 @@ def physics_configs(version: str = DEFAULT_PHYSICS, model: dict | None = None,
     """(ModelConfig, TaskConfig) of a physics version with field overrides on top, e.g.
     physics_configs("v1", model={"ball": {"mass": 0.057}}). Errors name the field."""
     if version not in PHYSICS_VERSIONS:
-        raise ValueError(f"physics must be one of {sorted(PHYSICS_VERSIONS)}, got {version!r}")
+        raise ValueError(f"physics must be one of {sorted(PHYSICS_VERSIONS)} (got {version!r})")
     preset = PHYSICS_VERSIONS[version]
     mcfg = _replace_nested(ModelConfig(), preset.get("model", {}), "model")
     tcfg = _replace_nested(TaskConfig(), preset.get("task", {}), "task")
@@ -473,41 +568,48 @@ def physics_version(model_cfg: "ModelConfig", task_cfg: "TaskConfig | None" = No
 
 
 def _replace_nested(obj: Any, overrides: dict[str, Any], path: str = "") -> Any:
-    """dataclasses.replace for nested frozen dataclasses from a nested dict (YAML, Hydra)."""
+    """dataclasses.replace for nested frozen dataclasses from a nested dict (YAML, Hydra); an
+    error names the field by its dotted path from `path` (e.g. model.ball.mass), its value and
+    what it allows."""
     fields = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for key, value in overrides.items():
         name = f"{path}.{key}" if path else key
         if key not in fields:
-            raise ValueError(
-                f"unknown field '{name}' in {type(obj).__name__}; allowed: {sorted(fields)}")
+            allowed = ", ".join(f"{path}.{k}" if path else k for k in fields)
+            raise ValueError(f"unknown key {name!r} (= {value!r}); allowed: {allowed}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
             changes[key] = _replace_nested(current, value, name)
         elif dataclasses.is_dataclass(current) and dataclasses.is_dataclass(value):
             changes[key] = value
         elif dataclasses.is_dataclass(current):
-            raise ValueError(f"field '{name}' is a group of fields {sorted(f.name for f in dataclasses.fields(current))}, "
-                             f"got {value!r}")
+            raise ValueError(f"{name} = {value!r} is not allowed: {name} is a group of fields "
+                             f"{sorted(f.name for f in dataclasses.fields(current))}")
         elif isinstance(current, tuple):
             if not isinstance(value, (list, tuple)) or len(value) != len(current):
-                raise ValueError(f"field '{name}' must be a list of {len(current)} values, got {value!r}")
+                raise ValueError(f"{name} must be a list of {len(current)} values (got {value!r})")
             changes[key] = _to_tuple(value)
         elif isinstance(current, bool):
             if not isinstance(value, bool):
-                raise ValueError(f"field '{name}' must be true or false, got {value!r}")
+                raise ValueError(f"{name} must be true or false (got {value!r})")
             changes[key] = value
         elif isinstance(current, int):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
-                raise ValueError(f"field '{name}' must be an integer, got {value!r}")
+                raise ValueError(f"{name} must be an int (got {value!r})")
             changes[key] = int(value)
         elif isinstance(current, float):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"field '{name}' of {type(obj).__name__} must be a number, got {value!r}")
+                raise ValueError(f"{name} must be a number (got {value!r})")
             changes[key] = float(value)
         else:
             changes[key] = type(current)(value) if isinstance(current, str) else value
-    return dataclasses.replace(obj, **changes)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ModelConfigError as exc:  # ModelConfig's checks name the field from its root: from `path`
+        if path and not str(exc).startswith(f"{path}."):
+            raise ModelConfigError(f"{path}.{exc}") from None
+        raise
 
 
 def _to_tuple(value: Any) -> Any:
@@ -528,7 +630,7 @@ def task_config(noise: str | dict | NoiseConfig | None = None, **overrides: Any)
         return cfg
     if isinstance(noise, str):
         if noise not in NOISE_PRESETS:
-            raise ValueError(f"noise must be one of {sorted(NOISE_PRESETS)}, got '{noise}'")
+            raise ValueError(f"noise must be one of {sorted(NOISE_PRESETS)} (got {noise!r})")
         noise = NOISE_PRESETS[noise]
     elif isinstance(noise, dict):
         noise = _replace_nested(NOISE_PRESETS["default"], noise)
@@ -542,11 +644,11 @@ def resolve_task_config(task_cfg: TaskConfig | None = None, noise: str | dict | 
     overrides: dict[str, Any] = {}
     if time_limit is not None:
         if not (isinstance(time_limit, (int, float)) and time_limit > 0):
-            raise ValueError(f"time_limit must be > 0 s, got {time_limit!r}")
+            raise ValueError(f"time_limit must be a number of seconds > 0 (got {time_limit!r})")
         overrides["time_limit"] = float(time_limit)
     if reward_threshold is not None:
         if not (isinstance(reward_threshold, (int, float)) and reward_threshold > 0):
-            raise ValueError(f"reward_threshold must be a height > 0 m, got {reward_threshold!r}")
+            raise ValueError(f"reward_threshold must be a height in m > 0 (got {reward_threshold!r})")
         overrides["reward_threshold"] = float(reward_threshold)
     cfg = dataclasses.replace(task_cfg or TaskConfig(), **overrides)
     if noise is not None:

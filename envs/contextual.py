@@ -161,7 +161,7 @@ class JugglingContextualEpisodicEnv(JugglingEpisodicEnv):
         for s in seeds:
             d = None if nominal_model else self.sim.draw_model(int(s))  # None without model noise
             rows.append(measured_context(self.sim.task_cfg, self.context_noise, int(s),
-                                         None if d is None else d.release_height))
+                                         None if d is None else d["task.release.height"]))
         return np.stack(rows).reshape(len(rows), CONTEXT_DIM)
 
     def next_seeds(self) -> np.ndarray:

@@ -14,9 +14,10 @@ Keys of the step's output ("next"), each [N, 1] float64 unless said otherwise:
     clips                    via-point values clipped to the joint limits minus the margin
     seed                     the seed of the rollout's set-up noise (int64)
     ("model", <name>)        with model noise (envs.model_noise) only: the rollout's drawn model,
-                             [N, width] float64 (kp, kd [N, 4]; funnel_friction, rolling_friction,
-                             ball_mass (kg), ball_radius (m), contact_timeconst (s), release_height
-                             (m), latency_ms [N, 1])
+                             [N, width] float64 by the fields' dotted names (controller.kp and
+                             controller.kd [N, 4]; funnel.friction, ball.friction (rolling),
+                             ball.mass (kg), ball.radius (m), contact.timeconst (s),
+                             task.release.height (m), controller.latency_ms [N, 1])
     done, terminated         bool, true
 """
 

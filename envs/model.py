@@ -220,11 +220,62 @@ def build_model(cfg: ModelConfig | None = None) -> mujoco.MjModel:
     torque_hold.ensure_loaded()
     model = mujoco.MjModel.from_xml_string(build_mjcf(cfg))
     # the plugin reads kp where a position actuator keeps it (MJCF gives a plugin actuator no
-    # gains), so envs.model_noise sets the gains of both controller loops alike
+    # gains), so Perturbation sets the gains of both controller loops alike
     p = np.arange(N_JOINTS)
     model.actuator_gainprm[p, 0] = cfg.controller.kp
     model.actuator_biasprm[p, 1] = -np.asarray(cfg.controller.kp)
     return model
+
+
+class Perturbation:
+    """Writes the values of envs.config.PERTURBABLE parameters into a copy of a model built by
+    `build_model` (envs.model_noise's per-rollout models): the arrays build_mjcf sets from each
+    field, from the nominal model's (`base`) every time, then mj_setConst for the derived
+    constants (subtree masses, inverse weights, mean inertia). `values` and `factors` map each
+    parameter's name to its value(s) and to the factor(s) on the nominal value."""
+
+    #: the arrays `apply` writes, reset to the nominal model's before every draw
+    ARRAYS = ("actuator_gainprm", "actuator_biasprm", "geom_friction", "geom_size", "geom_rbound", "geom_aabb",
+              "geom_solref", "body_mass", "body_inertia")
+
+    def __init__(self, base: mujoco.MjModel):
+        self.base = base
+        self._data = mujoco.MjData(base)
+        geom = lambda n: base.geom(n).id  # noqa: E731
+        self.ball_geoms = np.array([geom(n) for n in BALL_NAMES])
+        self.ball_bodies = np.array([base.body(n).id for n in BALL_NAMES])
+        names = [base.geom(i).name for i in range(base.ngeom)]
+        self.funnel_geoms = np.array([i for i, n in enumerate(names) if n.startswith("funnel_panel") or n == "funnel_bottom"])
+        self.contact_geoms = np.concatenate([self.ball_geoms, self.funnel_geoms, [geom("floor")]])
+        self.pos_act = np.arange(N_JOINTS)  # actuators p0..p3, then v0..v3
+        self.vel_act = np.arange(N_JOINTS, 2 * N_JOINTS)
+
+    def apply(self, m: mujoco.MjModel, values, factors) -> mujoco.MjModel:
+        b = self.base
+        for name in self.ARRAYS:
+            getattr(m, name)[:] = getattr(b, name)
+        kp, kd = np.asarray(values["controller.kp"]), np.asarray(values["controller.kd"])
+        m.actuator_gainprm[self.pos_act, 0] = kp
+        m.actuator_biasprm[self.pos_act, 1] = -kp
+        m.actuator_gainprm[self.vel_act, 0] = kd
+        m.actuator_biasprm[self.vel_act, 2] = -kd
+        m.geom_friction[self.funnel_geoms, 0] = values["funnel.friction"]
+        m.geom_friction[self.ball_geoms, 2] = values["ball.friction"]
+        radius, mass = values["ball.radius"], values["ball.mass"]
+        fr = radius / float(b.geom_size[self.ball_geoms[0], 0])
+        fm = mass / float(b.body_mass[self.ball_bodies[0]])
+        m.geom_size[self.ball_geoms, 0] = radius
+        m.geom_rbound[self.ball_geoms] = radius
+        m.geom_aabb[self.ball_geoms, 3:6] = radius
+        m.body_mass[self.ball_bodies] = mass
+        m.body_inertia[self.ball_bodies] = b.body_inertia[self.ball_bodies] * (fm * fr * fr)
+        direct = b.geom_solref[self.contact_geoms, 0] <= 0  # MuJoCo's direct (-k, -b): no time constant
+        m.geom_solref[self.contact_geoms, 0] = np.where(
+            direct, b.geom_solref[self.contact_geoms, 0],
+            b.geom_solref[self.contact_geoms, 0] * factors["contact.timeconst"])
+        # task.release.height is the set-up's (envs.simulate), not the model's
+        mujoco.mj_setConst(m, self._data)
+        return m
 
 
 class Indices:

@@ -1,43 +1,17 @@
 """Model uncertainty: a randomised model per rollout (`env.model_noise`), drawn from its seed.
 
 The set-up noise (envs.config.NoiseConfig) moves where a rollout starts; model noise moves the
-physics it runs on. Each rollout with a seed draws, from its own random stream, one value of
-every parameter below, and runs on a copy of the nominal MjModel with those values set (no
-Python call per physics step: the copies run in MuJoCo's C threads like the nominal model).
+physics it runs on. Each rollout with a seed draws, from its own random stream, a factor on each
+perturbable parameter's nominal value (envs.config.PERTURBABLE, by their dotted config names:
+controller.kp, ball.mass, task.release.height, ...) and a command latency, and runs on a copy of
+the nominal MjModel with those values set (envs.model.Perturbation): the copies run in MuJoCo's C
+threads like the nominal model. A spec names each parameter's distribution (`Dist`); specs
+outside the ranges below are refused, naming the field, before any model is built.
 
-Parameters (each a factor on the physics version's nominal value, except the latency):
-
-  kp, kd             the PD gains of the 500 Hz joint controller, one factor per joint
-  funnel_friction    the funnel's sliding friction coefficient (it sets the ball-funnel contact's
-                     sliding friction: a contact takes the larger of its two geoms' coefficients)
-  rolling_friction   the ball's rolling friction coefficient (likewise the contact's)
-  ball_mass          both balls' mass (their inertia scales with it)
-  ball_radius        both balls' radius (inertia, collision bounds; ball 1 starts where a ball of
-                     that radius touches the funnel wall: its rest spot moves along the funnel's
-                     axis by d_radius / sin(half angle), and it settles the rest in the first steps)
-  contact_timeconst  the time constant of every ball, funnel and floor contact (solref[0])
-  release_height     the launcher's height (the second ball's release)
-  latency_ms         a command transport delay: the joint controller receives the set-point
-                     (q_ref, qd_ref) `latency_ms` late, i.e. the reference schedule is shifted by
-                     that many physics steps (before t = 0 the start set-point, where the robot
-                     stands, is held). The measured state is not delayed (the PD acts on the
-                     current joint state inside MuJoCo's step).
-
-Distributions, one per parameter (`Dist`):
-  normal   factor = 1 + std * z, z a standard normal truncated to [-2, 2] (drawn by its inverse
-           CDF from one uniform, so a field's draws never shift another's); support 1 +- 2 std
-  uniform  factor uniform on [low, high]
-  latency_ms is uniform over the multiples of the physics step in [low, high] ms (v1: 1 ms steps)
-A factor's support must lie in [0.5, 2] (a model parameter is uncertain, not unknown); the contact
-time constant's must also stay >= 2 physics steps (MuJoCo would silently raise it); the latency
-must lie in [0, 2] ms on multiples of the physics step. Specs outside are refused (ValueError
-naming the field and the allowed range) before any model is built.
-
-Presets: "none" (the nominal model, bit for bit: no copy is made), "small", "large" (README:
-"Model uncertainty"). The draw of rollout seed s uses numpy's SeedSequence(s).spawn(1)[0] (spawn
-key (0,)), a stream independent of the set-up noise's default_rng(s): adding model noise does
-not change any set-up draw, and a rollout's model is a function of its seed only (not of the
-batch, its position in it or the thread count).
+The draw of rollout seed s uses numpy's SeedSequence(s).spawn(1)[0] (spawn key (0,)), a stream
+independent of the set-up noise's default_rng(s): adding model noise changes no set-up draw, and
+a rollout's model is a function of its seed only (not of its batch, place in it or thread count).
+Presets: "none" (the nominal model, bit for bit: no copy is made), "small", "large".
 """
 
 from __future__ import annotations
@@ -53,6 +27,19 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from envs.config import PERTURBABLE, ModelConfig, TaskConfig, nominal_value
+from envs.model import Perturbation
+
+# Distributions, one per parameter:
+#   normal   factor = 1 + std * z, z a standard normal truncated to [-2, 2] (drawn by its inverse
+#            CDF from one uniform, so a field's draws never shift another's); support 1 +- 2 std
+#   uniform  factor uniform on [low, high]
+# A factor's support must lie in [0.5, 2] (a model parameter is uncertain, not unknown); the
+# contact time constant's must keep it >= 2 physics steps (MuJoCo would silently raise it).
+# controller.latency_ms is a command transport delay, uniform over the multiples of the physics
+# step in [low, high] ms within [0, 2] ms: the joint controller receives the set-point (q_ref,
+# qd_ref) that late, the reference schedule shifted by that many physics steps (before t = 0 the
+# start set-point, where the robot stands, is held); the measured state is not delayed.
 TRUNCATE = 2.0  # the normal factor's truncation, in standard deviations
 FACTOR_RANGE = (0.5, 2.0)  # where a factor's support must lie
 LATENCY_RANGE_MS = (0.0, 2.0)
@@ -60,12 +47,20 @@ _PHI_LO = NormalDist().cdf(-TRUNCATE)
 _PHI_SPAN = NormalDist().cdf(TRUNCATE) - _PHI_LO
 _INV = NormalDist().inv_cdf
 KINDS = ("normal", "uniform")
+LATENCY = "controller.latency_ms"
+FACTOR_FIELDS = tuple(p.name for p in PERTURBABLE)
+FIELDS = FACTOR_FIELDS + (LATENCY,)
+_PER_COMPONENT = {p.name for p in PERTURBABLE if p.per_component}
+#: scalars a draw takes per field (one uniform each, in FIELDS order)
+_COUNT = {name: (len(nominal_value(ModelConfig(), TaskConfig(), name)) if name in _PER_COMPONENT else 1)
+          for name in FACTOR_FIELDS}
+N_UNIFORMS = sum(_COUNT.values()) + 1
 
 
 @dataclass(frozen=True)
 class Dist:
     """One parameter's distribution: kind 'normal' (factor 1 + std z, z truncated to +-2) or
-    'uniform' (on [low, high]; for latency_ms in ms). normal with std 0: the nominal value."""
+    'uniform' (on [low, high]; for controller.latency_ms in ms). normal with std 0: the nominal value."""
 
     kind: str = "normal"
     std: float = 0.0
@@ -105,55 +100,68 @@ def _u(low: float, high: float) -> Dist:
     return Dist("uniform", low=low, high=high)
 
 
+_NOMINAL = {**{name: Dist() for name in FACTOR_FIELDS}, LATENCY: _u(0.0, 0.0)}
+
+
 @dataclass(frozen=True)
 class ModelNoiseConfig:
-    """Per-rollout model draws (module docstring); the defaults are the nominal model."""
+    """Per-rollout model draws: one Dist per FIELDS name (the ones not given: the nominal value).
+    `cfg["ball.mass"]` is a field's Dist, `as_dict()` the spec as plain values."""
 
-    kp: Dist = field(default_factory=Dist)
-    kd: Dist = field(default_factory=Dist)
-    funnel_friction: Dist = field(default_factory=Dist)
-    rolling_friction: Dist = field(default_factory=Dist)
-    ball_mass: Dist = field(default_factory=Dist)
-    ball_radius: Dist = field(default_factory=Dist)
-    contact_timeconst: Dist = field(default_factory=Dist)
-    release_height: Dist = field(default_factory=Dist)
-    latency_ms: Dist = field(default_factory=lambda: _u(0.0, 0.0))
+    dists: tuple[tuple[str, Dist], ...] = ()
+
+    def __post_init__(self) -> None:
+        given = dict(self.dists)
+        unknown = sorted(set(given) - set(FIELDS))
+        if unknown:
+            raise ModelNoiseError(f"unknown key(s) {['model_noise.' + k for k in unknown]}; allowed: "
+                                  f"{['model_noise.' + k for k in FIELDS]}")
+        object.__setattr__(self, "dists", tuple((name, given.get(name, _NOMINAL[name])) for name in FIELDS))
+
+    @classmethod
+    def of(cls, dists: Mapping[str, Dist]) -> "ModelNoiseConfig":
+        return cls(tuple(dists.items()))
+
+    def __getitem__(self, name: str) -> Dist:
+        return dict(self.dists)[name]
+
+    def replace(self, changes: Mapping[str, Dist]) -> "ModelNoiseConfig":
+        return ModelNoiseConfig.of({**dict(self.dists), **changes})
+
+    def as_dict(self) -> dict[str, dict[str, Any]]:
+        """{name: {kind, std, low, high}}, for the JSON files that record a spec."""
+        return {name: dataclasses.asdict(d) for name, d in self.dists}
 
     @property
     def is_none(self) -> bool:
         """True when every draw is the nominal model (the simulator then runs the nominal model)."""
-        return all(getattr(self, f).is_fixed_nominal for f in FACTOR_FIELDS) and self.latency_ms.support == (0.0, 0.0)
+        return all(self[f].is_fixed_nominal for f in FACTOR_FIELDS) and self[LATENCY].support == (0.0, 0.0)
 
 
-FACTOR_FIELDS = ("kp", "kd", "funnel_friction", "rolling_friction", "ball_mass", "ball_radius",
-                 "contact_timeconst", "release_height")
-FIELDS = FACTOR_FIELDS + ("latency_ms",)
-_COUNT = {"kp": 4, "kd": 4}  # scalars drawn per field (one uniform each, in this order)
-N_UNIFORMS = sum(_COUNT.get(f, 1) for f in FIELDS)
-
-# The presets. [facts] = ../shared/facts/wam-juggling-facts.md, [thesis] = Ploeger 2020,
-# [ours] = chosen here (no source gives a range; the widths follow benchmark.analysis.robustness's
-# +-2 / +-5 / +-10 % shifts, under which the nominal policies lose most of their juggling).
+# The presets. [facts] = the WAM juggling facts sheet of the thesis's lab (the thesis's set-up
+# as built), [thesis] = Ploeger 2020, [ours] = chosen here (no source gives a range; the widths
+# follow benchmark.analysis.robustness's +-2 / +-5 / +-10 % shifts, under which the nominal
+# policies lose most of their juggling).
 MODEL_NOISE_PRESETS: dict[str, ModelNoiseConfig] = {
     "none": ModelNoiseConfig(),
-    "small": ModelNoiseConfig(
-        kp=_n(0.02), kd=_n(0.05),  # [ours] gains as set in [facts] (MjWam4); +-4 % / +-10 %
-        funnel_friction=_n(0.05),  # [ours] +-10 %; [calibration] kept 1.0 against 0.7
-        rolling_friction=_n(0.1),  # [ours] +-20 %; [calibration] chose 0.005 over 0.05
-        ball_mass=_n(0.02),  # [thesis] 5.2: 50 g; +-4 % (48-52 g): one ball's sand
-        ball_radius=_n(0.01),  # [thesis] 5.2: 75 mm balls; +-2 % (+-0.75 mm): the shell's tolerance
-        contact_timeconst=_n(0.05),  # [ours] +-10 % of the calibrated 15 ms
-        release_height=_n(0.005),  # [thesis] 5.4: about 3 m; +-1 % (+-3 cm)
-        latency_ms=_u(0.0, 1.0)),  # [ours] 0 or 1 ms of the 2 ms control period ([thesis] 5.1: 500 Hz)
-    "large": ModelNoiseConfig(
-        kp=_n(0.05), kd=_n(0.1),
-        funnel_friction=_n(0.15),
-        rolling_friction=_n(0.25),  # the most a normal factor allows (support 0.5-1.5)
-        ball_mass=_u(1.0, 1.34),  # [facts] 50 g, later models 57 and 67 g: 50-67 g
-        ball_radius=_n(0.02),
-        contact_timeconst=_n(0.15),
-        release_height=_n(0.01),  # [facts] later simulations release from 2.0 and 2.7 m: +-2 % here
-        latency_ms=_u(0.0, 2.0)),  # the issue's 0-2 ms
+    "small": ModelNoiseConfig.of({
+        "controller.kp": _n(0.02), "controller.kd": _n(0.05),  # [ours] gains as set in [facts] (MjWam4); +-4 % / +-10 %
+        "funnel.friction": _n(0.05),  # [ours] +-10 %; [calibration] kept 1.0 against 0.7
+        "ball.friction": _n(0.1),  # [ours] rolling +-20 %; [calibration] chose 0.005 over 0.05
+        "ball.mass": _n(0.02),  # [thesis] 5.2: 50 g; +-4 % (48-52 g): one ball's sand
+        "ball.radius": _n(0.01),  # [thesis] 5.2: 75 mm balls; +-2 % (+-0.75 mm): the shell's tolerance
+        "contact.timeconst": _n(0.05),  # [ours] +-10 % of the calibrated 15 ms
+        "task.release.height": _n(0.005),  # [thesis] 5.4: about 3 m; +-1 % (+-3 cm)
+        LATENCY: _u(0.0, 1.0)}),  # [ours] 0 or 1 ms of the 2 ms control period ([thesis] 5.1: 500 Hz)
+    "large": ModelNoiseConfig.of({
+        "controller.kp": _n(0.05), "controller.kd": _n(0.1),
+        "funnel.friction": _n(0.15),
+        "ball.friction": _n(0.25),  # the most a normal factor allows (support 0.5-1.5)
+        "ball.mass": _u(1.0, 1.34),  # [facts] 50 g, later models 57 and 67 g: 50-67 g
+        "ball.radius": _n(0.02),
+        "contact.timeconst": _n(0.15),
+        "task.release.height": _n(0.01),  # [facts] later simulations release from 2.0 and 2.7 m: +-2 % here
+        LATENCY: _u(0.0, 2.0)}),  # up to one control period
 }
 
 
@@ -189,8 +197,8 @@ def _dist(name: str, base: Dist, spec: Any) -> Dist:
     kind = spec.get("kind", "normal" if "std" in spec else "uniform" if {"low", "high"} & set(spec) else base.kind)
     if kind not in KINDS:
         raise ModelNoiseError(f"model_noise.{name}.kind = {kind!r}: allowed one of {list(KINDS)}")
-    if name == "latency_ms" and kind != "uniform":
-        raise ModelNoiseError(f"model_noise.latency_ms is uniform over multiples of the physics step: give "
+    if name == LATENCY and kind != "uniform":
+        raise ModelNoiseError(f"model_noise.{LATENCY} is uniform over multiples of the physics step: give "
                               f"low and high (ms) in [0, 2], not std")
     if kind == "normal":
         if "low" in spec or "high" in spec:
@@ -217,7 +225,7 @@ def check_model_noise(cfg: ModelNoiseConfig) -> ModelNoiseConfig:
     """Refuse distributions whose support includes non-physical values (names the field)."""
     lo_f, hi_f = FACTOR_RANGE
     for name in FACTOR_FIELDS:
-        d = getattr(cfg, name)
+        d = cfg[name]
         if not isinstance(d, Dist) or d.kind not in KINDS:
             raise ModelNoiseError(f"model_noise.{name} must be a Dist of kind {list(KINDS)}, got {d!r}")
         if d.kind == "normal":
@@ -228,16 +236,32 @@ def check_model_noise(cfg: ModelNoiseConfig) -> ModelNoiseConfig:
                     f"1 + std z, z truncated to +-{TRUNCATE:g}, must stay in [{lo_f:g}, {hi_f:g}] x nominal)")
         else:
             _check_low_high(name, d, lo_f, hi_f, " (a factor on the nominal value)")
-    d = cfg.latency_ms
+    d = cfg[LATENCY]
     if not isinstance(d, Dist) or d.kind != "uniform":
-        raise ModelNoiseError(f"model_noise.latency_ms must be uniform (low, high in ms), got {d!r}")
-    _check_low_high("latency_ms", d, *LATENCY_RANGE_MS, " ms")
+        raise ModelNoiseError(f"model_noise.{LATENCY} must be uniform (low, high in ms), got {d!r}")
+    _check_low_high(LATENCY, d, *LATENCY_RANGE_MS, " ms")
     return cfg
+
+
+def flat_spec(spec: Mapping, prefix: str = "") -> dict[str, Any]:
+    """A spec's fields by their dotted names: {"ball": {"mass": {"std": 0.03}}} (Hydra's nested
+    env.model_noise.ball.mass.std) and {"ball.mass": {"std": 0.03}} both give {"ball.mass": {...}};
+    a key that leads to no field is kept as it is, for the caller to refuse."""
+    out: dict[str, Any] = {}
+    for key, value in spec.items():
+        name = f"{prefix}{key}"
+        below = [f for f in FIELDS if f.startswith(name + ".")]
+        if name not in FIELDS and below and isinstance(value, Mapping):
+            out.update(flat_spec(value, name + "."))
+        else:
+            out[name] = value
+    return out
 
 
 def resolve_model_noise(spec: Any) -> ModelNoiseConfig:
     """A ModelNoiseConfig from a preset name, a dict {preset: name, <field>: {std | low, high}}
-    (fields left out or None keep the preset's) or a ModelNoiseConfig; None is 'none'. Checked."""
+    (fields by their dotted names, flat or nested; those left out or None keep the preset's) or a
+    ModelNoiseConfig; None is 'none'. Checked."""
     if spec is None:
         return MODEL_NOISE_PRESETS["none"]
     if isinstance(spec, ModelNoiseConfig):
@@ -254,60 +278,57 @@ def resolve_model_noise(spec: Any) -> ModelNoiseConfig:
     preset = "none" if preset is None else preset
     if not isinstance(preset, str) or preset not in MODEL_NOISE_PRESETS:  # e.g. {} (Hypothesis found it)
         raise ModelNoiseError(f"model_noise.preset = {preset!r}: allowed one of {sorted(MODEL_NOISE_PRESETS)}")
+    spec = flat_spec(spec)
     unknown = sorted(str(k) for k in spec if k not in FIELDS)
     if unknown:
         raise ModelNoiseError(f"unknown key(s) {['model_noise.' + k for k in unknown]}; allowed: "
                               f"{['model_noise.' + k for k in ('preset',) + FIELDS]}")
     base = MODEL_NOISE_PRESETS[preset]
-    changes = {name: _dist(name, getattr(base, name), spec[name]) for name in spec}
-    return check_model_noise(dataclasses.replace(base, **changes))
+    changes = {name: _dist(name, base[name], spec[name]) for name in spec}
+    return check_model_noise(base.replace(changes))
 
 
 def check_against_model(cfg: ModelNoiseConfig, model_cfg) -> None:
     """The checks that need the model: the contact time constant stays >= 2 physics steps over
     its support (MuJoCo would silently raise it), and the latency's ends are whole physics steps."""
     dt = model_cfg.physics.timestep
-    lo, _ = cfg.contact_timeconst.support
+    lo, _ = cfg["contact.timeconst"].support
     for name, sr in (("ball", model_cfg.ball.solref), ("funnel", model_cfg.funnel.solref),
                      ("floor", model_cfg.floor.solref)):
         if sr[0] > 0 and sr[0] * lo < 2 * dt - 1e-12:
             need = 2 * dt / sr[0]
             raise ModelNoiseError(
-                f"model_noise.contact_timeconst reaches a factor {lo:g}, which takes the {name} contacts' time "
+                f"model_noise.contact.timeconst reaches a factor {lo:g}, which takes the {name} contacts' time "
                 f"constant {sr[0]:g} s below 2 physics steps ({2 * dt:g} s): allowed a support >= {need:g}")
     step_ms = dt * 1e3
     for key in ("low", "high"):
-        v = getattr(cfg.latency_ms, key)
+        v = getattr(cfg[LATENCY], key)
         if abs(v / step_ms - round(v / step_ms)) > 1e-9:
-            raise ModelNoiseError(f"model_noise.latency_ms.{key} = {v:g} ms is not a multiple of the physics "
+            raise ModelNoiseError(f"model_noise.{LATENCY}.{key} = {v:g} ms is not a multiple of the physics "
                                   f"step {step_ms:g} ms: allowed multiples of {step_ms:g} in [0, 2] ms")
 
 
 # ----------------------------------------------------------------------------- draws
 @dataclass(frozen=True)
 class ModelDraw:
-    """One rollout's drawn parameters (absolute values, as recorded)."""
+    """One rollout's drawn parameters: `values` maps each FIELDS name to its absolute value (a
+    tuple per joint for the gains; the ball's time constant for contact.timeconst, which scales
+    every contact alike; ms for the latency), `factors` each factor name to its factor(s)."""
 
-    kp: tuple[float, ...]
-    kd: tuple[float, ...]
-    funnel_friction: float
-    rolling_friction: float
-    ball_mass: float
-    ball_radius: float
-    contact_timeconst: float  # the ball's (all contacts scale by the same factor)
-    release_height: float
-    latency_ms: float
+    values: dict = field(default_factory=dict)
     factors: dict = field(compare=False, repr=False, default_factory=dict)
+    latency_steps: int = field(compare=False, repr=False, default=0)  # the latency in physics steps
+
+    def __getitem__(self, name: str) -> Any:
+        return self.values[name]
 
     def record(self) -> dict[str, Any]:
-        """The draw as plain JSON values (rollouts.jsonl's "model")."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
-                if k != "factors"}
+        """The draw as plain JSON values (rollouts.jsonl's "model"), by the fields' dotted names."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.values.items()}
 
 
 #: the record's keys and their widths (the env's ("model", name) outputs are [N, width])
-RECORD_WIDTHS = {"kp": 4, "kd": 4, "funnel_friction": 1, "rolling_friction": 1, "ball_mass": 1, "ball_radius": 1,
-                 "contact_timeconst": 1, "release_height": 1, "latency_ms": 1}
+RECORD_WIDTHS = {**_COUNT, LATENCY: 1}
 
 
 def model_rng(seed: int) -> np.random.Generator:
@@ -317,40 +338,35 @@ def model_rng(seed: int) -> np.random.Generator:
 
 
 def draw(cfg: ModelNoiseConfig, seed: int, model_cfg, task_cfg) -> ModelDraw:
-    """The model of rollout `seed`: N_UNIFORMS uniforms in a fixed order, one per scalar."""
+    """The model of rollout `seed`: N_UNIFORMS uniforms in a fixed order, one per scalar (FIELDS
+    order, a gain's joints in turn), each a factor on the nominal value."""
     u = iter(model_rng(seed).random(N_UNIFORMS).tolist())
-    f = {name: [getattr(cfg, name).value(next(u)) for _ in range(_COUNT.get(name, 1))] for name in FACTOR_FIELDS}
+    values, factors = {}, {}
+    for name in FACTOR_FIELDS:
+        nominal = nominal_value(model_cfg, task_cfg, name)
+        f = [cfg[name].value(next(u)) for _ in range(_COUNT[name])]
+        if name in _PER_COMPONENT:
+            values[name] = tuple(k * x for k, x in zip(nominal, f))
+            factors[name] = tuple(f)
+        else:
+            values[name] = nominal * f[0]
+            factors[name] = f[0]
     step_ms = model_cfg.physics.timestep * 1e3
-    lat = cfg.latency_ms
+    lat = cfg[LATENCY]
     lo, hi = round(lat.low / step_ms), round(lat.high / step_ms)
     steps = min(lo + int(next(u) * (hi - lo + 1)), hi)
-    ctl, ball = model_cfg.controller, model_cfg.ball
-    return ModelDraw(
-        kp=tuple(k * x for k, x in zip(ctl.kp, f["kp"])), kd=tuple(k * x for k, x in zip(ctl.kd, f["kd"])),
-        funnel_friction=model_cfg.funnel.friction[0] * f["funnel_friction"][0],
-        rolling_friction=ball.friction[2] * f["rolling_friction"][0], ball_mass=ball.mass * f["ball_mass"][0],
-        ball_radius=ball.radius * f["ball_radius"][0], contact_timeconst=ball.solref[0] * f["contact_timeconst"][0],
-        release_height=task_cfg.release.height * f["release_height"][0], latency_ms=steps * step_ms,
-        factors={**{k: v[0] for k, v in f.items() if k not in _COUNT}, "latency_steps": steps})
+    values[LATENCY] = steps * step_ms
+    return ModelDraw(values, factors, steps)
 
 
 class ModelPool:
-    """Per-rollout copies of one nominal MjModel, reused across batches: `apply(i, draw)` resets
-    copy i's randomised arrays to the nominal values and sets the draw's (then mj_setConst
-    recomputes the derived constants: subtree masses, inverse weights, mean inertia)."""
+    """Per-rollout copies of one nominal MjModel, reused across batches: `apply(i, draw)` sets
+    copy i's parameters to the draw's (envs.model.Perturbation: from the nominal arrays)."""
 
     def __init__(self, model: mujoco.MjModel):
         self.base = model
         self.copies: list[mujoco.MjModel] = []
-        self._data = mujoco.MjData(model)
-        g = lambda n: model.geom(n).id  # noqa: E731
-        self.ball_geoms = np.array([g("ball1"), g("ball2")])
-        self.ball_bodies = np.array([model.body("ball1").id, model.body("ball2").id])
-        names = [model.geom(i).name for i in range(model.ngeom)]
-        self.funnel_geoms = np.array([i for i, n in enumerate(names) if n.startswith("funnel_panel") or n == "funnel_bottom"])
-        self.contact_geoms = np.concatenate([self.ball_geoms, self.funnel_geoms, [g("floor")]])
-        self.pos_act = np.arange(4)  # actuators p0..p3, then v0..v3 (envs.model)
-        self.vel_act = np.arange(4, 8)
+        self.perturbation = Perturbation(model)
 
     def get(self, i: int) -> mujoco.MjModel:
         while len(self.copies) <= i:
@@ -358,30 +374,7 @@ class ModelPool:
         return self.copies[i]
 
     def apply(self, i: int, d: ModelDraw) -> mujoco.MjModel:
-        m, b = self.get(i), self.base
-        for name in ("actuator_gainprm", "actuator_biasprm", "geom_friction", "geom_size", "geom_rbound", "geom_aabb",
-                     "geom_solref", "body_mass", "body_inertia"):
-            getattr(m, name)[:] = getattr(b, name)
-        kp, kd = np.asarray(d.kp), np.asarray(d.kd)
-        m.actuator_gainprm[self.pos_act, 0] = kp
-        m.actuator_biasprm[self.pos_act, 1] = -kp
-        m.actuator_gainprm[self.vel_act, 0] = kd
-        m.actuator_biasprm[self.vel_act, 2] = -kd
-        m.geom_friction[self.funnel_geoms, 0] = d.funnel_friction
-        m.geom_friction[self.ball_geoms, 2] = d.rolling_friction
-        fr = d.ball_radius / float(b.geom_size[self.ball_geoms[0], 0])
-        fm = d.ball_mass / float(b.body_mass[self.ball_bodies[0]])
-        m.geom_size[self.ball_geoms, 0] = d.ball_radius
-        m.geom_rbound[self.ball_geoms] = d.ball_radius
-        m.geom_aabb[self.ball_geoms, 3:6] = d.ball_radius
-        m.body_mass[self.ball_bodies] = d.ball_mass
-        m.body_inertia[self.ball_bodies] = b.body_inertia[self.ball_bodies] * (fm * fr * fr)
-        direct = b.geom_solref[self.contact_geoms, 0] <= 0  # MuJoCo's direct (-k, -b): no time constant
-        m.geom_solref[self.contact_geoms, 0] = np.where(
-            direct, b.geom_solref[self.contact_geoms, 0],
-            b.geom_solref[self.contact_geoms, 0] * d.factors["contact_timeconst"])
-        mujoco.mj_setConst(m, self._data)
-        return m
+        return self.perturbation.apply(self.get(i), d.values, d.factors)
 
 
 def stack_records(draws: list[ModelDraw | None], model_cfg, task_cfg) -> dict[str, np.ndarray]:

@@ -1,63 +1,43 @@
 """One model parameter scaled by 1 + shift, and a policy's mean duration on each such model.
 
-`shifted` scales one of PARAMETERS (controller gains, the funnel's sliding friction, ball mass
-and radius, the contacts' time constant, the launcher's release height) in a (ModelConfig,
-TaskConfig) pair; `shifted_evaluation` runs the same seeded rollouts on the nominal model and on
-every (parameter, shift) model and reports the fraction of the nominal mean duration each keeps.
-Training's end-of-run `robustness` and the robustness investigation both measure through here.
+`shifted` scales one perturbable parameter (envs.config.PERTURBABLE, by its dotted config name:
+controller.kp, funnel.friction, ball.mass, contact.timeconst, task.release.height, ...) in a
+(ModelConfig, TaskConfig) pair, through envs.config.scaled, the override path of env.model.*;
+`shifted_evaluation` runs the same seeded rollouts on the nominal model and on every (parameter,
+shift) model and reports the fraction of the nominal mean duration each keeps. Training's
+end-of-run `robustness` and the robustness investigation both measure through here.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
 
+from envs.config import PERTURBABLE_BY_NAME, scaled
+
+#: the parameters shifted when none are named (every perturbable one may be named)
 PARAMETERS = ("controller.kp", "controller.kd", "funnel.friction", "ball.mass", "ball.radius",
               "contact.timeconst", "task.release.height")
 
 
 def shifted(model_cfg, task_cfg, name: str, shift: float):
     """(ModelConfig, TaskConfig) with parameter `name` scaled by 1 + shift."""
-    f = 1.0 + shift
-    if name == "controller.kp":
-        return dataclasses.replace(model_cfg, controller=dataclasses.replace(
-            model_cfg.controller, kp=tuple(k * f for k in model_cfg.controller.kp))), task_cfg
-    if name == "controller.kd":
-        return dataclasses.replace(model_cfg, controller=dataclasses.replace(
-            model_cfg.controller, kd=tuple(k * f for k in model_cfg.controller.kd))), task_cfg
-    if name == "funnel.friction":
-        fr = model_cfg.funnel.friction
-        return dataclasses.replace(model_cfg, funnel=dataclasses.replace(
-            model_cfg.funnel, friction=(fr[0] * f, *fr[1:]))), task_cfg
-    if name == "ball.mass":
-        return dataclasses.replace(model_cfg, ball=dataclasses.replace(model_cfg.ball, mass=model_cfg.ball.mass * f)), task_cfg
-    if name == "ball.radius":
-        return dataclasses.replace(model_cfg, ball=dataclasses.replace(model_cfg.ball, radius=model_cfg.ball.radius * f)), task_cfg
-    if name == "contact.timeconst":
-        def scale(sr):
-            return (sr[0] * f, sr[1]) if sr[0] > 0 else sr  # direct (-k, -b) contacts: not a time constant
-        return dataclasses.replace(
-            model_cfg, ball=dataclasses.replace(model_cfg.ball, solref=scale(model_cfg.ball.solref)),
-            funnel=dataclasses.replace(model_cfg.funnel, solref=scale(model_cfg.funnel.solref)),
-            floor=dataclasses.replace(model_cfg.floor, solref=scale(model_cfg.floor.solref))), task_cfg
-    if name == "task.release.height":
-        rel = task_cfg.release
-        return model_cfg, dataclasses.replace(task_cfg, release=dataclasses.replace(rel, height=rel.height * f))
-    raise ValueError(f"parameters: unknown parameter {name!r}; allowed {list(PARAMETERS)}")
+    if name not in PERTURBABLE_BY_NAME:
+        raise ValueError(f"parameters: unknown parameter {name!r}; allowed: {list(PERTURBABLE_BY_NAME)}")
+    return scaled(model_cfg, task_cfg, name, 1.0 + shift)
 
 
 def check_shifts_and_parameters(shifts, parameters) -> tuple[list[float], list[str]]:
-    """The shifts (at least one, each a number in (-0.5, 0.5)) and the parameters (at least one of
-    PARAMETERS; None: all of them); a ValueError's message starts with the field's name."""
+    """The shifts (at least one, each a number in (-0.5, 0.5)) and the parameters (at least one
+    perturbable parameter; None: PARAMETERS); a ValueError's message starts with the field's name."""
     shifts = list(shifts or [])
     if not shifts or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not -0.5 < x < 0.5 for x in shifts):
-        raise ValueError(f"shifts must be a non-empty list of numbers in (-0.5, 0.5), got {shifts!r}")
+        raise ValueError(f"shifts must be a non-empty list of numbers in (-0.5, 0.5) (got {shifts!r})")
     params = list(PARAMETERS) if parameters is None else list(parameters)
-    bad = [p for p in params if p not in PARAMETERS]
+    bad = [p for p in params if p not in PERTURBABLE_BY_NAME]
     if bad or not params:
-        raise ValueError(f"parameters: unknown {bad}; allowed a non-empty list of {list(PARAMETERS)}")
+        raise ValueError(f"parameters: unknown {bad}; allowed a non-empty list of {list(PERTURBABLE_BY_NAME)}")
     return [float(x) for x in shifts], params
 
 

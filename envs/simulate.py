@@ -176,7 +176,7 @@ class Simulator:
         if self._model_pool is not None and not nominal_model:
             draws = [self.draw_model(s) for s in seeds]
             models = [self.model if d is None else self._model_pool.apply(i, d) for i, d in enumerate(draws)]
-            delays = [0 if d is None else d.factors["latency_steps"] for d in draws]
+            delays = [0 if d is None else d.latency_steps for d in draws]
         if initial_states is not None:
             states = np.array(initial_states, dtype=np.float64, copy=True)
         elif draws is None:
@@ -206,9 +206,9 @@ class Simulator:
         import dataclasses
 
         tc = self.task_cfg
-        tc = dataclasses.replace(tc, release=dataclasses.replace(tc.release, height=d.release_height))
+        tc = dataclasses.replace(tc, release=dataclasses.replace(tc.release, height=d["task.release.height"]))
         return initial_state(self.model, self._scratch, self.model_cfg, tc, self.policy_cfg, seed, self.ix,
-                             ball_radius_delta=d.ball_radius - self.model_cfg.ball.radius)
+                             ball_radius_delta=d["ball.radius"] - self.model_cfg.ball.radius)
 
 
 class _Batch:

@@ -190,7 +190,7 @@ class StepCore:
             if self.randomised:
                 d = self.draws[i] = self.sim.draw_model(seed)
                 self._models[i] = self.sim._model_pool.apply(i, d)
-                self.delay[i] = d.factors["latency_steps"]
+                self.delay[i] = d.latency_steps
                 self._hist[i] = self._start_setpoint
                 self.states[i] = self.sim._drawn_initial_state(noise_seed(self.sim.task_cfg, seed), d)
             else:

@@ -54,12 +54,39 @@ CASES = {
     "evaluate_type": ("evaluate", ["rollouts=abc"], "rollouts must be an int (got 'abc')", []),
     "render_unknown": ("render", ["camera.zoom=2"], "unknown key 'camera.zoom' (= 2); allowed: camera.lookat,", []),
     "speed_unknown": ("analysis.speed", ["+repeat=2"], "unknown key 'repeat' (= 2); allowed: population,", ["repeats"]),
-    "robustness_model": ("analysis.robustness", ["+model_noise.ball_mass.sd=1"],
-                         "unknown key 'model_noise.ball_mass.sd' (= 1); allowed:", ["model_noise.ball_mass.std"]),
+    "robustness_model": ("analysis.robustness", ["+model_noise.ball.mass.sd=1"],
+                         "unknown key 'model_noise.ball.mass.sd' (= 1); allowed:", ["model_noise.ball.mass.std"]),
     "convergence_unknown": ("analysis.convergence", ["rollout=3"], "unknown key 'rollout' (= 3); allowed: policies,",
                             ["rollouts"]),
     "calibrate_noise": ("analysis.calibrate", ["noise.init_qpos_std=-1"],
                         "noise.init_qpos_std must be a finite float >= 0", []),
+    # every command's ranges are its schema's __post_init__: one line, never a traceback
+    "train_physics": ("train", ["env.physics=v9"], "env.physics must be one of ['v0', 'v1', 'v2'] (got 'v9')", []),
+    "train_model_noise": ("train", ["env.model_noise.ball.mass.std=-1"],
+                          "env.model_noise.ball.mass.std = -1.0 is out of range: allowed [0, 0.25]", []),
+    "train_model_noise_unknown": ("train", ["env.model_noise.ball.mas.std=1"],
+                                  "unknown key 'env.model_noise.ball.mas' (= 1); allowed:", ["env.model_noise.ball.mass"]),
+    "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
+    "evaluate_model": ("evaluate", ["model.ball.mass=-1"], "model.ball.mass = -1.0 is out of range: allowed (0, 1] kg", []),
+    "evaluate_model_noise": ("evaluate", ["model_noise.controller.kp.std=0.9"],
+                             "model_noise.controller.kp.std = 0.9 is out of range: allowed [0, 0.25]", []),
+    "render_range": ("render", ["fps=0"], "fps must be an int in [1, 500] (got 0)", []),
+    "render_type": ("render", ["width=wide"], "width must be an int (got 'wide')", []),
+    "render_frame": ("render", ["duration=2", "frame_at=3"], "frame_at must be null or in [0, duration = 2] s (got 3.0)", []),
+    "speed_range": ("analysis.speed", ["threads=[0]"], "threads must be a non-empty list of ints >= 1 (got [0])", []),
+    "robustness_rollouts": ("analysis.robustness", ["rollouts=0"], "rollouts must be an int in [1, inf] (got 0)", []),
+    "robustness_seed": ("analysis.robustness", ["seed=-1"], "seed must be an int in [0, inf] (got -1)", []),
+    "robustness_duration": ("analysis.robustness", ["duration=-1"], "duration must be a finite float > 0 (got -1.0)", []),
+    "robustness_threads": ("analysis.robustness", ["num_threads=0"], "num_threads must be an int in [1, inf] (got 0)", []),
+    "robustness_physics": ("analysis.robustness", ["physics=v9"], "physics must be one of ['v0', 'v1', 'v2'] (got 'v9')",
+                           []),
+    "robustness_parameters": ("analysis.robustness", ["parameters=[ball.colour]"], "parameters: unknown ['ball.colour']",
+                              ["ball.mass"]),
+    "robustness_model_noise": ("analysis.robustness", ["physics=v0", "model_noise=small"],
+                               "model_noise.contact.timeconst reaches a factor 0.9", []),
+    "convergence_range": ("analysis.convergence", ["rollouts=1"], "rollouts must be an int in [2, inf] (got 1)", []),
+    "convergence_only": ("analysis.convergence", ["only=[v9]"], "only must be null or a non-empty list of families", []),
+    "calibrate_range": ("analysis.calibrate", ["rollouts=2"], "rollouts must be an int in [3, inf] (got 2)", []),
 }
 
 
@@ -77,6 +104,7 @@ def test_each_error_class_is_one_line_naming_the_dotted_key(case, tmp_path):
     for w in words:
         assert w in lines[0], (w, lines[0])
     assert "+" + overrides[-1].lstrip("+").split("=")[0] not in lines[0]  # no Hydra `+key` advice
+    assert "Traceback" not in p.stderr
     assert list(tmp_path.iterdir()) == [], [str(x) for x in tmp_path.rglob("*")]  # no run directory
 
 
@@ -159,3 +187,17 @@ def test_help_lists_the_options_a_user_chooses_and_no_schema(tmp_path):
     algo = next(line for line in groups.splitlines() if line.startswith("algo: "))
     assert {"ereps", "cmaes", "ppo", "my_cem"} <= set(algo.removeprefix("algo: ").split(", ")), algo
     assert "schema" not in groups, groups
+
+
+def test_every_command_s_default_config_passes_its_schema():
+    """The schemas refuse nothing their own YAML files hold (the checks run on the composed config)."""
+    from benchmark.analysis import schemas as analysis_schemas
+    from benchmark.cli import check_command
+    from benchmark import schemas
+
+    with initialize_config_dir(config_dir=train.CONFIG_DIR, version_base="1.3"):
+        for path, schema in {**schemas.COMMANDS, **analysis_schemas.COMMANDS}.items():
+            check_command(compose(path.removesuffix(".yaml")), schema)
+        cfg, _ = train.resolve(compose("train"))
+    train.check_env_config(cfg)
+    train.learner_fields(cfg, train.check_train_config(cfg))

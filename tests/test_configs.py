@@ -15,7 +15,10 @@ from omegaconf import OmegaConf
 
 import algos
 from benchmark import schemas, train
+from benchmark.analysis import schemas as analysis_schemas
 from benchmark.trainers import EpisodicTrainer
+
+COMMANDS = {**schemas.COMMANDS, **analysis_schemas.COMMANDS}  # config file -> its schema
 
 CONFIGS = Path(train.CONFIG_DIR)
 # not checked here: the robot server's (envs.hardware, its own tests), the study command's primary
@@ -38,8 +41,8 @@ def expected(path: str) -> dict:
 
     if path == "train.yaml":
         return defaults_of(train.TrainConfig)
-    if path in schemas.COMMANDS:
-        return {k: v for k, v in defaults_of(schemas.COMMANDS[path]).items() if k != "noise"}
+    if path in COMMANDS:
+        return {k: v for k, v in defaults_of(COMMANDS[path]).items() if k != "noise"}
     if path.startswith("noise/"):
         return dataclasses.asdict(NOISE_PRESETS[Path(path).stem])
     if path == "env/sim.yaml":

@@ -114,7 +114,7 @@ def test_model_noise_context_reports_the_drawn_release_height():
         for s in (11, 12):
             d = env.sim.draw_model(s)
             dz = setup_draws(s)["release_pos"][2] * env.task_cfg.noise.release_pos_std
-            assert env.contexts([s])[0, 2] == d.release_height + dz
+            assert env.contexts([s])[0, 2] == d["task.release.height"] + dz
             assert env.contexts([s], nominal_model=True)[0, 2] == env.task_cfg.release.height + dz
     finally:
         env.close()

@@ -188,7 +188,7 @@ def test_model_noise_gains_reach_the_hold():
     pool = ModelPool(model)
     from envs.model_noise import draw, resolve_model_noise
 
-    noise = resolve_model_noise({"preset": "none", "kp": {"std": 0.1}, "kd": {"std": 0.1}})
+    noise = resolve_model_noise({"preset": "none", "controller.kp": {"std": 0.1}, "controller.kd": {"std": 0.1}})
     d = draw(noise, 7, mc, physics_configs("v1")[1])
     m2 = pool.apply(0, d)
     data = mujoco.MjData(m2)
@@ -199,10 +199,10 @@ def test_model_noise_gains_reach_the_hold():
     pd_model = build_model(physics_configs("v1")[0])
     g = gravcomp(data.qpos.copy(), ix, pd_model, mujoco.MjData(pd_model))
     mujoco.mj_forward(m2, data)
-    noisy = _replace_nested(mc, {"controller": {"kp": tuple(d.kp), "kd": tuple(d.kd)}})
+    noisy = _replace_nested(mc, {"controller": {"kp": tuple(d["controller.kp"]), "kd": tuple(d["controller.kd"])}})
     expected = law(noisy, data.qpos[ix.arm_qpos], data.qvel[ix.arm_qvel], ref, g)
     assert np.abs(data.qfrc_actuator[ix.arm_qvel] - expected).max() <= 1e-12
-    assert not np.allclose(d.kp, mc.controller.kp)
+    assert not np.allclose(d["controller.kp"], mc.controller.kp)
 
 
 def test_physics_v2_is_the_hold_at_its_converged_step_on_v1s_contacts():

@@ -37,8 +37,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
-from benchmark.schemas import CalibrateConfig  # noqa: E402,F401  (registers the config schemas)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.analysis.schemas import CalibrateConfig  # noqa: E402  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
 CATCH_RANGE = (1.0, 3.0)
@@ -137,15 +137,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     from envs.policies import named
     from envs.policy import PolicyConfig
 
-    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 3):
-        raise ConfigError(f"rollouts must be an integer >= 3, got {cfg.rollouts!r}")
     base = OmegaConf.to_container(cfg.base, resolve=True)
     version = base.pop("physics_version", "v0")  # the candidates' base: a physics version
-    axes_list = OmegaConf.to_container(cfg.axes, resolve=True)
-    for ax in axes_list:
-        if not isinstance(ax, dict) or set(ax) != {"field", "values"} or not ax["values"]:
-            raise ConfigError(f"axes: every axis is {{field: <dotted field>, values: [...]}} with values, got {ax!r}")
-    axes = {ax["field"]: ax["values"] for ax in axes_list}
+    axes = {ax["field"]: ax["values"] for ax in OmegaConf.to_container(cfg.axes, resolve=True)}
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     th = named("expert_init").numpy()
     hold = float(cfg.hold_time) if cfg.hold_time is not None else float(PolicyConfig().period / 2 - th[20])

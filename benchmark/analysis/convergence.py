@@ -35,8 +35,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import ConfigError, check_command, check_writable, hydra_command  # noqa: E402
-from benchmark.schemas import ConvergenceConfig  # noqa: E402,F401  (registers the config schemas)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.analysis.schemas import ConvergenceConfig  # noqa: E402  (registers the config schemas)
 from benchmark.common import machine, resolve_theta
 
 
@@ -225,20 +225,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     from envs.config import physics_configs, task_config
     from envs.simulate import Simulator
 
-    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 2):
-        raise ConfigError(f"rollouts must be an integer >= 2, got {cfg.rollouts!r}")
-    if not cfg.duration > 0:
-        raise ConfigError(f"duration must be > 0 s, got {cfg.duration!r}")
     families = OmegaConf.to_container(cfg.families, resolve=True)
     steps = [(float(dt), int(sub)) for dt, sub in cfg.steps]
     integrators = list(cfg.integrators)
     policies = [str(p) for p in cfg.policies]
     thetas = {p: resolve_theta(None if p.endswith((".json", ".npy", ".pt")) else p,
                                p if p.endswith((".json", ".npy", ".pt")) else None)[0] for p in policies}
-    only = list(cfg.only) if cfg.get("only") else list(families)
-    unknown = [f for f in only if f not in families]
-    if unknown:
-        raise ConfigError(f"only: unknown families {unknown}; allowed {list(families)}")
+    only = list(cfg.only) if cfg.get("only") else list(families)  # ConvergenceConfig checks the names
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     out = Path(hydra.utils.to_absolute_path(cfg.out))
     out.parent.mkdir(parents=True, exist_ok=True)

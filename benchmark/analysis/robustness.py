@@ -17,10 +17,10 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from benchmark.cli import ConfigError, as_config_error, check_command, check_writable, hydra_command  # noqa: E402
-from benchmark.schemas import RobustnessConfig  # noqa: E402,F401  (registers the config schemas)
+from benchmark.cli import as_config_error, check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.analysis.schemas import RobustnessConfig  # noqa: E402  (registers the config schemas)
 from benchmark.common import machine, output_path, resolve_theta, write_json
-from envs.model_shift import check_shifts_and_parameters, shifted, shifted_evaluation
+from envs.model_shift import shifted, shifted_evaluation
 
 
 def figure(result: dict, path: Path) -> None:
@@ -48,23 +48,17 @@ def figure(result: dict, path: Path) -> None:
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     from envs.config import DEFAULT_PHYSICS, physics_configs, task_config
+    from envs.model_noise import check_against_model, resolve_model_noise
 
     theta, name = resolve_theta(cfg.policy, cfg.params)
-    if not (isinstance(cfg.rollouts, int) and cfg.rollouts >= 1):
-        raise ConfigError(f"rollouts must be an integer >= 1, got {cfg.rollouts!r}")
-    with as_config_error():
-        shifts, parameters = check_shifts_and_parameters(list(cfg.shifts), list(cfg.parameters))
+    shifts, parameters = [float(x) for x in cfg.shifts], list(cfg.parameters)  # RobustnessConfig has checked them
     physics = cfg.physics or DEFAULT_PHYSICS
     model_cfg, task_cfg = physics_configs(physics)
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     task_cfg = dataclasses.replace(task_cfg, noise=task_config(noise=noise).noise, time_limit=float(cfg.duration))
     out = output_path(cfg.out, "robustness.json")
     seeds = list(range(int(cfg.seed), int(cfg.seed) + int(cfg.rollouts)))
-    with as_config_error():  # model_noise: envs.model_noise's checks
-        from envs.model_noise import check_against_model, resolve_model_noise
-
-        model_noise = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
-        check_against_model(model_noise, model_cfg)
+    model_noise = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
 
     def report(p, s, row):
         print(f"{p:22s} {s * 100:+5.1f} %: mean {row['mean_duration']:6.2f} s, kept {row['kept']:.2f}", flush=True)
@@ -79,7 +73,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     result = {"what": "mean duration kept under one-parameter model shifts (benchmark.analysis.robustness)",
               "command": "python -m benchmark.analysis.robustness " + " ".join(sys.argv[1:]), "machine": machine(),
               "policy": name, "theta": theta.tolist(), "physics": physics, "noise": noise,
-              **({} if model_noise.is_none else {"model_noise": dataclasses.asdict(model_noise)}),
+              **({} if model_noise.is_none else {"model_noise": model_noise.as_dict()}),
               "rollouts": int(cfg.rollouts), "duration": float(cfg.duration), "seed": int(cfg.seed),
               "nominal_mean_duration": nominal, "shifts": rows,
               "worst_kept": ev["worst_kept"]}

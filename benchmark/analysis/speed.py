@@ -52,8 +52,8 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from benchmark.common import machine, noise_choice, output_path, write_json
-from benchmark.cli import ConfigError, as_config_error, check_command, check_writable, hydra_command  # noqa: E402
-from benchmark.schemas import SpeedConfig  # noqa: E402,F401,E402  (registers this command's schema)
+from benchmark.cli import check_command, check_writable, hydra_command  # noqa: E402
+from benchmark.analysis.schemas import SpeedConfig  # noqa: E402  (registers this command's schema)
 from envs.config import ModelConfig, env_configs, physics_version, resolve_task_config, task_config
 from envs.episodic import JugglingEpisodicEnv
 from envs.juggling import load
@@ -268,24 +268,19 @@ def _stepwise_pass(thetas, seeds, duration, noise, rollouts, model_cfg=None, tas
 
 
 def configs(cfg: DictConfig) -> tuple[ModelConfig, "TaskConfig", str]:
-    """The model and task of `physics` with the model.* / task.* fields and `warmstart` on top."""
-    if not isinstance(cfg.warmstart, bool):
-        raise ConfigError(f"warmstart must be true or false, got {cfg.warmstart!r}")
-    with as_config_error():  # physics, model.* and task.* are checked by the env's configs
-        model_cfg, task_cfg = env_configs(cfg.physics, OmegaConf.to_container(cfg.model),
-                                          OmegaConf.to_container(cfg.task))
-        model_cfg = dataclasses.replace(model_cfg, physics=dataclasses.replace(model_cfg.physics,
-                                                                               warmstart=cfg.warmstart))
+    """The model and task of `physics` with the model.* / task.* fields and `warmstart` on top
+    (SpeedConfig has checked them)."""
+    model_cfg, task_cfg = env_configs(cfg.physics, OmegaConf.to_container(cfg.model), OmegaConf.to_container(cfg.task))
+    model_cfg = dataclasses.replace(model_cfg, physics=dataclasses.replace(model_cfg.physics, warmstart=cfg.warmstart))
     return model_cfg, task_cfg, physics_version(model_cfg, task_cfg, base=cfg.physics)
 
 
 def model_noise_choice(cfg: DictConfig, model_cfg):
-    """The model_noise option as an envs.model_noise.ModelNoiseConfig, or None for none."""
-    from envs.model_noise import check_against_model, resolve_model_noise
+    """The model_noise option as an envs.model_noise.ModelNoiseConfig, or None for none (SpeedConfig
+    has checked it against the model)."""
+    from envs.model_noise import resolve_model_noise
 
-    with as_config_error():
-        mn = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
-        check_against_model(mn, model_cfg)
+    mn = resolve_model_noise(OmegaConf.to_container(cfg.model_noise, resolve=True))
     return None if mn.is_none else mn
 
 
@@ -299,7 +294,7 @@ def run_once(cfg: DictConfig) -> dict:
               "config": OmegaConf.to_container(cfg, resolve=True),
               "machine": machine(), "noise": noise_name, "physics": version, "episodic": {}}
     if model_noise is not None:
-        result["model_noise"] = dataclasses.asdict(model_noise)
+        result["model_noise"] = model_noise.as_dict()
     cases = {int(t): EpisodicCase(thetas, seeds, cfg.duration, noise, int(t), model_cfg, task_cfg, model_noise)
              for t in cfg.threads}
     passes = []
@@ -347,8 +342,6 @@ SPEEDUPS = ("thread_speedup_2_vs_1", "thread_speedup_2_vs_1_full_length", "raw_t
 def run(cfg: DictConfig) -> dict:
     """`runs` whole measurements one after the other (the host's load drifts between them): the
     last one in full, and every run's ratios with their min / median / max."""
-    if not (isinstance(cfg.runs, int) and cfg.runs >= 1):
-        raise ConfigError(f"runs must be an integer >= 1, got {cfg.runs!r}")
     runs = [run_once(cfg) for _ in range(cfg.runs)]
     result = runs[-1]
     per_run = []

@@ -12,5 +12,6 @@ physics: v2               # the physics version: v2 (the WAM's held 500 Hz torqu
 # the version, e.g. env.model.ball.mass=0.057 (the schema lists them all; unset fields keep the version's)
 # env.model_noise: per-rollout model draws (envs/model_noise.py; README "Model uncertainty"): the
 # preset none (default: the nominal model, bit for bit) | small | large, e.g. env.model_noise=small
-# (short for env.model_noise.preset=small), and per field env.model_noise.ball_mass.std=0.03 or
-# env.model_noise.latency_ms.high=2 (a YAML file writes model_noise: {preset: small})
+# (short for env.model_noise.preset=small), and per field by its dotted name,
+# env.model_noise.ball.mass.std=0.03 or env.model_noise.controller.latency_ms.high=2 (a YAML file
+# writes model_noise: {preset: small})
