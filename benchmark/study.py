@@ -45,6 +45,7 @@ from typing import Any, Optional
 
 from benchmark.cli import ConfigError, argparse_command, one_line
 from benchmark.common import definition_hash
+from benchmark.schemas import build, check_int, check_number, check_types
 from benchmark.contract import PROTOCOL, TrainSummary
 from benchmark.runlog import to_jsonable
 from envs.durable import write_durable
@@ -60,6 +61,23 @@ JOB_KEYS = ("algo", "seed", "resume", "hydra.run.dir", "progress", "env.num_thre
 # --- the study config ---------------------------------------------------------------------------
 
 
+def _check_seeds(obj: Any, name: str) -> None:
+    """A seeds field (None allowed): parse_seeds's check, as the ValueError a schema raises."""
+    if getattr(obj, name) is not None:
+        try:
+            parse_seeds(getattr(obj, name), name)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+
+
+def _check_overrides(overrides: list[str], where: str) -> None:
+    for o in overrides:
+        k = o.split("=", 1)[0].lstrip("+~")
+        if k in JOB_KEYS:
+            raise ValueError(f"{where}: {o!r} sets {k}, which the study sets per job "
+                             "(learners.<name>.algo, seeds, study.threads)")
+
+
 @dataclass
 class LearnerConfig:
     """One learner of a study (a key of `learners:`)."""
@@ -68,6 +86,11 @@ class LearnerConfig:
     overrides: list[str] = field(default_factory=list)  # benchmark.train overrides of this learner
     label: Optional[str] = None  # its name in the report and figures (null: the learner's key)
     seeds: Optional[str] = None  # its seeds, if not the study's (e.g. 0-5)
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        _check_seeds(self, "seeds")
+        _check_overrides(self.overrides, "overrides")
 
 
 @dataclass
@@ -80,11 +103,27 @@ class StudyConfig:
     learners: dict[str, LearnerConfig] = field(default_factory=dict)
     threads: int = 1  # C simulation threads per job (env.num_threads; no result depends on it)
 
+    def __post_init__(self) -> None:
+        check_types(self)
+        _check_seeds(self, "seeds")
+        check_int(self, "threads", 1)
+        _check_overrides(self.overrides, "overrides")
+        if not self.learners:
+            raise ValueError(f"learners must map names to learners, e.g. {{ereps: {{algo: ereps}}}} "
+                             f"(got {self.learners!r})")
+        for key in self.learners:
+            if not NAME_RE.fullmatch(key):
+                raise ValueError(f"learners: {key!r} must be letters, digits, '_', '.' and '-' (a folder name)")
+
 
 @dataclass
 class LocalLauncher:
     name: str = "local"
     workers: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        check_int(self, "workers", 1, allow_none=True)
 
 
 @dataclass
@@ -100,12 +139,23 @@ class SlurmLauncher:
     cluster: Optional[str] = None
     setup: list[str] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        check_types(self)
+        check_int(self, "time_min", 1)
+        check_int(self, "cpus_per_task", 1, allow_none=True)
+        check_number(self, "mem_gb", gt=0.0)
+        check_int(self, "array_parallelism", 1)
+
 
 @dataclass
 class RayLauncher:
     name: str = "ray"
     address: Optional[str] = None
     num_cpus: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        check_int(self, "num_cpus", 1, allow_none=True)
 
 
 LAUNCHERS = {"local": LocalLauncher, "slurm": SlurmLauncher, "ray": RayLauncher}
@@ -134,59 +184,6 @@ def parse_seeds(text: Any, field_name: str = "seeds") -> list[int]:
     if text is None or not seeds or any(s < 0 for s in seeds):
         raise ConfigError(f"{field_name} must list ints >= 0 like 0-9, 0,2,5 or 0-4,10 (got {text!r})")
     return sorted(set(seeds))
-
-
-def _typed(key: str, value: Any, hint: Any) -> Any:
-    """value checked against a field's type (str, int, float, bool, list[str], Optional[...])."""
-    import typing
-
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is typing.Union:
-        if value is None:
-            return None
-        hint = next(a for a in args if a is not type(None))
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-    names = {str: "a string", int: "an int", float: "a number", bool: "true or false"}
-    if origin is list:
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{key} must be a list of strings like [updates=20] (got {value!r})")
-        return list(value)
-    if hint is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if hint is str and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return str(value)  # seeds: 5 reads as an int
-    if hint in names and (not isinstance(value, hint) or (hint is int and isinstance(value, bool))):
-        raise ConfigError(f"{key} must be {names[hint]} (got {value!r})")
-    return value
-
-
-def build(cls: type, data: Any, prefix: str) -> Any:
-    """A dataclass from a plain dict; an unknown key or a wrong type raises ConfigError naming it."""
-    import typing
-
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix.rstrip('.')} must be a mapping of {[f.name for f in dataclasses.fields(cls)]} "
-                          f"(got {data!r})")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(k for k in data if k not in fields)
-    if unknown:
-        raise ConfigError(f"unknown key(s) {[prefix + str(k) for k in unknown]}; allowed: {[prefix + k for k in fields]}")
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for name, f in fields.items():
-        if name not in data:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ConfigError(f"{prefix}{name} is required")
-            continue
-        if typing.get_origin(hints[name]) is dict:
-            sub = data[name]
-            if not isinstance(sub, dict) or not sub:
-                raise ConfigError(f"{prefix}{name} must map names to learners, e.g. {{ereps: {{algo: ereps}}}} "
-                                  f"(got {sub!r})")
-            kwargs[name] = {str(k): build(LearnerConfig, v, f"{prefix}{name}.{k}.") for k, v in sub.items()}
-        else:
-            kwargs[name] = _typed(prefix + name, data[name], hints[name])
-    return cls(**kwargs)
 
 
 def study_names(searchpath: Optional[list[str]] = None) -> list[str]:
@@ -255,21 +252,7 @@ def load(args: list[str]) -> tuple[str, StudyConfig, Any, dict[str, Any]]:
             raise ConfigError(f"unknown key {m.group(1)!r}; allowed: {allowed}") from None
         raise ConfigError(text) from None
     data = OmegaConf.to_container(cfg, resolve=True)
-    study = build(StudyConfig, data.get("study") or {}, "study.")
-    parse_seeds(study.seeds, "study.seeds")
-    if study.threads < 1:
-        raise ConfigError(f"study.threads must be an int >= 1 (got {study.threads})")
-    for key, lc in study.learners.items():
-        if not NAME_RE.fullmatch(key):
-            raise ConfigError(f"study.learners: {key!r} must be letters, digits, '_', '.' and '-' (a folder name)")
-        if lc.seeds is not None:
-            parse_seeds(lc.seeds, f"study.learners.{key}.seeds")
-        for o in [*study.overrides, *lc.overrides]:
-            k = o.split("=", 1)[0].lstrip("+~")
-            if k in JOB_KEYS:
-                where = "study.overrides" if o in study.overrides else f"study.learners.{key}.overrides"
-                raise ConfigError(f"{where}: {o!r} sets {k}, which the study sets per job "
-                                  "(learners.<name>.algo, seeds, study.threads)")
+    study = build(StudyConfig, data.get("study") or {}, "study.")  # every key, type and range: its __post_init__
     launcher = data.get("launcher") or {}
     lname = launcher.get("name")
     if lname not in LAUNCHERS:
