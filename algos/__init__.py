@@ -4,26 +4,16 @@
     for update in range(20):
         params = learner.ask()                 # float64 [popsize, d], theta ~ search distribution
         returns = evaluate(params)             # float64 [popsize], higher is better
-        learner.tell(params, returns)
-        log(learner.diagnostics())             # dict[str, float] of the last tell
+        learner.tell(params, returns)          # learner.diagnostics(): dict[str, float] of the last tell
     learner.mean, learner.covariance           # [d] best guess; [d, d] or None
     state = learner.state_dict()               # restore with make(...) + load_state_dict(state)
 
-- x0 is the initial mean [d]; sigma0 the initial std, a scalar or [d]. Parameters are float64
-  torch tensors throughout; each learner draws from its own generator seeded by `seed`.
-- Learners see vectors and returns only; they import nothing from envs or benchmark.
-- Registered learners: "ereps" (thesis 4.3), "cmaes" and "sepcmaes" (pycma), "random", "turbo"
-  (TuRBO-1 Bayesian optimisation on BoTorch; BoTorch is imported when one is made), "lracmaes"
-  (LRA-CMA-ES, the `cmaes` package), "pgpe" (PGPE with ClipUp, EvoTorch's functional API,
-  imported when one is made) and "creps" (contextual REPS: also `ask_contexts(phi)`,
-  `tell_contexts(phi, params, returns)` and `policy(phi)` for contexts phi [N, c]).
-- Every learner has a config dataclass that validates itself in __post_init__ (so Hydra
-  structured configs are checked too): `algos.config_class(name)`; `algos.make` also rejects
-  unknown keys with a ConfigError (a TypeError and a ValueError) that lists the allowed ones.
-- Step-based learners (PPO) register with `algos.register_stepwise(name, Config, trainer="m:Class")`
-  (a benchmark.contract.Trainer) and run in benchmark.train's one loop like the episodic ones.
-- Your own learner: subclass EpisodicLearner in any module, implement `_ask`, `_tell` and
-  `mean`, list the state attributes, and decorate it with `@algos.register("name", Config)`.
+x0 is the initial mean [d], sigma0 the initial std (a scalar or [d]), float64 torch tensors
+throughout; each learner draws from its own generator seeded by `seed`, and sees vectors and
+returns only. Every learner has a config dataclass that checks itself in __post_init__
+(`algos.config_class(name)`; `algos.registered_names()` lists them). Your own: subclass
+EpisodicLearner, implement `_ask`, `_tell` and `mean`, and decorate it with
+`@algos.register("name", Config)`; a step-based one (PPO) uses `algos.register_stepwise`.
 """
 
 from algos.base import DTYPE, CovarianceCollapseError, EpisodicLearner

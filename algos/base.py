@@ -1,6 +1,6 @@
 """The episodic learner interface: ask a batch of parameter vectors, tell their returns.
 
-A learner sees vectors and returns only (ARCHITECTURE.md, "The learners"): it imports nothing
+A learner sees vectors and returns only (tests/test_layout.py checks it): it imports nothing
 from envs or benchmark, so it works on any black-box problem. Higher return is better.
 """
 

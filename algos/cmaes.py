@@ -3,50 +3,14 @@
 pycma minimises, so tell() passes -returns. Per-coordinate initial stds go in as option CMA_stds,
 with pycma's step size sigma0 = the config's `sigma_scale` (1: the initial stds as given).
 pycma's termination criteria are disabled or made unreachable: with binary or tied returns its
-`tolflatfitness` stop fires at once (facts sheet, "CMA-ES and PPO facts"), and the benchmark, not
-the optimiser, decides when to stop. pycma only reports stops in es.stop(), which this wrapper
-never acts on, so ask() keeps working regardless.
+`tolflatfitness` stop fires at once, and the benchmark, not the optimiser, decides when to
+stop. pycma only reports stops in es.stop(), which this wrapper never acts on, so ask() keeps
+working regardless.
 
 Randomness: pycma draws from its option `randn`; here that is this learner's own
 numpy Generator (seeded from `seed`), never numpy's global RNG. The Generator lives inside the
 pickled CMAEvolutionStrategy, so state_dict()/load_state_dict() restore it with the rest.
-
-Options for noisy returns and restarts (issue 14), off by default (then ask/tell are exactly the
-above). With either on, the learner asks a fixed batch of n = popsize rollouts per update
-(`popsize`; learner.popsize stays n, which is what benchmark/trainers.py requires: it builds the
-env for n rollouts and checks learner.popsize == rollouts_per_update once), and one pycma
-generation is served as m consecutive batches of n (m = 1 until a restart): the learner asks
-pycma's whole generation at the first of them, hands out n rows per ask(), collects the returns
-and calls es.tell once the m-th batch is told. The mean does not move between those batches, and a
-budget counted in rollouts (the thesis protocol's) counts every row, re-evaluations included.
-
-  noise_handling: pycma's uncertainty handling (UH-CMA-ES, Hansen et al. 2009) with
-      cma.NoiseHandler, the way pycma's ask/tell loop uses it (es.tell(X, f); es.sigma *= nh(X, f,
-      func, ask)). In fmin, nh(...) re-evaluates r solutions by calling the objective; this loop
-      cannot call the objective, so the re-evaluations are rollouts of the same batch: a generation
-      is lambda = m n - r pycma samples followed by r rows that repeat the first r of them (epsilon
-      = 0: the same vector, a new rollout seed). es.tell gets the lambda first evaluations (as in
-      fmin); nh is then called with a func that replays the r repeats, and computes pycma's
-      rank-change measure noiseS from the 2 lambda values, and sigma is multiplied by alphasigma =
-      1 + 2 / (d + 10) when noiseS > 0 (pycma's treat(); 1.065 for d = 21). Two differences
-      from fmin: the re-evaluated solutions are the first r (a random subset: pycma's samples are
-      i.i.d.), where pycma takes the first ceil(r/2) and the best of the rest, which needs the
-      returns before the re-evaluations are asked (NoiseHandler.indices is overridden); and
-      maxevals = 1, so nh.evaluations (pycma's second remedy, averaging more evaluations per
-      solution) stays 1: a fixed batch per update cannot grow them. r = noise_reevals, or
-      int(2 + m n / 20) (pycma: 2 + lambda / 20, rounded at random).
-  restarts, incpopsize: IPOP-CMA-ES (Auger and Hansen 2005; pycma's fmin restarts/incpopsize),
-      in the learner: when es.stop() reports a termination criterion after a generation and fewer
-      than `restarts` restarts were made, a new CMAEvolutionStrategy starts from the current mean
-      (es.result.xfavorite) with the initial step size (sigma_scale on CMA_stds = the initial
-      stds) and a population grown by incpopsize: the generation becomes m' = ceil(m * incpopsize)
-      batches of n rollouts (pycma's popsize * incpopsize rounded up to a multiple of n, exact for
-      incpopsize = 2: n, 2n, 4n, ...), so an update still is n rollouts and a generation m' of
-      them. With restarts > 0 pycma's own termination criteria are on (its defaults, e.g. tolfun
-      1e-11, tolflatfitness 1, tolfacupx 1e3, tolstagnation), except maxiter, maxfevals and
-      timeout (the benchmark sets the budget); `options` may change any of them. On the juggling
-      task, flat fitness (more than half a generation at the 10 s cap) fires tolflatfitness, so a
-      restart there re-widens the search around a mean that juggles.
+Options for noisy returns and restarts (noise_handling, restarts): see _PycmaLearner.
 """
 
 from __future__ import annotations
@@ -168,7 +132,45 @@ class _Replay:
 
 
 class _PycmaLearner(EpisodicLearner):
-    """Shared wrapper; subclasses choose full or diagonal covariance."""
+    """Shared wrapper; subclasses choose full or diagonal covariance.
+
+    Options for noisy returns and restarts, off by default (then ask/tell are exactly the
+    above). With either on, the learner asks a fixed batch of n = popsize rollouts per update
+    (`popsize`; learner.popsize stays n, which is what benchmark/trainers.py requires: it builds the
+    env for n rollouts and checks learner.popsize == rollouts_per_update once), and one pycma
+    generation is served as m consecutive batches of n (m = 1 until a restart): the learner asks
+    pycma's whole generation at the first of them, hands out n rows per ask(), collects the returns
+    and calls es.tell once the m-th batch is told. The mean does not move between those batches, and a
+    budget counted in rollouts (the thesis protocol's) counts every row, re-evaluations included.
+
+      noise_handling: pycma's uncertainty handling (UH-CMA-ES, Hansen et al. 2009) with
+          cma.NoiseHandler, the way pycma's ask/tell loop uses it (es.tell(X, f); es.sigma *= nh(X, f,
+          func, ask)). In fmin, nh(...) re-evaluates r solutions by calling the objective; this loop
+          cannot call the objective, so the re-evaluations are rollouts of the same batch: a generation
+          is lambda = m n - r pycma samples followed by r rows that repeat the first r of them (epsilon
+          = 0: the same vector, a new rollout seed). es.tell gets the lambda first evaluations (as in
+          fmin); nh is then called with a func that replays the r repeats, and computes pycma's
+          rank-change measure noiseS from the 2 lambda values, and sigma is multiplied by alphasigma =
+          1 + 2 / (d + 10) when noiseS > 0 (pycma's treat(); 1.065 for d = 21). Two differences
+          from fmin: the re-evaluated solutions are the first r (a random subset: pycma's samples are
+          i.i.d.), where pycma takes the first ceil(r/2) and the best of the rest, which needs the
+          returns before the re-evaluations are asked (NoiseHandler.indices is overridden); and
+          maxevals = 1, so nh.evaluations (pycma's second remedy, averaging more evaluations per
+          solution) stays 1: a fixed batch per update cannot grow them. r = noise_reevals, or
+          int(2 + m n / 20) (pycma: 2 + lambda / 20, rounded at random).
+      restarts, incpopsize: IPOP-CMA-ES (Auger and Hansen 2005; pycma's fmin restarts/incpopsize),
+          in the learner: when es.stop() reports a termination criterion after a generation and fewer
+          than `restarts` restarts were made, a new CMAEvolutionStrategy starts from the current mean
+          (es.result.xfavorite) with the initial step size (sigma_scale on CMA_stds = the initial
+          stds) and a population grown by incpopsize: the generation becomes m' = ceil(m * incpopsize)
+          batches of n rollouts (pycma's popsize * incpopsize rounded up to a multiple of n, exact for
+          incpopsize = 2: n, 2n, 4n, ...), so an update still is n rollouts and a generation m' of
+          them. With restarts > 0 pycma's own termination criteria are on (its defaults, e.g. tolfun
+          1e-11, tolflatfitness 1, tolfacupx 1e3, tolstagnation), except maxiter, maxfevals and
+          timeout (the benchmark sets the budget); `options` may change any of them. On the juggling
+          task, flat fitness (more than half a generation at the 10 s cap) fires tolflatfitness, so a
+          restart there re-widens the search around a mean that juggles.
+    """
 
     diagonal: bool = False
     min_tell_size = None  # tell() must get exactly the batch that ask() produced

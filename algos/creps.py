@@ -3,35 +3,10 @@
 The learner sees context vectors phi [c] (features of what the robot measures before the
 episode, standardised by the caller), parameter vectors theta [d] and returns; it imports nothing
 from envs or benchmark. One update from N samples (phi_i, theta_i, R_i) (Kupcsik et al. 2013;
-Deisenroth, Neumann and Peters 2013, "A Survey on Policy Search for Robotics", 2.4.2.2):
-
-  1. dual  g(eta, v) = eta epsilon + v^T mean_i psi_i + eta log mean_i exp((R_i - v^T psi_i) / eta),
-     minimised over eta >= eta_min and v (L-BFGS-B, analytic gradient). psi are the value
-     features of the context, psi = phi ("linear", the default) or (phi, phi^2) ("quadratic": a
-     quadratic return in theta makes the best achievable return quadratic in phi), so V(phi) =
-     v^T psi is a baseline that removes what the context alone explains from the returns. The
-     quadratic baseline overfits few samples: with c = 7 and 25 samples (14 features) it explains
-     the returns away, eta falls to eta_min and the weights degenerate (measured on synthetic
-     juggling-like returns: feature mismatch up to 3, 120 ms per dual), where the linear one
-     solves in about 4 ms with the constraints met to 1e-7; diagnostics()["feature_mismatch"]
-     shows it;
-  2. weights p_i = exp((R_i - v^T psi_i) / eta) / sum_j (...): KL(p || uniform) <= epsilon, and the
-     reweighted context features match the sampled ones, sum_i p_i psi_i = mean_i psi_i;
-  3. mean map by weighted ridge regression of theta on (1, phi), the gain pulled toward the old one:
-        (mu, K) = argmin sum_i p_i ||theta_i - mu - K phi_i||^2 + ridge ||K - K_old||_F^2
-     (ridge is in units of the weighted sample: the feature block of sum_i p_i (1, phi_i)(1, phi_i)^T
-     is about the identity for standardised contexts, so ridge = 1 weighs K_old like the sample);
-  4. covariance of the residuals r_i = theta_i - mu - K phi_i, Sigma_fit = sum_i p_i r_i r_i^T /
-     (1 - sum_i p_i^2), with eREPS's robust remedies (algos.ereps): Sigma' = (1 - shrinkage)
-     Sigma_fit + shrinkage Sigma_old, and eigenvalues in units of the initial std floored at
-     eig_floor, so a fit to few effective samples stays positive definite.
-
-All returns equal (no information): the distribution is kept. The returns are standardised
-before the dual (the weights do not change; eta is reported in the returns' units).
-
-Without contexts (`ask()` / `tell(params, returns)`, e.g. on the plain task) phi = 0 for every
-sample: the update is eREPS's with the mean a weighted mean, and K is only pulled toward itself.
-The context dimension c is fixed by the first contextual call. Contextual use:
+Deisenroth, Neumann and Peters 2013, "A Survey on Policy Search for Robotics", 2.4.2.2): the dual
+over eta and a context baseline v, the weights, a weighted ridge regression of theta on (1, phi)
+for (mu, K), and the residuals' covariance with eREPS's remedies (the steps: ContextualREPS).
+Without contexts (`ask()` / `tell(params, returns)`) phi = 0: eREPS with a weighted mean.
 
     theta = learner.ask_contexts(phi)            # [N, d] for contexts [N, c]
     learner.tell_contexts(phi, theta, returns)
@@ -143,7 +118,36 @@ def mean_map_fit(phi: torch.Tensor, theta: torch.Tensor, p: torch.Tensor, mu_old
 
 @register("creps", CrepsConfig)
 class ContextualREPS(EpisodicLearner):
-    """Contextual REPS with a linear-Gaussian policy theta ~ N(mu + K phi, Sigma) (module docstring)."""
+    """Contextual REPS with a linear-Gaussian policy theta ~ N(mu + K phi, Sigma) (module docstring).
+
+      1. dual  g(eta, v) = eta epsilon + v^T mean_i psi_i + eta log mean_i exp((R_i - v^T psi_i) / eta),
+         minimised over eta >= eta_min and v (L-BFGS-B, analytic gradient). psi are the value
+         features of the context, psi = phi ("linear", the default) or (phi, phi^2) ("quadratic": a
+         quadratic return in theta makes the best achievable return quadratic in phi), so V(phi) =
+         v^T psi is a baseline that removes what the context alone explains from the returns. The
+         quadratic baseline overfits few samples: with c = 7 and 25 samples (14 features) it explains
+         the returns away, eta falls to eta_min and the weights degenerate (measured on synthetic
+         juggling-like returns: feature mismatch up to 3, 120 ms per dual), where the linear one
+         solves in about 4 ms with the constraints met to 1e-7; diagnostics()["feature_mismatch"]
+         shows it;
+      2. weights p_i = exp((R_i - v^T psi_i) / eta) / sum_j (...): KL(p || uniform) <= epsilon, and the
+         reweighted context features match the sampled ones, sum_i p_i psi_i = mean_i psi_i;
+      3. mean map by weighted ridge regression of theta on (1, phi), the gain pulled toward the old one:
+            (mu, K) = argmin sum_i p_i ||theta_i - mu - K phi_i||^2 + ridge ||K - K_old||_F^2
+         (ridge is in units of the weighted sample: the feature block of sum_i p_i (1, phi_i)(1, phi_i)^T
+         is about the identity for standardised contexts, so ridge = 1 weighs K_old like the sample);
+      4. covariance of the residuals r_i = theta_i - mu - K phi_i, Sigma_fit = sum_i p_i r_i r_i^T /
+         (1 - sum_i p_i^2), with eREPS's robust remedies (algos.ereps): Sigma' = (1 - shrinkage)
+         Sigma_fit + shrinkage Sigma_old, and eigenvalues in units of the initial std floored at
+         eig_floor, so a fit to few effective samples stays positive definite.
+
+    All returns equal (no information): the distribution is kept. The returns are standardised
+    before the dual (the weights do not change; eta is reported in the returns' units).
+
+    Without contexts (`ask()` / `tell(params, returns)`, e.g. on the plain task) phi = 0 for every
+    sample: the update is eREPS's with the mean a weighted mean, and K is only pulled toward itself.
+    The context dimension c is fixed by the first contextual call.
+    """
 
     state_attributes = ("_mu", "_gain", "_chol", "context_dim")
 

@@ -7,98 +7,10 @@ One update:
   2. weights w_i = exp((R_i - max R)/eta) / sum_j exp((R_j - max R)/eta);
   3. mean  mu' = sum_i w_i theta_i;
   4. covariance Sigma' = sum_i w_i (theta_i - mu')(theta_i - mu')^T / (1 - sum_i w_i^2), the
-     unbiased weighted estimate (the thesis typesets the factor upside down; facts sheet).
+     unbiased weighted estimate (the thesis typesets the factor upside down).
 
-variant="thesis" applies exactly these formulas. With binary or tied returns, or an effective
-sample size below d + 1, they give a singular covariance (facts sheet, "Known pitfalls of eREPS
-here"); then tell() raises CovarianceCollapseError and leaves the learner unchanged.
-
-variant="robust" (the default) adds the facts sheet's remedies, each switchable in the config:
-  (a) all returns equal: the returns carry no information, so tie_policy="keep" leaves the
-      distribution as it is ("uniform" refits to the sample with uniform weights instead);
-  (b) shrinkage: Sigma' = (1 - beta) * Sigma_fit + beta * Sigma_old, beta = `shrinkage`, so a fit
-      to the 2 to 3 effective samples that epsilon=2 leaves cannot collapse the covariance;
-  (c) an eigenvalue floor: eigenvalues of Sigma' in units of the initial std (diag(sigma0)^-1
-      Sigma' diag(sigma0)^-1) are kept >= `eig_floor`, so Sigma' stays positive definite;
-  (d) optional min_ess guard: if the weights' effective sample size is below `min_ess`, eta is
-      raised until it is not (a tighter KL bound for that update).
-
-How the default was chosen (benchmark.study, thesis protocol 25 x 20 from expert_init with init
-std 0.005, noise=default, tuning seeds 100-102 kept apart from the study's seeds 0-9; per-run
-JSON of the study under results/train/): variant="thesis" raised CovarianceCollapseError in
-update 4 or 5 on all three seeds (ESS 2.6 to 3.1, numerical rank 15 to 19 of 21). Of the robust
-settings tried - shrinkage 0.5 / 0.8 / 0.95, epsilon 1 instead of 2, min_ess 5, and init std 0.01
-or 0.0025 instead of 0.005 (a runner setting) - none reached a mean policy that juggles 10 s in
-10 of 10 evaluations within 500 rollouts, and none was better than shrinkage 0.8 with epsilon 2
-beyond the seed-to-seed spread (final mean-policy durations 1 to 9 s for every setting), so the
-default keeps the thesis epsilon 2 and the mildest remedy that never failed. The measured budget
-at which it does succeed is in results/train/.
-
-variant="lab" is eREPS as the group's public code implements it (hanyas/rl, rl/ereps/ereps.py;
-facts sheet, "eREPS as the group's public code implements it"). Its E-step is the thesis's (the
-same dual, the same eta), but the weights are not normalised (w_i = exp((R_i - max R)/eta), the
-best rollout has weight 1), and its M-step is a weighted MAP fit under a KL trust region:
-
-  mu(nu)    = (sum_i w_i theta_i + nu mu_old) / (sum_i w_i + nu)
-  Sigma(nu) = (sum_i w_i d_i d_i^T + nu Sigma_old + nu (mu(nu) - mu_old)(mu(nu) - mu_old)^T) / (sum_i w_i + nu),
-              d_i = theta_i - mu(nu),
-
-the maximiser of sum_i w_i log N(theta_i; mu, Sigma) - nu KL(pi_old || N(mu, Sigma)), with nu >= 0 the
-minimiser of the dual D(nu) = sum_i w_i log N(theta_i; mu(nu), Sigma(nu)) + nu (epsilon - KL(pi_old || pi(nu)))
-over [1e-8, 1e8] (the same epsilon as the E-step). The lab minimises D with SLSQP from nu = 1;
-here D'(nu) = epsilon - KL(pi_old || pi(nu)) (envelope theorem) and KL falls as nu grows, so the
-minimiser is nu = 1e-8 if the plain fit already satisfies the bound and otherwise the root of
-KL(pi_old || pi(nu)) = epsilon, found by Brent's method on log nu (the same point, to machine
-precision; tests/test_algos.py checks it against the lab's SLSQP). nu > 0 mixes the old
-covariance into the fit, which is what keeps a fit to 2 to 3 effective samples positive
-definite. Not ported: the lab loop's stop when the entropy falls below -300 (the protocol's
-budget ends long before: 21-D at std 0.005 starts at -81). `shrinkage`, `eig_floor`, `min_ess`
-and `tie_policy` are not used by this variant.
-
-Remedies (issue 14), each a config field, off by default (then the update above is bit-identical),
-usable with variant="robust" and variant="lab" (variant="thesis" refuses them: it is the plain
-formulas):
-
-  (1) an adaptive entropy floor, `entropy_floor` = "step" | "schedule" with `entropy_budget` = b nats:
-      "step" keeps H(pi') >= H(pi_old) - b (the bounded entropy loss per update of MORE, Abdolmaleki
-      et al. 2015), "schedule" keeps H(pi') >= H(pi_0) - t b after the t-th update. If the fit falls
-      below the floor, the eigenvalues lambda_i of A = L_old^-1 Sigma' L_old^-T (Sigma' in the old
-      distribution's whitened coordinates; L_old L_old^T = Sigma_old) are raised to max(lambda_i, c),
-      with the one c (closed form, water-filling) that puts the entropy exactly on the floor: only
-      the directions that shrank most grow, the directions the fit kept are untouched. MORE itself
-      solves for the entropy bound's multiplier omega, which scales the whole new covariance; a
-      scalar scale cannot repair the rank-2 to 3 fits of the robust variant without shrinkage (it
-      would inflate the kept directions by orders of magnitude), hence the water-filling. With
-      c <= 1 (always in "step" mode, the floor is below H(pi_old)) every raised lambda_i moves towards
-      1 and Sigma' only grows, so KL(pi_old || pi') falls: the lab's trust region still holds. With
-      variant="robust" the floor replaces the fixed shrinkage for that run (beta = 0: the plain
-      weighted fit, the eigenvalue floor, then the entropy floor).
-  (2) importance reuse, `reuse_updates` = K >= 1: the update pools this batch with the last K
-      batches, each sample weighted by the self-normalised importance weight
-      q_i = (pi(theta_i) / pi_b(theta_i)) / sum_j (pi(theta_j) / pi_b(theta_j)), pi the current search
-      distribution (the one this batch came from). `reuse_weights` = "own": pi_b is the distribution
-      that sampled theta_i (this batch's q_i are then equal). On a 21-D quadratic at epsilon 2 the
-      entropy falls by several nats per update, so an old sample near the new mean has a ratio of
-      e^3 and more, one old sample takes nearly all the weight and the importance weights' ESS is
-      about 1. "mixture" (the default) is the balance heuristic of multiple importance sampling
-      (Veach and Guibas 1995): pi_b is the batch-size-weighted mixture of the pooled batches'
-      distributions, which contains pi, so every ratio is <= K + 1. Each batch is stored with the
-      mean and Cholesky factor it was sampled from. The E-step is REPS with base
-      weights q: g(eta) = eta epsilon + eta log sum_i q_i exp((R_i - max R)/eta) + max R, whose
-      minimiser gives w_i ~ q_i exp((R_i - max R)/eta) with KL(w || q) = epsilon; the M-step (robust
-      or lab) fits the pooled samples with these weights (lab: n_pool w, which is the lab's
-      unnormalised weights when q is uniform). kl_weights is KL(w || q), ess is 1 / sum w_i^2 over
-      the pooled samples, ess_is = 1 / sum q_i^2. The buffer is part of state_dict().
-  (3) a KL bound schedule, `epsilon_final` (None: off) with `epsilon_schedule` = "linear" |
-      "geometric" over `epsilon_updates` updates: the t-th update (t = 0, 1, ...) uses
-      epsilon_t = epsilon + (epsilon_final - epsilon) f or epsilon (epsilon_final / epsilon)^f,
-      f = min(t / (epsilon_updates - 1), 1), so update epsilon_updates - 1 and all later ones use
-      epsilon_final (the lab uses epsilon_t in both its E- and M-step).
-
-Diagnostics of every update: eta, kl_weights (sample KL), ess, entropy, kl_gauss (KL(new || old)),
-and per remedy that is on: entropy_floor_target, entropy_fit (before the floor), entropy_floored
-(0/1), entropy_floor_c; reused_samples (old samples in the pool), pooled_samples, ess_is;
-epsilon_now.
+Three variants (`variant`: thesis, robust (the default), lab) and three remedies (an entropy
+floor, importance reuse, a KL bound schedule), each a config field: see EREPS.
 """
 
 from __future__ import annotations
@@ -421,7 +333,98 @@ def wmap_m_step(params: torch.Tensor, w: torch.Tensor, mean_old: torch.Tensor, c
 
 @register("ereps", ErepsConfig)
 class EREPS(EpisodicLearner):
-    """Episodic REPS with a full-covariance Gaussian search distribution N(mean, covariance)."""
+    """Episodic REPS with a full-covariance Gaussian search distribution N(mean, covariance).
+
+    variant="thesis" applies exactly these formulas. With binary or tied returns, or an effective
+    sample size below d + 1, they give a singular covariance; then tell() raises
+    CovarianceCollapseError and leaves the learner unchanged.
+
+    variant="robust" (the default) adds remedies, each switchable in the config:
+      (a) all returns equal: the returns carry no information, so tie_policy="keep" leaves the
+          distribution as it is ("uniform" refits to the sample with uniform weights instead);
+      (b) shrinkage: Sigma' = (1 - beta) * Sigma_fit + beta * Sigma_old, beta = `shrinkage`, so a fit
+          to the 2 to 3 effective samples that epsilon=2 leaves cannot collapse the covariance;
+      (c) an eigenvalue floor: eigenvalues of Sigma' in units of the initial std (diag(sigma0)^-1
+          Sigma' diag(sigma0)^-1) are kept >= `eig_floor`, so Sigma' stays positive definite;
+      (d) optional min_ess guard: if the weights' effective sample size is below `min_ess`, eta is
+          raised until it is not (a tighter KL bound for that update).
+
+    The default keeps the thesis epsilon 2 and the mildest remedy that never fails in the tuning
+    runs (benchmark.study, thesis protocol 25 x 20 from expert_init with init std 0.005,
+    noise=default, tuning seeds 100-102 apart from the studies' seeds 0-9): there variant="thesis"
+    raises CovarianceCollapseError in update 4 or 5 on all three seeds (ESS 2.6 to 3.1, numerical
+    rank 15 to 19 of 21), and of shrinkage 0.5 / 0.8 / 0.95, epsilon 1 instead of 2, min_ess 5 and
+    init std 0.01 or 0.0025 instead of 0.005 (a runner setting) none reaches a mean policy that
+    juggles 10 s in 10 of 10 evaluations within 500 rollouts, and none is better than shrinkage 0.8
+    with epsilon 2 beyond the seed-to-seed spread (final mean-policy durations 1 to 9 s for every
+    setting). The budget at which it does succeed: results/studies/v0_budget.
+
+    variant="lab" is eREPS as the group's public code implements it (github.com/hanyas/rl,
+    rl/ereps/ereps.py). Its E-step is the thesis's (the
+    same dual, the same eta), but the weights are not normalised (w_i = exp((R_i - max R)/eta), the
+    best rollout has weight 1), and its M-step is a weighted MAP fit under a KL trust region:
+
+      mu(nu)    = (sum_i w_i theta_i + nu mu_old) / (sum_i w_i + nu)
+      Sigma(nu) = (sum_i w_i d_i d_i^T + nu Sigma_old + nu (mu(nu) - mu_old)(mu(nu) - mu_old)^T) / (sum_i w_i + nu),
+                  d_i = theta_i - mu(nu),
+
+    the maximiser of sum_i w_i log N(theta_i; mu, Sigma) - nu KL(pi_old || N(mu, Sigma)), with nu >= 0 the
+    minimiser of the dual D(nu) = sum_i w_i log N(theta_i; mu(nu), Sigma(nu)) + nu (epsilon - KL(pi_old || pi(nu)))
+    over [1e-8, 1e8] (the same epsilon as the E-step). The lab minimises D with SLSQP from nu = 1;
+    here D'(nu) = epsilon - KL(pi_old || pi(nu)) (envelope theorem) and KL falls as nu grows, so the
+    minimiser is nu = 1e-8 if the plain fit already satisfies the bound and otherwise the root of
+    KL(pi_old || pi(nu)) = epsilon, found by Brent's method on log nu (the same point, to machine
+    precision; tests/test_algos.py checks it against the lab's SLSQP). nu > 0 mixes the old
+    covariance into the fit, which is what keeps a fit to 2 to 3 effective samples positive
+    definite. Not ported: the lab loop's stop when the entropy falls below -300 (the protocol's
+    budget ends long before: 21-D at std 0.005 starts at -81). `shrinkage`, `eig_floor`, `min_ess`
+    and `tie_policy` are not used by this variant.
+
+    Remedies, each a config field, off by default (then the update above is bit-identical),
+    usable with variant="robust" and variant="lab" (variant="thesis" refuses them: it is the plain
+    formulas):
+
+      (1) an adaptive entropy floor, `entropy_floor` = "step" | "schedule" with `entropy_budget` = b nats:
+          "step" keeps H(pi') >= H(pi_old) - b (the bounded entropy loss per update of MORE, Abdolmaleki
+          et al. 2015), "schedule" keeps H(pi') >= H(pi_0) - t b after the t-th update. If the fit falls
+          below the floor, the eigenvalues lambda_i of A = L_old^-1 Sigma' L_old^-T (Sigma' in the old
+          distribution's whitened coordinates; L_old L_old^T = Sigma_old) are raised to max(lambda_i, c),
+          with the one c (closed form, water-filling) that puts the entropy exactly on the floor: only
+          the directions that shrank most grow, the directions the fit kept are untouched. MORE itself
+          solves for the entropy bound's multiplier omega, which scales the whole new covariance; a
+          scalar scale cannot repair the rank-2 to 3 fits of the robust variant without shrinkage (it
+          would inflate the kept directions by orders of magnitude), hence the water-filling. With
+          c <= 1 (always in "step" mode, the floor is below H(pi_old)) every raised lambda_i moves towards
+          1 and Sigma' only grows, so KL(pi_old || pi') falls: the lab's trust region still holds. With
+          variant="robust" the floor replaces the fixed shrinkage for that run (beta = 0: the plain
+          weighted fit, the eigenvalue floor, then the entropy floor).
+      (2) importance reuse, `reuse_updates` = K >= 1: the update pools this batch with the last K
+          batches, each sample weighted by the self-normalised importance weight
+          q_i = (pi(theta_i) / pi_b(theta_i)) / sum_j (pi(theta_j) / pi_b(theta_j)), pi the current search
+          distribution (the one this batch came from). `reuse_weights` = "own": pi_b is the distribution
+          that sampled theta_i (this batch's q_i are then equal). On a 21-D quadratic at epsilon 2 the
+          entropy falls by several nats per update, so an old sample near the new mean has a ratio of
+          e^3 and more, one old sample takes nearly all the weight and the importance weights' ESS is
+          about 1. "mixture" (the default) is the balance heuristic of multiple importance sampling
+          (Veach and Guibas 1995): pi_b is the batch-size-weighted mixture of the pooled batches'
+          distributions, which contains pi, so every ratio is <= K + 1. Each batch is stored with the
+          mean and Cholesky factor it was sampled from. The E-step is REPS with base
+          weights q: g(eta) = eta epsilon + eta log sum_i q_i exp((R_i - max R)/eta) + max R, whose
+          minimiser gives w_i ~ q_i exp((R_i - max R)/eta) with KL(w || q) = epsilon; the M-step (robust
+          or lab) fits the pooled samples with these weights (lab: n_pool w, which is the lab's
+          unnormalised weights when q is uniform). kl_weights is KL(w || q), ess is 1 / sum w_i^2 over
+          the pooled samples, ess_is = 1 / sum q_i^2. The buffer is part of state_dict().
+      (3) a KL bound schedule, `epsilon_final` (None: off) with `epsilon_schedule` = "linear" |
+          "geometric" over `epsilon_updates` updates: the t-th update (t = 0, 1, ...) uses
+          epsilon_t = epsilon + (epsilon_final - epsilon) f or epsilon (epsilon_final / epsilon)^f,
+          f = min(t / (epsilon_updates - 1), 1), so update epsilon_updates - 1 and all later ones use
+          epsilon_final (the lab uses epsilon_t in both its E- and M-step).
+
+    Diagnostics of every update: eta, kl_weights (sample KL), ess, entropy, kl_gauss (KL(new || old)),
+    and per remedy that is on: entropy_floor_target, entropy_fit (before the floor), entropy_floored
+    (0/1), entropy_floor_c; reused_samples (old samples in the pool), pooled_samples, ess_is;
+    epsilon_now.
+    """
 
     state_attributes = ("_mean", "_cov", "_chol")
     min_tell_size = 2

@@ -11,12 +11,6 @@ initial stds are sigma_scale * sigma0 and C is of order 1 (the package floors ei
 at 1e-8, which stds of 5e-3 squared would come near). The package minimises, so tell() passes
 -returns. It never stops by itself (its `should_stop()` is only a query, which this adapter
 does not act on): the benchmark sets the budget.
-
-Randomness: the package draws from its own numpy RandomState seeded with `seed`. Its pickling
-drops that RandomState (CMA.__getstate__ skips `_rng`, and __setstate__ puts in an unseeded one)
-and re-symmetrises the covariance from its upper triangle, so a checkpoint of the pickled
-object would resume neither the samples nor the covariance bit for bit. state_dict() therefore
-pickles the object's attribute dict as it is, the RandomState and the exact covariance included.
 """
 
 from __future__ import annotations
@@ -59,7 +53,14 @@ class LraCmaesConfig:
 
 @register("lracmaes", LraCmaesConfig)
 class LraCMAES(EpisodicLearner):
-    """CMA-ES with learning-rate adaptation (cmaes.CMA, lr_adapt=True)."""
+    """CMA-ES with learning-rate adaptation (cmaes.CMA, lr_adapt=True).
+
+    Randomness: the package draws from its own numpy RandomState seeded with `seed`. Its pickling
+    drops that RandomState (CMA.__getstate__ skips `_rng`, and __setstate__ puts in an unseeded one)
+    and re-symmetrises the covariance from its upper triangle, so a checkpoint of the pickled
+    object would resume neither the samples nor the covariance bit for bit. state_dict() therefore
+    pickles the object's attribute dict as it is, the RandomState and the exact covariance included.
+    """
 
     min_tell_size = None  # the package updates from exactly the population it asked
 

@@ -12,20 +12,6 @@ so it adds no second array stack and pulls no other torch), its functional ask/t
 stateless apart from the state tuple this adapter keeps, and it ships PGPE with ClipUp as its
 reference configuration. Its cost: `import evotorch` imports ray (not started) and takes seconds,
 so the module is imported when a learner is made, not when `algos` is imported.
-
-Scales: the initial stdev is sigma_scale * sigma0 per coordinate. ClipUp's max speed is given as
-a fraction of the initial search radius R = ||sigma_scale * sigma0|| (`max_speed`, default 1/15:
-R is 15 max speeds, the ratio of the ClipUp paper's settings, not tuned on this task), and its
-step size is max_speed / 2 (ClipUp's default) unless `center_learning_rate` is set.
-
-Sampling: symmetric=True draws antithetic pairs (center +- stdev * z), so popsize must be even.
-The returns are ranked by `ranking` (EvoTorch's names); with "centered" (EvoTorch's default) tied
-returns, e.g. rollouts that all reach the time limit, still get distinct ranks by their order.
-
-Randomness: EvoTorch samples from torch's global generator and takes no generator argument. ask()
-therefore runs the sampler inside torch.random.fork_rng() with the global state set from this
-learner's own generator and writes the advanced state back, so the global RNG is left as it
-was and the generator (saved by state_dict()) carries the stream.
 """
 
 from __future__ import annotations
@@ -88,7 +74,22 @@ class PgpeConfig:
 
 @register("pgpe", PgpeConfig)
 class PGPE(EpisodicLearner):
-    """PGPE with ClipUp (EvoTorch functional): separable Gaussian search, normalised-gradient center steps."""
+    """PGPE with ClipUp (EvoTorch functional): separable Gaussian search, normalised-gradient center steps.
+
+    Scales: the initial stdev is sigma_scale * sigma0 per coordinate. ClipUp's max speed is given as
+    a fraction of the initial search radius R = ||sigma_scale * sigma0|| (`max_speed`, default 1/15:
+    R is 15 max speeds, the ratio of the ClipUp paper's settings, not tuned on this task), and its
+    step size is max_speed / 2 (ClipUp's default) unless `center_learning_rate` is set.
+
+    Sampling: symmetric=True draws antithetic pairs (center +- stdev * z), so popsize must be even.
+    The returns are ranked by `ranking` (EvoTorch's names); with "centered" (EvoTorch's default) tied
+    returns, e.g. rollouts that all reach the time limit, still get distinct ranks by their order.
+
+    Randomness: EvoTorch samples from torch's global generator and takes no generator argument. ask()
+    therefore runs the sampler inside torch.random.fork_rng() with the global state set from this
+    learner's own generator and writes the advanced state back, so the global RNG is left as it
+    was and the generator (saved by state_dict()) carries the stream.
+    """
 
     min_tell_size = None  # the gradient estimate pairs the rows of the asked batch
 

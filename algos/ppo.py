@@ -10,15 +10,6 @@
 Parts: ProbabilisticActor with a TanhNormal head (actions in the spec's bounds), ValueOperator,
 GAE (torchrl.objectives.value) and ClipPPOLoss. No env or MuJoCo import: the networks are built
 from the specs passed in (observation key "observation", action key "action").
-
-Hyperparameters for a 10 s horizon at 50 Hz (500 steps; the facts sheet: TorchRL's MuJoCo
-defaults, gamma 0.99, see only 0.2 s ahead at 500 Hz): gamma 0.995 (a 200-step, 4 s horizon:
-a bad throw drops a ball about one or two 0.95 s cycles later, [thesis] 5.3 on credit
-assignment), GAE lambda 0.95, batches of whole episodes (num_envs x 500 steps, every batch
-begins with fresh episodes), 4 epochs, minibatches of 2000 steps, lr 3e-4, clip 0.2.
-The initial action std (`init_std`, in action units) is small because a random residual of
-0.05 rad per 20 ms already drops the balls within about a second (measured in
-benchmark.analysis.speed_stepwise: 261 episodes in 500 steps of 32 envs with uniform actions).
 """
 
 from __future__ import annotations
@@ -49,7 +40,17 @@ def _check(cond: bool, name: str, value, allowed: str) -> None:
 class PPOConfig:
     """PPO on the step-based juggling env. Budget: `benchmark.train`'s `updates` iterations of
     `num_envs * steps_per_env` frames, i.e. updates * num_envs * steps_per_env / control_hz
-    seconds of simulated experience."""
+    seconds of simulated experience.
+
+    Hyperparameters for a 10 s horizon at 50 Hz (500 steps; TorchRL's MuJoCo
+    defaults, gamma 0.99, see only 0.2 s ahead at 500 Hz): gamma 0.995 (a 200-step, 4 s horizon:
+    a bad throw drops a ball about one or two 0.95 s cycles later, [thesis] 5.3 on credit
+    assignment), GAE lambda 0.95, batches of whole episodes (num_envs x 500 steps, every batch
+    begins with fresh episodes), 4 epochs, minibatches of 2000 steps, lr 3e-4, clip 0.2.
+    The initial action std (`init_std`, in action units) is small because a random residual of
+    0.05 rad per 20 ms already drops the balls within about a second (measured in
+    benchmark.analysis.speed_stepwise: 261 episodes in 500 steps of 32 envs with uniform actions).
+    """
 
     # --- the env (read by benchmark.ppo_trainer; the learner itself sees specs only)
     mode: str = "residual"

@@ -4,7 +4,7 @@ Episodic (ask/tell) learners: `@register(name, Config)` on a class, `make(name, 
 to build one. Step-based learners (PPO): `register_stepwise(name, Config, trainer="module:Class")`, where the
 class implements benchmark.contract.Trainer (learn one update, evaluate, state_dict); benchmark.train
 validates the config the same way and runs it in the same loop as the episodic learners. The
-trainer is a string so that algos never imports benchmark (ARCHITECTURE.md: algos sees vectors
+trainer is a string so that algos never imports benchmark (algos sees vectors
 and returns only).
 """
 

@@ -2,62 +2,12 @@
 
 For a robot-learning user every rollout costs robot time, so the learner models the returns
 with a Gaussian process over the d = 21 parameters and spends each batch where the model
-expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1):
-
-- Inputs are scaled to the unit cube of the box x0 +- box_sigmas * sigma0 (per coordinate);
-  outputs are standardised over the GP's training set. The GP is a SingleTaskGP with an ARD
-  Matern-5/2 kernel (lengthscales in [0.005, 4] of the box, the tutorial's, starting from
-  lengthscale_init since a region's data fill a small part of the box) and a Gaussian
-  likelihood whose noise is learned (in [1e-4, 1] of the return variance: the returns are noisy,
-  unlike the tutorial's noise-free Ackley), fitted by L-BFGS-B on the marginal likelihood.
-- One update asks one population: `acquisition="ts"` (default) Thompson-samples popsize
-  distinct points out of n_candidates Sobol candidates in the trust region (each coordinate
-  perturbed from the centre with probability min(1, 20 / d)); `acquisition="ei"` maximises
-  batch qLogEI (BoTorch's numerically sound qEI) over the trust region with optimize_acqf,
-  which costs far more per update.
-- The trust region is a box around the centre with side `length` (in units of the box),
-  shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
-  After each batch the GP is conditioned on it (its hyperparameters refitted at every
-  refit_every-th batch); the point with the best score (below: the posterior
-  mean less one posterior std) replaces the centre if it beats the centre's own score by
-  success_margin return standard deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
-  on noise-free values would count the tiny differences between the posterior means of the
-  batch's points near the centre as successes: in a thesis run the region kept doubling while
-  the batches dropped the balls after 1.3 s); after success_tolerance
-  successes in a row the length doubles (at most length_max), after failure_tolerance
-  failures in a row it halves, and below length_min the region restarts: length_init again,
-  around the incumbent, with the data of the old region dropped (as TuRBO does: its GP has
-  collapsed onto the old region) and a fresh Sobol design whose first row is the incumbent.
-- The first batch (and the first after a restart) is that Sobol design around the centre;
-  it does not count as a success or a failure.
-
-`mean` (the policy the runner evaluates) and the trust-region centre are the incumbent: the
-point, among those the GP was fitted to, with the highest lower confidence bound, posterior
-mean - incumbent_lcb (1) x posterior std of the latent return, kept until another beats it by
-success_margin (so that the evaluated policy does not hop between near-equal neighbours; x0
-before the first tell). Why not the best observation: returns are noisy (a rollout's juggling
-duration varies with the release noise, and is nearly bimodal: a drop within a few seconds or
-the full 10 s), so the best single observation is biased upwards (the maximum of many noisy
-draws is mostly luck). The posterior mean pools the neighbouring rollouts and the learned
-noise, and the bound also discounts a point that is good only through its own one return
-(with the posterior mean alone, a thesis run's mean policy fell from 10 s in 10 of 10
-evaluations at update 13 to 3.3 s at update 20 while its batches juggled 5.7 s on average).
-Observed points only (not the maximiser over the whole region): the GP is trusted where it
-has data, and a maximiser off the data is an extrapolation.
-
-Cost: the GP's training set is capped at max_train points (the best quarter by return plus the
-most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, warm-started from
-the previous fit's hyperparameters, at every refit_every-th tell only, on a marginal likelihood
-written out in torch (mll="direct": GPyTorch's value and gradient at about half the cost). The
-next ask reuses the tell's GP (and its prediction caches) when its training rows are the same,
-which gives the same asks as rebuilding it from the state. `python -m benchmark.analysis.learner_cost`
-measures the share of ask + tell in an update's wall time (results/learner_cost.json).
-
-Randomness: BoTorch and GPyTorch draw from torch's global generator. Every ask and tell draws
-a seed from this learner's own torch.Generator and runs BoTorch inside
-torch.random.fork_rng() seeded with it, so the global RNG is left as it was and a run is
-bit-identical for the same seed. The state (data, hyperparameters, trust region, generator)
-is in state_dict(), and ask() rebuilds the GP from it, so a restored learner asks the same.
+expects improvement, following BoTorch's TuRBO-1 tutorial (tutorials/turbo_1): an ARD
+Matern-5/2 GP with a learned noise on the unit cube of the box x0 +- box_sigmas * sigma0; one
+update Thompson-samples (or, acquisition="ei", maximises qLogEI for) a population inside a trust
+region around the incumbent, which doubles after success_tolerance successes and halves after
+failure_tolerance failures, and restarts below length_min. The details, the incumbent (`mean`,
+the policy the runner evaluates), the cost caps and the randomness: see Turbo.
 
 BoTorch is imported when a TuRBO learner is made, not by `import algos`.
 """
@@ -128,9 +78,9 @@ class TurboConfig:
     refit_every: int = 2
     """The hyperparameters are fitted at every refit_every-th tell (and at a region's first); at
     the others the GP is only conditioned on the new data with the last fit's hyperparameters (no
-    L-BFGS-B), the fit being most of an update's cost; 1: fit at every tell (before issue 14's
-    cost work). On the synthetic returns of benchmark.analysis.learner_cost (10 seeds) 2, 3 and 4 did
-    as well as 1 within the seeds' spread, at about half the cost of an update; >= 1."""
+    L-BFGS-B), the fit being most of an update's cost; 1: fit at every tell. On the synthetic
+    returns of benchmark.analysis.learner_cost (10 seeds) 2, 3 and 4 do as well as 1 within the
+    seeds' spread, at about half the cost of an update; >= 1."""
     ei_restarts: int = 2
     """acquisition=ei: optimize_acqf num_restarts; >= 1."""
     ei_raw_samples: int = 128
@@ -170,9 +120,8 @@ def _botorch_rng(seed: int) -> Iterator[None]:
     restoring both afterwards.
 
     One thread: the GP's matrices are at most max_train x max_train, too small to gain from
-    threads, and on a loaded 2-core machine torch's second thread made a fit 30x slower
-    (0.16 s against 4.5 s for 50 points); it also makes the arithmetic independent of the
-    thread count.
+    threads, and a second torch thread that contends with the simulation's makes a fit many
+    times slower; it also makes the arithmetic independent of the thread count.
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -225,7 +174,63 @@ def _direct_mll_closure(mll):
 
 @register("turbo", TurboConfig)
 class Turbo(EpisodicLearner):
-    """TuRBO-1 on BoTorch; `mean` is the incumbent (a told point with the best posterior mean)."""
+    """TuRBO-1 on BoTorch; `mean` is the incumbent (a told point with the best posterior mean).
+
+    - Inputs are scaled to the unit cube of the box x0 +- box_sigmas * sigma0 (per coordinate);
+      outputs are standardised over the GP's training set. The GP is a SingleTaskGP with an ARD
+      Matern-5/2 kernel (lengthscales in [0.005, 4] of the box, the tutorial's, starting from
+      lengthscale_init since a region's data fill a small part of the box) and a Gaussian
+      likelihood whose noise is learned (in [1e-4, 1] of the return variance: the returns are noisy,
+      unlike the tutorial's noise-free Ackley), fitted by L-BFGS-B on the marginal likelihood.
+    - One update asks one population: `acquisition="ts"` (default) Thompson-samples popsize
+      distinct points out of n_candidates Sobol candidates in the trust region (each coordinate
+      perturbed from the centre with probability min(1, 20 / d)); `acquisition="ei"` maximises
+      batch qLogEI (BoTorch's numerically sound qEI) over the trust region with optimize_acqf,
+      which costs far more per update.
+    - The trust region is a box around the centre with side `length` (in units of the box),
+      shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
+      After each batch the GP is conditioned on it (its hyperparameters refitted at every
+      refit_every-th batch); the point with the best score (below: the posterior
+      mean less one posterior std) replaces the centre if it beats the centre's own score by
+      success_margin return standard deviations, and the batch is a success if that point is one
+      of its own (TuRBO's 1e-3 margin on noise-free values would count the tiny differences between the posterior means of the
+      batch's points near the centre as successes: in a thesis run the region keeps doubling while
+      the batches drop the balls after 1.3 s); after success_tolerance
+      successes in a row the length doubles (at most length_max), after failure_tolerance
+      failures in a row it halves, and below length_min the region restarts: length_init again,
+      around the incumbent, with the data of the old region dropped (as TuRBO does: its GP has
+      collapsed onto the old region) and a fresh Sobol design whose first row is the incumbent.
+    - The first batch (and the first after a restart) is that Sobol design around the centre;
+      it does not count as a success or a failure.
+
+    `mean` (the policy the runner evaluates) and the trust-region centre are the incumbent: the
+    point, among those the GP was fitted to, with the highest lower confidence bound, posterior
+    mean - incumbent_lcb (1) x posterior std of the latent return, kept until another beats it by
+    success_margin (so that the evaluated policy does not hop between near-equal neighbours; x0
+    before the first tell). Why not the best observation: returns are noisy (a rollout's juggling
+    duration varies with the release noise, and is nearly bimodal: a drop within a few seconds or
+    the full 10 s), so the best single observation is biased upwards (the maximum of many noisy
+    draws is mostly luck). The posterior mean pools the neighbouring rollouts and the learned
+    noise, and the bound also discounts a point that is good only through its own one return
+    (with the posterior mean alone, a thesis run's mean policy falls from 10 s in 10 of 10
+    evaluations at update 13 to 3.3 s at update 20 while its batches juggle 5.7 s on average).
+    Observed points only (not the maximiser over the whole region): the GP is trusted where it
+    has data, and a maximiser off the data is an extrapolation.
+
+    Cost: the GP's training set is capped at max_train points (the best quarter by return plus the
+    most recent, plus the incumbent), the fit at fit_maxiter L-BFGS-B iterations, warm-started from
+    the previous fit's hyperparameters, at every refit_every-th tell only, on a marginal likelihood
+    written out in torch (mll="direct": GPyTorch's value and gradient at about half the cost). The
+    next ask reuses the tell's GP (and its prediction caches) when its training rows are the same,
+    which gives the same asks as rebuilding it from the state. `python -m benchmark.analysis.learner_cost`
+    measures the share of ask + tell in an update's wall time (results/learner_cost.json).
+
+    Randomness: BoTorch and GPyTorch draw from torch's global generator. Every ask and tell draws
+    a seed from this learner's own torch.Generator and runs BoTorch inside
+    torch.random.fork_rng() seeded with it, so the global RNG is left as it was and a run is
+    bit-identical for the same seed. The state (data, hyperparameters, trust region, generator)
+    is in state_dict(), and ask() rebuilds the GP from it, so a restored learner asks the same.
+    """
 
     state_attributes = ("_X", "_Y", "_hypers", "_length", "_successes", "_failures", "_restarts",
                         "_centre", "_centre_index", "_centre_value", "_best_return", "_told", "_unfitted")

@@ -568,7 +568,7 @@ def test_learner_registered_outside_the_package_is_makeable_by_name():
 
 
 def test_learners_do_not_import_the_simulator():
-    # the episodic learners (ARCHITECTURE.md: vectors and returns only). algos.ppo is step-based
+    # the episodic learners (vectors and returns only: tests/test_layout.py). algos.ppo is step-based
     # and uses TorchRL, which itself imports mujoco, so it is stubbed out here
     import subprocess
     import sys
