@@ -187,19 +187,19 @@ class Turbo(EpisodicLearner):
       perturbed from the centre with probability min(1, 20 / d)); `acquisition="ei"` maximises
       batch qLogEI (BoTorch's numerically sound qEI) over the trust region with optimize_acqf,
       which costs far more per update.
-    - The trust region is a box around the centre with side `length` (in units of the box),
-      shaped by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube.
-      After each batch the GP is conditioned on it (its hyperparameters refitted at every
-      refit_every-th batch); the point with the best score (below: the posterior
-      mean less one posterior std) replaces the centre if it beats the centre's own score by
-      success_margin return standard deviations, and the batch is a success if that point is one
-      of its own (TuRBO's 1e-3 margin on noise-free values would count the tiny differences between the posterior means of the
+    - The trust region is a box around the centre with side `length` (in units of the box), shaped
+      by the GP's lengthscales (their geometric mean is 1) and clipped to the unit cube. After
+      each batch the GP is conditioned on it (its hyperparameters refitted at every refit_every-th
+      batch); the point with the best score (below: the posterior mean less one posterior std)
+      replaces the centre if it beats the centre's own score by success_margin return standard
+      deviations, and the batch is a success if that point is one of its own (TuRBO's 1e-3 margin
+      on noise-free values would count the tiny differences between the posterior means of the
       batch's points near the centre as successes: in a thesis run the region keeps doubling while
-      the batches drop the balls after 1.3 s); after success_tolerance
-      successes in a row the length doubles (at most length_max), after failure_tolerance
-      failures in a row it halves, and below length_min the region restarts: length_init again,
-      around the incumbent, with the data of the old region dropped (as TuRBO does: its GP has
-      collapsed onto the old region) and a fresh Sobol design whose first row is the incumbent.
+      the batches drop the balls after 1.3 s); after success_tolerance successes in a row the
+      length doubles (at most length_max), after failure_tolerance failures in a row it halves,
+      and below length_min the region restarts: length_init again, around the incumbent, with the
+      data of the old region dropped (as TuRBO does: its GP has collapsed onto the old region) and
+      a fresh Sobol design whose first row is the incumbent.
     - The first batch (and the first after a restart) is that Sobol design around the centre;
       it does not count as a success or a failure.
 
