@@ -33,11 +33,11 @@ def check_int(obj: Any, name: str, lo: int, hi: Optional[int] = None, allow_none
     value = getattr(obj, name)
     if value is None and allow_none:
         return
-    span = f"[{lo}, {hi if hi is not None else 'inf'}]"
+    span = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an int in {span}{' or null' if allow_none else ''} (got {value!r})")
+        raise ValueError(f"{name} must be an int {span}{' or null' if allow_none else ''} (got {value!r})")
     if value < lo or (hi is not None and value > hi):
-        raise ValueError(f"{name} must be an int in {span} (got {value})")
+        raise ValueError(f"{name} must be an int {span} (got {value})")
     setattr(obj, name, int(value))
 
 

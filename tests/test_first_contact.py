@@ -1,8 +1,8 @@
-"""Issue 12, what a new user meets first, through the real commands (subprocess, sys.executable):
-one-line checked errors with no run directory left (1), resume (2), output paths checked before
-any simulation (3), every params= format (4), unknown keys refused (5), what train prints and
-logs (6), the Python API's messages = the CLI's (8). Every command runs from a temporary
-directory outside the repository, as a user's would."""
+"""What a new user meets first, through the real commands (subprocess, sys.executable):
+one-line checked errors with no run directory left, resume, output paths checked before any
+simulation, every params= format, unknown keys refused, what train prints and logs, the Python
+API's messages = the CLI's. Every command runs from a temporary directory outside the
+repository, as a user's would."""
 
 from __future__ import annotations
 
@@ -78,7 +78,7 @@ def test_full_error_shows_the_traceback(tmp_path):
 
 
 def test_unwritable_output_paths_fail_before_simulating(tmp_path):
-    """Item 3: evaluate (30 x 120 s would take minutes), render, figures: the path
+    """Evaluate (30 x 120 s would take minutes), render, figures: the path
     under a regular file cannot be written; refused at once, nothing simulated or printed."""
     (tmp_path / "afile").write_text("x")
     bad = str(tmp_path / "afile" / "out")
@@ -107,7 +107,7 @@ def finished_run(tmp_path_factory):
 
 
 def test_train_ends_with_the_run_directory_and_a_result_line_and_logs_to_train_log(finished_run):
-    """Item 6, with progress=false: the run directory and the one-line result are printed, the
+    """With progress=false: the run directory and the one-line result are printed, the
     update lines name their units, and train.log holds the same log."""
     d, p = finished_run
     run_dir = d / "r"
@@ -125,7 +125,7 @@ def test_train_ends_with_the_run_directory_and_a_result_line_and_logs_to_train_l
 
 
 def test_resume_without_a_checkpoint_fails_saying_where_it_looked(tmp_path):
-    """Item 2: a resume in a directory without checkpoints (a typo'd hydra.run.dir) never
+    """A resume in a directory without checkpoints (a typo'd hydra.run.dir) never
     starts a new run from update 0."""
     p = run(["-m", "benchmark.train", "updates=1", *TINY, f"hydra.run.dir={tmp_path / 'typo'}", "resume=true"],
             tmp_path)
@@ -148,7 +148,7 @@ def test_refused_resume_lists_only_the_changed_keys(finished_run, tmp_path):
 
 
 def test_raising_updates_extends_a_finished_run_like_an_uninterrupted_one(finished_run, tmp_path):
-    """Item 2: resume=true updates=3 continues the finished 2-update run; its rollouts and
+    """resume=true, updates=3: continues the finished 2-update run; its rollouts and
     summary equal those of a 3-update run made at once; lowering updates is refused."""
     d, _ = finished_run
     ext = tmp_path / "ext"
@@ -175,7 +175,7 @@ def test_raising_updates_extends_a_finished_run_like_an_uninterrupted_one(finish
 
 
 def test_params_takes_every_format_a_user_holds(finished_run, tmp_path):
-    """Item 4: a vector (.json list, .npy, .pt tensor), summary.json, a checkpoint, a run
+    """A vector (.json list, .npy, .pt tensor), summary.json, a checkpoint, a run
     directory: all evaluate the run's final mean."""
     import torch
 
@@ -212,7 +212,7 @@ def test_evaluate_prints_its_table_before_it_writes(tmp_path):
 
 
 def test_python_api_checks_its_arguments_with_the_cli_messages(tmp_path):
-    """Item 8: env.evaluate(theta, rollouts=-1) raises the message benchmark.evaluate prints."""
+    """env.evaluate(theta, rollouts=-1) raises the message benchmark.evaluate prints."""
     code = ("from envs import JugglingEpisodicEnv\nfrom envs.policies import hand_tuned\n"
             "env = JugglingEpisodicEnv(population=1, num_threads=1)\n"
             "for kw in (dict(rollouts=-1), dict(rollouts=1, duration=0.0), dict(rollouts=1, seed=-2)):\n"
@@ -226,12 +226,12 @@ def test_python_api_checks_its_arguments_with_the_cli_messages(tmp_path):
             assert one_error_line(run(["-m", "benchmark.evaluate", *a], tmp_path)) == "error: " + expected
     from omegaconf import OmegaConf
 
-    from benchmark import evaluate  # the command's checker, in process: the same messages
-    from benchmark.cli import ConfigError
+    from benchmark import evaluate  # the command's schema, in process: the same messages
+    from benchmark.cli import ConfigError, check_command
 
     for a, expected in zip(({"rollouts": -1}, {"rollouts": 1, "duration": 0.0}, {"rollouts": 1, "seed": -2}),
                            api_lines):
         cfg = OmegaConf.merge(OmegaConf.structured(evaluate.EvaluateConfig), a)
         with pytest.raises(ConfigError) as e:
-            evaluate.check(cfg)
+            check_command(cfg, evaluate.EvaluateConfig)
         assert str(e.value) == expected

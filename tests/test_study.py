@@ -173,7 +173,7 @@ learners:
     (TINY.replace("note: tiny", "note: tiny\nseedz: 3"), [], "unknown key 'study.seedz' (= 3); allowed: study.note,"),
     (TINY.replace("{algo: cmaes, label", "{algo: cmaes, lable"), [], "unknown key 'study.learners.cmaes.lable'"),
     (TINY.replace("seeds: 0-1", "seeds: 0-1\nthreads: two"), [], "study.threads must be an int (got 'two')"),
-    (TINY.replace("seeds: 0-1", "seeds: 0-1\nthreads: 0"), [], "study.threads must be an int in [1, inf] (got 0)"),
+    (TINY.replace("seeds: 0-1", "seeds: 0-1\nthreads: 0"), [], "study.threads must be an int >= 1 (got 0)"),
     (TINY.replace("{algo: cmaes, label: CMA-ES}", "{label: CMA-ES}"), [], "study.learners.cmaes.algo is required"),
     (TINY.replace("algo: cmaes", "algo: nosuch"), [], "study.learners.cmaes:"),
     (TINY.replace("overrides: [updates=2", "overrides: [updatez=2"), [], "study.learners.cmaes:"),
