@@ -101,7 +101,7 @@ class ErepsConfig:
 
     @property
     def remedies(self) -> bool:
-        """Whether any of the issue-14 remedies is on."""
+        """Whether any of the remedies (entropy floor, reuse, KL schedule) is on."""
         return self.entropy_floor != "off" or self.reuse_updates > 0 or self.epsilon_final is not None
 
     def epsilon_at(self, t: int) -> float:

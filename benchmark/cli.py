@@ -13,11 +13,8 @@ half-made run directory (a Hydra run directory that holds only Hydra's own files
 HYDRA_FULL_ERROR=1 shows the full traceback instead. Any other exception is a bug and keeps
 Hydra's report (its traceback).
 
-    @hydra_command("evaluate")          # instead of @hydra.main(config_path=..., config_name=...)
-    def main(cfg): ...
-
-The configs ship inside the package (`configs` is an importable package, Hydra reads it with
-`pkg://configs`), so the commands work from any directory, also from a non-editable install.
+A command is `@hydra_command("evaluate")` instead of `@hydra.main(...)`; the configs ship inside
+the package (Hydra reads `pkg://configs`), so the commands work from any directory.
 """
 
 from __future__ import annotations

@@ -153,7 +153,7 @@ def checkpoint_mean(state: dict, p: Path) -> np.ndarray:
     trainer = inner.get("trainer") if isinstance(inner, dict) else None
     fp = inner.get("fingerprint") or {} if isinstance(inner, dict) else {}
     if not isinstance(trainer, dict):
-        raise _params_error(p, "a checkpoint written before the one training contract (issue 10), without a learner state")
+        raise _params_error(p, "a checkpoint without a learner state (it predates the one training contract)")
     learner = trainer.get("learner")
     if not isinstance(learner, dict) or "dim" not in learner:
         name = (fp.get("algo") or {}).get("name", "?")

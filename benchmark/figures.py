@@ -1,32 +1,13 @@
 """The thesis's result figures (Ploeger 2020, Ch. 6), drawn from this suite's own runs.
 
     python -m benchmark.figures fig6_1 study=v1_fig6_1 --out results/figures/v1/fig6_1.png
-    python -m benchmark.figures fig6_2 --run results/train/v1/fig6_2/ereps_seed1 \
-        results/train/v1/fig6_2/cmaes_seed0 --out results/figures/v1/fig6_2.png
-    python -m benchmark.figures fig6_3 --evals results/evaluate/v1/hand_tuned_120s.json \
-        results/evaluate/v1/best_learned_120s.json --labels "hand-tuned (v1)" "CMA-ES (seed 0)" \
-        --out results/figures/v1/fig6_3.png
     python -m benchmark.figures curves study=v1_thesis --out results/figures/v1/curves_thesis.png
 
-fig6_1: the distribution over seeds of the final mean policy's mean juggling duration, one box per
-        learner of the study, placed by its batch size N (the thesis: N = 10, 25, 50 over 60
-        seeds) with the learner variants (the learner config's `variant`) side by side, and the
-        share of seeds whose final mean policy juggles the time limit with its Wilson 95 %
-        interval. A study still running (`complete: false`) is drawn with the seeds it has.
-fig6_2: every learning rollout's duration against its update (episode), from a run directory of
-        `benchmark.train` (its rollouts.jsonl), with the per-update mean.
-fig6_3: the durations of repeated evaluations of policies (the thesis: 30 rollouts of up to
-        120 s, hand-tuned against learned), from `benchmark.evaluate` JSONs.
-curves: learners compared: the mean policy's mean duration against learning rollouts, median
-        and quartiles over seeds, one line per learner of the study (a learner whose seeds were
-        evaluated at different rollout counts, a step-based one, is left out and named).
-
-fig6_1 and curves read studies of `benchmark.study`: `study=<name>` (results/studies/<name>),
-`study=<folder>` or a study.json, through benchmark.study.read_study; `--learners` keeps some of
-their learners. A learner is named by its study config's label and coloured by its place in the
-study config (benchmark.style), as in benchmark.report. Each figure is written as PNG with a JSON
-next to it (same name, .json) that holds the plotted numbers, the inputs, the command and the
-machine, so that the figure can be checked without reading the image.
+fig6_1 (final mean-policy durations over seeds per learner and batch size), fig6_2 (every
+learning rollout of a run against its update), fig6_3 (repeated evaluations of policies) and
+curves (the mean policy against learning rollouts, per learner). Each figure is written as PNG
+with a JSON next to it that holds the plotted numbers, the inputs, the command and the machine.
+The details: HELP (`--help`).
 """
 
 from __future__ import annotations
@@ -57,6 +38,38 @@ THESIS = {
     "fig6_2": "20 updates of 25 rollouts on the robot: consistent 10 s from update 10, all 25 at update 20",
     "fig6_3": "30 rollouts of up to 120 s on the robot: hand-tuned 66.51 s mean, learned 106.82 s",
 }
+
+#: the command's --help: what it reads, computes, refuses and writes
+HELP = """The thesis's result figures (Ploeger 2020, Ch. 6), drawn from this suite's own runs.
+
+    python -m benchmark.figures fig6_1 study=v1_fig6_1 --out results/figures/v1/fig6_1.png
+    python -m benchmark.figures fig6_2 --run results/train/v1/fig6_2/ereps_seed1 \
+        results/train/v1/fig6_2/cmaes_seed0 --out results/figures/v1/fig6_2.png
+    python -m benchmark.figures fig6_3 --evals results/evaluate/v1/hand_tuned_120s.json \
+        results/evaluate/v1/best_learned_120s.json --labels "hand-tuned (v1)" "CMA-ES (seed 0)" \
+        --out results/figures/v1/fig6_3.png
+    python -m benchmark.figures curves study=v1_thesis --out results/figures/v1/curves_thesis.png
+
+fig6_1: the distribution over seeds of the final mean policy's mean juggling duration, one box per
+        learner of the study, placed by its batch size N (the thesis: N = 10, 25, 50 over 60
+        seeds) with the learner variants (the learner config's `variant`) side by side, and the
+        share of seeds whose final mean policy juggles the time limit with its Wilson 95 %
+        interval. A study still running (`complete: false`) is drawn with the seeds it has.
+fig6_2: every learning rollout's duration against its update (episode), from a run directory of
+        `benchmark.train` (its rollouts.jsonl), with the per-update mean.
+fig6_3: the durations of repeated evaluations of policies (the thesis: 30 rollouts of up to
+        120 s, hand-tuned against learned), from `benchmark.evaluate` JSONs.
+curves: learners compared: the mean policy's mean duration against learning rollouts, median
+        and quartiles over seeds, one line per learner of the study (a learner whose seeds were
+        evaluated at different rollout counts, a step-based one, is left out and named).
+
+fig6_1 and curves read studies of `benchmark.study`: `study=<name>` (results/studies/<name>),
+`study=<folder>` or a study.json, through benchmark.study.read_study; `--learners` keeps some of
+their learners. A learner is named by its study config's label and coloured by its place in the
+study config (benchmark.style), as in benchmark.report. Each figure is written as PNG with a JSON
+next to it (same name, .json) that holds the plotted numbers, the inputs, the command and the
+machine, so that the figure can be checked without reading the image.
+"""
 
 
 def _read_json(path: Path, what: str) -> dict:
@@ -263,7 +276,7 @@ def curves(studies: list[str], select: list[str] | None) -> tuple[plt.Figure, di
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=HELP)
     sub = p.add_subparsers(dest="figure", required=True)
     a = sub.add_parser("fig6_1", help="final-policy durations over seeds per batch size")
     b = sub.add_parser("fig6_2", help="every rollout's duration against its update")

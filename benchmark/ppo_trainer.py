@@ -13,15 +13,6 @@ reference in residual mode).
 
 Refused (benchmark.train names the key): rollouts_per_update, init.*, out_of_bounds; the env
 must be the simulation (env=sim).
-
-rollouts.jsonl, one line per episode: update, episode (index in the run), index (in the update,
-by end time), env, seed, duration (s juggled), steps, complete (ended by a drop or the time
-limit, not by the end of the batch), terminated, experience_seconds (simulated seconds of all
-envs up to the episode's end, cumulative over the run). Experience time is simulated robot
-motion: frames / control_hz summed over all envs, the axis shared with the episodic learners
-(whose experience is the sum of their rollouts' durations). summary.json's learner_metrics:
-frames, juggling_seconds, final_eval_durations, final_train_mean_duration, train_curve (per
-update: mean / median duration of the complete episodes, fraction at the limit).
 """
 
 from __future__ import annotations
@@ -91,7 +82,17 @@ def evaluate_policy(agent: PPOAgent, env: JugglingStepEnv, episodes: int, seed: 
 
 
 def _episode_records(batch, update: int, first_episode: int, exp0: float, period: float, max_steps: int) -> list[dict]:
-    """One record per episode that ended in the [B, T] batch, ordered by end time, then env."""
+    """One record per episode that ended in the [B, T] batch, ordered by end time, then env.
+
+    rollouts.jsonl, one line per episode: update, episode (index in the run), index (in the update,
+    by end time), env, seed, duration (s juggled), steps, complete (ended by a drop or the time
+    limit, not by the end of the batch), terminated, experience_seconds (simulated seconds of all
+    envs up to the episode's end, cumulative over the run). Experience time is simulated robot
+    motion: frames / control_hz summed over all envs, the axis shared with the episodic learners
+    (whose experience is the sum of their rollouts' durations). summary.json's learner_metrics:
+    frames, juggling_seconds, final_eval_durations, final_train_mean_duration, train_curve (per
+    update: mean / median duration of the complete episodes, fraction at the limit).
+    """
     nxt = batch["next"]
     done = nxt["done"][..., 0].numpy()
     terminated = nxt["terminated"][..., 0].numpy()

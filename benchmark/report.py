@@ -2,6 +2,40 @@
 
     python -m benchmark.report study=v1_thesis --allow-mixed-protocols --out results/studies/v1_thesis/report
     python -m benchmark.report study=v1_fig6_1 --learners robust_n25 lab_n25 --out DIR
+
+Per learner of the studies given (benchmark.study's per-run files, read through the one summary
+schema): the IQM of the final mean-policy duration, the success rate, the performance profile,
+the probability of improvement of every pair and sample-efficiency curves, each with a
+stratified bootstrap 95 % interval over seeds. Runs of different physics versions or protocols
+are refused unless a flag allows them. Writes <out>/README.md, <out>/report.json and the figures;
+`--readme FILE` rewrites a marked block of FILE with the comparison table. The details: HELP
+(`--help`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from benchmark.cli import ConfigError, argparse_command, check_writable
+from benchmark.common import wilson_interval as wilson
+
+BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
+
+#: the command's --help: what it reads, computes, refuses and writes
+HELP = """The comparison report: learners compared with honest uncertainty, built on rliable.
+
+    python -m benchmark.report study=v1_thesis --allow-mixed-protocols --out results/studies/v1_thesis/report
+    python -m benchmark.report study=v1_fig6_1 --learners robust_n25 lab_n25 --out DIR
     python -m benchmark.report study=v1_thesis study=mine --allow-mixed-protocols --out DIR
 
 Inputs: studies of `benchmark.study`, each `study=<name>` (results/studies/<name>),
@@ -52,25 +86,6 @@ never typed); everything outside the block is left as it is, and a second run ch
 `<!-- report:NAME:begin -->` and `<!-- report:NAME:end -->` instead, so that one README holds the
 tables of several reports (the thesis budget's and the longer one's).
 """
-
-from __future__ import annotations
-
-import argparse
-import json
-import re
-import shlex
-import sys
-import warnings
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Optional
-
-import numpy as np
-
-from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import wilson_interval as wilson
-
-BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 
 
 def markers(name: Optional[str] = None) -> tuple[str, str]:
@@ -663,7 +678,7 @@ def report_readme(rep: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=HELP)
     p.add_argument("inputs", nargs="+", metavar="study=<name>",
                    help="studies: study=<name> (results/studies/<name>), study=<folder>, or a study folder or study.json")
     p.add_argument("--learners", nargs="+", default=None, metavar="KEY",

@@ -13,16 +13,6 @@ Files under run_dir:
     tensorboard/              TensorBoard event files (scalars)
     checkpoints/update_NNNNNN.pt   one per update: {"update", "state", "rollouts_lines", "scalar_step"}
     summary.json              written at the end
-
-Resuming (resume=True): the last checkpoint says how many lines rollouts.jsonl had when it was
-written; lines after that (rollouts of the update that was cut short, and a torn last line) are
-dropped, and TensorBoard events after the checkpoint's last scalar step are purged, so the resumed
-run rewrites exactly what the killed one lost. Without a checkpoint the run starts afresh.
-resume=False on a directory that already holds a run raises instead of mixing two runs.
-
-Checkpoints are written with torch.save and envs.durable.write_durable (tmp file, fsync, rename,
-fsync of the directory) and read with torch.load(weights_only=False): they hold pickled learner
-and RNG states, so load only your own.
 """
 
 from __future__ import annotations
@@ -95,7 +85,18 @@ def holds_run(run_dir: str | os.PathLike) -> list[str]:
 
 
 class RunLog:
-    """The run directory's logs: rollouts.jsonl, TensorBoard scalars, checkpoints, summary.json."""
+    """The run directory's logs: rollouts.jsonl, TensorBoard scalars, checkpoints, summary.json.
+
+    Resuming (resume=True): the last checkpoint says how many lines rollouts.jsonl had when it was
+    written; lines after that (rollouts of the update that was cut short, and a torn last line) are
+    dropped, and TensorBoard events after the checkpoint's last scalar step are purged, so the resumed
+    run rewrites exactly what the killed one lost. Without a checkpoint the run starts afresh.
+    resume=False on a directory that already holds a run raises instead of mixing two runs.
+
+    Checkpoints are written with torch.save and envs.durable.write_durable (tmp file, fsync, rename,
+    fsync of the directory) and read with torch.load(weights_only=False): they hold pickled learner
+    and RNG states, so load only your own.
+    """
 
     def __init__(self, run_dir: str | os.PathLike, resume: bool = False, keep_checkpoints: int | None = None):
         if keep_checkpoints is not None and (not isinstance(keep_checkpoints, int) or keep_checkpoints < 1):

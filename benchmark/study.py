@@ -13,20 +13,6 @@ its own run directory <runs>/<learner>/seed<N>/ with its log <runs>/<learner>/se
 ends by writing its per-run file <out>/<learner>/seed<N>.json (benchmark.contract.TrainSummary
 plus the job's definition, machine and wall time); the study JSON <out>/study.json aggregates
 the per-run files per learner.
-
-A job's definition is the sha256 of everything that decides its results: the resolved training
-config (physics version, env, noise, learner config, protocol, seed; not the thread count, the
-progress bar or the checkpoint policy) and the MuJoCo version. A job whose per-run file carries
-its definition is done and costs nothing; a run directory with the job's definition resumes from
-its checkpoint (benchmark.train's resume, which gives the rollouts an uninterrupted run gives).
-So the rerun of a killed study is its resume: it runs only what is missing and ends with the
-study JSON of an uninterrupted run. A job that fails does not stop the others; the study names it,
-its log and its exit status at the end, exits with status 1, and a rerun retries it. A learner's
-own declared failure (algos.CovarianceCollapseError) is a result: its per-run file has `error`.
-
-Launchers (configs/launcher/): local (parallel processes, CPUs // the study's threads at a time),
-slurm (a submitit job array), ray (a Ray cluster, or a local Ray instance). Every job runs in a
-child process of the launcher's worker that dies with it (benchmark.launchers).
 """
 
 from __future__ import annotations
@@ -326,7 +312,22 @@ def learner_overrides(study: StudyConfig, key: str, seed: int) -> list[str]:
 
 def plan(name: str, study: StudyConfig, seeds: Optional[list[int]], out: Path, runs: Path) -> list[Job]:
     """Every job of the study (seed-major: seed 0 of every learner, then seed 1, ...), each
-    learner's config checked once; a bad learner config fails here, before any job starts."""
+    learner's config checked once; a bad learner config fails here, before any job starts.
+
+    A job's definition is the sha256 of everything that decides its results: the resolved training
+    config (physics version, env, noise, learner config, protocol, seed; not the thread count, the
+    progress bar or the checkpoint policy) and the MuJoCo version. A job whose per-run file carries
+    its definition is done and costs nothing; a run directory with the job's definition resumes from
+    its checkpoint (benchmark.train's resume, which gives the rollouts an uninterrupted run gives).
+    So the rerun of a killed study is its resume: it runs only what is missing and ends with the
+    study JSON of an uninterrupted run. A job that fails does not stop the others; the study names it,
+    its log and its exit status at the end, exits with status 1, and a rerun retries it. A learner's
+    own declared failure (algos.CovarianceCollapseError) is a result: its per-run file has `error`.
+
+    Launchers (configs/launcher/): local (parallel processes, CPUs // the study's threads at a time),
+    slurm (a submitit job array), ray (a Ray cluster, or a local Ray instance). Every job runs in a
+    child process of the launcher's worker that dies with it (benchmark.launchers).
+    """
     from benchmark import train
     from benchmark.cli import as_config_error
 

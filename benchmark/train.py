@@ -7,35 +7,8 @@ from `envs.policies.expert_init()` with a per-parameter initial std, `updates` (
 `rollouts_per_update` (25) rollouts each, every rollout cut at env.time_limit (10 s); after
 update 0 (the initial policy), every `eval_every`-th update and the last, the learner's current
 policy is evaluated `eval_rollouts` (10) times on fresh seeds. Evaluations are measurements, not
-learning data: they are not told to the learner and not counted in rollouts_used.
-first_success_update is the first evaluated update whose evaluations all reached the time limit.
-
-Run directory (`hydra.run.dir`, see benchmark/runlog.py): rollouts.jsonl (one line per learning
-rollout), TensorBoard scalars per update, checkpoints/ (one per update: trainer state + counters +
-evaluation history + config fingerprint), summary.json (benchmark.contract.TrainSummary),
-timing.json (wall clock, kept apart so that summary.json is reproducible) and code.json (the
-commit and the hash of the simulation's files, benchmark.common.code_version()).
-
-Seeds are a function of (run seed, update, index) only (benchmark/seeds.py), and the learner
-draws from its own generator seeded with `seed`. So `resume=true` (same hydra.run.dir) continues
-from the last checkpoint, after checking that the config is the checkpointed run's, and ends with
-the same rollouts.jsonl (up to wall_time) and the same summary.json as an uninterrupted run.
-Before anything is written (`preflight`): resume=true without a checkpoint in hydra.run.dir
-fails, saying where it looked; a refused resume lists the changed keys, old -> new; only
-`updates` may change, upwards, which extends a finished run (RESUME_MAY_CHANGE); a new run in a
-directory that holds one is refused. The command logs each update to the console and to
-<run dir>/train.log and ends with the run directory and `result_line(summary)`.
-
-Keys left null take the learner kind's defaults (the episodic learners: the thesis protocol,
-benchmark.trainers.EpisodicTrainer.defaults); a key a learner kind cannot honour
-(Trainer.unsupported: for ppo rollouts_per_update, init.*, out_of_bounds) is refused, naming it.
-Config errors (a typo'd key, a value of the wrong type or out of range) fail before any
-rollout, as one line naming the dotted key: Hydra checks keys and types against the dataclasses
-registered in its ConfigStore (`register_configs`: TrainConfig, every registered learner's
-config), and `benchmark.schemas.build` makes those dataclasses from the composed config, so that
-their `__post_init__` checks the ranges. A plug-in learner, registered only once its module is
-imported, gets the same two checks from `learner_fields`; an env group without a schema is
-checked by the env class's signature.
+learning data: they are not told to the learner and not counted in rollouts_used. The run
+directory, resume and the config's checks: run_training.
 """
 
 from __future__ import annotations
@@ -109,7 +82,7 @@ class RobustnessEvalConfig:
 
     rollouts: int = 30  # rollouts per model, seeds benchmark.seeds.robustness_seed(seed, 0..rollouts-1)
     duration: Optional[float] = None  # s per rollout (null: env.time_limit)
-    shifts: list[float] = field(default_factory=lambda: [-0.05, 0.05])  # the issue's +-5 %
+    shifts: list[float] = field(default_factory=lambda: [-0.05, 0.05])  # +-5 %
     parameters: Optional[list[str]] = None  # null: every envs.model_shift.PARAMETERS
 
     def __post_init__(self) -> None:
@@ -453,8 +426,8 @@ def preflight(run_dir: Path, tc: TrainConfig, fp: dict[str, Any]) -> Optional[tu
             + (" in another hydra.run.dir (this one holds a run without checkpoints)" if holds_run(run_dir) else ""))
     done, saved = ckpt
     if "trainer" not in saved:
-        raise TrainConfigError(f"resume=true: the checkpoints in {str(run_dir)!r} were written before the one "
-                               "training contract (issue 10) and cannot be resumed; start the run again")
+        raise TrainConfigError(f"resume=true: the checkpoints in {str(run_dir)!r} hold no trainer state (they "
+                               "predate the one training contract) and cannot be resumed; start the run again")
     changed = changed_keys(saved.get("fingerprint"), fp)
     refused = {k: v for k, v in changed.items() if k not in RESUME_MAY_CHANGE}
     if refused:
@@ -472,7 +445,35 @@ def run_training(cfg: DictConfig, run_dir: str | os.PathLike) -> dict[str, Any]:
     summary (benchmark.contract.TrainSummary as a dict, also written to summary.json).
 
     Everything that can be checked is checked before run_dir is written: the config (one
-    TrainConfigError naming the key), the run directory (preflight) and the env's build."""
+    TrainConfigError naming the key), the run directory (preflight) and the env's build.
+
+    Run directory (`hydra.run.dir`, see benchmark/runlog.py): rollouts.jsonl (one line per learning
+    rollout), TensorBoard scalars per update, checkpoints/ (one per update: trainer state + counters +
+    evaluation history + config fingerprint), summary.json (benchmark.contract.TrainSummary),
+    timing.json (wall clock, kept apart so that summary.json is reproducible) and code.json (the
+    commit and the hash of the simulation's files, benchmark.common.code_version()).
+
+    Seeds are a function of (run seed, update, index) only (benchmark/seeds.py), and the learner
+    draws from its own generator seeded with `seed`. So `resume=true` (same hydra.run.dir) continues
+    from the last checkpoint, after checking that the config is the checkpointed run's, and ends with
+    the same rollouts.jsonl (up to wall_time) and the same summary.json as an uninterrupted run.
+    Before anything is written (`preflight`): resume=true without a checkpoint in hydra.run.dir
+    fails, saying where it looked; a refused resume lists the changed keys, old -> new; only
+    `updates` may change, upwards, which extends a finished run (RESUME_MAY_CHANGE); a new run in a
+    directory that holds one is refused. The command logs each update to the console and to
+    <run dir>/train.log and ends with the run directory and `result_line(summary)`.
+
+    Keys left null take the learner kind's defaults (the episodic learners: the thesis protocol,
+    benchmark.trainers.EpisodicTrainer.defaults); a key a learner kind cannot honour
+    (Trainer.unsupported: for ppo rollouts_per_update, init.*, out_of_bounds) is refused, naming it.
+    Config errors (a typo'd key, a value of the wrong type or out of range) fail before any
+    rollout, as one line naming the dotted key: Hydra checks keys and types against the dataclasses
+    registered in its ConfigStore (`register_configs`: TrainConfig, every registered learner's
+    config), and `benchmark.schemas.build` makes those dataclasses from the composed config, so that
+    their `__post_init__` checks the ranges. A plug-in learner, registered only once its module is
+    imported, gets the same two checks from `learner_fields`; an env group without a schema is
+    checked by the env class's signature.
+    """
     from tqdm import tqdm
 
     from benchmark.cli import as_config_error

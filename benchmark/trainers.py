@@ -12,16 +12,6 @@ and tells the learner the sample it asked for with the return of its projection 
 its own samples back; for eREPS this keeps the update a fit to its own search distribution);
 "error" passes the sample on, and the env stops the run with its message naming the batch
 index and the parameter. theta is validated by the env alone.
-
-Contextual learners (those with `ask_contexts`, e.g. algos.creps) on an env that reports
-contexts (envs.contextual.JugglingContextualEpisodicEnv, `env._target_=envs.contextual.
-JugglingContextualEpisodicEnv`): the env's reset reports the measured releases of the next
-step's rollouts, each standardised by the env's nominal release and spread, phi = (context -
-env.context_nominal) / env.context_scale; the learner asks one theta per phi and is told (phi,
-theta, duration); rollouts.jsonl adds each rollout's context; evaluations run the mean policy
-mu + K phi at each evaluation rollout's own context. Any other pairing runs the plain path: an
-ordinary learner ignores the contexts (the rollouts are the plain task's), and a contextual
-learner on the plain env sees phi = 0.
 """
 
 from __future__ import annotations
@@ -72,7 +62,18 @@ def one_blas_thread() -> None:
 
 
 class EpisodicTrainer(Trainer):
-    """ask -> one batch of whole rollouts -> tell, for every learner in algos.REGISTRY."""
+    """ask -> one batch of whole rollouts -> tell, for every learner in algos.REGISTRY.
+
+    Contextual learners (those with `ask_contexts`, e.g. algos.creps) on an env that reports
+    contexts (envs.contextual.JugglingContextualEpisodicEnv, `env._target_=envs.contextual.
+    JugglingContextualEpisodicEnv`): the env's reset reports the measured releases of the next
+    step's rollouts, each standardised by the env's nominal release and spread, phi = (context -
+    env.context_nominal) / env.context_scale; the learner asks one theta per phi and is told (phi,
+    theta, duration); rollouts.jsonl adds each rollout's context; evaluations run the mean policy
+    mu + K phi at each evaluation rollout's own context. Any other pairing runs the plain path: an
+    ordinary learner ignores the contexts (the rollouts are the plain task's), and a contextual
+    learner on the plain env sees phi = 0.
+    """
 
     # the thesis protocol ([thesis] 6.1/6.2) for the keys a run leaves null
     defaults: ClassVar[dict[str, Any]] = {"rollouts_per_update": 25, "init.policy": "expert_init",

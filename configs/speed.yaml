@@ -16,7 +16,7 @@ runs: 3                 # whole measurements one after the other; speed.json: th
 repeats: 5              # each measurement repeated, interleaved; the best (fastest) is kept
 stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~0.2 s of wall per sim s)
 stepwise_repeats: 3     # passes over them; the fastest is kept, like `repeats`
-stepwise_module: benchmark.analysis.speed_stepwise   # issue 5's step env benchmark (null to skip)
+stepwise_module: benchmark.analysis.speed_stepwise   # the step env's benchmark (null to skip)
 out: results/speed.json
 physics: v2             # the physics version (v2 | v1 | v0); the batch is near that version's hand_tuned
 # model.<field> / task.<field>: any envs.config ModelConfig / TaskConfig field on top of the version,

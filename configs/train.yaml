@@ -16,13 +16,13 @@ defaults:
 seed: 0                   # run seed: learner seed, and rollout seeds = f(seed, update, index)
 rollouts_per_update: null # N per update (null: [thesis] 25); every episodic learner's popsize
 updates: 20               # updates ([thesis] 20 episodes)
-eval_rollouts: 10         # evaluations of the current policy per evaluated update ([issue 4]: 10)
+eval_rollouts: 10         # evaluations of the current policy per evaluated update
 eval_every: 1             # k: evaluate after update 0, every k-th update and the last only
 init:
   policy: null            # expert_init | hand_tuned: the initial mean (envs.policies); null: expert_init
-  # initial std per parameter: joint angles (rad) and via-point times (s); null: 0.005, what the
-  # facts sheet found to work for CMA-ES from expert_init; 0.02 was too wide (almost every
-  # sample dropped a ball at once).
+  # initial std per parameter: joint angles (rad) and via-point times (s); null: 0.005, the step
+  # that works for CMA-ES from expert_init ([facts], envs/config.py's sources); 0.02 is too wide
+  # (almost every sample drops a ball at once).
   std_rad: null
   std_s: null
   std: null               # or a list of 21 stds (overrides std_rad/std_s)

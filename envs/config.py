@@ -1,10 +1,14 @@
 """Every physical number of the juggling simulation, as a config field with its source.
 
 Sources, cited in the field comments:
-  [thesis]  Ploeger 2020, "High Acceleration Reinforcement Learning for Real-World Juggling
-            with Binary Rewards" (../shared/thesis), section given where it applies.
-  [facts]   ../shared/facts/wam-juggling-facts.md, the row given.
-  [mr]      kploeger/mujoco_robots (the thesis simulator), as quoted in [facts].
+  [thesis]  K. Ploeger, "High Acceleration Reinforcement Learning for Real-World Juggling with
+            Binary Rewards", master thesis, TU Darmstadt, 2020; section given where it applies.
+  [mr]      github.com/kploeger/mujoco_robots, the thesis's simulator (robot_description/wam4,
+            the two-ball file at commit 65b8596).
+  [facts]   the public record beyond those two, as gathered for this benchmark (outside this
+            repository): the Barrett WAM manual, the lab's public code and later papers; the
+            comment gives the item and the value.
+  [calibration], [convergence]  results/calibration.json, results/convergence.json.
   [ours]    chosen here; the comment says why and which test or measurement backs it.
 
 The dataclasses are plain and frozen so that they hash (the compiled MjModel is cached on them)

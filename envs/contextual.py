@@ -6,26 +6,13 @@ context of a rollout is that release, measured:
 
     context = (x, y, z, vx, vy, vz, t) + measurement noise      [7] float64
 
-x, y, z (m) is ball 2's release position, vx, vy, vz (m/s) its release velocity and t (s, <= 0)
-its release time relative to the start, each the value the rollout's set-up noise drew
-(envs.physics_loop.setup_draws scaled by the task's NoiseConfig, exactly as initial_state uses
-them; with model noise, z is the drawn release height plus the set-up draw). The measurement
-noise is independent Gaussian noise per component with the stds of ContextNoiseConfig, drawn
-from its own stream of the rollout seed, numpy SeedSequence(seed, spawn_key=(1,)): the set-up
-draws (default_rng(seed)) and the model draws (spawn key (0,), envs.model_noise) are not shifted
-by it, so a contextual rollout is the plain task's rollout of the same seed, bit for bit.
-
-The action is theta for that set-up: the same 21 parameters, the same rollouts, the same
-reward. JugglingContextualEpisodicEnv (TorchRL) reports the contexts of the next batch's seeds
-at reset ("context" [N, 7]) and with every step's output (the contexts the rollouts ran with);
-`contexts(seeds)` gives them for any seeds, and `evaluate` also takes one theta per rollout.
-The Gymnasium view is JugglingContextualEpisodicGymEnv, id "JugglingContextualEpisodic-v2" (v1, v0 for the older physics).
-
-Default measurement noise ([ours], an assumption: no figure for it is known): the robot fits the
-ball's free flight between release and start (0.17 s, about 20 frames of a 120 Hz motion-capture
-system with about 1 mm noise per frame). A least-squares ballistic fit over that window gives
-the velocity to about 1 mm * sqrt(12 / (20 * 0.17^2)) = 5 mm/s per axis; the position and the
-release time are taken as 1 mm per axis and 1 ms (two control ticks of the 500 Hz loop).
+each the value the rollout's set-up noise drew (with model noise, z is the drawn release height
+plus the set-up draw), plus Gaussian noise (ContextNoiseConfig) from its own stream of the
+rollout seed, SeedSequence(seed, spawn_key=(1,)): a contextual rollout is the plain task's rollout
+of the same seed, bit for bit. The action is theta for that set-up. JugglingContextualEpisodicEnv
+(TorchRL) reports the next batch's contexts at reset and with every step's output;
+`contexts(seeds)` gives them for any seeds. The Gymnasium view is
+JugglingContextualEpisodicGymEnv, id "JugglingContextualEpisodic-v2" (v1, v0 for the other physics).
 """
 
 from __future__ import annotations
@@ -50,7 +37,14 @@ MEASUREMENT_SPAWN_KEY = (1,)  # envs.model_noise draws with (0,)
 
 @dataclass(frozen=True)
 class ContextNoiseConfig:
-    """Measurement noise of the reported release (stds, each >= 0; zero: the exact set-up)."""
+    """Measurement noise of the reported release (stds, each >= 0; zero: the exact set-up).
+
+    Default measurement noise ([ours], an assumption: no figure for it is known): the robot fits the
+    ball's free flight between release and start (0.17 s, about 20 frames of a 120 Hz motion-capture
+    system with about 1 mm noise per frame). A least-squares ballistic fit over that window gives
+    the velocity to about 1 mm * sqrt(12 / (20 * 0.17^2)) = 5 mm/s per axis; the position and the
+    release time are taken as 1 mm per axis and 1 ms (two control ticks of the 500 Hz loop).
+    """
 
     release_pos_std: float = 0.001  # m, per axis
     release_vel_std: float = 0.005  # m/s, per axis

@@ -3,22 +3,8 @@
 One decision per episode ([thesis] 4.3): the action is a batch of parameter vectors theta
 [N, 21] (float64, radians and seconds, layout and bounds in `envs.policy.PARAMS`), one `step`
 runs one whole rollout per batch element in MuJoCo's C threads, and the reward is the juggling
-duration in seconds [N, 1]. `done` and `terminated` are true after that step.
-
-Keys of the step's output ("next"), each [N, 1] float64 unless said otherwise:
-    reward                   juggling duration (s): steps with both balls above the threshold
-    duration                 the same as an observation (for loggers that read observations)
-    catches                  catches of either ball during the rollout
-    peak_acc_g               peak funnel acceleration (g)
-    torque_limit_fraction    fraction of control steps with a joint at its torque limit
-    clips                    via-point values clipped to the joint limits minus the margin
-    seed                     the seed of the rollout's set-up noise (int64)
-    ("model", <name>)        with model noise (envs.model_noise) only: the rollout's drawn model,
-                             [N, width] float64 by the fields' dotted names (controller.kp and
-                             controller.kd [N, 4]; funnel.friction, ball.friction (rolling),
-                             ball.mass (kg), ball.radius (m), contact.timeconst (s),
-                             task.release.height (m), controller.latency_ms [N, 1])
-    done, terminated         bool, true
+duration in seconds [N, 1]. `done` and `terminated` are true after that step. The output's
+keys: JugglingEpisodicEnv.
 """
 
 from __future__ import annotations
@@ -121,6 +107,21 @@ class JugglingEpisodicEnv(EnvBase):
         model_noise: per-rollout model draws (envs.model_noise): 'none' (default: the nominal
             model), 'small', 'large', a dict {preset, <field>: {std | low, high}} or a
             ModelNoiseConfig. Rollout k's model is drawn from its seed; the output carries it.
+
+    Keys of the step's output ("next"), each [N, 1] float64 unless said otherwise:
+        reward                   juggling duration (s): steps with both balls above the threshold
+        duration                 the same as an observation (for loggers that read observations)
+        catches                  catches of either ball during the rollout
+        peak_acc_g               peak funnel acceleration (g)
+        torque_limit_fraction    fraction of control steps with a joint at its torque limit
+        clips                    via-point values clipped to the joint limits minus the margin
+        seed                     the seed of the rollout's set-up noise (int64)
+        ("model", <name>)        with model noise (envs.model_noise) only: the rollout's drawn model,
+                                 [N, width] float64 by the fields' dotted names (controller.kp and
+                                 controller.kd [N, 4]; funnel.friction, ball.friction (rolling),
+                                 ball.mass (kg), ball.radius (m), contact.timeconst (s),
+                                 task.release.height (m), controller.latency_ms [N, 1])
+        done, terminated         bool, true
     """
 
     def __init__(self, population: int = 25, *, noise: str | dict | None = "default",

@@ -138,10 +138,9 @@ class ModelNoiseConfig:
         return all(self[f].is_fixed_nominal for f in FACTOR_FIELDS) and self[LATENCY].support == (0.0, 0.0)
 
 
-# The presets. [facts] = the WAM juggling facts sheet of the thesis's lab (the thesis's set-up
-# as built), [thesis] = Ploeger 2020, [ours] = chosen here (no source gives a range; the widths
-# follow benchmark.analysis.robustness's +-2 / +-5 / +-10 % shifts, under which the nominal
-# policies lose most of their juggling).
+# The presets, with envs.config's source tags ([ours]: chosen here, since no source gives a
+# range; the widths follow benchmark.analysis.robustness's +-2 / +-5 / +-10 % shifts, under
+# which the nominal policies lose most of their juggling).
 MODEL_NOISE_PRESETS: dict[str, ModelNoiseConfig] = {
     "none": ModelNoiseConfig(),
     "small": ModelNoiseConfig.of({

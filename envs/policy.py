@@ -11,13 +11,6 @@ Parameter layout (Appendix A order; `PARAMS` is the one table of names, units an
    12-17  cyclic via-points 0 and 1, joints 0, 1, 3        rad
    18-19  cyclic via-points 2 and 3, joint 0               rad
    20     cyclic time t1                                   s
-
-Constraints: stroke via-point 4 = cyclic via-point 0 (joints 0, 1, 3); cyclic via-point 2 equals
-via-point 0 and via-point 3 equals via-point 1 in joints 1 and 3 (the facts sheet's correction:
-q2,0(c) is learned, so the thesis's q2,j(c) = q0,j(c) holds for j in {1, 3} only); cyclic
-t3 = t1 + T/2; cyclic t2 = T/2; joint 2 = 0 everywhere; all velocities 0.
-Fixed (not learned): the stroke's start via-point 0 (where the robot holds ball 1), its
-end time t4, and the period T.
 """
 
 from __future__ import annotations
@@ -174,6 +167,13 @@ def to_viapoints(theta, cfg: PolicyConfig = PolicyConfig(), warn: bool = True, c
     Joint values within `safety_margin` of a limit are clipped to limit -+ margin; each clip is
     listed in `ViaPoints.clipped` and, with warn=True, reported as a warning. checked: theta is
     validate()'s result already (envs.simulate.Simulator checks its batch once).
+
+    Constraints: stroke via-point 4 = cyclic via-point 0 (joints 0, 1, 3); cyclic via-point 2 equals
+    via-point 0 and via-point 3 equals via-point 1 in joints 1 and 3 ([facts]' correction:
+    q2,0(c) is learned, so the thesis's q2,j(c) = q0,j(c) holds for j in {1, 3} only); cyclic
+    t3 = t1 + T/2; cyclic t2 = T/2; joint 2 = 0 everywhere; all velocities 0.
+    Fixed (not learned): the stroke's start via-point 0 (where the robot holds ball 1), its
+    end time t4, and the period T.
     """
     th = theta if checked else validate(theta, cfg)
     sq = np.zeros((5, 4))

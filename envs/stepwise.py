@@ -1,42 +1,14 @@
 """The step-based juggling environment: joint targets at a control rate, the binary step reward.
 
 The same simulation as the episodic env (`envs.simulate`): the same MuJoCo model with its 500 Hz
-PD + gravity compensation inside, the same initial state for the same rollout seed, the same
-drop test. Instead of one parameter vector per episode, a policy sends one action every
-1 / control_hz seconds, held for the `500 / control_hz` physics steps of that control step.
-
-Action (4 numbers in [-1, 1], one per joint J0..J3), in one of two modes:
-  absolute   q_ref = centre + a * half_width of each joint's range shrunk by the policy safety
-             margin ([thesis] 4.1: joint limits minus a margin), i.e. a = -1 / +1 is limit + / -
-             margin; qd_ref = 0 (the PD then damps towards the target).
-  residual   q_ref(t) = q_ref_theta(t) + residual_scale * a, where q_ref_theta is the via-point
-             spline of the reference theta (`hand_tuned()`, `expert_init()` or any 21-vector),
-             evaluated at every physics step exactly as the episodic env does; qd_ref stays the
-             reference's. The sum is clipped to the joint limits minus the margin. A zero residual
-             gives the control sequence of the episodic env, so the rollout is the same, bit for bit.
-
-Reward ([thesis] 5.3, the binary step reward r = 1 while both balls are above the threshold),
-counted at the 500 Hz physics rate and scaled by the physics time step: the reward of a control
-step is dt * (physics steps of it before the first one with a ball below the threshold), i.e.
-1 / control_hz while juggling. An episode's return is its juggling duration in seconds, the
-episodic env's reward (the "duration" observation carries the exact value, steps * dt).
-Terminated on a drop; truncated at the time limit (10 s).
-
-Observation ("observation", float32 [B, 23]; `OBS_LAYOUT` names the slices):
-    0- 3  joint positions J0..J3 (rad)        4- 7  joint velocities (rad/s)
-    8-13  ball 1 and ball 2 positions (m)     14-19  ball 1 and ball 2 linear velocities (m/s)
-    20    t / time_limit                      21-22  sin, cos of 2 pi t / period (cyclic phase)
-Also "duration" (float64 [B, 1], juggling seconds so far) and "seed" (int64 [B, 1], the set-up
-noise seed of the episode). With model noise (`model_noise`, envs.model_noise) each episode runs
-on the model drawn from its seed, as the episodic env's rollout with that seed does (the
-command latency delays the whole set-point, reference and residual or absolute target, by whole
-physics steps; before the episode's start the start set-point of the reference is held), and
-("model", <name>) (float64 [B, width]) carries the episode's draw. Episode k of the env's life (counting every reset of every sub-env,
-in batch order) gets seed `seed + k`, as rollout k of the episodic env does: so sub-env i of the
-first reset has seed `seed + i`, like rollout i of the episodic env's first step.
-
-Between Python calls the control step of all B envs runs in MuJoCo's C threads
-(`mujoco.rollout.Rollout`, a persistent thread pool, states in and out).
+controller inside, the same initial state for the same rollout seed, the same drop test. Instead
+of one parameter vector per episode, a policy sends one action (4 numbers in [-1, 1], absolute
+joint targets or a residual on a reference theta's spline) every 1 / control_hz seconds, held for
+that control step's physics steps; the reward of a control step is its juggling seconds, so an
+episode's return is the episodic env's reward. Episode k of the env's life gets seed `seed + k`,
+as rollout k of the episodic env does. Between Python calls the control step of all B envs runs
+in MuJoCo's C threads (`mujoco.rollout.Rollout`, a persistent thread pool, states in and out).
+The action modes, the reward, the observation and the model noise: see JugglingStepEnv.
 """
 
 from __future__ import annotations
@@ -295,6 +267,36 @@ class JugglingStepEnv(EnvBase):
     Keys: action float [B, 4]; observation float32 [B, 23], duration float64 [B, 1], seed int64
     [B, 1]; reward float32 [B, 1]; done, terminated, truncated bool [B, 1]. Partial resets via
     the "_reset" key reset only the marked sub-envs (the others keep running).
+
+    Action (4 numbers in [-1, 1], one per joint J0..J3), in one of two modes:
+      absolute   q_ref = centre + a * half_width of each joint's range shrunk by the policy safety
+                 margin ([thesis] 4.1: joint limits minus a margin), i.e. a = -1 / +1 is limit + / -
+                 margin; qd_ref = 0 (the PD then damps towards the target).
+      residual   q_ref(t) = q_ref_theta(t) + residual_scale * a, where q_ref_theta is the via-point
+                 spline of the reference theta (`hand_tuned()`, `expert_init()` or any 21-vector),
+                 evaluated at every physics step exactly as the episodic env does; qd_ref stays the
+                 reference's. The sum is clipped to the joint limits minus the margin. A zero residual
+                 gives the control sequence of the episodic env, so the rollout is the same, bit for bit.
+
+    Reward ([thesis] 5.3, the binary step reward r = 1 while both balls are above the threshold),
+    counted at the 500 Hz physics rate and scaled by the physics time step: the reward of a control
+    step is dt * (physics steps of it before the first one with a ball below the threshold), i.e.
+    1 / control_hz while juggling. An episode's return is its juggling duration in seconds, the
+    episodic env's reward (the "duration" observation carries the exact value, steps * dt).
+    Terminated on a drop; truncated at the time limit (10 s).
+
+    Observation ("observation", float32 [B, 23]; `OBS_LAYOUT` names the slices):
+        0- 3  joint positions J0..J3 (rad)        4- 7  joint velocities (rad/s)
+        8-13  ball 1 and ball 2 positions (m)     14-19  ball 1 and ball 2 linear velocities (m/s)
+        20    t / time_limit                      21-22  sin, cos of 2 pi t / period (cyclic phase)
+    Also "duration" (float64 [B, 1], juggling seconds so far) and "seed" (int64 [B, 1], the set-up
+    noise seed of the episode). With model noise (`model_noise`, envs.model_noise) each episode runs
+    on the model drawn from its seed, as the episodic env's rollout with that seed does (the
+    command latency delays the whole set-point, reference and residual or absolute target, by whole
+    physics steps; before the episode's start the start set-point of the reference is held), and
+    ("model", <name>) (float64 [B, width]) carries the episode's draw. Episode k of the env's life (counting every reset of every sub-env,
+    in batch order) gets seed `seed + k`, as rollout k of the episodic env does: so sub-env i of the
+    first reset has seed `seed + i`, like rollout i of the episodic env's first step.
     """
 
     def __init__(self, batch_size: int | torch.Size = 32, *, control_hz: int = 50, mode: str = "residual",

@@ -11,21 +11,6 @@ envs.physics_loop work unchanged), and its state (the tick it computed and the t
 is part of mjSTATE_FULLPHYSICS, so a rollout split into chunks, or continued on another thread's
 MjData, is bit-identical to one stepped without a break.
 
-One plugin instance per arm joint, on the actuator `p<j>` (ctrl = q_ref of the joint). At the
-first physics step of a tick (step index = floor(time / timestep), tick = step // substeps) it
-computes
-
-    tau = clip(kp (q_ref - q) + kd (qd_ref - qd) + g(q), actuatorfrcrange)
-
-from the state at that step and stores (tick, tau); every other step of the tick outputs the
-stored tau. kp is the plugin actuator's gainprm[0]; kd and qd_ref are the gainprm[0] and the
-ctrl of the other actuator on the same joint (`v<j>`, a velocity actuator with zero gear: it
-carries the reference and the gain but applies no force). Both gains are read from the model at
-each tick, so envs.model_noise's per-rollout gains apply as they do to the PD-in-step model.
-g(q) is the gravity compensation of MuJoCo's `gravcomp` (the weight of the joint's subtree at its
-centre of mass, projected on the joint axis), computed from the tick's configuration
-(config `gravcomp` = 1) or left out (0).
-
 The C source is compiled once per MuJoCo version and source text into a cache directory
 (JUGGLING_BENCH_CACHE, default ~/.cache/juggling_bench) with the system C compiler (CC, default
 cc) and loaded into MuJoCo's plugin registry on first use.
@@ -47,6 +32,20 @@ PLUGIN_NAME = "juggling.torque_hold"
 #: per instance: [the tick whose torque is held (-1: none yet), the held torque (N m)]
 NSTATE = 2
 
+# One plugin instance per arm joint, on the actuator `p<j>` (ctrl = q_ref of the joint). At the
+# first physics step of a tick (step index = floor(time / timestep), tick = step // substeps) it
+# computes
+#
+#     tau = clip(kp (q_ref - q) + kd (qd_ref - qd) + g(q), actuatorfrcrange)
+#
+# from the state at that step and stores (tick, tau); every other step of the tick outputs the
+# stored tau. kp is the plugin actuator's gainprm[0]; kd and qd_ref are the gainprm[0] and the
+# ctrl of the other actuator on the same joint (`v<j>`, a velocity actuator with zero gear: it
+# carries the reference and the gain but applies no force). Both gains are read from the model at
+# each tick, so envs.model_noise's per-rollout gains apply as they do to the PD-in-step model.
+# g(q) is the gravity compensation of MuJoCo's `gravcomp` (the weight of the joint's subtree at its
+# centre of mass, projected on the joint axis), computed from the tick's configuration
+# (config `gravcomp` = 1) or left out (0).
 _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>

@@ -166,7 +166,6 @@ def test_ereps_robust_keeps_distribution_on_all_equal_returns():
 def test_ereps_thesis_variant_raises_clear_error_on_binary_returns():
     # 4 of 25 samples succeed: KL(w || uniform) can be at most log(25/4) = 1.83 < epsilon = 2, so
     # eta runs to its bound, the other 21 weights underflow to 0 and the plain fit has rank 3 < 21
-    # (facts sheet, "Known pitfalls of eREPS here")
     learner = algos.make("ereps", torch.zeros(D), 0.1, seed=0, variant="thesis")
     params = learner.ask()
     returns = torch.zeros(25, dtype=torch.float64)
@@ -316,7 +315,7 @@ def test_pycma_defaults_seed_and_global_rng():
     b = algos.make("cmaes", torch.zeros(D), 0.1, seed=7)
     c = algos.make("cmaes", torch.zeros(D), 0.1, seed=8)
     pa, pb, pc = a.ask(), b.ask(), c.ask()
-    assert a.popsize == 4 + math.floor(3 * math.log(D)) == 13  # facts sheet
+    assert a.popsize == 4 + math.floor(3 * math.log(D)) == 13  # pycma's default 4 + 3 ln d
     assert torch.equal(pa, pb) and not torch.equal(pa, pc)
     assert (np.random.get_state()[1] == state).all()  # never the global numpy RNG
     assert torch.equal(torch.get_rng_state(), torch_state)

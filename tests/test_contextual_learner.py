@@ -23,8 +23,8 @@ CONTEXTUAL_ENV = "env._target_=envs.contextual.JugglingContextualEpisodicEnv"
 
 @pytest.fixture(autouse=True, scope="module")
 def one_thread():
-    # as benchmark.trainers runs the learners: on two busy cores L-BFGS-B with BLAS threads is 60x
-    # slower, and torch's small algebra on two intra-op threads about 10x
+    # as benchmark.trainers runs the learners: L-BFGS-B with BLAS threads, and torch's small algebra
+    # on intra-op threads, are many times slower when the cores are contended
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with threadpool_limits(limits=1, user_api="blas"):

@@ -61,8 +61,8 @@ def test_episodic_runs_are_those_of_the_code_before_the_contract(name, tmp_path)
     assert_same_up_to_rounding(rollouts(tmp_path / "rollouts.jsonl"), rollouts(REFERENCE / name / "rollouts.jsonl"))
     old = json.loads((REFERENCE / name / "summary.json").read_text())
     new = json.loads((tmp_path / "summary.json").read_text())
-    # algo_config: the old fields keep their values; fields added since (e.g. issue 14's remedies,
-    # off by default) must be at their defaults, the values that leave the update as it was
+    # algo_config: the reference's fields keep their values; fields it lacks (e.g. eREPS's remedies,
+    # off by default) must be at their defaults, the values that leave the update as it is
     added = {k: v for k, v in new["algo_config"].items() if k not in old["algo_config"]}
     defaults = dataclasses.asdict(algos.config_class(name)())
     assert added == {k: defaults[k] for k in added}
@@ -131,7 +131,7 @@ def test_seed_formulas_are_one_module_and_never_collide():
     evals = {seeds.eval_seed(s, u) + j for s in range(3) for u in range(0, 4) for j in range(seeds.MAX_BATCH)}
     episodes = {seeds.episode_seed(s, u, i) for s in range(3) for u in range(0, 4) for i in range(1000)}
     assert not (learn & evals) and not (learn & episodes) and not (evals & episodes)
-    # no second copy of a formula in benchmark/ (the lines that used to repeat them)
+    # no second copy of a formula in benchmark/
     for path in (REPO / "benchmark").rglob("*.py"):
         if path.name != "seeds.py":
             text = path.read_text()

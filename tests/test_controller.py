@@ -1,4 +1,4 @@
-"""The controller inside MuJoCo's step equals the thesis control law (thesis 5.1, facts sheet)."""
+"""The controller inside MuJoCo's step equals the thesis control law ([thesis] 5.1)."""
 
 import mujoco
 import numpy as np

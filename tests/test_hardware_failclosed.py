@@ -1,4 +1,4 @@
-"""Issue 11 over loopback: the server fails closed on any input, a watchdog on the robot side stops
+"""Over loopback: the server fails closed on any input, a watchdog on the robot side stops
 the twin's arm when the server is killed (-9), frozen (SIGSTOP), stuck or cut off from its client,
 one task config, bounded state, private keys, framing, validation off the request thread."""
 
@@ -71,7 +71,7 @@ def _enc(v):  # an encoded array where a scalar belongs
     return {"__nd__": 1, "dtype": "<i8", "shape": [], "data": np.int64(v).tobytes()}
 
 
-# every trigger from the issue, and the field its error must name
+# every malformed-input trigger, and the field its error must name
 TRIGGERS = [
     (msgpack.packb({"v": 1, "id": "t1", "call": "status", "args": {}, b"zz": 1, "yy": 2}), "message"),
     (msgpack.packb({"v": 1, "id": "t2", "call": "status", "args": {}, "zz": 1, "yy": 2}), None),
@@ -221,7 +221,7 @@ def test_sigstop_mid_rollout_stops_the_arm_the_server_survives_the_triggers_and_
     addr = f"tcp://127.0.0.1:{port}"
     log = tmp_path / "trips.jsonl"
     try:
-        send_triggers(addr)  # the real command line survives every trigger of the issue
+        send_triggers(addr)  # the real command line survives every trigger
         t, out = _start_rollout(addr, "stop:1")
         t_stop = time.monotonic()
         os.kill(proc.pid, signal.SIGSTOP)

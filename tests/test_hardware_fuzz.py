@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the WAM protocol against the sim twin over loopback (issue 11, item 7).
+"""Property-based fuzzing of the WAM protocol against the sim twin over loopback.
 
 Hypothesis generates structured requests from the protocol's own schema (envs.hardware.protocol:
 CALLS, CALL_ARGS, ARG_SPECS: valid values, values of every wrong type, missing and unknown fields)

@@ -720,7 +720,7 @@ def slow_body(n_lists=3) -> bytes:
 def test_slow_to_parse_and_huge_multipart_messages_during_a_rollout_leave_heartbeat_and_abort_on_time(tmp_path):
     import msgpack
     port, pub = free_port(), free_port()
-    # a watchdog and controller deadline with room for this shared test machine's scheduling;
+    # a watchdog and controller deadline with room for the scheduling of a test process;
     # what the test measures (heartbeat gap, abort latency) is asserted at 0.6 and 0.5 s
     proc = launch(tmp_path, port, pub, "watchdog.timeout=1.0", "backend.call_timeout=2.0")
     addr = f"tcp://127.0.0.1:{port}"

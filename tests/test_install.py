@@ -1,4 +1,4 @@
-"""Item 9 of issue 12: a non-editable install works from any directory.
+"""A non-editable install works from any directory.
 
 The wheel is built from this checkout (`pip wheel --no-deps --no-build-isolation`: no network),
 installed with `--no-deps` into a fresh virtual environment, and its console scripts run a tiny

@@ -1,4 +1,4 @@
-"""Issue 14's learner options: eREPS remedies (entropy floor, importance reuse, KL bound schedule)
+"""The learners' options: eREPS remedies (entropy floor, importance reuse, KL bound schedule)
 and CMA-ES noise handling and IPOP restarts; each off by default (tests/test_algos.py and the
 reference runs of tests/test_contract.py pin the default updates)."""
 

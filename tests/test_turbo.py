@@ -42,7 +42,7 @@ def run(learner, fitness, updates: int) -> None:
 def test_the_mean_improves_on_a_noisy_21d_quadratic(seed):
     # 8 updates of 10 from 1.0 away (10 sigma0; the juggling optimum is ~6 sigma0 from x0); over
     # seeds 0-5 the mean ended 0.69-0.93 away (seeds 1, 2, 3: 0.79, 0.69, 0.84); fitting the
-    # hyperparameters at every tell (refit_every=1, mll=gpytorch, before issue 14's cost work)
+    # hyperparameters at every tell (refit_every=1, mll=gpytorch)
     # 0.57-0.81 (0.81, 0.57, 0.77), but for seed 0, whose mean stayed at x0 (1.00): x0's one
     # lucky return kept the best posterior mean for 8 updates
     x_star = target(seed)

@@ -2,23 +2,13 @@
 
 Every combination of the `axes` of configs/calibrate.yaml (contact time constant and damping
 ratio, ball-on-funnel sliding and rolling friction, the launcher) is built on `base` (a
-converged physics step, benchmark.analysis.convergence) and scored against physical facts, never
-against a learning result:
-
-  (a) expert_init under default noise makes 1 to 3 catches on average, and at least a third of
-      its rollouts make 2 or more ([thesis] 6.2: "initially the robot on average achieves
-      between 1 to 3 repeated catches")
-  (b) a ball dropped 1 m onto the floor or into the still funnel rebounds less than 2 cm
-      ([thesis] 5.2: the sand-filled balls do not bounce)
-  (c) a ball landing 3 cm off the funnel's axis settles on the axis within the pattern's hold
-      time ([thesis] 5.2: the funnel slides the balls to the identical position on each catch)
-  (d) the 99th percentile of the funnel's acceleration, at the 500 Hz control rate, stays at
-      or below 10 g for the juggling policies ([thesis] 6: accelerations up to 8 g)
-
-A candidate passes when it meets all four. Among those that pass, the chosen one has its mean
-catches nearest the middle of the thesis's range (2), ties broken by the smaller floor rebound.
-results/calibration.json keeps every candidate with its scores and the command; the chosen one
-is made the default physics (v1) in envs/config.py by hand, each field's comment naming this file.
+converged physics step, benchmark.analysis.convergence) and scored against four physical facts
+of the thesis (catches, rebound, settling, accelerations: `score`), never against a learning
+result. A candidate passes when it meets all four. Among those that pass, the chosen one has its
+mean catches nearest the middle of the thesis's range (2), ties broken by the smaller floor
+rebound. results/calibration.json keeps every candidate with its scores and the command; the
+chosen one is made the default physics (v1) in envs/config.py by hand, each field's comment
+naming this file.
 """
 
 from __future__ import annotations
@@ -80,6 +70,18 @@ def funnel_acc_p99(sim, theta: np.ndarray, seconds: float) -> float:
 
 def score(version: str, model_over: dict, task_over: dict, cfg: DictConfig, noise: dict,
           hold_time: float) -> dict[str, Any]:
+    """The scores of one candidate against the thesis's observations; it passes when it meets all four:
+
+      (a) expert_init under default noise makes 1 to 3 catches on average, and at least a third of
+          its rollouts make 2 or more ([thesis] 6.2: "initially the robot on average achieves
+          between 1 to 3 repeated catches")
+      (b) a ball dropped 1 m onto the floor or into the still funnel rebounds less than 2 cm
+          ([thesis] 5.2: the sand-filled balls do not bounce)
+      (c) a ball landing 3 cm off the funnel's axis settles on the axis within the pattern's hold
+          time ([thesis] 5.2: the funnel slides the balls to the identical position on each catch)
+      (d) the 99th percentile of the funnel's acceleration, at the 500 Hz control rate, stays at
+          or below 10 g for the juggling policies ([thesis] 6: accelerations up to 8 g)
+    """
     from envs.centring import rebound_test, settle_test
     from envs.config import physics_configs, task_config
     from envs.policies import named

@@ -4,31 +4,11 @@ WAM's held 500 Hz torque.
     python -m benchmark.analysis.controller_model [--policies expert_init hand_tuned <params file> ...]
         [--rollouts 100] [--physics v1] [--out results/controller_model.json]
     python -m benchmark.analysis.controller_model --cost --configs v1 v1,controller.loop=torque_hold v2 ...
-        [--policy hand_tuned@v1] [--rollouts 10] [--rounds 3] [--profile-seconds 3]
-        [--out results/physics_v2/cost.json]
 
-The WAM's controller is a 500 Hz loop: the PD + gravity-compensation torque is computed from the
-measured state every 2 ms and held until the next tick ([thesis] 5.1, facts sheet). Two models
-of it, `controller.loop` (envs.config):
-  pd_in_step   MuJoCo's position and velocity actuators compute kp (q_ref - q) + kd (qd_ref - qd)
-               (+ gravity compensation) from the state of every physics step, with the set-point
-               held over the `physics.substeps` steps of a tick (physics v0, v1);
-  torque_hold  the WAM's loop exactly: the torque is computed from the state at the tick's start
-               and held over the tick's physics steps (envs.torque_hold, inside MuJoCo's step).
-The outcome mode runs both on the same noisy set-ups (seeds 0 .. rollouts-1) of one physics
-version: mean duration and mean catches with bootstrap 95 % intervals, and whether the two agree
-within them (benchmark.analysis.convergence.agrees). `zoh_rollouts` is an independent reference of the
-hold, one Python call per tick (gravity compensation MuJoCo's, from every step's configuration).
-
-The cost mode runs each configuration (a physics version, then dotted ModelConfig fields:
-`v1,controller.loop=torque_hold,physics.timestep=0.0005,physics.substeps=4`) on the same
-rollouts (one policy, noisy seeds 0 .. rollouts-1, early stop as the learners run them, one
-thread), the configurations interleaved round by round so that a change of the machine's load
-falls on all alike: wall time per simulated second and per physics step (median over rounds),
-and each configuration's ratio to the first. It then profiles one rollout per configuration
-(`--profile-seconds`, noise-free, stepped by mj_step with MuJoCo's per-stage timers, data.timer,
-read through a C clock): microseconds per step in each stage, contacts and constraint rows per
-step, solver iterations.
+The outcome mode runs `controller.loop` pd_in_step and torque_hold on the same noisy set-ups of
+one physics version and says whether their mean duration and catches agree; the cost mode times
+configurations on the same rollouts, interleaved round by round, and profiles one rollout of
+each by MuJoCo's stage timers. The details: HELP (`--help`).
 """
 
 from __future__ import annotations
@@ -51,6 +31,40 @@ from envs.config import DEFAULT_PHYSICS, physics_configs, resolve_task_config
 from envs.physics_loop import ChunkRunner, MetricAccumulator, RolloutCursor
 from envs.policy import PolicyConfig, control_sequence
 from envs.simulate import Simulator
+
+#: the command's --help: what it reads, computes, refuses and writes
+HELP = """The controller model, its outcomes and its cost: the PD inside MuJoCo's step against the
+WAM's held 500 Hz torque.
+
+    python -m benchmark.analysis.controller_model [--policies expert_init hand_tuned <params file> ...]
+        [--rollouts 100] [--physics v1] [--out results/controller_model.json]
+    python -m benchmark.analysis.controller_model --cost --configs v1 v1,controller.loop=torque_hold v2 ...
+        [--policy hand_tuned@v1] [--rollouts 10] [--rounds 3] [--profile-seconds 3]
+        [--out results/physics_v2/cost.json]
+
+The WAM's controller is a 500 Hz loop: the PD + gravity-compensation torque is computed from the
+measured state every 2 ms and held until the next tick ([thesis] 5.1). Two models
+of it, `controller.loop` (envs.config):
+  pd_in_step   MuJoCo's position and velocity actuators compute kp (q_ref - q) + kd (qd_ref - qd)
+               (+ gravity compensation) from the state of every physics step, with the set-point
+               held over the `physics.substeps` steps of a tick (physics v0, v1);
+  torque_hold  the WAM's loop exactly: the torque is computed from the state at the tick's start
+               and held over the tick's physics steps (envs.torque_hold, inside MuJoCo's step).
+The outcome mode runs both on the same noisy set-ups (seeds 0 .. rollouts-1) of one physics
+version: mean duration and mean catches with bootstrap 95 % intervals, and whether the two agree
+within them (benchmark.analysis.convergence.agrees). `zoh_rollouts` is an independent reference of the
+hold, one Python call per tick (gravity compensation MuJoCo's, from every step's configuration).
+
+The cost mode runs each configuration (a physics version, then dotted ModelConfig fields:
+`v1,controller.loop=torque_hold,physics.timestep=0.0005,physics.substeps=4`) on the same
+rollouts (one policy, noisy seeds 0 .. rollouts-1, early stop as the learners run them, one
+thread), the configurations interleaved round by round so that a change of the machine's load
+falls on all alike: wall time per simulated second and per physics step (median over rounds),
+and each configuration's ratio to the first. It then profiles one rollout per configuration
+(`--profile-seconds`, noise-free, stepped by mj_step with MuJoCo's per-stage timers, data.timer,
+read through a C clock): microseconds per step in each stage, contacts and constraint rows per
+step, solver iterations.
+"""
 
 
 def zoh_model(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -242,7 +256,7 @@ def cost(specs: list[str], policy: str, rollouts: int, rounds: int, duration: fl
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=HELP)
     p.add_argument("--policies", nargs="+", default=["expert_init", "hand_tuned"],
                    help="named policies (expert_init, hand_tuned, hand_tuned@v0) or params files")
     p.add_argument("--rollouts", type=int, default=None,

@@ -7,18 +7,6 @@ interval. The task is chaotic, so single trajectories always diverge when the st
 statistics over many noisy rollouts are what must not. A step is *converged* for a family when,
 for every policy, its intervals of the mean duration (widened by one 2 ms control tick, the
 duration's resolution) and of the mean catches overlap those of the next finer step.
-
-A family is a physics version with ModelConfig overrides, so the controller is an axis like the
-contacts: `controller: {loop: torque_hold}` runs the WAM's held 500 Hz torque
-(envs.torque_hold), `pd_in_step` (v0's and v1's) the PD inside every physics step; each cell
-records its controller loop. For each family, `chosen_step` is the coarsest step that agrees
-with the next finer step and whose finer step agrees with the one after it (None: no such step
-among those run); `family_agreement` compares every two families at the same step (does a
-cheaper contact model keep a reference family's statistics?).
-
-Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
-command and the machine) after every cell, so a killed run resumes where it stopped (cells
-already there with the same rollouts, seed and duration are skipped), and `figure` (PNG).
 """
 
 from __future__ import annotations
@@ -222,6 +210,20 @@ def figure(data: dict, path: Path) -> None:
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
+    """Every cell not on file yet, then the verdicts over every cell on file.
+
+    A family is a physics version with ModelConfig overrides, so the controller is an axis like the
+    contacts: `controller: {loop: torque_hold}` runs the WAM's held 500 Hz torque
+    (envs.torque_hold), `pd_in_step` (v0's and v1's) the PD inside every physics step; each cell
+    records its controller loop. For each family, `chosen_step` is the coarsest step that agrees
+    with the next finer step and whose finer step agrees with the one after it (None: no such step
+    among those run); `family_agreement` compares every two families at the same step (does a
+    cheaper contact model keep a reference family's statistics?).
+
+    Writes `out` (JSON: every cell with its per-rollout durations and catches, the verdicts, the
+    command and the machine) after every cell, so a killed run resumes where it stopped (cells
+    already there with the same rollouts, seed and duration are skipped), and `figure` (PNG).
+    """
     from envs.config import physics_configs, task_config
     from envs.simulate import Simulator
 

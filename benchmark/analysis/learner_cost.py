@@ -1,6 +1,33 @@
 """What a learner update costs against the rollouts it learns from: `python -m benchmark.analysis.learner_cost`.
 
-Issue 14's target: a learner update (ask + tell) costs under 5 % of the wall time of the
+The target: a learner update (ask + tell) costs under 5 % of the wall time of the rollouts it
+learns from. For each learner this times ask() and tell() over `--updates` updates on synthetic
+juggling-like returns, and the simulator on two batches of learning rollouts (the first batch
+of a run and a converged run's), and reports the share of each batch. The details: HELP
+(`--help`).
+
+    python -m benchmark.analysis.learner_cost --algos turbo cmaes ereps --out results/learner_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import algos
+from benchmark.cli import argparse_command, check_writable
+from benchmark.common import machine
+
+#: the command's --help: what it reads, computes, refuses and writes
+HELP = """What a learner update costs against the rollouts it learns from: `python -m benchmark.analysis.learner_cost`.
+
+The target: a learner update (ask + tell) costs under 5 % of the wall time of the
 rollouts it learns from. For each learner this times ask() and tell() over `--updates` updates
 at `--popsize` rollouts per update, from the thesis initialisation (x0 = expert_init, sigma0 =
 5 mrad / 5 ms), on synthetic returns (below); then it times the simulator on two batches of
@@ -18,24 +45,9 @@ only through its own arithmetic (ties, the GP fit's iterations), not on how they
     python -m benchmark.analysis.learner_cost --algos turbo cmaes ereps --out results/learner_cost.json
     python -m benchmark.analysis.learner_cost --algos turbo:acquisition=ei --out results/learner_cost_ei.json
 
-The machine is shared: its load average is recorded, and the simulator and the learners are
-timed in the same process, one after the other.
+Other processes may share the machine: its load average is recorded, and the simulator and
+the learners are timed in the same process, one after the other.
 """
-
-from __future__ import annotations
-
-import argparse
-import json
-import statistics
-import sys
-import time
-from pathlib import Path
-
-import torch
-
-import algos
-from benchmark.cli import argparse_command, check_writable
-from benchmark.common import machine
 
 
 def synthetic_returns(params: torch.Tensor, x0: torch.Tensor, sigma0: torch.Tensor, target: torch.Tensor,
@@ -112,7 +124,7 @@ def time_batch(policy: str, sigma0: torch.Tensor, popsize: int, seed: int, repea
 
 @argparse_command
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algos", nargs="+", default=["turbo", "cmaes", "ereps"],
                     help="learner names, or name:key=value,... for a config (turbo:acquisition=ei)")
     ap.add_argument("--updates", type=int, default=20)
@@ -167,7 +179,7 @@ def main(argv=None) -> dict:
     for name, s in share.items() if batches else ():
         print(f"{name}: " + ", ".join(f"{v:.2%} of the batch of {k}" for k, v in s.items()))
     result = {"what": "wall time of a learner update (ask + tell) against a batch of learning rollouts "
-                      "(issue 14: under 5 %)",
+                      "(the target: under 5 %)",
               "command": "python -m benchmark.analysis.learner_cost " + " ".join(argv if argv is not None else sys.argv[1:]),
               "machine": start, "load_average_at_end": list(__import__("os").getloadavg()),
               "returns": "synthetic: clip(10 - ||z - z*||^2 / 8 + N(0, 0.5^2), 0, 10), z = (theta - x0) / sigma0, "

@@ -1,5 +1,33 @@
 """Which part of the set-up noise makes good policies drop: `python -m benchmark.analysis.noise_attribution`.
 
+    python -m benchmark.analysis.noise_attribution results/train/v1/reliability/study.json --min-share 0.8 --out results/t
+
+Takes benchmark.analysis.reliability JSONs and the policies among them that reach the time limit
+in at least --min-share but not all of their rollouts; per set-up noise draw, statistics over the
+failed rollouts (no simulation) and counterfactuals (every failed rollout again with each noise
+group switched off). Resumable. The details: HELP (`--help`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmark.cli import ConfigError, argparse_command, check_writable
+from benchmark.common import machine, wilson_interval, write_json
+
+GROUPS = ("init_qpos", "release_pos", "release_vel", "release_time")
+TAIL = 1.5
+
+#: the command's --help: what it reads, computes, refuses and writes
+HELP = """Which part of the set-up noise makes good policies drop: `python -m benchmark.analysis.noise_attribution`.
+
     python -m benchmark.analysis.noise_attribution results/train/v1/reliability/study.json \
         --min-share 0.8 --out results/train/v1/reliability/noise_attribution.json
 
@@ -21,23 +49,6 @@ the reliability rollouts had:
 
 Resumable: --out is rewritten after every policy, and a policy already in it is not rerun.
 """
-
-from __future__ import annotations
-
-import argparse
-import json
-import math
-import sys
-from pathlib import Path
-from typing import Any
-
-import numpy as np
-
-from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import machine, wilson_interval, write_json
-
-GROUPS = ("init_qpos", "release_pos", "release_vel", "release_time")
-TAIL = 1.5
 
 
 def draw_names() -> list[str]:
@@ -126,7 +137,7 @@ def table(rep: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=HELP)
     ap.add_argument("inputs", nargs="+", type=Path, help="benchmark.analysis.reliability JSONs")
     ap.add_argument("--min-share", type=float, default=0.8,
                     help="policies reaching the limit in at least this share (and not in all) of their rollouts")

@@ -2,38 +2,14 @@
 
     python -m benchmark.analysis.speed                     # writes results/speed.json, prints a table
     python -m benchmark.analysis.speed threads=[1] repeats=1 stepwise_rollouts=2 out=/tmp/speed.json
-
-For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s each:
-  (a) env        JugglingEpisodicEnv.step: one rollout per vector, early stop at a drop.
-  (a_full)       the same simulator with early stopping off: every rollout runs `duration` s, so
-                 a_full / raw is the env's pure overhead (controls, chunking, metrics).
-  (b) raw        one mujoco.rollout call on the same model, initial states and control sequences,
-                 the same threads: the limit on this machine (always the full `duration`).
-  (b_counted)    raw mujoco.rollout of exactly the steps that count (each rollout up to its drop,
-                 known from (a)), one call per rollout, longest first over the threads: what no
-                 early-stopping env can beat. raw_counted / (c) bounds a/c on this machine.
-  (c) stepwise   the dm_control task stepped one control step at a time through TorchRL's
-                 DMControlWrapper (what a user would otherwise write), for `stepwise_rollouts` of
-                 the batch's set-ups, stopping at the drop like (a).
-  (scaling)      raw mujoco.rollout of 24 identical noise-free hand_tuned() rollouts (juggling all
-                 along), perfectly balanced, on 1 and 2 threads: this machine's own scaling of
-                 juggling steps, the ceiling of every env's thread speedup.
-Every measurement is taken once per repeat, interleaved across kinds and thread counts (the
-machine is shared), and the fastest is kept; `all_seconds` lists every time.
-Figures: rollouts per second and simulated seconds per wall second. `ratio_vs_raw` is a/b in
-rollouts per second (what a learner waits for); `ratio_vs_raw_full_length` is a_full/b in
-simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds per second;
-`ratio_vs_raw_counted` is a/b_counted (the cost of early stopping and of the env's Python work)
-and `stepwise_bound` is b_counted/c.
-
-  (model noise)  with model_noise=<preset> (envs.model_noise): the same batch on models drawn
-                 per rollout, timed in the same interleaved repeats as (a) and (a_full) on the
-                 nominal model: `model_noise.full_length_ratio` = a_full(drawn) / a_full(nominal)
-                 wall seconds (the same simulated seconds: the cost of drawing and running one
-                 model per rollout), `wall_ratio` = a(drawn) / a(nominal) (early stop: the drawn
-                 models drop at other times, so this also counts the changed durations) and
-                 `per_sim_second_ratio` (a's wall seconds per simulated second, drawn / nominal).
     python -m benchmark.analysis.speed model_noise=small threads=[1,2] stepwise_rollouts=0 out=results/speed_model_noise.json
+
+For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s each: the env
+with and without early stopping, one raw mujoco.rollout call on the same controls, raw rollouts
+of the counted steps only, the dm_control task stepped through TorchRL's DMControlWrapper, the
+machine's own thread scaling and (model_noise) the same batch on drawn models; every
+measurement once per repeat, interleaved, the fastest kept. What each is and the ratios the
+JSON reports: run_once.
 """
 
 from __future__ import annotations
@@ -285,6 +261,38 @@ def model_noise_choice(cfg: DictConfig, model_cfg):
 
 
 def run_once(cfg: DictConfig) -> dict:
+    """One whole measurement:
+
+    For a batch of `population` vectors near `hand_tuned()` (noise on), `duration` s each:
+      (a) env        JugglingEpisodicEnv.step: one rollout per vector, early stop at a drop.
+      (a_full)       the same simulator with early stopping off: every rollout runs `duration` s, so
+                     a_full / raw is the env's pure overhead (controls, chunking, metrics).
+      (b) raw        one mujoco.rollout call on the same model, initial states and control sequences,
+                     the same threads: the limit on this machine (always the full `duration`).
+      (b_counted)    raw mujoco.rollout of exactly the steps that count (each rollout up to its drop,
+                     known from (a)), one call per rollout, longest first over the threads: what no
+                     early-stopping env can beat. raw_counted / (c) bounds a/c on this machine.
+      (c) stepwise   the dm_control task stepped one control step at a time through TorchRL's
+                     DMControlWrapper (what a user would otherwise write), for `stepwise_rollouts` of
+                     the batch's set-ups, stopping at the drop like (a).
+      (scaling)      raw mujoco.rollout of 24 identical noise-free hand_tuned() rollouts (juggling all
+                     along), perfectly balanced, on 1 and 2 threads: this machine's own scaling of
+                     juggling steps, the ceiling of every env's thread speedup.
+    Every measurement is taken once per repeat, interleaved across kinds and thread counts (the
+    machine is shared), and the fastest is kept; `all_seconds` lists every time.
+    Figures: rollouts per second and simulated seconds per wall second. `ratio_vs_raw` is a/b in
+    rollouts per second (what a learner waits for); `ratio_vs_raw_full_length` is a_full/b in
+    simulated seconds per second; `ratio_vs_stepwise` is a/c in simulated seconds per second;
+    `ratio_vs_raw_counted` is a/b_counted (the cost of early stopping and of the env's Python work)
+    and `stepwise_bound` is b_counted/c.
+      (model noise)  with model_noise=<preset> (envs.model_noise): the same batch on models drawn
+                     per rollout, timed in the same interleaved repeats as (a) and (a_full) on the
+                     nominal model: `model_noise.full_length_ratio` = a_full(drawn) / a_full(nominal)
+                     wall seconds (the same simulated seconds: the cost of drawing and running one
+                     model per rollout), `wall_ratio` = a(drawn) / a(nominal) (early stop: the drawn
+                     models drop at other times, so this also counts the changed durations) and
+                     `per_sim_second_ratio` (a's wall seconds per simulated second, drawn / nominal).
+    """
     noise, noise_name = noise_choice(cfg)
     model_cfg, task_cfg, version = configs(cfg)
     model_noise = model_noise_choice(cfg, model_cfg)

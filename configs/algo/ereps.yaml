@@ -10,7 +10,7 @@ tie_policy: keep      # robust: all returns equal -> keep the distribution | uni
 shrinkage: 0.8        # robust: Sigma' = (1 - b) Sigma_fit + b Sigma_old
 eig_floor: 1.0e-4     # robust: eigenvalue floor in units of sigma0^2
 min_ess: 0.0          # robust: raise eta until ESS >= min_ess (0: off)
-# remedies (issue 14; robust and lab, off by default; algos/ereps.py)
+# remedies (robust and lab, off by default; algos/ereps.py)
 entropy_floor: "off"  # off | step (H' >= H_old - budget, MORE-style) | schedule (H' >= H_0 - t budget); robust: replaces shrinkage
 entropy_budget: 1.0   # nats of entropy loss allowed per update
 reuse_updates: 0      # pool the last K updates' rollouts with self-normalised importance weights (0: off)

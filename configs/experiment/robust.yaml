@@ -1,5 +1,5 @@
 # @package _global_
-# Training under model uncertainty (issue 15): python -m benchmark.train +experiment=robust algo=ereps seed=0
+# Training under model uncertainty: python -m benchmark.train +experiment=robust algo=ereps seed=0
 # The thesis protocol (+experiment=thesis's numbers), but every learning rollout runs on a model
 # drawn from its seed (env.model_noise preset small, envs/model_noise.py; README "Model
 # uncertainty"). The mean-policy evaluations run on the nominal model (as in every run), and at

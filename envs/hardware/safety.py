@@ -2,25 +2,9 @@
 
 [thesis] 5.1 (the WAM's limits), 4.1 (via-points kept inside the joint limits with a margin).
 Nothing here clips: a request that fails any check is rejected with a `Rejection` naming the
-check, the joint and the time (s into the trajectory) where it failed.
-
-The checks, in the order they run (`CHECKS`):
-
-    schema          the request is a dict with the right fields and types (protocol.py)
-    shape           params is a flat list of 21 numbers
-    finite          every parameter is finite
-    bounds          every parameter inside envs.policy LOWER/UPPER and the policy's own
-                    ordering constraints (envs.policy.validate)
-    joint_position  the spline sampled at 500 Hz stays within the joint limits minus `joint_margin`
-                    (and no via-point needed clipping: what is checked is what the learner asked)
-    joint_velocity  |qd| <= velocity_limit per joint
-    joint_acceleration  |qdd| <= acceleration_limit per joint
-    torque          inverse-dynamics torques (mujoco.mj_inverse on envs.model.build_model) of
-                    the sampled (q, qd, qdd) within the controller's torque limits
-    workspace       the funnel (site "funnel_ball") inside the workspace box at every sample
-    start_state     the trajectory's first sample matches the measured joints within
-                    `start_tolerance`; otherwise a slow move to it is planned (`plan_move`) and
-                    checked by all of the above (its own, lower velocity limit; the cell box)
+check, the joint and the time (s into the trajectory) where it failed. The checks (`CHECKS`,
+in the order SafetyChecker runs them): schema, shape, finite, bounds, joint_position,
+joint_velocity, joint_acceleration, torque, workspace, start_state.
 
 A `CheckedTrajectory` is the only thing a backend executes: its arrays are read-only and carry
 a SHA-256 digest taken at check time, and the backend verifies the digest before it moves, so
@@ -67,7 +51,7 @@ class SafetyConfig:
     Measured on the thesis movement (sampled at 500 Hz, `python -m envs.hardware.safety`):
     the expert initialisation peaks at |qd| 4.3 rad/s, |qdd| 180 rad/s^2 and an inverse-dynamics
     torque of 1.4x the controller's clip limit on J1; exploration around it with std 0.005
-    (the facts sheet's CMA-ES step) reaches 5.0 rad/s, 260 rad/s^2 and 2.0x. The zero-velocity
+    ([facts]: CMA-ES's step there) reaches 5.0 rad/s, 260 rad/s^2 and 2.0x. The zero-velocity
     spline demands its peak acceleration at every via-point; the PD controller (Kp 300 on J1)
     does not follow it there but lags, and never reaches its torque limit in these rollouts
     (the simulator's torque_limit_fraction is 0). So the inverse dynamics of the *reference*
@@ -249,7 +233,26 @@ def plan_move(q_from, q_to, dt: float, cfg: SafetyConfig) -> tuple[np.ndarray, n
 
 # ----------------------------------------------------------------------------- checks
 class SafetyChecker:
-    """Samples and checks trajectories against one robot model and SafetyConfig."""
+    """Samples and checks trajectories against one robot model and SafetyConfig.
+
+    The checks, in the order they run (`CHECKS`):
+
+        schema          the request is a dict with the right fields and types (protocol.py)
+        shape           params is a flat list of 21 numbers
+        finite          every parameter is finite
+        bounds          every parameter inside envs.policy LOWER/UPPER and the policy's own
+                        ordering constraints (envs.policy.validate)
+        joint_position  the spline sampled at 500 Hz stays within the joint limits minus `joint_margin`
+                        (and no via-point needed clipping: what is checked is what the learner asked)
+        joint_velocity  |qd| <= velocity_limit per joint
+        joint_acceleration  |qdd| <= acceleration_limit per joint
+        torque          inverse-dynamics torques (mujoco.mj_inverse on envs.model.build_model) of
+                        the sampled (q, qd, qdd) within the controller's torque limits
+        workspace       the funnel (site "funnel_ball") inside the workspace box at every sample
+        start_state     the trajectory's first sample matches the measured joints within
+                        `start_tolerance`; otherwise a slow move to it is planned (`plan_move`) and
+                        checked by all of the above (its own, lower velocity limit; the cell box)
+    """
 
     def __init__(self, cfg: SafetyConfig | None = None, model_cfg: ModelConfig | None = None,
                  policy_cfg: PolicyConfig | None = None):

@@ -7,17 +7,8 @@ drains). Every message is handled inside a catch-all: whatever a handler raises 
 
 Framing: a request is `[identity, <envelope frames>, b"", body]` (REQ) or `[identity, body]`
 (a DEALER without a delimiter); the reply repeats the request's envelope exactly, so both get
-it. More than one body frame gets an `error` with `field: "envelope"`.
-
-Bounds (PROTOCOL.md section 1, 9): a message (all its frames) over MAX_MESSAGE_BYTES gets an
-`error` reply, unparsed; a frame beyond HARD_LIMIT_BYTES makes ZeroMQ drop the connection
-(never read into memory). One loop turn handles requests for at most TURN_BUDGET s, so one
-client's messages cannot hold back the heartbeat, the replies or the watchdog's liveness
-mark; ZeroMQ's ROUTER queues fairly between clients, so another client's abort waits for at
-most one message. A reply that cannot be sent now (the client's pipe is full) waits in a
-backlog of at most REPLY_BACKLOG_MAX per client; a reply to a gone client, or beyond the
-backlog, is dropped, counted (`replies_dropped`) and logged. Refused CURVE keys are kept in
-a map bounded by `refused_keys_max` (oldest dropped), each logged once while in the map.
+it. More than one body frame gets an `error` with `field: "envelope"`. The bounds on messages,
+replies and refused keys: Transport.
 """
 
 from __future__ import annotations
@@ -147,6 +138,19 @@ class _AllowList:
 
 
 class Transport:
+    """The request loop's sockets.
+
+    Bounds (PROTOCOL.md section 1, 9): a message (all its frames) over MAX_MESSAGE_BYTES gets an
+    `error` reply, unparsed; a frame beyond HARD_LIMIT_BYTES makes ZeroMQ drop the connection
+    (never read into memory). One loop turn handles requests for at most TURN_BUDGET s, so one
+    client's messages cannot hold back the heartbeat, the replies or the watchdog's liveness
+    mark; ZeroMQ's ROUTER queues fairly between clients, so another client's abort waits for at
+    most one message. A reply that cannot be sent now (the client's pipe is full) waits in a
+    backlog of at most REPLY_BACKLOG_MAX per client; a reply to a gone client, or beyond the
+    backlog, is dropped, counted (`replies_dropped`) and logged. Refused CURVE keys are kept in
+    a map bounded by `refused_keys_max` (oldest dropped), each logged once while in the map.
+    """
+
     def __init__(self, bind: str, pub_bind: str | None, curve: CurveConfig | None = None,
                  heartbeat_interval: float = 0.25, refused_keys_max: int = 256, on_refused_event=None,
                  zmtp_heartbeat: float = 0.2, zmtp_timeout: float = 1.0):
