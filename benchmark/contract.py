@@ -135,7 +135,7 @@ class TrainSummary:
     clipped_samples: int  # learning samples projected into the parameter box
     final_mean: Optional[list[float]]  # the episodic learner's final mean theta; None: step-based
     learner_metrics: dict[str, Any] = field(default_factory=dict)  # the kind's own extras (PPO: curves)
-    physics: Optional[str] = None  # the physics version the run ran (envs.config); read as v0 from older files
+    physics: Optional[str] = None  # the physics version the run ran (envs.config); a file without it ran v0
 
     KEYS: ClassVar[tuple[str, ...]]
 
@@ -144,14 +144,14 @@ class TrainSummary:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainSummary":
-        """Read a summary.json, also one written before this schema (results/ committed earlier):
+        """Read a summary.json, also a committed one without some of this schema's keys:
         missing keys are derived where the file allows it, else None; unknown keys go into
         learner_metrics."""
         d = dict(d)
         if "kind" not in d:
             d = _legacy(d)
         known = {k: d.pop(k) for k in cls.KEYS if k in d}
-        known.setdefault("physics", "v0")  # every summary written before physics versions ran v0
+        known.setdefault("physics", "v0")  # a summary without `physics` ran v0
         extra = known.setdefault("learner_metrics", {})
         known["learner_metrics"] = {**extra, **d}
         for k in cls.KEYS:
@@ -168,7 +168,7 @@ PROTOCOL = ("updates", "rollouts_per_update", "eval_rollouts", "eval_every", "in
 
 
 def _legacy(d: dict[str, Any]) -> dict[str, Any]:
-    """A summary from before the one contract: an episodic run, or benchmark.train_ppo's."""
+    """A summary without `kind`: an episodic run's, or one in the PPO command's first format."""
     if "eval_curve" in d and "mean_policy_duration_per_update" not in d:  # benchmark.train_ppo's
         ev = d["eval_curve"]
         limit_frac = [e["success_fraction"] for e in ev]

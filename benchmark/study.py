@@ -534,7 +534,7 @@ def study_json(name: str, study: StudyConfig, jobs: list[Job], command: str, t0:
         mine = [j for j in jobs if j.learner == key]
         runs = [r for r in (_read_json(Path(j.result)) for j in mine) if r and r.get("definition")
                 in {j.definition for j in mine}]
-        # read through the one schema (per-run files from before it lack keys such as `kind`)
+        # read through the one schema (committed per-run files may lack keys such as `kind`)
         runs = [r if r.get("error") else {**r, **TrainSummary.from_dict(r).to_dict()} for r in runs]
         n_done += len(runs)
         entry: dict[str, Any] = {"label": lc.label or key, "algo": lc.algo, "overrides": lc.overrides,

@@ -103,7 +103,7 @@ def test_a_reference_training_run_with_model_noise_none_is_the_committed_one(tmp
         return [{k: v for k, v in json.loads(x).items() if k != "wall_time"} for x in p.read_text().splitlines()]
 
     assert_same_up_to_rounding(rollouts(tmp_path / "rollouts.jsonl"), rollouts(REFERENCE / "cmaes" / "rollouts.jsonl"))
-    # the fingerprint of a run at model_noise none has no model_noise (checkpoints from before resume)
+    # the fingerprint of a run at model_noise none has no model_noise, as a config without the key
     assert "model_noise" not in train.fingerprint(cfg)["env"] and "robustness" not in train.fingerprint(cfg)
 
 
