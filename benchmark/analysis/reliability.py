@@ -3,27 +3,14 @@
     python -m benchmark.analysis.reliability study=v1_thesis --learners ereps cmaes --rollouts 100 \
         --num-threads 1 --out results/train/v1/reliability/study.json
 
-The protocol counts a seed as a success when its final mean policy reached the time limit in
-every one of its `eval_rollouts` (10) evaluations. That is one draw of a binomial: a policy that
-reaches the limit in 95 % of rollouts passes 10 of 10 only 60 % of the time, so a learner whose
-policies all juggle at 95 % scores 60 % on that criterion. This command measures the underlying
-share instead. For every (episodic) run of the inputs: its final mean policy, `--rollouts` fresh
-noisy rollouts at the run's physics, set-up noise and time limit, on seeds no training,
-evaluation or robustness rollout uses (benchmark.seeds.reliability_seed); the share reaching the
-limit with its Wilson 95 % interval, and p^k, the chance that it passes the protocol's k of k.
-
-Per learner, over its seeds: how many policies reach the limit in at least 90 % / 99 % of the
-fresh rollouts, the median share, and the mean of p^k (the success rate the protocol's criterion
-would show, averaged over its own evaluation noise) beside the protocol's observed rate.
-
-Inputs as for benchmark.report: studies of benchmark.study (`study=<name>`, `study=<folder>` or a
-study.json; benchmark.study.read_study), `--learners` to keep some of their learners (a key, or
-<study>:<key>); a row's `learner` is the learner's key (<study>:<key> where two studies share it).
-`--physics v2` runs every policy on another physics version than the one it was learned on (each
-row keeps `trained_physics`), `--seeds 0-9` keeps some seeds. Runs that change the model or task
-(env.model.* / env.task.* / model noise in their job's overrides) are refused, and step-based runs (a network policy) skipped, with a message.
-Resumable: --out is rewritten after every policy and a policy already in it (same per-run file,
-rollouts and seeds) is not run again.
+The protocol's success (10 of 10 evaluations at the limit) is one binomial draw: a policy at the
+limit in 95 % of rollouts passes it 60 % of the time. This measures the share itself: each
+episodic run's final mean on `--rollouts` fresh noisy rollouts (benchmark.seeds.reliability_seed)
+at the run's physics (or `--physics`), set-up noise and time limit; the share with its Wilson
+interval and p^k; per learner the policies at >= 90 % / 99 %, the median share and the mean
+duration. Inputs as for benchmark.report (`--learners`, and `--seeds` here). Runs that change
+the model or task are refused, step-based runs skipped. Resumable: --out is rewritten after
+every policy and a row already there (same run file, rollouts, seeds, physics) is kept.
 """
 
 from __future__ import annotations
