@@ -52,9 +52,20 @@ def test_reliability_seeds_are_no_training_evaluation_or_episode_seed(run, other
     assert (run, j) == divmod(r - seeds.reliability_seed(0, 0), seeds.RELIABILITY_ROLLOUTS_MAX)
 
 
-def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tiny_study, tmp_path):
+def _direct(summary: dict, physics: str, rollouts: int, seed: int) -> np.ndarray:
+    """The durations a direct evaluation of the run's final mean gives on reliability's seeds."""
     from envs.episodic import JugglingEpisodicEnv
 
+    env = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=summary["time_limit"], num_threads=1,
+                              physics=physics)
+    try:
+        return env.evaluate(np.asarray(summary["final_mean"]), rollouts=rollouts, seed=seeds.reliability_seed(seed, 0),
+                            duration=summary["time_limit"])["duration"]
+    finally:
+        env.close()
+
+
+def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tiny_study, tmp_path):
     out = tmp_path / "rel.json"
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--rollouts", "4", "--num-threads", "1",
              "--out", out)
@@ -65,13 +76,7 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
     assert rep["policies"][0]["run_file"] == str(tiny_study / "cmaes" / "seed0.json")
     row = rep["policies"][1]
     summary = json.loads(Path(row["run_file"]).read_text())
-    env = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=summary["time_limit"], num_threads=1,
-                              physics=summary["physics"])
-    try:
-        d = env.evaluate(np.asarray(summary["final_mean"]), rollouts=4, seed=seeds.reliability_seed(1, 0),
-                         duration=summary["time_limit"])["duration"]
-    finally:
-        env.close()
+    d = _direct(summary, summary["physics"], 4, 1)
     assert row["durations"] == pytest.approx(d.tolist())
     assert row["at_limit"] == int((d >= summary["time_limit"] - 1e-9).sum())
     assert row["p_pass_all_k"] == pytest.approx(row["share_at_limit"] ** summary["eval_rollouts"])
@@ -90,8 +95,6 @@ def test_each_final_mean_is_rerun_on_fresh_seeds_and_a_rerun_reuses_the_file(tin
 def test_policies_run_on_another_physics_and_keep_their_own_apart(tiny_study, tmp_path):
     """--physics v2 runs v1-learned policies on v2 (rows keep trained_physics); --seeds keeps
     some seeds; a row of one physics is never reused for another."""
-    from envs.episodic import JugglingEpisodicEnv
-
     out = tmp_path / "cross.json"
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "cmaes", "--seeds", "1",
              "--physics", "v2", "--rollouts", "3", "--num-threads", "1", "--out", out)
@@ -99,13 +102,7 @@ def test_policies_run_on_another_physics_and_keep_their_own_apart(tiny_study, tm
     (row,) = json.loads(out.read_text())["policies"]
     assert (row["seed"], row["physics"], row["trained_physics"]) == (1, "v2", "v1")
     summary = json.loads(Path(row["run_file"]).read_text())
-    env = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=summary["time_limit"], num_threads=1,
-                              physics="v2")
-    try:
-        d = env.evaluate(np.asarray(summary["final_mean"]), rollouts=3, seed=seeds.reliability_seed(1, 0),
-                         duration=summary["time_limit"])["duration"]
-    finally:
-        env.close()
+    d = _direct(summary, "v2", 3, 1)
     assert row["durations"] == pytest.approx(d.tolist())
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--learners", "cmaes", "--seeds", "1",
              "--rollouts", "3", "--num-threads", "1", "--out", out)
