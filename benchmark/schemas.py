@@ -303,6 +303,31 @@ class SimEnvConfig:
 
 
 @dataclass
+class ContextNoiseNode:
+    """envs.contextual.ContextNoiseConfig's fields as a mutable schema (stds of the measured
+    release; each a finite float >= 0). The defaults are ContextNoiseConfig's
+    (tests/test_configs.py checks them); envs.contextual is not imported here, since it imports
+    TorchRL and every command imports this module."""
+
+    release_pos_std: float = 0.001  # m, per axis
+    release_vel_std: float = 0.005  # m/s, per axis
+    release_time_std: float = 0.001  # s
+
+    def __post_init__(self) -> None:
+        _check_noise(self)
+
+
+@dataclass
+class ContextualEnvConfig(SimEnvConfig):
+    """configs/env/contextual.yaml: envs.contextual.JugglingContextualEpisodicEnv, the simulated env
+    whose reset reports ball 2's measured release; SimEnvConfig's keys and `context_noise`."""
+
+    _target_: str = "envs.contextual.JugglingContextualEpisodicEnv"
+    # the measurement noise of the reported release: env.context_noise.release_vel_std=0.01
+    context_noise: ContextNoiseNode = field(default_factory=ContextNoiseNode)
+
+
+@dataclass
 class EvaluateConfig:
     """configs/evaluate.yaml: python -m benchmark.evaluate."""
 
@@ -377,10 +402,11 @@ COMMANDS = {"evaluate.yaml": EvaluateConfig, "render.yaml": RenderConfig}
 
 def register() -> None:
     cs = ConfigStore.instance()
-    # top-level entries that configs/noise/*.yaml and configs/env/sim.yaml extend (`/<name>@_here_`),
+    # top-level entries that configs/noise/*.yaml and configs/env/{sim,contextual}.yaml extend (`/<name>@_here_`),
     # so that they are no options of their groups
     cs.store(name="noise_schema", node=NoiseNode)
     cs.store(name="env_sim_schema", node=SimEnvConfig)
+    cs.store(name="env_contextual_schema", node=ContextualEnvConfig)
     for path, node in COMMANDS.items():
         cs.store(name=f"{path.removesuffix('.yaml')}_schema", node=node)
 

@@ -66,6 +66,18 @@ CASES = {
                           "env.model_noise.ball.mass.std = -1.0 is out of range: allowed [0, 0.25]", []),
     "train_model_noise_unknown": ("train", ["env.model_noise.ball.mas.std=1"],
                                   "unknown key 'env.model_noise.ball.mas' (= 1); allowed:", ["env.model_noise.ball.mass"]),
+    # env=contextual: env=sim's schema and the context_noise node
+    "contextual_range": ("train", ["algo=creps", "env=contextual", "env.context_noise.release_vel_std=-0.01"],
+                         "env.context_noise.release_vel_std must be a finite float >= 0 (got -0.01)", []),
+    "contextual_unknown": ("train", ["algo=creps", "env=contextual", "env.context_noise.release_vel=0.01"],
+                           "unknown key 'env.context_noise.release_vel' (= 0.01); allowed: "
+                           "env.context_noise.release_pos_std, env.context_noise.release_vel_std", []),
+    "contextual_type": ("train", ["algo=creps", "env=contextual", "env.context_noise.release_time_std=abc"],
+                        "env.context_noise.release_time_std must be a float (got 'abc')", []),
+    "contextual_on_sim": ("train", ["algo=creps", "env.context_noise.release_vel_std=0.01"],
+                          "unknown key 'env.context_noise' (= 0.01); allowed: env._target_,", ["env.model_noise"]),
+    "contextual_physics": ("train", ["env=contextual", "env.physics=v9"],
+                           "env.physics must be one of ['v0', 'v1', 'v2'] (got 'v9')", []),
     "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
     "evaluate_model": ("evaluate", ["model.ball.mass=-1"], "model.ball.mass = -1.0 is out of range: allowed (0, 1] kg", []),
     "evaluate_model_noise": ("evaluate", ["model_noise.controller.kp.std=0.9"],
@@ -163,6 +175,15 @@ def test_noise_is_a_finite_float_at_least_zero(x):
     assert (msg is None) == (math.isfinite(x) and x >= 0), (x, msg)
     if msg is not None:
         assert msg.startswith("noise.release_vel_std must be a finite float >= 0 (got ")
+
+
+@FUZZ
+@given(FLOATS)
+def test_context_noise_is_a_finite_float_at_least_zero(x):
+    msg = refusal(train.check_env_config, composed("env=contextual", f"env.context_noise.release_pos_std={x!r}"))
+    assert (msg is None) == (math.isfinite(x) and x >= 0), (x, msg)
+    if msg is not None:
+        assert msg.startswith("env.context_noise.release_pos_std must be a finite float >= 0 (got ")
 
 
 @FUZZ

@@ -47,6 +47,8 @@ def expected(path: str) -> dict:
         return dataclasses.asdict(NOISE_PRESETS[Path(path).stem])
     if path == "env/sim.yaml":
         return defaults_of(schemas.SimEnvConfig)
+    if path == "env/contextual.yaml":
+        return defaults_of(schemas.ContextualEnvConfig)
     if path.startswith("algo/"):
         name = values(path)["name"]
         module = values(path).get("module")
@@ -130,6 +132,21 @@ def test_the_thesis_defaults_and_the_yaml_agree():
     assert task_config().time_limit == values("env/sim.yaml")["time_limit"]
     params = inspect.signature(importlib.import_module("envs").JugglingEpisodicEnv.__init__).parameters
     assert {k for k in values("env/sim.yaml") if not k.startswith("_")} <= set(params)
+
+
+def test_the_contextual_env_schema_is_the_sim_schema_and_the_envs_context_noise():
+    """env=contextual has every key of env=sim, and its context_noise node ContextNoiseConfig's fields
+    and defaults; both YAMLs' keys are arguments of their env classes."""
+    from envs.contextual import ContextNoiseConfig, JugglingContextualEpisodicEnv
+
+    sim, ctx = defaults_of(schemas.SimEnvConfig), defaults_of(schemas.ContextualEnvConfig)
+    assert {k: v for k, v in ctx.items() if k not in ("_target_", "context_noise")} == \
+        {k: v for k, v in sim.items() if k != "_target_"}
+    assert ctx["context_noise"] == dataclasses.asdict(ContextNoiseConfig())
+    assert ctx["_target_"] == f"{JugglingContextualEpisodicEnv.__module__}.{JugglingContextualEpisodicEnv.__name__}"
+    params = inspect.signature(JugglingContextualEpisodicEnv.__init__).parameters
+    assert "context_noise" in params and values("env/contextual.yaml").keys() - {"_target_", "context_noise"} <= \
+        inspect.signature(importlib.import_module("envs").JugglingEpisodicEnv.__init__).parameters.keys()
 
 
 def test_every_yaml_with_a_dataclass_names_its_schema():

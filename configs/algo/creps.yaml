@@ -1,7 +1,7 @@
 # contextual REPS, a linear-Gaussian policy theta ~ N(mu + K phi, Sigma): algos.creps.CrepsConfig
-# (popsize = rollouts_per_update, seed = run seed). On the contextual env (env._target_=
-# envs.contextual.JugglingContextualEpisodicEnv) phi is the standardised measured release; on the
-# plain env phi = 0 and it runs as eREPS with the same remedies
+# (popsize = rollouts_per_update, seed = run seed). On the contextual env (env=contextual,
+# configs/env/contextual.yaml) phi is the standardised measured release; on the plain env phi = 0
+# and it runs as eREPS with the same remedies
 defaults:
   - /algo_creps_schema@_here_   # its config dataclass (benchmark.train.register_configs): a typo fails at once
   - _self_

@@ -1,0 +1,20 @@
+# The contextual episodic env (envs.contextual.JugglingContextualEpisodicEnv): the simulated task of
+# env=sim, whose reset reports each rollout's measured release of ball 2 (the context [7]: x, y, z,
+# vx, vy, vz, t) to a contextual learner (algo=creps); any other learner runs the plain task's
+# rollouts. The runner adds population, noise (the noise group) and seed.
+#   python -m benchmark.train algo=creps env=contextual env.context_noise.release_vel_std=0.01
+defaults:
+  - /env_contextual_schema@_here_   # benchmark.schemas.ContextualEnvConfig
+  - _self_
+_target_: envs.contextual.JugglingContextualEpisodicEnv
+time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
+reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])
+num_threads: null         # C threads per batch (null: every CPU this process may use)
+physics: v2               # the physics version: v2 (the WAM's held 500 Hz torque) | v1 (PD in the step) | v0 (the first model)
+# the measurement noise of the reported release (envs.contextual.ContextNoiseConfig, stds >= 0; 0:
+# the exact set-up); the set-up noise itself is the noise group's
+context_noise:
+  release_pos_std: 0.001  # m, per axis
+  release_vel_std: 0.005  # m/s, per axis
+  release_time_std: 0.001 # s
+# env.model.<field>, env.task.<field>, env.model_noise: as in configs/env/sim.yaml
