@@ -1,4 +1,4 @@
-"""Helpers shared by the benchmark commands: loading a parameter vector, describing the machine."""
+"""Helpers shared by the benchmark commands: loading a parameter vector or a contextual policy, the machine record."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import json
 import os
 import platform
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -215,6 +216,99 @@ def load_params(path: str | os.PathLike) -> np.ndarray:
     else:
         raise _params_error(p, f"unknown file type {p.suffix!r} (allowed: .json, .npy, .pt, a run directory)")
     return np.asarray(arr, dtype=np.float64).reshape(-1)
+
+
+#: learner_metrics keys of a contextual run's summary (benchmark.trainers.EpisodicTrainer.summary_fields)
+CONTEXTUAL_KEYS = ("context_gain", "context_nominal", "context_scale", "context_noise", "out_of_bounds")
+
+
+class ContextualPolicy:
+    """A contextual learner's final policy (algos.creps on env=contextual): for a rollout whose
+    measured release is `context` [7], theta = mean + gain @ phi with phi = (context - nominal) /
+    scale, projected onto the env's parameter box when out_of_bounds is clip (as
+    benchmark.trainers.EpisodicTrainer runs it: the same tensor operations, so the same bits as the
+    learner's own `policy`). The contexts are those an envs.contextual.JugglingContextualEpisodicEnv
+    with the run's `context_noise` reports (`env`). A run's summary.json and a study's per-run file
+    hold it in learner_metrics (CONTEXTUAL_KEYS); a benchmark.evaluate JSON in contextual_policy."""
+
+    def __init__(self, mean, gain, nominal, scale, context_noise: dict, out_of_bounds: str):
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.gain = np.asarray(gain, dtype=np.float64)
+        self.nominal = np.asarray(nominal, dtype=np.float64)
+        self.scale = np.asarray(scale, dtype=np.float64)
+        self.context_noise = {k: float(v) for k, v in dict(context_noise).items()}
+        self.out_of_bounds = out_of_bounds
+
+    @classmethod
+    def from_record(cls, data: dict, where: str) -> "ContextualPolicy | None":
+        """The policy of a summary / per-run file (its learner_metrics) or an evaluate JSON (its
+        contextual_policy); None for a record without a context gain (a plain run's). A contextual
+        record that lacks a key the policy needs raises ConfigError naming `where` and the key."""
+        from benchmark.cli import ConfigError
+
+        if not isinstance(data, dict):
+            return None
+        block = data.get("contextual_policy") or data.get("learner_metrics") or {}
+        if not isinstance(block, dict) or block.get("context_gain") is None:
+            return None
+        mean = data.get("final_mean", data.get("theta"))
+        missing = [k for k in CONTEXTUAL_KEYS if block.get(k) is None] + ([] if mean is not None else ["final_mean"])
+        if missing:
+            raise ConfigError(f"{where}: a contextual run's record without {', '.join(missing)}: its policy "
+                              f"mu + K phi cannot be rebuilt (summary.json's learner_metrics hold "
+                              f"{', '.join(CONTEXTUAL_KEYS)} for contextual runs)")
+        policy = cls(mean, block["context_gain"], block["context_nominal"], block["context_scale"],
+                     block["context_noise"], block["out_of_bounds"])
+        d, c = policy.mean.shape[0], policy.nominal.shape[0]
+        if policy.gain.shape != (d, c) or policy.scale.shape != (c,) or policy.mean.shape != (d,):
+            raise ConfigError(f"{where}: context_gain must be [{d}, {c}] and context_scale [{c}] for a mean of "
+                              f"{d} and a nominal context of {c} (got {list(policy.gain.shape)}, "
+                              f"{list(policy.scale.shape)})")
+        return policy
+
+    @classmethod
+    def of(cls, summary: Any, where: str) -> "ContextualPolicy | None":
+        """from_record for a benchmark.contract.TrainSummary (or anything with final_mean and
+        learner_metrics; None without them)."""
+        metrics = getattr(summary, "learner_metrics", None)
+        if not metrics:
+            return None
+        return cls.from_record({"final_mean": getattr(summary, "final_mean", None), "learner_metrics": metrics}, where)
+
+    def as_dict(self) -> dict:
+        """The policy's record (CONTEXTUAL_KEYS), as learner_metrics holds it."""
+        return {"context_gain": self.gain.tolist(), "context_nominal": self.nominal.tolist(),
+                "context_scale": self.scale.tolist(), "context_noise": dict(self.context_noise),
+                "out_of_bounds": self.out_of_bounds}
+
+    def env(self, **kwargs):
+        """The contextual env with this policy's context noise (kwargs: JugglingEpisodicEnv's)."""
+        from envs.contextual import JugglingContextualEpisodicEnv
+
+        return JugglingContextualEpisodicEnv(context_noise=dict(self.context_noise), **kwargs)
+
+    def thetas(self, contexts, box) -> torch.Tensor:
+        """[n, d] float64: the policy's theta for each measured context [n, c]; `box`: the env's
+        action_spec_unbatched (its parameter box)."""
+        phi = torch.as_tensor((np.asarray(contexts, dtype=np.float64) - self.nominal) / self.scale, dtype=torch.float64)
+        theta = torch.as_tensor(self.mean)[None] + phi @ torch.as_tensor(self.gain).T
+        return box.project(theta) if self.out_of_bounds == "clip" else theta
+
+
+def load_contextual(path: str | os.PathLike) -> "ContextualPolicy | None":
+    """The contextual policy a params= file holds (a contextual run's summary.json, its run
+    directory, a study's per-run file, a benchmark.evaluate JSON of one), else None (a vector,
+    a plain run, a checkpoint)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "summary.json"
+    if p.suffix != ".json" or not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_text())
+    except ValueError:
+        return None  # load_params reports it
+    return ContextualPolicy.from_record(data, f"params = {str(path)!r}")
 
 
 def resolve_theta(policy: str | None, params: str | None, physics: str | None = None) -> tuple[np.ndarray, str]:

@@ -5,8 +5,11 @@
 
 params= takes a vector file (.json list, .npy, .pt tensor), a JSON with theta / mean / final_mean
 (a run's summary.json, an evaluate.json), a training checkpoint (checkpoints/update_NNNNNN.pt: its
-learner's mean) or a run directory (benchmark.common.load_params). The output path is checked
-before the first rollout, and the table is printed before the JSON is written.
+learner's mean) or a run directory (benchmark.common.load_params). A contextual run's summary.json
+(or its run directory) is its contextual policy (benchmark.common.ContextualPolicy): each rollout
+runs mu + K phi at the release the contextual env, with the run's context noise, reports for it.
+The output path is checked before the first rollout, and the table is printed before the JSON is
+written.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from benchmark.cli import as_config_error, check_command, check_writable, hydra_command
-from benchmark.common import machine, noise_choice, output_path, resolve_theta, write_json
+from benchmark.common import load_contextual, machine, noise_choice, output_path, resolve_theta, write_json
 from benchmark.schemas import EvaluateConfig
 from envs.episodic import JugglingEpisodicEnv
 from envs.policy import PolicyParameterError
@@ -27,15 +30,19 @@ def evaluate(cfg: DictConfig) -> dict:
     check_command(cfg, EvaluateConfig)  # every key and range (EvaluateConfig.__post_init__)
     with as_config_error():
         theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
+        contextual = load_contextual(cfg.params) if cfg.params else None
     noise, noise_name = noise_choice(cfg)
-    env = JugglingEpisodicEnv(population=1, noise=noise, time_limit=float(cfg.duration),
-                              num_threads=cfg.num_threads, physics=cfg.physics,
-                              model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),
-                              model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
+    kwargs = dict(population=1, noise=noise, time_limit=float(cfg.duration), num_threads=cfg.num_threads,
+                  physics=cfg.physics, model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),
+                  model_noise=OmegaConf.to_container(cfg.model_noise, resolve=True))
+    env = JugglingEpisodicEnv(**kwargs) if contextual is None else contextual.env(**kwargs)
     try:
         physics = env.physics
+        run = theta
+        if contextual is not None:  # each rollout's theta at its measured release (on its drawn model, if any)
+            run = contextual.thetas(env.contexts(range(cfg.seed, cfg.seed + cfg.rollouts)), env.action_spec_unbatched)
         with as_config_error(PolicyParameterError):  # the env checks theta before the first rollout
-            m = env.evaluate(theta, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
+            m = env.evaluate(run, rollouts=cfg.rollouts, seed=cfg.seed, duration=float(cfg.duration))
     finally:
         env.close()
     d = m["duration"]
@@ -43,6 +50,10 @@ def evaluate(cfg: DictConfig) -> dict:
     if "model" in m:
         drawn = {"model_noise": env.model_noise.as_dict(),
                  "models": {k: v.reshape(len(d), -1).tolist() for k, v in m["model"].items()}}
+    per_rollout = {}  # a contextual policy's record, each rollout's context and theta (theta: mu)
+    if contextual is not None:
+        per_rollout = {"contextual_policy": contextual.as_dict(), "contexts": m["context"].tolist(),
+                       "thetas": run.tolist()}
     return {
         "policy": name, "theta": theta.tolist(), "physics": physics,
         "model_overrides": OmegaConf.to_container(cfg.model), "task_overrides": OmegaConf.to_container(cfg.task),
@@ -56,7 +67,7 @@ def evaluate(cfg: DictConfig) -> dict:
         "full_length": int((d >= float(cfg.duration) - 1e-9).sum()),
         "over_90s": int((d > 90.0).sum()),
         "command": "python -m benchmark.evaluate " + " ".join(_overrides()), "machine": machine(),
-        **drawn,
+        **drawn, **per_rollout,
     }
 
 
@@ -70,6 +81,9 @@ def _overrides() -> list[str]:
 def print_table(r: dict, flush: bool = False) -> None:
     print(f"policy {r['policy']}: {r['rollouts']} rollouts of <= {r['duration_limit']:g} s, noise={r['noise']}, "
           f"physics {r['physics']}")
+    if "contextual_policy" in r:
+        print("contextual: each rollout runs mu + K phi at its measured release (context noise "
+              + ", ".join(f"{k} {v:g}" for k, v in r["contextual_policy"]["context_noise"].items()) + ")")
     print(f"{'#':>4s}{'seed':>8s}{'duration s':>12s}{'catches':>9s}{'peak g':>8s}{'at limit':>10s}{'clips':>7s}")
     for i in range(r["rollouts"]):
         print(f"{i:4d}{r['seeds'][i]:8d}{r['durations'][i]:12.3f}{r['catches'][i]:9d}"

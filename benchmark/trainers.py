@@ -65,14 +65,16 @@ class EpisodicTrainer(Trainer):
     """ask -> one batch of whole rollouts -> tell, for every learner in algos.REGISTRY.
 
     Contextual learners (those with `ask_contexts`, e.g. algos.creps) on an env that reports
-    contexts (envs.contextual.JugglingContextualEpisodicEnv, `env._target_=envs.contextual.
-    JugglingContextualEpisodicEnv`): the env's reset reports the measured releases of the next
-    step's rollouts, each standardised by the env's nominal release and spread, phi = (context -
-    env.context_nominal) / env.context_scale; the learner asks one theta per phi and is told (phi,
-    theta, duration); rollouts.jsonl adds each rollout's context; evaluations run the mean policy
-    mu + K phi at each evaluation rollout's own context. Any other pairing runs the plain path: an
-    ordinary learner ignores the contexts (the rollouts are the plain task's), and a contextual
-    learner on the plain env sees phi = 0.
+    contexts (envs.contextual.JugglingContextualEpisodicEnv, `env=contextual`): the env's reset
+    reports the measured releases of the next step's rollouts, each standardised by the env's
+    nominal release and spread, phi = (context - env.context_nominal) / env.context_scale; the
+    learner asks one theta per phi and is told (phi, theta, duration); rollouts.jsonl adds each
+    rollout's context; evaluations run the mean policy mu + K phi at each evaluation rollout's own
+    context. The summary's learner_metrics hold what rebuilds that policy for any rollout (K, the
+    nominal release and spread, the env's context noise and out_of_bounds: benchmark.common.
+    ContextualPolicy). Any other pairing runs the plain path: an ordinary learner ignores the
+    contexts (the rollouts are the plain task's), and a contextual learner on the plain env sees
+    phi = 0.
     """
 
     # the thesis protocol ([thesis] 6.1/6.2) for the keys a run leaves null
@@ -205,10 +207,14 @@ class EpisodicTrainer(Trainer):
     def summary_fields(self) -> dict[str, Any]:
         fields = {"init_policy": self.init["policy"], "init": self.init, "clipped_samples": self.clipped_samples,
                   "final_mean": self.learner.mean.tolist(), "physics": getattr(self.env, "physics", None)}
-        if self.contextual:  # the final policy is mu + K (context - nominal) / scale
+        if self.contextual:  # the final policy is mu + K (context - nominal) / scale, projected as in _project
+            import dataclasses
+
             fields["learner_metrics"] = {"context_gain": self.learner.gain.tolist(),
                                          "context_nominal": self.env.context_nominal.tolist(),
-                                         "context_scale": self.env.context_scale.tolist()}
+                                         "context_scale": self.env.context_scale.tolist(),
+                                         "context_noise": dataclasses.asdict(self.env.context_noise),
+                                         "out_of_bounds": self.run.out_of_bounds}
         return fields
 
     def close(self) -> None:

@@ -3,6 +3,7 @@ linear map on a linear-quadratic problem, checkpoints, and the contextual path o
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -18,7 +19,7 @@ from threadpoolctl import threadpool_limits
 import algos
 from benchmark import train
 
-CONTEXTUAL_ENV = "env._target_=envs.contextual.JugglingContextualEpisodicEnv"
+CONTEXTUAL_ENV = "env=contextual"  # configs/env/contextual.yaml
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -200,7 +201,7 @@ def lines(path: Path) -> list[dict]:
 
 
 def test_training_on_the_contextual_env_feeds_the_measured_release_and_resumes(tmp_path):
-    from envs.contextual import JugglingContextualEpisodicEnv
+    from envs.contextual import ContextNoiseConfig, JugglingContextualEpisodicEnv
 
     args = ["algo=creps", "seed=4", CONTEXTUAL_ENV, *TINY]
     full = train.run_training(config(*args, "updates=3"), tmp_path / "full")
@@ -214,6 +215,7 @@ def test_training_on_the_contextual_env_feeds_the_measured_release_and_resumes(t
         env.close()
     m = full["learner_metrics"]
     assert m["context_nominal"] == nominal and m["context_scale"] == scale
+    assert m["context_noise"] == dataclasses.asdict(ContextNoiseConfig()) and m["out_of_bounds"] == "clip"
     assert len(m["context_gain"]) == 21 and len(m["context_gain"][0]) == 7
     assert any(abs(x) > 0 for row in m["context_gain"] for x in row)  # the gain moved from 0
     # two updates, then resumed to three: the same run
@@ -229,3 +231,23 @@ def test_an_ordinary_learner_on_the_contextual_env_runs_the_plain_task(tmp_path)
     ctx = train.run_training(config(*args, CONTEXTUAL_ENV), tmp_path / "ctx")
     assert lines(tmp_path / "plain" / "rollouts.jsonl") == lines(tmp_path / "ctx" / "rollouts.jsonl")
     assert ctx == plain
+
+
+def test_env_contextual_takes_its_context_noise_and_the_run_records_it(tmp_path):
+    """env.context_noise.<field> reaches the env: the contexts the learner saw, the spread that
+    standardised them and the summary's record are those of that measurement noise."""
+    from envs.contextual import JugglingContextualEpisodicEnv
+
+    noise = {"release_pos_std": 0.002, "release_vel_std": 0.01, "release_time_std": 0.0}
+    cfg = config("algo=creps", "seed=1", "updates=1", CONTEXTUAL_ENV, *TINY,
+                 *[f"env.context_noise.{k}={v}" for k, v in noise.items()])
+    assert cfg.env.context_noise == noise
+    summary = train.run_training(cfg, tmp_path / "run")
+    env = JugglingContextualEpisodicEnv(1, time_limit=2.0, num_threads=1, context_noise=noise)
+    try:
+        records = lines(tmp_path / "run" / "rollouts.jsonl")
+        assert [r["context"] for r in records] == env.contexts([r["seed"] for r in records]).tolist()
+        assert summary["learner_metrics"]["context_scale"] == env.context_scale.tolist()
+    finally:
+        env.close()
+    assert summary["learner_metrics"]["context_noise"] == noise

@@ -113,6 +113,86 @@ def test_policies_run_on_another_physics_and_keep_their_own_apart(tiny_study, tm
     assert p.returncode == 2 and "--physics must be one of ['v0', 'v1', 'v2'], got 'v9'" in p.stderr
 
 
+CONTEXTUAL_STUDY = """note: contextual REPS on the contextual env, tiny
+seeds: "4"
+overrides: [env=contextual, env.context_noise.release_vel_std=0.01, updates=2, rollouts_per_update=6, eval_rollouts=3,
+            env.time_limit=2.0]
+learners:
+  creps_ctx: {algo: creps, label: contextual REPS}
+"""
+
+
+def _contextual_direct(run_dir: Path, context_noise: dict, time_limit: float, first: int, rollouts: int):
+    """(thetas, durations) of the run's learner, restored from its last checkpoint, evaluated
+    directly: mu + K phi at each rollout's context on the contextual env, projected onto its box
+    as the trainer projects (out_of_bounds clip)."""
+    import torch
+
+    import algos
+    from benchmark.runlog import read_latest_checkpoint
+    from envs.contextual import JugglingContextualEpisodicEnv
+
+    _, saved = read_latest_checkpoint(run_dir)
+    state = saved["trainer"]["learner"]
+    learner = algos.make("creps", torch.zeros(state["dim"], dtype=torch.float64),
+                         torch.ones(state["dim"], dtype=torch.float64), **state["config"])
+    learner.load_state_dict(state)
+    env = JugglingContextualEpisodicEnv(1, time_limit=time_limit, num_threads=1, context_noise=context_noise)
+    try:
+        ctx = env.contexts(range(first, first + rollouts))
+        phi = torch.as_tensor((ctx - env.context_nominal) / env.context_scale, dtype=torch.float64)
+        thetas = env.action_spec_unbatched.project(learner.policy(phi))
+        durations = env.evaluate(thetas, rollouts=rollouts, seed=first, duration=time_limit)["duration"]
+    finally:
+        env.close()
+    return thetas, durations, learner
+
+
+def test_a_contextual_run_is_rerun_with_its_contextual_policy(tmp_path):
+    """A study of contextual REPS on env=contextual (through the study command): reliability reruns
+    mu + K phi at each fresh rollout's measured release, with the run's context noise, to the bit of
+    a direct evaluation of the checkpointed learner's own policy; its row says so, a mean-policy row
+    of the run is not reused for it, and benchmark.evaluate takes the run's summary.json the same way."""
+    conf = tmp_path / "conf" / "study"
+    conf.mkdir(parents=True)
+    (conf / "tiny_ctx.yaml").write_text(CONTEXTUAL_STUDY)
+    out, runs = tmp_path / "study", tmp_path / "runs"
+    p = _run("-m", "benchmark.study", "study=tiny_ctx", f"hydra.searchpath=[file://{tmp_path / 'conf'}]", f"out={out}",
+             f"runs={runs}")
+    assert p.returncode == 0, p.stderr[-3000:]
+    rel = tmp_path / "rel.json"
+    p = _run("-m", "benchmark.analysis.reliability", f"study={out}", "--rollouts", "4", "--num-threads", "1",
+             "--out", rel)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (row,) = json.loads(rel.read_text())["policies"]
+    summary = json.loads(Path(row["run_file"]).read_text())
+    noise = summary["learner_metrics"]["context_noise"]
+    assert noise == {"release_pos_std": 0.001, "release_vel_std": 0.01, "release_time_std": 0.001}
+    assert row["policy"] == "contextual" and row["context_noise"] == noise
+    first = seeds.reliability_seed(4, 0)
+    thetas, d, learner = _contextual_direct(runs / "creps_ctx" / "seed4", noise, 2.0, first, 4)
+    assert row["durations"] == d.tolist() and row["first_seed"] == first
+    assert learner.gain.abs().max() > 0 and len({tuple(t) for t in thetas.tolist()}) == 4  # one theta per rollout
+    assert summary["final_mean"] == learner.mean.tolist()
+    # a row of the run's mean policy (no "policy" key) is not this policy's: measured again
+    rep = json.loads(rel.read_text())
+    mean_row = {k: v for k, v in row.items() if k not in ("policy", "context_noise")}
+    rep["policies"] = [{**mean_row, "at_limit": 999}]
+    rel.write_text(json.dumps(rep))
+    p = _run("-m", "benchmark.analysis.reliability", f"study={out}", "--rollouts", "4", "--out", rel)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(rel.read_text())["policies"] == [row]
+    # benchmark.evaluate: the run's summary.json (and the JSON it writes) is the contextual policy
+    for params, name in ((runs / "creps_ctx" / "seed4" / "summary.json", "e1.json"), (tmp_path / "e1.json", "e2.json")):
+        p = _run("-m", "benchmark.evaluate", f"params={params}", "rollouts=3", "duration=2", f"seed={first}",
+                 "num_threads=1", f"out={tmp_path / name}")
+        assert p.returncode == 0, p.stderr[-3000:]
+        ev = json.loads((tmp_path / name).read_text())
+        assert ev["durations"] == d.tolist()[:3] and ev["thetas"] == thetas.tolist()[:3]
+        assert ev["theta"] == summary["final_mean"] and ev["contextual_policy"]["context_noise"] == noise
+    assert "contextual: each rollout runs mu + K phi" in p.stdout
+
+
 def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tmp_path):
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--rollouts", "0", "--out", tmp_path / "a.json")
     assert p.returncode != 0 and "--rollouts must lie in [1, 100000], got 0" in p.stderr

@@ -1,16 +1,18 @@
-"""How reliably a study's final mean policies juggle: `python -m benchmark.analysis.reliability`.
+"""How reliably a study's final policies juggle: `python -m benchmark.analysis.reliability`.
 
     python -m benchmark.analysis.reliability study=v1_thesis --learners ereps cmaes --rollouts 100 \
         --num-threads 1 --out results/train/v1/reliability/study.json
 
 The protocol's success (10 of 10 evaluations at the limit) is one binomial draw: a policy at the
 limit in 95 % of rollouts passes it 60 % of the time. This measures the share itself: each
-episodic run's final mean on `--rollouts` fresh noisy rollouts (benchmark.seeds.reliability_seed)
-at the run's physics (or `--physics`), set-up noise and time limit; the share with its Wilson
-interval and p^k; per learner the policies at >= 90 % / 99 %, the median share and the mean
-duration. Inputs as for benchmark.report (`--learners`, and `--seeds` here). Runs that change
-the model or task are refused, step-based runs skipped. Resumable: --out is rewritten after
-every policy and a row already there (same run file, rollouts, seeds, physics) is kept.
+episodic run's final policy on `--rollouts` fresh noisy rollouts (benchmark.seeds.reliability_seed)
+at the run's physics (or `--physics`), set-up noise and time limit: its final mean, or a contextual
+run's mu + K phi at each rollout's measured release (its row says "policy": "contextual"; a row
+without it is a mean's). The share, its Wilson interval and p^k; per learner the policies at
+>= 90 % / 99 %, the median share and the mean duration. Inputs as for benchmark.report
+(`--learners`, `--seeds`). Runs that change the model or task are refused, step-based runs
+skipped. Resumable: --out is rewritten after every policy; a row there (same run file, rollouts,
+seeds, physics, policy) is kept.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import machine, wilson_interval
+from benchmark.common import ContextualPolicy, machine, wilson_interval
 from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
 from benchmark.study import parse_seeds
 from envs.config import PHYSICS_VERSIONS
@@ -46,21 +48,44 @@ def _check_reconstructible(run: Any) -> None:
     if touched:
         raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.analysis.reliability "
                           "runs the run's physics version, noise and time limit only")
+    ContextualPolicy.of(run.summary, run.path)  # a contextual run's summary holds its whole policy
+
+
+def row_key(run_file: str, rollouts: int, first_seed: int, physics: str, policy: str = "mean") -> tuple:
+    """The resume key of a row: (run file, rollouts, first seed, physics), and the policy kind when
+    it is not the mean ("contextual"), so that a mean-policy row of a contextual run is not reused."""
+    key = (run_file, rollouts, first_seed, physics)
+    return key if policy == "mean" else (*key, policy)
 
 
 def measure(run: Any, rollouts: int, env: Any, physics: str | None = None) -> dict[str, Any]:
-    """`rollouts` fresh rollouts of the run's final mean on `env` (the run's noise and time limit,
-    and its physics unless `physics` names another: env_for); env.evaluate does not advance the
-    env's seed, so envs are shared."""
+    """`rollouts` fresh rollouts of the run's final policy on `env` (the run's noise and time limit,
+    and its physics unless `physics` names another: env_for): its final mean, or for a contextual
+    run mu + K phi at each rollout's measured release (the contextual env's contexts, on env_for's
+    contextual env); env.evaluate does not advance the env's seed, so envs are shared."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
-    durations = env.evaluate(np.asarray(s.final_mean, dtype=float), rollouts=rollouts, seed=first,
-                             duration=float(s.time_limit))["duration"]
+    policy = ContextualPolicy.of(s, run.path)
+    if policy is None:
+        theta = np.asarray(s.final_mean, dtype=float)
+    else:
+        if not hasattr(env, "contexts"):
+            raise ValueError(f"{run.path}: a contextual run's policy needs the contextual env (env_for), got {env!r}")
+        theta = policy.thetas(env.contexts(range(first, first + rollouts)), env.action_spec_unbatched)
+    try:
+        durations = env.evaluate(theta, rollouts=rollouts, seed=first, duration=float(s.time_limit))["duration"]
+    except ValueError as exc:
+        if policy is None or policy.out_of_bounds == "clip":
+            raise
+        raise ConfigError(f"{run.path}: {exc} (its out_of_bounds is {policy.out_of_bounds!r}: the contextual "
+                          "policy is not projected onto the parameter box)") from exc
     at = int((durations >= float(s.time_limit) - 1e-9).sum())
     p = at / rollouts
     lo, hi = wilson_interval(at, rollouts)
     k = int(s.eval_rollouts)
-    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, "physics": physics or s.physics or "v0",
+    kind = {} if policy is None else {"policy": "contextual", "context_noise": policy.context_noise}
+    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, **kind,
+            "physics": physics or s.physics or "v0",
             "trained_physics": s.physics or "v0",
             "time_limit": float(s.time_limit), "rollouts": rollouts, "first_seed": first,
             "at_limit": at, "share_at_limit": p, "wilson_95": [lo, hi],
@@ -73,14 +98,22 @@ def measure(run: Any, rollouts: int, env: Any, physics: str | None = None) -> di
 def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str | None = None) -> Any:
     """The simulated env of s's physics (or `physics`), noise and time limit (s: a run summary, or
     anything with those three fields), from `envs` (built and added on first use; the caller
-    closes them)."""
+    closes them). For a contextual run's summary: the contextual env with the run's context noise."""
     from envs.episodic import JugglingEpisodicEnv
 
     physics = physics or s.physics or "v0"
-    key = json.dumps([physics, s.noise, float(s.time_limit)], sort_keys=True)
-    if key not in envs:
-        envs[key] = JugglingEpisodicEnv(population=1, noise=dict(s.noise), time_limit=float(s.time_limit),
-                                        num_threads=num_threads, physics=physics)
+    policy = ContextualPolicy.of(s, "the run")
+    kwargs = dict(population=1, noise=dict(s.noise), time_limit=float(s.time_limit), num_threads=num_threads,
+                  physics=physics)
+    if policy is None:
+        key = json.dumps([physics, s.noise, float(s.time_limit)], sort_keys=True)
+        if key not in envs:
+            envs[key] = JugglingEpisodicEnv(**kwargs)
+    else:
+        key = json.dumps([physics, s.noise, float(s.time_limit), {"context_noise": policy.context_noise}],
+                         sort_keys=True)
+        if key not in envs:
+            envs[key] = policy.env(**kwargs)
     return envs[key]
 
 
@@ -164,7 +197,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.out.is_file():
         try:
             for row in json.loads(args.out.read_text()).get("policies", []):
-                old[(row["run_file"], row["rollouts"], row["first_seed"], row["physics"])] = row
+                old[row_key(row["run_file"], row["rollouts"], row["first_seed"], row["physics"],
+                            row.get("policy", "mean"))] = row
         except (ValueError, KeyError, AttributeError):
             raise ConfigError(f"--out = {str(args.out)!r} exists and is not a benchmark.analysis.reliability JSON") from None
     report: dict[str, Any] = {
@@ -174,7 +208,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     envs: dict[str, Any] = {}  # one per (physics, noise, time limit), built when first needed
     try:
         for r in runs:
-            key = (r.path, args.rollouts, reliability_seed(r.seed, 0), args.physics or r.summary.physics or "v0")
+            key = row_key(r.path, args.rollouts, reliability_seed(r.seed, 0), args.physics or r.summary.physics or "v0",
+                          "mean" if ContextualPolicy.of(r.summary, r.path) is None else "contextual")
             row = old.get(key) or measure(r, args.rollouts, env_for(r.summary, envs, args.num_threads, args.physics),
                                           args.physics)
             report["policies"].append(row)
