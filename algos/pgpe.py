@@ -10,8 +10,10 @@ state is a named tuple of tensors, so the whole search state is a few vectors.
 Why EvoTorch's functional API: it is a maintained library built on torch (installed here already,
 so it adds no second array stack and pulls no other torch), its functional ask/tell is
 stateless apart from the state tuple this adapter keeps, and it ships PGPE with ClipUp as its
-reference configuration. Its cost: `import evotorch` imports ray (not started) and takes seconds,
-so the module is imported when a learner is made, not when `algos` is imported.
+reference configuration. Its cost: it pulls ray (~250 MB installed), and `import evotorch` imports
+ray (not started) and takes seconds. So EvoTorch is the optional extra `pgpe` (`pip install
+'juggling-bench[pgpe]'`), imported when a learner is made, not when `algos` is imported; without
+it, making a learner raises MissingDependencyError naming that command.
 """
 
 from __future__ import annotations
@@ -24,9 +26,21 @@ import torch
 
 from algos.base import DTYPE, EpisodicLearner
 from algos.registry import register
-from algos.validation import ConfigError, check_bool, check_choice, check_float, check_int
+from algos.validation import ConfigError, MissingDependencyError, check_bool, check_choice, check_float, check_int
 
 RANKINGS = ("centered", "linear", "nes", "normalized", "raw")
+EXTRA = "pip install 'juggling-bench[pgpe]'"  # the optional extra that installs EvoTorch (pyproject.toml)
+
+
+def evotorch_functional():
+    """EvoTorch's functional API (evotorch.algorithms.functional); MissingDependencyError, naming
+    the extra's pip command, when EvoTorch (or a package it imports) is missing."""
+    try:
+        from evotorch.algorithms import functional
+    except ImportError as exc:
+        raise MissingDependencyError(f"algo=pgpe needs EvoTorch, which cannot be imported ({exc}): {EXTRA} "
+                                     "(from a checkout: pip install -e '.[pgpe]')") from exc
+    return functional
 
 
 @dataclass
@@ -94,9 +108,8 @@ class PGPE(EpisodicLearner):
     min_tell_size = None  # the gradient estimate pairs the rows of the asked batch
 
     def __init__(self, x0: Any, sigma0: Any, config: PgpeConfig | None = None):
+        pgpe = evotorch_functional().pgpe  # first: without EvoTorch, the message says how to install it
         super().__init__(x0, sigma0, config)
-        from evotorch.algorithms.functional import pgpe
-
         cfg = self.config
         stdev = cfg.sigma_scale * self.sigma0
         radius = float(stdev.norm())

@@ -19,6 +19,13 @@ class ConfigError(TypeError, ValueError):
     """
 
 
+class MissingDependencyError(ConfigError, ImportError):
+    """A learner needs an optional extra that is not installed; the message names the pip command.
+
+    An ImportError, and a ConfigError so that the commands report it as one line (exit status 2).
+    """
+
+
 def _where(cfg: Any, name: str) -> str:
     return f"{type(cfg).__name__}.{name}"
 

@@ -238,3 +238,44 @@ def test_making_and_using_the_new_learners_imports_no_simulator():
             "bad = [m for m in ('mujoco', 'envs', 'benchmark', 'dm_control', 'torchrl') if m in sys.modules]; "
             "assert not bad, bad; assert 'evotorch' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=300)
+
+
+# --- EvoTorch is an optional extra ------------------------------------------------------------------
+
+
+def test_without_evotorch_making_pgpe_says_how_to_install_it(monkeypatch):
+    for name in [m for m in sys.modules if m == "evotorch" or m.startswith("evotorch.")] + ["evotorch"]:
+        monkeypatch.setitem(sys.modules, name, None)  # `import evotorch...` raises ModuleNotFoundError
+    with pytest.raises(ImportError) as info:
+        algos.make("pgpe", torch.zeros(3), 0.1, popsize=4)
+    assert isinstance(info.value, algos.ConfigError)  # the commands' one-line error
+    msg = str(info.value)
+    assert len(msg.splitlines()) == 1 and msg.startswith("algo=pgpe needs EvoTorch") and \
+        "pip install 'juggling-bench[pgpe]'" in msg, msg
+    algos.make("lracmaes", torch.zeros(3), 0.1).ask()  # the other learners need no EvoTorch
+
+
+def test_without_evotorch_the_training_command_fails_in_one_line(tmp_path):
+    code = ("import runpy, sys; sys.modules['evotorch'] = None; "
+            "sys.argv = ['benchmark.train', 'algo=pgpe', 'updates=1', 'rollouts_per_update=2', 'eval_rollouts=1', "
+            "'env.time_limit=0.1', 'env.num_threads=1', 'progress=false']; "
+            "runpy.run_module('benchmark.train', run_name='__main__', alter_sys=True)")  # as python -m
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, env=env,
+                       timeout=300)
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr[-3000:]
+    assert lines[0].startswith("error: algo=pgpe needs EvoTorch") and "pip install 'juggling-bench[pgpe]'" in lines[0]
+    assert list(tmp_path.iterdir()) == []  # no run directory
+
+
+def test_evotorch_is_the_pgpe_extra_and_ci_installs_it():
+    import re
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert not [d for d in project["dependencies"] if d.startswith("evotorch")]
+    assert project["optional-dependencies"]["pgpe"] == ["evotorch>=0.6.1,<0.7"]
+    (line,) = [x for x in (REPO / ".ci" / "setup").read_text().splitlines() if re.search(r"pip install .*-e ", x)]
+    extras = re.search(r'"\.\[([\w,]+)\]"', line).group(1).split(",")
+    assert "pgpe" in extras and set(extras) <= set(project["optional-dependencies"]), line
