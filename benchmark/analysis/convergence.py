@@ -39,6 +39,18 @@ def bootstrap_ci(x: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[f
     return float(lo), float(hi)
 
 
+#: a `policies` entry ending in one of these is a file (benchmark.common.load_params), else a name
+PARAMS_SUFFIXES = (".json", ".npy", ".pt")
+
+
+def resolve_policy(policy: str, physics: str | None = None) -> np.ndarray:
+    """The 21-vector of a `policies` entry: a saved vector, run summary or checkpoint when it ends
+    in PARAMS_SUFFIXES, else a named policy (expert_init, hand_tuned, hand_tuned@v2; a bare
+    hand_tuned is the one of `physics`, default the newest version). Errors: ConfigError."""
+    is_file = policy.endswith(PARAMS_SUFFIXES)
+    return resolve_theta(None if is_file else policy, policy if is_file else None, physics)[0]
+
+
 def cell_key(family: str, integrator: str, timestep: float, substeps: int, policy: str) -> str:
     return f"{family}|{integrator}|{timestep:g}|{substeps}|{policy}"
 
@@ -231,8 +243,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     steps = [(float(dt), int(sub)) for dt, sub in cfg.steps]
     integrators = list(cfg.integrators)
     policies = [str(p) for p in cfg.policies]
-    thetas = {p: resolve_theta(None if p.endswith((".json", ".npy", ".pt")) else p,
-                               p if p.endswith((".json", ".npy", ".pt")) else None)[0] for p in policies}
+    thetas = {p: resolve_policy(p) for p in policies}
     only = list(cfg.only) if cfg.get("only") else list(families)  # ConvergenceConfig checks the names
     noise = OmegaConf.to_container(cfg.noise, resolve=True)
     out = Path(hydra.utils.to_absolute_path(cfg.out))
