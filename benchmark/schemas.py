@@ -160,6 +160,8 @@ def build(schema: type, data: Any, path: str = "", error: type[Exception] = Conf
         # algos.validation names a learner's field ClassName.field: the user types algo.field
         msg = msg.removeprefix(f"{schema.__name__}.")
         if any(msg.startswith(f) for f in fields):
+            for name in getattr(exc, "also", ()):  # a check of two fields (envs.config): the other gets the path too
+                msg = msg.replace(f" {name} = ", f" {path}{name} = ")
             raise error(f"{path}{msg}") from exc
         if path:  # a key quoted inside the message ("unknown key 'model.ball.x'") gets the path too
             quoted = re.sub(r"'(%s)([.\[])" % "|".join(map(re.escape, fields)), rf"'{path}\1\2", msg)

@@ -259,6 +259,12 @@ class PhysicsConfig:
 
 
 INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")
+# the integrators controller.loop=torque_hold runs under: one evaluation per physics step, at its
+# start, so the plugin (envs.torque_hold) computes each tick's torque from the tick's first state.
+# RK4's last stage evaluates at t + h, which for a tick's last step lies in the next tick: the
+# plugin would compute the next tick's torque there, from a stage state and with the ending tick's
+# set-point, and never at the tick's start (a different controller, not a finer integration)
+HOLD_INTEGRATORS = ("Euler", "implicit", "implicitfast")
 CONTROLLER_LOOPS = ("pd_in_step", "torque_hold")
 CONES = ("pyramidal", "elliptic")
 SOLVERS = ("Newton", "CG", "PGS")
@@ -282,7 +288,19 @@ class ModelConfig:
 class ModelConfigError(ValueError):
     """A model field is out of its physical range: the message names the field (from the
     ModelConfig; `model.` before it where the config comes from overrides), its value and the
-    allowed range."""
+    allowed range. A check of two fields together leads with one and names the others in the
+    message too; `also` lists those, so that `under` prefixes every field the message names."""
+
+    def __init__(self, message: str, also: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.also = tuple(also)
+
+    def under(self, path: str) -> "ModelConfigError":
+        """The same error with `path` (e.g. 'model', 'env.model') before each field it names."""
+        msg = f"{path}.{self}"
+        for name in self.also:
+            msg = msg.replace(f" {name} = ", f" {path}.{name} = ")
+        return ModelConfigError(msg, tuple(f"{path}.{name}" for name in self.also))
 
 
 def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False, unit: str = "",
@@ -324,6 +342,12 @@ def check_model_config(cfg: "ModelConfig") -> None:
     _check_int("physics.substeps", ph.substeps, 1, 64)
     _check_choice("controller.loop", cfg.controller.loop, CONTROLLER_LOOPS)
     _check_choice("physics.integrator", ph.integrator, INTEGRATORS)
+    if cfg.controller.loop == "torque_hold" and ph.integrator not in HOLD_INTEGRATORS:
+        raise ModelConfigError(
+            f"physics.integrator = {ph.integrator!r} is not allowed with controller.loop = 'torque_hold': allowed "
+            f"one of {list(HOLD_INTEGRATORS)} (RK4's last stage, at t + h, lies in the next control tick, so the "
+            f"hold would compute that tick's torque from a stage state, not at the tick's start; RK4 runs with "
+            f"controller.loop = 'pd_in_step')", also=("controller.loop",))
     _check_choice("physics.cone", ph.cone, CONES)
     _check_choice("physics.solver", ph.solver, SOLVERS)
     _check_int("physics.iterations", ph.iterations, 1, 1000)
@@ -612,7 +636,7 @@ def _replace_nested(obj: Any, overrides: dict[str, Any], path: str = "") -> Any:
         return dataclasses.replace(obj, **changes)
     except ModelConfigError as exc:  # ModelConfig's checks name the field from its root: from `path`
         if path and not str(exc).startswith(f"{path}."):
-            raise ModelConfigError(f"{path}.{exc}") from None
+            raise exc.under(path) from None
         raise
 
 

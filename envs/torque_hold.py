@@ -45,7 +45,9 @@ NSTATE = 2
 # each tick, so envs.model_noise's per-rollout gains apply as they do to the PD-in-step model.
 # g(q) is the gravity compensation of MuJoCo's `gravcomp` (the weight of the joint's subtree at its
 # centre of mass, projected on the joint axis), computed from the tick's configuration
-# (config `gravcomp` = 1) or left out (0).
+# (config `gravcomp` = 1) or left out (0). The tick's first step is its first evaluation only for
+# integrators that evaluate once per step, at its start: RK4's last stage evaluates at t + h, in
+# the next tick, so envs.config refuses the plugin with RK4 (HOLD_INTEGRATORS).
 _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>

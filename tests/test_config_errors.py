@@ -79,6 +79,14 @@ CASES = {
     "contextual_physics": ("train", ["env=contextual", "env.physics=v9"],
                            "env.physics must be one of ['v0', 'v1', 'v2'] (got 'v9')", []),
     "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
+    # a check of two model fields together: both named from the command's root
+    "evaluate_hold_rk4": ("evaluate", ["model.physics.integrator=RK4"],
+                          "model.physics.integrator = 'RK4' is not allowed with model.controller.loop = 'torque_hold': "
+                          "allowed one of ['Euler', 'implicit', 'implicitfast']", ["next control tick"]),
+    "train_hold_rk4": ("train", ["env.model.physics.integrator=RK4"],
+                       "env.model.physics.integrator = 'RK4' is not allowed with env.model.controller.loop = "
+                       "'torque_hold': allowed one of ['Euler', 'implicit', 'implicitfast']",
+                       ["next control tick", "env.model.controller.loop = 'pd_in_step'"]),
     "evaluate_model": ("evaluate", ["model.ball.mass=-1"], "model.ball.mass = -1.0 is out of range: allowed (0, 1] kg", []),
     "evaluate_model_noise": ("evaluate", ["model_noise.controller.kp.std=0.9"],
                              "model_noise.controller.kp.std = 0.9 is out of range: allowed [0, 0.25]", []),

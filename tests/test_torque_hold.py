@@ -178,6 +178,31 @@ def test_the_controller_loop_is_a_checked_field():
         assert physics_configs(version)[0].controller.loop == "pd_in_step"
 
 
+def test_the_hold_refuses_rk4_and_the_pd_in_the_step_takes_it():
+    """RK4's last stage lies in the next tick (envs.config.HOLD_INTEGRATORS): the hold with RK4 is
+    refused on one line naming both fields; every other pairing builds."""
+    from envs.config import HOLD_INTEGRATORS, INTEGRATORS, ModelConfigError, model_config
+
+    with pytest.raises(ModelConfigError) as err:
+        model_config(physics={"integrator": "RK4"})
+    msg = str(err.value)
+    assert msg.startswith("physics.integrator = 'RK4' is not allowed with controller.loop = 'torque_hold': "
+                          "allowed one of ['Euler', 'implicit', 'implicitfast'] (") and "\n" not in msg
+    # overrides name the fields from their root, both of them
+    with pytest.raises(ModelConfigError, match=r"^model\.physics\.integrator = 'RK4' is not allowed with "
+                                               r"model\.controller\.loop = 'torque_hold'"):
+        physics_configs("v2", model={"physics": {"integrator": "RK4"}})
+    with pytest.raises(ModelConfigError, match=r"^model\.physics\.integrator = 'RK4'"):
+        physics_configs("v1", model={"controller": {"loop": "torque_hold"}, "physics": {"integrator": "RK4"}})
+    assert set(HOLD_INTEGRATORS) == set(INTEGRATORS) - {"RK4"}
+    for integ in HOLD_INTEGRATORS:
+        assert physics_configs("v2", model={"physics": {"integrator": integ}})[0].physics.integrator == integ
+    for version in ("v0", "v1"):  # the PD inside the step: every integrator
+        assert physics_configs(version, model={"physics": {"integrator": "RK4"}})[0].controller.loop == "pd_in_step"
+    mc = physics_configs("v2", model={"controller": {"loop": "pd_in_step"}, "physics": {"integrator": "RK4"}})[0]
+    assert (mc.controller.loop, mc.physics.integrator) == ("pd_in_step", "RK4")
+
+
 def test_model_noise_gains_reach_the_hold():
     """envs.model_noise sets kp and kd on a copy of the model; the plugin reads them there."""
     from envs.model_noise import ModelPool
