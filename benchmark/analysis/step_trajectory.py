@@ -2,8 +2,8 @@
 `python -m benchmark.analysis.step_trajectory`.
 
     python -m benchmark.analysis.step_trajectory [--policy hand_tuned@v2 | <params file>] [--physics v2]
-        [--duration 2] [--cells Euler:0.0005:4 ... RK4:0.0000625:32] [--reference RK4:0.0000625:32]
-        [--windows 0.05 0.5 1 2] [--out results/physics_v2/step_trajectory.json]
+        [--duration 2] [--cells Euler:0.0005:4 Euler:0.00025:8 Euler:0.000125:16]
+        [--reference Euler:0.0000625:32] [--windows 0.05 0.5 1 2] [--out results/physics_v2/step_trajectory.json]
 
 The trajectory-level companion of benchmark.analysis.convergence (which compares outcome
 statistics over noisy rollouts). The details: HELP (`--help`).
@@ -31,7 +31,7 @@ from envs.simulate import Simulator
 HELP = """One policy, one noise-free set-up (no set-up noise: seeds=None), rolled out for `--duration`
 s on the physics version with its integrator, physics.timestep and physics.substeps replaced per
 cell. A cell is integrator:timestep:substeps (timestep in s), e.g. Euler:0.0005:4 (v2's own) or
-RK4:0.0000625:32; timestep x substeps must be the version's 2 ms control tick, so that every cell
+Euler:0.0000625:32; timestep x substeps must be the version's 2 ms control tick, so that every cell
 runs the same controller (the reference is held over a tick; under controller.loop=torque_hold
 the torque too) and only the integration of the physics changes. The rollouts run to the end
 (no early stop at a drop) on one thread.
@@ -39,31 +39,37 @@ the torque too) and only the integration of the physics changes. The rollouts ru
 At the end of every control tick (every substeps-th physics step) the command takes the arm's
 joint angles and the two balls' centres, and reports per cell the largest |joint angle
 difference| (rad, over the 4 joints) and the largest |ball position difference| (m, over both
-balls and the 3 axes) against the reference cell (default the finest timestep), over each window
-t <= w of --windows (those beyond --duration are left out; the whole duration is always one),
-and the same between every two successive timesteps of one integrator (coarser against finer).
-From three successive timesteps of one integrator with one step ratio r, the observed order of
-convergence is log(e1 / e2) / log(r) of the two pair differences (log2 for halvings), and
-likewise from the cells' differences to the reference. The task is chaotic: once a catch or a
-drop differs, the differences saturate and say nothing about the order; the short windows do.
-Each cell also has the rollout's juggling duration and catches and its wall time (one thread;
-other processes on the machine slow it alike for all cells, see machine.load_average_at_start).
+balls and the 3 axes) against the reference cell, over each window t <= w of --windows (those
+beyond --duration are left out; the whole duration is always one), and the same between every
+two successive timesteps of one integrator (coarser against finer). From three successive
+timesteps of one integrator with one step ratio r, the observed order of convergence is
+log(e1 / e2) / log(r) of the two pair differences (log2 for halvings), and likewise from the
+cells' differences to the reference. The task is chaotic: once a catch or a drop differs, the
+differences saturate and say nothing about the order; the short windows do. Each cell also has
+the rollout's juggling duration and catches and its wall time (one thread; other processes on
+the machine slow it alike for all cells, see machine.load_average_at_start).
 
-Under controller.loop=torque_hold (v2) an RK4 cell does not run the hold as the other integrators
-do: MuJoCo's RK4 evaluates its last stage at t + h, which for a tick's last physics step lies in
-the next tick, so envs.torque_hold computes the next tick's torque there (from that stage's state
-and with the ending tick's set-point, the ctrl of the step) and holds it without recomputing at
-the tick's start. RK4 cells thus converge, to first order, to the trajectory of a controller whose
-set-point lags one tick; Euler, implicit and implicitfast (one evaluation per step, at its start)
-hold the torque of the tick's own set-point and state.
+The default cells are Euler at 0.5 (v2's own), 0.25 and 0.125 ms, and the reference is Euler at
+0.0625 ms x 32, one halving below the finest cell. Euler converges to first order (each halving
+of the step halves the successive differences, until the trajectories part at a contact), so a
+cell's difference to the reference goes as h - 0.0625 ms, and the orders from the reference are
+log2((h1 - 0.0625) / (h2 - 0.0625)): 1.22 for 0.5 > 0.25 ms and 1.58 for 0.25 > 0.125 ms, not 1.
+With --cells given and no --reference, the reference is the finest timestep of --cells; a
+--reference that is not one of the cells is added to them. Under controller.loop=torque_hold (v2)
+every cell's integrator is Euler, implicit or implicitfast (envs.config.HOLD_INTEGRATORS; an RK4
+cell is refused as the other errors are): RK4's last stage evaluates at t + h, which for a tick's
+last physics step lies in the next tick, so envs.torque_hold would compute the next tick's torque
+there, from a stage state, and never at the tick's start. RK4 cells run with the PD inside the
+step (--physics v0 or v1).
 
 Errors name the option and what it allows, on one line (exit status 2), before any simulation.
 Writes --out: the command, the machine, the policy vector, every cell's numbers, the pairs and
 the orders.
 """
 
-DEFAULT_CELLS = ("Euler:0.0005:4", "Euler:0.00025:8", "Euler:0.000125:16",
-                 "RK4:0.002:1", "RK4:0.001:2", "RK4:0.0005:4", "RK4:0.0000625:32")
+DEFAULT_CELLS = ("Euler:0.0005:4", "Euler:0.00025:8", "Euler:0.000125:16")
+#: the reference of the default cells: Euler at 1/32 of the 2 ms tick, one halving below the finest cell
+DEFAULT_REFERENCE = "Euler:0.0000625:32"
 DEFAULT_WINDOWS = (0.05, 0.5, 1.0, 2.0)
 #: the longest --duration (s): every physics step's state is recorded (32 substeps x 10 s is 160k)
 MAX_DURATION = 10.0
@@ -234,10 +240,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         "JSON, a checkpoint), as benchmark.analysis.convergence resolves them")
     p.add_argument("--physics", default=DEFAULT_PHYSICS, help=f"the physics version ({' | '.join(PHYSICS_VERSIONS)})")
     p.add_argument("--duration", type=float, default=2.0, help=f"s per rollout, in (0, {MAX_DURATION:g}]")
-    p.add_argument("--cells", nargs="+", default=list(DEFAULT_CELLS),
-                   help="integrator:timestep:substeps per cell (timestep in s; timestep x substeps = 2 ms)")
+    p.add_argument("--cells", nargs="+", default=None,
+                   help="integrator:timestep:substeps per cell (timestep in s; timestep x substeps = 2 ms; "
+                        f"RK4 only with the PD inside the step, --physics v0 or v1); default {' '.join(DEFAULT_CELLS)}")
     p.add_argument("--reference", default=None,
-                   help="the cell every other is compared with (default the finest timestep; added if not in --cells)")
+                   help=f"the cell every other is compared with, added to the cells if not one of them (default "
+                        f"{DEFAULT_REFERENCE} with the default cells, else the finest timestep of --cells)")
     p.add_argument("--windows", nargs="+", type=float, default=None,
                    help="s: differences over t <= each (default 0.05 0.5 1 2, those within --duration)")
     p.add_argument("--out", type=Path, default=Path("results/physics_v2/step_trajectory.json"))
@@ -247,12 +255,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     tick = physics_configs(args.physics)[0].physics.control_timestep
     if not (math.isfinite(args.duration) and tick <= args.duration <= MAX_DURATION):
         raise SystemExit(f"--duration must be in [{tick:g}, {MAX_DURATION:g}] s (got {args.duration:g})")
-    cells = [parse_cell(s, "--cells", tick) for s in args.cells]
+    cells = [parse_cell(s, "--cells", tick) for s in (DEFAULT_CELLS if args.cells is None else args.cells)]
     if len(set(cells)) != len(cells):
         dup = next(c for c in cells if cells.count(c) > 1)
         raise SystemExit(f"--cells: {dup.key} is given twice")
-    if args.reference is not None:
-        reference = parse_cell(args.reference, "--reference", tick)
+    given = list(cells)  # a model error names --cells for these, --reference for the reference alone
+    if args.reference is not None or args.cells is None:
+        reference = parse_cell(DEFAULT_REFERENCE if args.reference is None else args.reference, "--reference", tick)
         if reference not in cells:
             cells.append(reference)
     else:
@@ -269,7 +278,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         try:
             cell_configs(args.physics, c)
         except ValueError as exc:
-            raise SystemExit(f"--cells {c.integrator}:{c.timestep:g}:{c.substeps}: {exc}") from None
+            option = "--cells" if c in given else "--reference"
+            raise SystemExit(f"{option} {c.integrator}:{c.timestep:g}:{c.substeps}: {exc}") from None
     check_writable(args.out, field="--out", suffixes=(".json",))
     theta = resolve_policy(args.policy, args.physics)  # ConfigError: one line
     result = {"what": "a policy's noise-free rollout against the physics step and integrator: arm and ball "
