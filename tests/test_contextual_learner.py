@@ -251,3 +251,20 @@ def test_env_contextual_takes_its_context_noise_and_the_run_records_it(tmp_path)
     finally:
         env.close()
     assert summary["learner_metrics"]["context_noise"] == noise
+
+
+def test_learner_cost_times_a_contextual_learner_with_contexts(tmp_path):
+    """benchmark.analysis.learner_cost asks and tells creps with synthetic contexts of the
+    contextual env's width, and says so in its row."""
+    from benchmark.analysis import learner_cost
+    from envs.contextual import CONTEXT_DIM
+
+    assert learner_cost.CONTEXT_DIM == CONTEXT_DIM
+    out = tmp_path / "cost.json"
+    result = learner_cost.main(["--algos", "creps", "ereps", "--updates", "3", "--popsize", "8", "--no-simulator",
+                                "--out", str(out)])
+    rows = {r["algo"]: r for r in json.loads(out.read_text())["learners"]}
+    assert rows["creps"]["contexts"] == CONTEXT_DIM and "contexts" not in rows["ereps"]
+    assert len(rows["creps"]["ask_seconds"]) == len(rows["creps"]["tell_seconds"]) == 3
+    assert all(t > 0 for t in rows["creps"]["tell_seconds"])
+    assert result["learners"][0]["algo"] == "creps"

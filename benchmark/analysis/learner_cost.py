@@ -24,6 +24,9 @@ import algos
 from benchmark.cli import argparse_command, check_writable
 from benchmark.common import machine
 
+#: the contextual env's context width (envs.contextual.CONTEXT_DIM: ball 2's measured release)
+CONTEXT_DIM = 7
+
 #: the command's --help: what it reads, computes, refuses and writes
 HELP = """What a learner update costs against the rollouts it learns from: `python -m benchmark.analysis.learner_cost`.
 
@@ -41,6 +44,9 @@ Synthetic returns: a juggling-like duration in [0, 10] s, noisy and capped, of t
 to a target 6 sigma0 away from x0 (z = (theta - x0) / sigma0, ||z*|| = 6):
 clip(10 - ||z - z*||^2 / 8 + N(0, 0.5^2), 0, 10). A learner's cost depends on the returns
 only through its own arithmetic (ties, the GP fit's iterations), not on how they were made.
+A contextual learner (one with ask_contexts, e.g. creps) is asked and told with synthetic
+standardised contexts phi ~ N(0, I) of the contextual env's width (7), and its target moves
+with them: z* + A phi for a fixed random A.
 
     python -m benchmark.analysis.learner_cost --algos turbo cmaes ereps --out results/learner_cost.json
     python -m benchmark.analysis.learner_cost --algos turbo:acquisition=ei --out results/learner_cost_ei.json
@@ -77,20 +83,29 @@ def time_learner(spec: str, x0: torch.Tensor, sigma0: torch.Tensor, popsize: int
     gen = torch.Generator().manual_seed(12345 + seed)
     target = torch.randn(x0.shape[0], generator=gen, dtype=torch.float64)
     target = 6.0 * target / target.norm()
+    contextual = hasattr(learner, "ask_contexts")
+    if contextual:  # the optimum moves with the context: target + A phi, phi ~ N(0, I) [CONTEXT_DIM]
+        gain = torch.randn(x0.shape[0], CONTEXT_DIM, generator=gen, dtype=torch.float64) / CONTEXT_DIM**0.5
     ask, tell, best = [], [], []
     for _ in range(updates):
+        if contextual:
+            phi = torch.randn(popsize, CONTEXT_DIM, generator=gen, dtype=torch.float64)
         t0 = time.perf_counter()
-        params = learner.ask()
+        params = learner.ask_contexts(phi) if contextual else learner.ask()
         t1 = time.perf_counter()
-        returns = synthetic_returns(params, x0, sigma0, target, gen)
+        returns = synthetic_returns(params, x0, sigma0, target + (phi @ gain.T if contextual else 0.0), gen)
         t2 = time.perf_counter()
-        learner.tell(params, returns)
+        if contextual:
+            learner.tell_contexts(phi, params, returns)
+        else:
+            learner.tell(params, returns)
         t3 = time.perf_counter()
         ask.append(t1 - t0)
         tell.append(t3 - t2)
         best.append(float(returns.mean()))
     total = [a + b for a, b in zip(ask, tell)]
-    return {"algo": spec, "updates": updates, "popsize": popsize, "ask_seconds": ask, "tell_seconds": tell,
+    return {"algo": spec, "updates": updates, "popsize": popsize, **({"contexts": CONTEXT_DIM} if contextual else {}),
+            "ask_seconds": ask, "tell_seconds": tell,
             "mean_update_seconds": statistics.fmean(total), "median_update_seconds": statistics.median(total),
             "max_update_seconds": max(total), "synthetic_return_mean_per_update": best}
 
