@@ -314,9 +314,10 @@ def test_the_readme_block_is_generated_and_its_rewrite_idempotent(tiny_study, tm
 
 
 COMMITTED = {  # the committed reports: folder, README block, the study's learners it covers
-    "v1_thesis": ("results/studies/v1_thesis/report", None, None),
+    "v1_thesis": ("results/studies/v1_thesis/report", "v1", None),
     "v1_2500": ("results/studies/v1_2500/report", "budget2500", None),
     "v1_fig6_1": ("results/studies/v1_fig6_1/report_n25", False, ["robust_n25", "lab_n25"]),
+    "v2_thesis": ("results/studies/v2_thesis/report", None, None),
 }
 
 
@@ -338,7 +339,7 @@ def test_the_committed_reports_are_of_their_study_folders(name):
         assert (REPO / folder / f).is_file()
 
 
-README_TABLES = {"v1_thesis": "README.md", "v1_2500": "results/README.md"}  # where each report's table is
+README_TABLES = {"v2_thesis": "README.md", "v1_thesis": "results/README.md", "v1_2500": "results/README.md"}  # where each report's table is
 
 
 @pytest.mark.parametrize("name", sorted(README_TABLES))
@@ -352,8 +353,7 @@ def test_the_repository_readme_tables_are_the_committed_reports(name):
     body = (REPO / readme).read_text()
     assert body.count(begin) == 1 and body.count(end) == 1, f"{readme} has no one {begin} block"
     text = body.split(begin, 1)[1].split(end, 1)[0]
-    if f"--out {folder}" not in text:
-        pytest.skip(f"{readme}'s {begin} block is not regenerated from {folder} yet")
+    assert f"--out {folder}" in text, f"{readme}'s {begin} block is not generated from {folder}"
     assert text.strip() == report.readme_block(rep).strip()
 
 
