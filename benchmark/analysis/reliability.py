@@ -103,17 +103,14 @@ def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str 
 
     physics = physics or s.physics or "v0"
     policy = ContextualPolicy.of(s, "the run")
-    kwargs = dict(population=1, noise=dict(s.noise), time_limit=float(s.time_limit), num_threads=num_threads,
-                  physics=physics)
-    if policy is None:
-        key = json.dumps([physics, s.noise, float(s.time_limit)], sort_keys=True)
-        if key not in envs:
-            envs[key] = JugglingEpisodicEnv(**kwargs)
-    else:
-        key = json.dumps([physics, s.noise, float(s.time_limit), {"context_noise": policy.context_noise}],
-                         sort_keys=True)
-        if key not in envs:
-            envs[key] = policy.env(**kwargs)
+    parts = [physics, s.noise, float(s.time_limit)]
+    if policy is not None:  # a contextual env per context noise
+        parts.append({"context_noise": policy.context_noise})
+    key = json.dumps(parts, sort_keys=True)
+    if key not in envs:
+        kwargs = dict(population=1, noise=dict(s.noise), time_limit=float(s.time_limit), num_threads=num_threads,
+                      physics=physics)
+        envs[key] = JugglingEpisodicEnv(**kwargs) if policy is None else policy.env(**kwargs)
     return envs[key]
 
 
