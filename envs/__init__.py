@@ -42,17 +42,20 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 
 # one step per episode: the action is theta, the reward the juggling duration (s); the id's
 # version is the physics version (envs.config.PHYSICS_VERSIONS): -v2 the WAM's held 500 Hz
-# torque (the default), -v1 the PD inside the physics step, -v0 the first model; v1 and v0 stay
-# to reproduce their results
+# torque (the default), -v3 the same integrated by RK4 at the 2 ms tick, -v1 the PD inside the
+# physics step, -v0 the first model; v1 and v0 stay to reproduce their results
+_register("JugglingEpisodic-v3", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v3"})
 _register("JugglingEpisodic-v2", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v2"})
 _register("JugglingEpisodic-v1", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v1"})
 _register("JugglingEpisodic-v0", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v0"})
 # the same task with the set-up as the robot measures it: reset's observation is ball 2's measured
 # release (envs.contextual), the action theta for it
+_register("JugglingContextualEpisodic-v3", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v3"})
 _register("JugglingContextualEpisodic-v2", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v2"})
 _register("JugglingContextualEpisodic-v1", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v1"})
 _register("JugglingContextualEpisodic-v0", "envs.contextual:JugglingContextualEpisodicGymEnv", kwargs={"physics": "v0"})
 # step-based: joint targets or residuals at a control rate, the binary step reward
+_register("Juggling-v3", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v3"})
 _register("Juggling-v2", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v2"})
 _register("Juggling-v1", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v1"})
 _register("Juggling-v0", "envs.stepwise:JugglingStepGymEnv", kwargs={"physics": "v0"})

@@ -259,12 +259,6 @@ class PhysicsConfig:
 
 
 INTEGRATORS = ("Euler", "RK4", "implicit", "implicitfast")
-# the integrators controller.loop=torque_hold runs under: one evaluation per physics step, at its
-# start, so the plugin (envs.torque_hold) computes each tick's torque from the tick's first state.
-# RK4's last stage evaluates at t + h, which for a tick's last step lies in the next tick: the
-# plugin would compute the next tick's torque there, from a stage state and with the ending tick's
-# set-point, and never at the tick's start (a different controller, not a finer integration)
-HOLD_INTEGRATORS = ("Euler", "implicit", "implicitfast")
 CONTROLLER_LOOPS = ("pd_in_step", "torque_hold")
 CONES = ("pyramidal", "elliptic")
 SOLVERS = ("Newton", "CG", "PGS")
@@ -288,19 +282,11 @@ class ModelConfig:
 class ModelConfigError(ValueError):
     """A model field is out of its physical range: the message names the field (from the
     ModelConfig; `model.` before it where the config comes from overrides), its value and the
-    allowed range. A check of two fields together leads with one and names the others in the
-    message too; `also` lists those, so that `under` prefixes every field the message names."""
-
-    def __init__(self, message: str, also: tuple[str, ...] = ()):
-        super().__init__(message)
-        self.also = tuple(also)
+    allowed range."""
 
     def under(self, path: str) -> "ModelConfigError":
-        """The same error with `path` (e.g. 'model', 'env.model') before each field it names."""
-        msg = f"{path}.{self}"
-        for name in self.also:
-            msg = msg.replace(f" {name} = ", f" {path}.{name} = ")
-        return ModelConfigError(msg, tuple(f"{path}.{name}" for name in self.also))
+        """The same error with `path` (e.g. 'model', 'env.model') before the field it names."""
+        return ModelConfigError(f"{path}.{self}")
 
 
 def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool = False, unit: str = "",
@@ -342,12 +328,6 @@ def check_model_config(cfg: "ModelConfig") -> None:
     _check_int("physics.substeps", ph.substeps, 1, 64)
     _check_choice("controller.loop", cfg.controller.loop, CONTROLLER_LOOPS)
     _check_choice("physics.integrator", ph.integrator, INTEGRATORS)
-    if cfg.controller.loop == "torque_hold" and ph.integrator not in HOLD_INTEGRATORS:
-        raise ModelConfigError(
-            f"physics.integrator = {ph.integrator!r} is not allowed with controller.loop = 'torque_hold': allowed "
-            f"one of {list(HOLD_INTEGRATORS)} (RK4's last stage, at t + h, lies in the next control tick, so the "
-            f"hold would compute that tick's torque from a stage state, not at the tick's start; RK4 runs with "
-            f"controller.loop = 'pd_in_step')", also=("controller.loop",))
     _check_choice("physics.cone", ph.cone, CONES)
     _check_choice("physics.solver", ph.solver, SOLVERS)
     _check_int("physics.iterations", ph.iterations, 1, 1000)
@@ -530,6 +510,23 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
             "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
             "floor": {"solref": (0.015, 1.0)},
             "physics": {"timestep": 0.0005, "substeps": 4, "integrator": "Euler", "warmstart": False,
+                        "cone": "pyramidal", "solver": "Newton", "iterations": 100, "tolerance": 1e-8},
+            "controller": {"loop": "torque_hold"},
+        },
+        "task": {"release": _RELEASE_V0},
+    },
+    # v2's model and controller, integrated by RK4 at the 2 ms control tick (one physics step per
+    # tick): every RK4 stage sees the torque computed at the tick's start (envs.torque_hold counts
+    # the steps), and the arm's trajectory is 2.8e-8 rad from RK4 at 0.0625 ms over the first 50 ms
+    # where v2's Euler at 0.5 ms is 5.0e-4 rad off (results/physics_v3/step_trajectory_cmaes_seed5_v2.json),
+    # at v2's cost per simulated second
+    "v3": {
+        "model": {
+            "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
+                     "friction": (1e-4, 1e-4, 0.005)},
+            "funnel": {"solref": (0.015, 1.0), "friction": (1.0, 0.005, 0.0001)},
+            "floor": {"solref": (0.015, 1.0)},
+            "physics": {"timestep": 0.002, "substeps": 1, "integrator": "RK4", "warmstart": False,
                         "cone": "pyramidal", "solver": "Newton", "iterations": 100, "tolerance": 1e-8},
             "controller": {"loop": "torque_hold"},
         },

@@ -29,25 +29,30 @@ from pathlib import Path
 import mujoco
 
 PLUGIN_NAME = "juggling.torque_hold"
-#: per instance: [the tick whose torque is held (-1: none yet), the held torque (N m)]
-NSTATE = 2
+#: per instance: [physics steps taken since reset, the tick whose torque is held (-1: none yet),
+#: the held torque (N m)]
+NSTATE = 3
 
-# One plugin instance per arm joint, on the actuator `p<j>` (ctrl = q_ref of the joint). At the
-# first physics step of a tick (step index = floor(time / timestep), tick = step // substeps) it
-# computes
+# One plugin instance per arm joint, on the actuator `p<j>` (ctrl = q_ref of the joint). The
+# plugin counts the physics steps taken since the reset in its state (`advance` runs once at the
+# end of every mj_step, whatever the integrator); step k belongs to tick k // substeps. At the
+# first evaluation of a tick it computes
 #
 #     tau = clip(kp (q_ref - q) + kd (qd_ref - qd) + g(q), actuatorfrcrange)
 #
-# from the state at that step and stores (tick, tau); every other step of the tick outputs the
-# stored tau. kp is the plugin actuator's gainprm[0]; kd and qd_ref are the gainprm[0] and the
-# ctrl of the other actuator on the same joint (`v<j>`, a velocity actuator with zero gear: it
-# carries the reference and the gain but applies no force). Both gains are read from the model at
-# each tick, so envs.model_noise's per-rollout gains apply as they do to the PD-in-step model.
-# g(q) is the gravity compensation of MuJoCo's `gravcomp` (the weight of the joint's subtree at its
-# centre of mass, projected on the joint axis), computed from the tick's configuration
-# (config `gravcomp` = 1) or left out (0). The tick's first step is its first evaluation only for
-# integrators that evaluate once per step, at its start: RK4's last stage evaluates at t + h, in
-# the next tick, so envs.config refuses the plugin with RK4 (HOLD_INTEGRATORS).
+# from the state of that evaluation and stores (tick, tau); every later evaluation of the tick
+# outputs the stored tau. The first evaluation of a tick is at the start of its first step for
+# every integrator: Euler and the implicit ones evaluate once per step, at its start; RK4 evaluates
+# four times per step (at t, t + h/2, t + h/2, t + h), all with the step's count, so its stages,
+# including the last one at the next tick's time, see the torque computed at the tick's start.
+# kp is the plugin actuator's gainprm[0]; kd and qd_ref are the gainprm[0] and the ctrl of the other
+# actuator on the same joint (`v<j>`, a velocity actuator with zero gear: it carries the reference
+# and the gain but applies no force). Both gains are read from the model at each tick, so
+# envs.model_noise's per-rollout gains apply as they do to the PD-in-step model. g(q) is the
+# gravity compensation of MuJoCo's `gravcomp` (the weight of the joint's subtree at its centre of
+# mass, projected on the joint axis), computed from the tick's configuration (config `gravcomp` =
+# 1) or left out (0). The count is part of mjSTATE_FULLPHYSICS, so a state set with mj_setState
+# continues its ticks; a state built from mj_resetData starts at tick 0.
 _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
@@ -56,7 +61,7 @@ _SOURCE = r"""
 
 typedef struct { int substeps; int gravcomp; } HoldConfig;
 
-static int hold_nstate(const mjModel* m, int instance) { return 2; }
+static int hold_nstate(const mjModel* m, int instance) { return 3; }
 
 static int config_int(const mjModel* m, int instance, const char* key, int fallback) {
   const char* s = mj_getPluginConfig(m, instance, key);
@@ -85,8 +90,9 @@ static void hold_copy(mjData* dest, const mjModel* m, const mjData* src, int ins
 }
 
 static void hold_reset(const mjModel* m, mjtNum* state, void* data, int instance) {
-  state[0] = -1;  /* no tick computed yet: the first step computes */
-  state[1] = 0;
+  state[0] = 0;   /* no step taken yet */
+  state[1] = -1;  /* no tick computed yet: the first evaluation computes */
+  state[2] = 0;
 }
 
 static void hold_compute(const mjModel* m, mjData* d, int instance, int capability) {
@@ -97,12 +103,8 @@ static void hold_compute(const mjModel* m, mjData* d, int instance, int capabili
   if (act < 0) return;
   mjtNum* st = d->plugin_state + m->plugin_stateadr[instance];
   const HoldConfig* c = (const HoldConfig*) d->plugin_data[instance];
-  /* the step's index; the margin absorbs the rounding of the summed time (and puts RK4's
-     mid-step stages in their step) */
-  long long step = (long long) floor(d->time / m->opt.timestep + 1e-6);
-  long long sub = c->substeps;
-  long long tick = step >= 0 ? step / sub : -((-step + sub - 1) / sub);
-  if (st[0] != (mjtNum) tick) {
+  long long tick = (long long) st[0] / c->substeps;
+  if (st[1] != (mjtNum) tick) {
     int jnt = m->actuator_trnid[2 * act];
     int qadr = m->jnt_qposadr[jnt], vadr = m->jnt_dofadr[jnt];
     mjtNum kp = m->actuator_gainprm[act * mjNGAIN];
@@ -132,10 +134,14 @@ static void hold_compute(const mjModel* m, mjData* d, int instance, int capabili
       mjtNum lo = m->jnt_actfrcrange[2 * jnt], hi = m->jnt_actfrcrange[2 * jnt + 1];
       tau = tau < lo ? lo : (tau > hi ? hi : tau);
     }
-    st[0] = (mjtNum) tick;
-    st[1] = tau;
+    st[1] = (mjtNum) tick;
+    st[2] = tau;
   }
-  d->actuator_force[act] = st[1];
+  d->actuator_force[act] = st[2];
+}
+
+static void hold_advance(const mjModel* m, mjData* d, int instance) {
+  d->plugin_state[m->plugin_stateadr[instance]] += 1;  /* one physics step taken */
 }
 
 static const char* hold_attributes[] = {"substeps", "gravcomp"};
@@ -153,6 +159,7 @@ mjPLUGIN_LIB_INIT(juggling_torque_hold) {
   p.copy = hold_copy;
   p.reset = hold_reset;
   p.compute = hold_compute;
+  p.advance = hold_advance;
   mjp_registerPlugin(&p);
 }
 """

@@ -61,7 +61,7 @@ CASES = {
     "calibrate_noise": ("analysis.calibrate", ["noise.init_qpos_std=-1"],
                         "noise.init_qpos_std must be a finite float >= 0", []),
     # every command's ranges are its schema's __post_init__: one line, never a traceback
-    "train_physics": ("train", ["env.physics=v9"], "env.physics must be one of ['v0', 'v1', 'v2'] (got 'v9')", []),
+    "train_physics": ("train", ["env.physics=v9"], "env.physics must be one of ['v0', 'v1', 'v2', 'v3'] (got 'v9')", []),
     "train_model_noise": ("train", ["env.model_noise.ball.mass.std=-1"],
                           "env.model_noise.ball.mass.std = -1.0 is out of range: allowed [0, 0.25]", []),
     "train_model_noise_unknown": ("train", ["env.model_noise.ball.mas.std=1"],
@@ -77,16 +77,8 @@ CASES = {
     "contextual_on_sim": ("train", ["algo=creps", "env.context_noise.release_vel_std=0.01"],
                           "unknown key 'env.context_noise' (= 0.01); allowed: env._target_,", ["env.model_noise"]),
     "contextual_physics": ("train", ["env=contextual", "env.physics=v9"],
-                           "env.physics must be one of ['v0', 'v1', 'v2'] (got 'v9')", []),
+                           "env.physics must be one of ['v0', 'v1', 'v2', 'v3'] (got 'v9')", []),
     "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
-    # a check of two model fields together: both named from the command's root
-    "evaluate_hold_rk4": ("evaluate", ["model.physics.integrator=RK4"],
-                          "model.physics.integrator = 'RK4' is not allowed with model.controller.loop = 'torque_hold': "
-                          "allowed one of ['Euler', 'implicit', 'implicitfast']", ["next control tick"]),
-    "train_hold_rk4": ("train", ["env.model.physics.integrator=RK4"],
-                       "env.model.physics.integrator = 'RK4' is not allowed with env.model.controller.loop = "
-                       "'torque_hold': allowed one of ['Euler', 'implicit', 'implicitfast']",
-                       ["next control tick", "env.model.controller.loop = 'pd_in_step'"]),
     "evaluate_model": ("evaluate", ["model.ball.mass=-1"], "model.ball.mass = -1.0 is out of range: allowed (0, 1] kg", []),
     "evaluate_model_noise": ("evaluate", ["model_noise.controller.kp.std=0.9"],
                              "model_noise.controller.kp.std = 0.9 is out of range: allowed [0, 0.25]", []),
@@ -98,7 +90,7 @@ CASES = {
     "robustness_seed": ("analysis.robustness", ["seed=-1"], "seed must be an int >= 0 (got -1)", []),
     "robustness_duration": ("analysis.robustness", ["duration=-1"], "duration must be a finite float > 0 (got -1.0)", []),
     "robustness_threads": ("analysis.robustness", ["num_threads=0"], "num_threads must be an int >= 1 (got 0)", []),
-    "robustness_physics": ("analysis.robustness", ["physics=v9"], "physics must be one of ['v0', 'v1', 'v2'] (got 'v9')",
+    "robustness_physics": ("analysis.robustness", ["physics=v9"], "physics must be one of ['v0', 'v1', 'v2', 'v3'] (got 'v9')",
                            []),
     "robustness_parameters": ("analysis.robustness", ["parameters=[ball.colour]"], "parameters: unknown ['ball.colour']",
                               ["ball.mass"]),

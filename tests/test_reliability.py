@@ -110,7 +110,7 @@ def test_policies_run_on_another_physics_and_keep_their_own_apart(tiny_study, tm
     (own,) = json.loads(out.read_text())["policies"]
     assert own["physics"] == own["trained_physics"] == "v1"
     p = _run("-m", "benchmark.analysis.reliability", f"study={tiny_study}", "--physics", "v9", "--out", out)
-    assert p.returncode == 2 and "--physics must be one of ['v0', 'v1', 'v2'], got 'v9'" in p.stderr
+    assert p.returncode == 2 and "--physics must be one of ['v0', 'v1', 'v2', 'v3'], got 'v9'" in p.stderr
 
 
 CONTEXTUAL_STUDY = """note: contextual REPS on the contextual env, tiny

@@ -70,16 +70,12 @@ def test_default_cells_are_euler_halvings_against_euler_at_a_32nd_of_the_tick(tm
         assert abs(o["arm_rad"]["0.01"] - 1.0) < 0.1, o
 
 
-def test_rk4_cells_are_refused_under_the_hold_and_run_with_the_pd_in_the_step(tmp_path):
+def test_rk4_cells_run_under_the_hold_and_with_the_pd_in_the_step(tmp_path):
     out = tmp_path / "st.json"
-    for option, cells in (("--cells", ["--cells", "Euler:0.002:1", "RK4:0.001:2"]),
-                          ("--reference", ["--cells", "Euler:0.002:1", "--reference", "RK4:0.001:2"])):
-        p = _run(*cells, "--out", str(out))
-        assert p.returncode == 2 and not out.exists()
-        lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith(
-            f"error: {option} RK4:0.001:2: model.physics.integrator = 'RK4' is not allowed with "
-            "model.controller.loop = 'torque_hold': allowed one of ['Euler', 'implicit', 'implicitfast']"), lines
+    p = _run("--duration", "0.01", "--cells", "RK4:0.002:1", "RK4:0.001:2", "--out", str(out))
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(out.read_text())
+    assert r["physics"] == "v2" and [c["key"] for c in r["cells"]] == ["RK4|0.002|1", "RK4|0.001|2"]
     p = _run("--physics", "v1", "--policy", "hand_tuned@v1", "--duration", "0.01", "--cells", "RK4:0.002:1",
              "RK4:0.001:2", "--out", str(out))
     assert p.returncode == 0, p.stderr[-2000:]

@@ -79,10 +79,14 @@ def test_held_torque_is_the_pd_law_on_the_ticks_state_and_constant_within_the_ti
     assert clipped > 10  # the sample reaches the torque limits
 
 
-@pytest.mark.parametrize("timestep,substeps", [(0.001, 2), (0.0005, 4), (0.000125, 16)])
-def test_the_hold_in_a_rollout_is_the_law_on_each_ticks_first_state(timestep, substeps):
+@pytest.mark.parametrize("integrator,timestep,substeps", [
+    ("Euler", 0.001, 2), ("Euler", 0.0005, 4), ("Euler", 0.000125, 16), ("implicitfast", 0.0005, 4),
+    # RK4 evaluates at t, t + h/2 (twice) and t + h: every stage of a tick's steps, the last one at
+    # the next tick's time included, sees the torque computed at the tick's start
+    ("RK4", 0.002, 1), ("RK4", 0.001, 2), ("RK4", 0.0005, 4)])
+def test_the_hold_in_a_rollout_is_the_law_on_each_ticks_first_state(integrator, timestep, substeps):
     mc, tc = hold_config()
-    mc = _replace_nested(mc, {"physics": {"timestep": timestep, "substeps": substeps}})
+    mc = _replace_nested(mc, {"physics": {"timestep": timestep, "substeps": substeps, "integrator": integrator}})
     task = resolve_task_config(tc, "default", 0.5)
     sim = Simulator(mc, task, num_threads=1)
     pd_model = build_model(physics_configs("v1")[0])
@@ -178,29 +182,33 @@ def test_the_controller_loop_is_a_checked_field():
         assert physics_configs(version)[0].controller.loop == "pd_in_step"
 
 
-def test_the_hold_refuses_rk4_and_the_pd_in_the_step_takes_it():
-    """RK4's last stage lies in the next tick (envs.config.HOLD_INTEGRATORS): the hold with RK4 is
-    refused on one line naming both fields; every other pairing builds."""
-    from envs.config import HOLD_INTEGRATORS, INTEGRATORS, ModelConfigError, model_config
+def test_the_hold_counts_steps_whatever_the_integrator():
+    """The tick comes from the plugin's step count (its state), not from the time: a state set
+    mid-tick continues the tick, every integrator takes the hold, and the count is the steps taken."""
+    from envs.config import INTEGRATORS
+    from envs.physics_loop import STATE_SPEC
 
-    with pytest.raises(ModelConfigError) as err:
-        model_config(physics={"integrator": "RK4"})
-    msg = str(err.value)
-    assert msg.startswith("physics.integrator = 'RK4' is not allowed with controller.loop = 'torque_hold': "
-                          "allowed one of ['Euler', 'implicit', 'implicitfast'] (") and "\n" not in msg
-    # overrides name the fields from their root, both of them
-    with pytest.raises(ModelConfigError, match=r"^model\.physics\.integrator = 'RK4' is not allowed with "
-                                               r"model\.controller\.loop = 'torque_hold'"):
-        physics_configs("v2", model={"physics": {"integrator": "RK4"}})
-    with pytest.raises(ModelConfigError, match=r"^model\.physics\.integrator = 'RK4'"):
-        physics_configs("v1", model={"controller": {"loop": "torque_hold"}, "physics": {"integrator": "RK4"}})
-    assert set(HOLD_INTEGRATORS) == set(INTEGRATORS) - {"RK4"}
-    for integ in HOLD_INTEGRATORS:
-        assert physics_configs("v2", model={"physics": {"integrator": integ}})[0].physics.integrator == integ
-    for version in ("v0", "v1"):  # the PD inside the step: every integrator
-        assert physics_configs(version, model={"physics": {"integrator": "RK4"}})[0].controller.loop == "pd_in_step"
-    mc = physics_configs("v2", model={"controller": {"loop": "pd_in_step"}, "physics": {"integrator": "RK4"}})[0]
-    assert (mc.controller.loop, mc.physics.integrator) == ("pd_in_step", "RK4")
+    for integ in INTEGRATORS:
+        mc = physics_configs("v2", model={"physics": {"integrator": integ}})[0]
+        assert (mc.controller.loop, mc.physics.integrator) == ("torque_hold", integ)
+        model = build_model(mc)
+        data = mujoco.MjData(model)
+        mujoco.mj_resetData(model, data)
+        for _ in range(7):
+            mujoco.mj_step(model, data)
+        counts = data.plugin_state[model.plugin_stateadr]
+        assert np.array_equal(counts, np.full(4, 7.0)), (integ, counts)
+        assert np.array_equal(data.plugin_state[model.plugin_stateadr + 1], np.full(4, 1.0))  # tick 7 // 4
+        # a copy of the state mid-tick (step 7 of ticks of 4: the tick's last step) goes on as the original
+        state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC))
+        mujoco.mj_getState(model, data, state, STATE_SPEC)
+        other = mujoco.MjData(model)
+        mujoco.mj_setState(model, other, state, STATE_SPEC)
+        for d in (data, other):
+            d.ctrl[:] = 0.3  # a new reference mid-tick: the held torque stays until step 8
+            mujoco.mj_step(model, d)
+        assert np.array_equal(other.qfrc_actuator, data.qfrc_actuator)
+        assert np.array_equal(data.plugin_state, other.plugin_state)
 
 
 def test_model_noise_gains_reach_the_hold():

@@ -55,12 +55,9 @@ of the step halves the successive differences, until the trajectories part at a 
 cell's difference to the reference goes as h - 0.0625 ms, and the orders from the reference are
 log2((h1 - 0.0625) / (h2 - 0.0625)): 1.22 for 0.5 > 0.25 ms and 1.58 for 0.25 > 0.125 ms, not 1.
 With --cells given and no --reference, the reference is the finest timestep of --cells; a
---reference that is not one of the cells is added to them. Under controller.loop=torque_hold (v2)
-every cell's integrator is Euler, implicit or implicitfast (envs.config.HOLD_INTEGRATORS; an RK4
-cell is refused as the other errors are): RK4's last stage evaluates at t + h, which for a tick's
-last physics step lies in the next tick, so envs.torque_hold would compute the next tick's torque
-there, from a stage state, and never at the tick's start. RK4 cells run with the PD inside the
-step (--physics v0 or v1).
+--reference that is not one of the cells is added to them. Every integrator runs under either
+controller: under controller.loop=torque_hold every RK4 stage of a tick's steps sees the torque
+computed at the tick's start (envs.torque_hold counts the steps).
 
 Errors name the option and what it allows, on one line (exit status 2), before any simulation.
 Writes --out: the command, the machine, the policy vector, every cell's numbers, the pairs and
@@ -242,7 +239,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--duration", type=float, default=2.0, help=f"s per rollout, in (0, {MAX_DURATION:g}]")
     p.add_argument("--cells", nargs="+", default=None,
                    help="integrator:timestep:substeps per cell (timestep in s; timestep x substeps = 2 ms; "
-                        f"RK4 only with the PD inside the step, --physics v0 or v1); default {' '.join(DEFAULT_CELLS)}")
+                        f"e.g. RK4:0.002:1); default {' '.join(DEFAULT_CELLS)}")
     p.add_argument("--reference", default=None,
                    help=f"the cell every other is compared with, added to the cells if not one of them (default "
                         f"{DEFAULT_REFERENCE} with the default cells, else the finest timestep of --cells)")
