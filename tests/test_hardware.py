@@ -524,6 +524,14 @@ def test_server_command_line_builds_from_hydra_config(tmp_path):
         from envs.hardware.safety import SafetyConfig, safety_config
         defaults = compose("server", overrides=[f"store_dir={tmp_path}"])
         assert safety_config(**OmegaConf.to_container(defaults.safety)) == SafetyConfig()  # the yaml lists the defaults
+        # the physics version names the twin's and the checker's model; an unknown one is refused
+        from envs.config import physics_configs
+        assert srv.backend.model_cfg == srv.checker.model_cfg == physics_configs("v2")[0]
+        v3 = build_server(compose("server", overrides=[f"store_dir={tmp_path}", "bind=tcp://127.0.0.1:*",
+                                                       "pub_bind=null", "physics=v3", "+model.ball.mass=0.06"]))
+        assert v3.backend.model_cfg == v3.checker.model_cfg == physics_configs("v3", model={"ball": {"mass": 0.06}})[0]
+        with pytest.raises(ValueError, match=r"^physics must be one of \['v0', 'v1', 'v2', 'v3'\] \(got 'v9'\)"):
+            build_server(compose("server", overrides=[f"store_dir={tmp_path}", "physics=v9"]))
         with pytest.raises(ValueError, match="requires CURVE"):
             build_server(compose("server", overrides=["bind=tcp://0.0.0.0:5999", f"store_dir={tmp_path}"]))
         with pytest.raises(ValueError, match="unknown safety field"):

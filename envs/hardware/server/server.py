@@ -170,7 +170,7 @@ def build_server(cfg) -> WamServer:
     """A WamServer from the Hydra config (configs/server.yaml + configs/backend/*.yaml)."""
     from omegaconf import OmegaConf
 
-    from envs.config import model_config, task_config
+    from envs.config import physics_configs, resolve_task_config
     from envs.hardware.backends.controller import load_controller
     from envs.hardware.backends.sim import SimBackend
     from envs.hardware.backends.wam import WamBackend, make_tracking
@@ -180,7 +180,10 @@ def build_server(cfg) -> WamServer:
     c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else cfg
     b = dict(c["backend"])
     name = b.pop("name")
-    model_cfg = model_config(**(c.get("model") or {}))
+    # the physics version the twin simulates and the checker's model (the robot's own controller
+    # has the same gains, limits and tick); `model` overrides its fields
+    physics = c.get("physics", "v2")
+    model_cfg, version_task = physics_configs(physics, model=c.get("model") or None)
     safety = safety_config(**(c.get("safety") or {}))
     checker = SafetyChecker(safety, model_cfg, PolicyConfig())
     curve = CurveConfig(**(c.get("curve") or {}))
@@ -195,7 +198,8 @@ def build_server(cfg) -> WamServer:
     noise = b.pop("noise", "none")
     time_limit = float(b.pop("time_limit", 10.0))
     # the one task config: the backend stops and scores at this threshold, the server too
-    task_cfg = task_config(noise=noise, time_limit=time_limit, reward_threshold=c.get("reward_threshold", 0.6))
+    task_cfg = resolve_task_config(version_task, noise, time_limit=time_limit,
+                                   reward_threshold=c.get("reward_threshold", 0.6))
     if name == "sim":
         sim = dict(realtime_factor=float(b.pop("realtime_factor", 0.0)), mocap_rate=b.pop("mocap_rate", None),
                    initial_q=b.pop("initial_q", None), inject=b.pop("inject", None))
