@@ -27,11 +27,10 @@ from typing import Any
 import numpy as np
 
 from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import ContextualPolicy, machine, wilson_interval
+from benchmark.common import ContextualPolicy, machine, wilson_interval, write_json
 from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
 from benchmark.study import parse_seeds
 from envs.config import PHYSICS_VERSIONS
-from envs.durable import write_durable
 
 THRESHOLDS = (0.9, 0.99)
 
@@ -39,16 +38,17 @@ THRESHOLDS = (0.9, 0.99)
 ENV_CHANGING = ("env.model.", "env.task.", "env.model_noise", "model_noise", "experiment=robust")
 
 
-def _check_reconstructible(run: Any) -> None:
+def _check_reconstructible(run: Any) -> "ContextualPolicy | None":
     """The fresh rollouts run the run's physics version, set-up noise and time limit (its summary
     holds them) on that version's nominal model: refuse a run whose overrides changed the model or
-    the task, or drew models, which the summary does not hold."""
+    the task, or drew models, which the summary does not hold. Returns the run's contextual policy
+    (None for a plain run), which a contextual run's summary holds whole."""
     overrides = run.summary.learner_metrics.get("job_overrides") or []  # the per-run file's
     touched = [o for o in overrides if o.lstrip("+~").startswith(ENV_CHANGING)]
     if touched:
         raise ConfigError(f"{run.path}: its overrides {touched} change the model or task; benchmark.analysis.reliability "
                           "runs the run's physics version, noise and time limit only")
-    ContextualPolicy.of(run.summary, run.path)  # a contextual run's summary holds its whole policy
+    return ContextualPolicy.of(run.summary, run.path)
 
 
 def row_key(run_file: str, rollouts: int, first_seed: int, physics: str, policy: str = "mean") -> tuple:
@@ -58,14 +58,15 @@ def row_key(run_file: str, rollouts: int, first_seed: int, physics: str, policy:
     return key if policy == "mean" else (*key, policy)
 
 
-def measure(run: Any, rollouts: int, env: Any, physics: str | None = None) -> dict[str, Any]:
+def measure(run: Any, rollouts: int, env: Any, physics: str | None = None,
+            policy: "ContextualPolicy | None" = None) -> dict[str, Any]:
     """`rollouts` fresh rollouts of the run's final policy on `env` (the run's noise and time limit,
     and its physics unless `physics` names another: env_for): its final mean, or for a contextual
-    run mu + K phi at each rollout's measured release (the contextual env's contexts, on env_for's
-    contextual env); env.evaluate does not advance the env's seed, so envs are shared."""
+    run (`policy`, from _check_reconstructible) mu + K phi at each rollout's measured release (the
+    contextual env's contexts, on env_for's contextual env); env.evaluate does not advance the env's
+    seed, so envs are shared."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
-    policy = ContextualPolicy.of(s, run.path)
     if policy is None:
         theta = np.asarray(s.final_mean, dtype=float)
     else:
@@ -95,14 +96,14 @@ def measure(run: Any, rollouts: int, env: Any, physics: str | None = None) -> di
             "p_pass_all_k": p ** k}
 
 
-def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str | None = None) -> Any:
+def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str | None = None,
+            policy: "ContextualPolicy | None" = None) -> Any:
     """The simulated env of s's physics (or `physics`), noise and time limit (s: a run summary, or
     anything with those three fields), from `envs` (built and added on first use; the caller
-    closes them). For a contextual run's summary: the contextual env with the run's context noise."""
+    closes them). For a contextual run's `policy`: the contextual env with its context noise."""
     from envs.episodic import JugglingEpisodicEnv
 
     physics = physics or s.physics or "v0"
-    policy = ContextualPolicy.of(s, "the run")
     parts = [physics, s.noise, float(s.time_limit)]
     if policy is not None:  # a contextual env per context noise
         parts.append({"context_noise": policy.context_noise})
@@ -142,11 +143,6 @@ def table(learners: dict[str, dict[str, Any]]) -> str:
     return head + "\n".join(rows) + "\n"
 
 
-def _write(out: Path, report: dict[str, Any]) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_durable(out, (json.dumps(report, indent=1) + "\n").encode())  # a kill leaves the last complete file
-
-
 @argparse_command
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from benchmark.report import load_runs
@@ -176,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     seeds = None if args.seeds is None else set(parse_seeds(args.seeds, "--seeds"))
     check_writable(args.out, field="--out", suffixes=(".json",))
     learners, _, _ = load_runs(args.inputs, args.learners)
-    runs, skipped = [], []
+    runs, skipped, policies = [], [], {}
     for name, rs in learners.items():
         for r in rs:
             if seeds is not None and r.seed not in seeds:
@@ -186,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             elif r.summary.kind != "episodic" or r.summary.final_mean is None:
                 skipped.append({"learner": name, "seed": r.seed, "why": f"{r.summary.kind} run: no parameter vector"})
             else:
-                _check_reconstructible(r)
+                policies[r.path] = _check_reconstructible(r)
                 runs.append(r)
     if not runs:
         raise ConfigError("no episodic run with a final mean policy in the inputs")
@@ -205,12 +201,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     envs: dict[str, Any] = {}  # one per (physics, noise, time limit), built when first needed
     try:
         for r in runs:
+            policy = policies[r.path]
             key = row_key(r.path, args.rollouts, reliability_seed(r.seed, 0), args.physics or r.summary.physics or "v0",
-                          "mean" if ContextualPolicy.of(r.summary, r.path) is None else "contextual")
-            row = old.get(key) or measure(r, args.rollouts, env_for(r.summary, envs, args.num_threads, args.physics),
-                                          args.physics)
+                          "mean" if policy is None else "contextual")
+            row = old.get(key) or measure(r, args.rollouts,
+                                          env_for(r.summary, envs, args.num_threads, args.physics, policy),
+                                          args.physics, policy)
             report["policies"].append(row)
-            _write(args.out, report)
+            write_json(args.out, report)  # a kill leaves the last complete file
             print(f"{r.learner} seed {r.seed} on {row['physics']}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
                   f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
     finally:
@@ -220,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                           for name in dict.fromkeys(p["learner"] for p in report["policies"])}
     report["table"] = table(report["learners"])
     report["complete"] = True
-    _write(args.out, report)
+    write_json(args.out, report)
     print(report["table"])
     return report
 
