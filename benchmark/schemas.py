@@ -291,7 +291,7 @@ class SimEnvConfig:
     time_limit: float = 10.0  # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
     reward_threshold: float = 0.6  # m: a ball below this has dropped ([thesis])
     num_threads: Optional[int] = None  # C threads per batch (null: every CPU this process may use)
-    physics: str = "v2"  # the physics version (envs.config.PHYSICS_VERSIONS)
+    physics: str = "v3"  # the physics version (envs.config.PHYSICS_VERSIONS)
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields, e.g. env.model.ball.mass=0.057
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields, e.g. env.task.release.height=2.9
     # per-rollout model draws (envs.model_noise): env.model_noise=small, env.model_noise.ball.mass.std=0.03
@@ -340,7 +340,7 @@ class EvaluateConfig:
     seed: int = 0  # rollout k uses seed + k
     num_threads: Optional[int] = None
     out: Optional[str] = None  # JSON path (null: evaluate.json in the run directory)
-    physics: str = "v2"  # the physics version; hand_tuned is that version's
+    physics: str = "v3"  # the physics version; hand_tuned is that version's
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)
@@ -381,7 +381,7 @@ class RenderConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     out: Optional[str] = None  # .mp4 or .gif (null: rollout.mp4 in the run directory)
     frame_at: Optional[float] = None  # also save one PNG frame at this time (s)
-    physics: str = "v2"
+    physics: str = "v3"
     model: Any = field(default_factory=ModelFields)
     task: Any = field(default_factory=TaskFields)
     noise: Any = None

@@ -11,7 +11,7 @@ duration: 10.0          # s per rollout (> 0)
 seed: 0                 # rollout k uses seed + k
 num_threads: null       # C threads (null: every CPU this process may use)
 out: null               # JSON path (null: evaluate.json in the run directory)
-physics: v2             # the physics version (v2 | v1 | v0); policy=hand_tuned is that version's
+physics: v3             # the physics version (v3 | v2 | v1 | v0); policy=hand_tuned is that version's
 # model.<field> / task.<field>: any envs.config ModelConfig / TaskConfig field on top of the version,
 # e.g. model.ball.mass=0.057 task.release.height=2.9 (unset fields keep the version's)
 hydra:

@@ -13,7 +13,7 @@ height: 480
 camera: {lookat: [0.45, 0.0, 1.05], distance: 2.4, azimuth: 120.0, elevation: -8.0}
 out: null               # .mp4 or .gif (null: rollout.mp4 in the run directory)
 frame_at: null          # also save one PNG frame at this time (s), next to the video
-physics: v2             # the physics version (v2 | v1 | v0); policy=hand_tuned is that version's
+physics: v3             # the physics version (v3 | v2 | v1 | v0); policy=hand_tuned is that version's
 # model.<field> / task.<field>: any envs.config ModelConfig / TaskConfig field on top of the version,
 # e.g. model.ball.mass=0.057 task.release.height=2.9 (unset fields keep the version's)
 hydra:

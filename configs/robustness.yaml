@@ -1,4 +1,4 @@
-# python -m benchmark.analysis.robustness policy=hand_tuned | params=<vector or run file> [physics=v2]
+# python -m benchmark.analysis.robustness policy=hand_tuned | params=<vector or run file> [physics=v3]
 # One model parameter at a time shifted by each of `shifts` (relative), `rollouts` noisy
 # rollouts per shifted model (the same seeds as the nominal one): the mean duration kept,
 # as a fraction of the nominal model's. JSON + a figure.

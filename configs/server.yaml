@@ -47,7 +47,7 @@ safety:                           # envs.hardware.safety.SafetyConfig (how the d
   move_min_duration: 1.0          # s
   auto_move_to_start: true        # false: a start mismatch is rejected instead
   max_duration: 130.0             # s, longest trajectory
-physics: v2                       # the physics version (envs.config.PHYSICS_VERSIONS) of the twin and the checker's model
+physics: v3                       # the physics version (envs.config.PHYSICS_VERSIONS) of the twin and the checker's model
 model: {}                         # envs.config.ModelConfig overrides on that version (must match the robot)
 tracking_checks: {}               # envs.hardware.tracking.TrackingConfig overrides (corruption checks)
 log_level: INFO

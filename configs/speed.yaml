@@ -18,7 +18,7 @@ stepwise_rollouts: 5    # rollouts stepped through DMControlWrapper (slow: ~0.2 
 stepwise_repeats: 3     # passes over them; the fastest is kept, like `repeats`
 stepwise_module: benchmark.analysis.speed_stepwise   # the step env's benchmark (null to skip)
 out: results/speed.json
-physics: v2             # the physics version (v2 | v1 | v0); the batch is near that version's hand_tuned
+physics: v3             # the physics version (v3 | v2 | v1 | v0); the batch is near that version's hand_tuned
 # model.<field> / task.<field>: any envs.config ModelConfig / TaskConfig field on top of the version,
 # e.g. model.ball.mass=0.057 task.release.height=2.9 (unset fields keep the version's)
 hydra:

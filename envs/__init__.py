@@ -3,9 +3,9 @@
 Nothing here imports the learners (`algos`) or the runner (`benchmark`).
 
     from envs import JugglingEpisodicEnv          # TorchRL, one rollout per batch element and step
-    gymnasium.make("envs:JugglingEpisodic-v2")    # Gymnasium, one step per episode (physics v2)
-    gymnasium.make("envs:JugglingContextualEpisodic-v2")  # the same, reset reports the measured release
-    gymnasium.make("envs:Juggling-v2")            # Gymnasium, step-based (envs.stepwise)
+    gymnasium.make("envs:JugglingEpisodic-v3")    # Gymnasium, one step per episode (physics v3)
+    gymnasium.make("envs:JugglingContextualEpisodic-v3")  # the same, reset reports the measured release
+    gymnasium.make("envs:Juggling-v3")            # Gymnasium, step-based (envs.stepwise)
 
 The TorchRL classes are imported lazily, so `import envs.config` stays light.
 """
@@ -41,9 +41,9 @@ def _register(env_id: str, entry_point: str, **kwargs) -> None:
 
 
 # one step per episode: the action is theta, the reward the juggling duration (s); the id's
-# version is the physics version (envs.config.PHYSICS_VERSIONS): -v2 the WAM's held 500 Hz
-# torque (the default), -v3 the same integrated by RK4 at the 2 ms tick, -v1 the PD inside the
-# physics step, -v0 the first model; v1 and v0 stay to reproduce their results
+# version is the physics version (envs.config.PHYSICS_VERSIONS): -v3 the WAM's held 500 Hz
+# torque integrated by RK4 at the 2 ms tick (the default), -v2 the same by Euler at 0.5 ms, -v1
+# the PD inside the physics step, -v0 the first model; v2, v1 and v0 stay to reproduce their results
 _register("JugglingEpisodic-v3", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v3"})
 _register("JugglingEpisodic-v2", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v2"})
 _register("JugglingEpisodic-v1", "envs.gym_episodic:JugglingEpisodicGymEnv", kwargs={"physics": "v1"})

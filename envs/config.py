@@ -228,11 +228,13 @@ NOISE_PRESETS: dict[str, NoiseConfig] = {
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    # [convergence] v2 (the WAM's held torque): 0.5 ms, the coarsest step whose outcome
-    # statistics agree with 0.25 ms for every policy (and 0.25 with 0.125 ms); at 1 ms they do
-    # not. v1 (the PD inside the step): 1 ms. v0 and the source model: 2 ms, one step per tick.
-    timestep: float = 0.0005
-    integrator: str = "Euler"  # [facts] source model uses Euler
+    # [convergence] v3 (the WAM's held torque, RK4): 2 ms, one step per control tick; the
+    # outcome statistics of the named and the v3-learned policies agree with 1 ms, and 1 ms with
+    # 0.5 ms (results/physics_v3). v2 (held torque, Euler): 0.5 ms, converged for the named and
+    # v1-learned policies but not for v2-learned ones. v1 (the PD inside the step, Euler): 1 ms.
+    # v0 and the source model: Euler at 2 ms.
+    timestep: float = 0.002
+    integrator: str = "RK4"  # [facts] the source model uses Euler; [ours] v3: RK4 (PHYSICS_VERSIONS)
     gravity: float = -9.81  # [facts]
     # [ours] the constraint solver's warm start. Off: every committed result was taken with it
     # off. On, a juggling step is cheaper (fewer Newton iterations; `python -m benchmark.analysis.speed
@@ -244,8 +246,8 @@ class PhysicsConfig:
     # control step: the reference (q_ref, qd_ref) is held over them (a zero-order hold of the
     # set-point); the torque is held too (controller.loop=torque_hold) or recomputed by the PD
     # inside every physics step (pd_in_step). The control period is timestep x substeps
-    # (v2: 0.5 ms x 4; v1: 1 ms x 2; v0: 2 ms x 1).
-    substeps: int = 4
+    # (v3: 2 ms x 1; v2: 0.5 ms x 4; v1: 1 ms x 2; v0: 2 ms x 1).
+    substeps: int = 1
     # the contact solver (MuJoCo's <option> defaults; v0 and v1 use them): friction cone
     # (pyramidal | elliptic), algorithm (Newton | CG | PGS), its iteration cap and tolerance
     cone: str = "pyramidal"
@@ -533,7 +535,7 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
         "task": {"release": _RELEASE_V0},
     },
 }
-DEFAULT_PHYSICS = "v2"  # the dataclass defaults above are this version's values
+DEFAULT_PHYSICS = "v3"  # the dataclass defaults above are this version's values
 
 
 def physics_configs(version: str = DEFAULT_PHYSICS, model: dict | None = None,

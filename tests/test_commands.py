@@ -97,7 +97,7 @@ def test_speed_benchmark_writes_the_ratios_a_script_reads(tmp_path):
     assert len(r["runs"]) == 2 and r["runs"][-1]["2/ratio_vs_raw"] == r["episodic"]["2"]["ratio_vs_raw"]
     s = r["runs_summary"]["thread_speedup_2_vs_1"]
     assert s["min"] <= s["median"] <= s["max"]
-    assert r["physics"] == "v2"
+    assert r["physics"] == "v3"
 
 
 def test_speed_benchmark_runs_any_physics_version_and_field(tmp_path):

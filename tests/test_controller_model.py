@@ -67,7 +67,7 @@ def test_command_line_writes_both_models_with_intervals(tmp_path):
     for model in ("pd_in_step", "torque_hold"):
         lo, hi = row[model]["duration_ci95"]
         assert lo <= row[model]["mean_duration"] <= hi and len(row[model]["durations"]) == 3
-    assert r["physics"] == "v2" and r["substeps"] == 4 and isinstance(row["agree_within_ci95"], bool)
+    assert r["physics"] == "v3" and r["substeps"] == 1 and isinstance(row["agree_within_ci95"], bool)
     bad = subprocess.run([sys.executable, "-m", "benchmark.analysis.controller_model", "--rollouts", "1"], cwd=REPO,
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--rollouts must be >= 2" in bad.stderr

@@ -42,10 +42,10 @@ def server(tmp_path):
 # ----------------------------------------------------------------------------- the twin
 def test_twin_step_and_evaluate_equal_the_simulation_env(server, tmp_path):
     """Same theta and seeds: every key of env=wam (sim backend) equals env=sim, bit for bit, under
-    the default physics (v2: the WAM's held 500 Hz torque) through the server and its client."""
+    the default physics (v3: the WAM's held 500 Hz torque, RK4 at the tick) through the server and its client."""
     from envs.config import physics_configs
 
-    assert server.backend.model_cfg == physics_configs("v2")[0]
+    assert server.backend.model_cfg == physics_configs("v3")[0]
     th = torch.as_tensor(thetas(5, std=0.004, seed=1))
     wam = WamEpisodicEnv(5, seed=40, **env_kwargs(server, tmp_path, heartbeat_address=f"tcp://127.0.0.1:{server.pub_port}"))
     sim = JugglingEpisodicEnv(5, noise="default", seed=40, time_limit=1.5)
@@ -526,7 +526,7 @@ def test_server_command_line_builds_from_hydra_config(tmp_path):
         assert safety_config(**OmegaConf.to_container(defaults.safety)) == SafetyConfig()  # the yaml lists the defaults
         # the physics version names the twin's and the checker's model; an unknown one is refused
         from envs.config import physics_configs
-        assert srv.backend.model_cfg == srv.checker.model_cfg == physics_configs("v2")[0]
+        assert srv.backend.model_cfg == srv.checker.model_cfg == physics_configs("v3")[0]
         v3 = build_server(compose("server", overrides=[f"store_dir={tmp_path}", "bind=tcp://127.0.0.1:*",
                                                        "pub_bind=null", "physics=v3", "+model.ball.mass=0.06"]))
         assert v3.backend.model_cfg == v3.checker.model_cfg == physics_configs("v3", model={"ball": {"mass": 0.06}})[0]

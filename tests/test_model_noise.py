@@ -248,7 +248,7 @@ def test_a_robust_run_logs_the_draws_evaluates_nominal_and_on_shifted_models(tmp
     recs = [json.loads(x) for x in (tmp_path / "rollouts.jsonl").read_text().splitlines()]
     assert len(recs) == 3 and all(set(r["model"]) == set(FIELDS) for r in recs)
     assert len({r["model"]["ball.mass"] for r in recs}) == 3 and len(recs[0]["model"]["controller.kp"]) == 4
-    mc, tc = physics_configs("v2")  # the default physics, which the run uses
+    mc, tc = physics_configs("v3")  # the default physics, which the run uses
     d = draw(resolve_model_noise("small"), recs[1]["seed"], mc, tc)
     assert recs[1]["model"] == json.loads(json.dumps(d.record()))
     rob = json.loads((tmp_path / "robustness.json").read_text())
@@ -502,7 +502,7 @@ def test_every_perturbable_parameter_has_one_dotted_name_everywhere():
             out.update(leaves(v, f"{prefix}{f.name}.") if dataclasses.is_dataclass(v) else {prefix + f.name: v})
         return out
 
-    mc, tc = physics_configs("v2")
+    mc, tc = physics_configs("v3")
     names = [p.name for p in PERTURBABLE]
     assert list(FIELDS) == names + [LATENCY] and list(RECORD_WIDTHS) == list(FIELDS)
     assert set(PARAMETERS) <= set(names) and check_shifts_and_parameters([0.1], names)[1] == names

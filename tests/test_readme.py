@@ -147,7 +147,7 @@ def test_readme_md_is_a_newcomers_page():
              "The robot", "Tests"]
     assert [h for h in heads if h in order] == order, heads
     assert body.count("<!-- report:begin -->") == 1 and body.count("<!-- report:end -->") == 1
-    assert 'gymnasium.make("envs:JugglingEpisodic-v2"' in body and "envs:Juggling-v2" in body
+    assert 'gymnasium.make("envs:JugglingEpisodic-v3"' in body and "envs:Juggling-v3" in body
     for readme in READMES[1:]:
         assert f"({readme})" in body, f"README.md does not link {readme}"
 

@@ -20,7 +20,7 @@ def test_command_line_writes_cells_pairs_and_orders(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(out.read_text())
     assert r["command"].startswith("python -m benchmark.analysis.step_trajectory --policy hand_tuned@v2")
-    assert r["physics"] == "v2" and r["control_tick"] == 0.002 and len(r["theta"]) == 21 and "machine" in r
+    assert r["physics"] == "v3" and r["control_tick"] == 0.002 and len(r["theta"]) == 21 and "machine" in r
     assert r["windows"] == [0.05, 0.1] and r["reference"] == "Euler|0.0005|4"
     cells = {c["key"]: c for c in r["cells"]}
     assert list(cells) == ["Euler|0.002|1", "Euler|0.001|2", "Euler|0.0005|4", "implicitfast|0.002|1"]
@@ -75,7 +75,7 @@ def test_rk4_cells_run_under_the_hold_and_with_the_pd_in_the_step(tmp_path):
     p = _run("--duration", "0.01", "--cells", "RK4:0.002:1", "RK4:0.001:2", "--out", str(out))
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(out.read_text())
-    assert r["physics"] == "v2" and [c["key"] for c in r["cells"]] == ["RK4|0.002|1", "RK4|0.001|2"]
+    assert r["physics"] == "v3" and [c["key"] for c in r["cells"]] == ["RK4|0.002|1", "RK4|0.001|2"]
     p = _run("--physics", "v1", "--policy", "hand_tuned@v1", "--duration", "0.01", "--cells", "RK4:0.002:1",
              "RK4:0.001:2", "--out", str(out))
     assert p.returncode == 0, p.stderr[-2000:]

@@ -5,6 +5,7 @@ untouched."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -245,9 +246,14 @@ def test_physics_v2_is_the_hold_at_its_converged_step_on_v1s_contacts():
     assert (v2.ball, v2.funnel, v2.floor, t2.release) == (v1.ball, v1.funnel, v1.floor, t1.release)
     from envs.config import DEFAULT_PHYSICS, physics_version
 
-    assert physics_version(v2, t2) == "v2" and DEFAULT_PHYSICS == "v2"
-    # the dataclass defaults are the default version's values, so ModelConfig() is v2's model
-    assert ModelConfig() == v2 and TaskConfig() == t2
+    assert physics_version(v2, t2) == "v2"
+    # v3 is v2 integrated by RK4 at the tick; it is the default, and the dataclass defaults are its
+    # values, so ModelConfig() is v3's model
+    v3, t3 = physics_configs("v3")
+    assert dataclasses.replace(v3, physics=v2.physics) == v2 and t3 == t2
+    assert (v3.physics.integrator, v3.physics.timestep, v3.physics.substeps) == ("RK4", 0.002, 1)
+    assert physics_version(v3, t3) == "v3" and DEFAULT_PHYSICS == "v3"
+    assert ModelConfig() == v3 and TaskConfig() == t3
 
 
 def _command(*args, cwd):
@@ -273,16 +279,17 @@ def test_physics_v2_runs_through_evaluate_and_train(tmp_path):
     assert summary["rollouts_used"] == 2 and "v2" in json.dumps(summary)
 
 
-def test_the_robot_twin_equals_the_simulator_under_v2():
+@pytest.mark.parametrize("version", ["v2", "v3"])
+def test_the_robot_twin_equals_the_simulator_under_the_hold(version):
     """envs.hardware's SimBackend runs the same chunk runner, so the hold inside MuJoCo's step
-    reaches the twin: under v2 its rollout is the simulator's, state for state."""
+    reaches the twin: under v2 (Euler) and v3 (RK4) its rollout is the simulator's, state for state."""
     import dataclasses
 
     from envs.config import task_config
     from envs.hardware.backends.sim import SimBackend
     from envs.hardware.safety import SafetyChecker
 
-    model, task = physics_configs("v2")
+    model, task = physics_configs(version)
     task = dataclasses.replace(task, noise=task_config(noise="default").noise, time_limit=1.2)
     theta = named("expert_init").numpy().copy()
     traj = SafetyChecker(model_cfg=model).check_rollout(theta, 1.2)

@@ -45,7 +45,7 @@ class SpeedConfig:
     stepwise_repeats: int = 3
     stepwise_module: Optional[str] = "benchmark.analysis.speed_stepwise"
     out: str = "results/speed.json"
-    physics: str = "v2"  # the physics version; the batch is near that version's hand_tuned
+    physics: str = "v3"  # the physics version; the batch is near that version's hand_tuned
     model: Any = field(default_factory=ModelFields)  # ModelConfig fields (model.ball.mass=0.057)
     task: Any = field(default_factory=TaskFields)  # TaskConfig fields
     model_noise: Any = field(default_factory=ModelNoiseNode)  # envs.model_noise (model_noise=small)

@@ -10,7 +10,7 @@ _target_: envs.contextual.JugglingContextualEpisodicEnv
 time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
 reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])
 num_threads: null         # C threads per batch (null: every CPU this process may use)
-physics: v2               # the physics version: v2 (the WAM's held 500 Hz torque) | v1 (PD in the step) | v0 (the first model)
+physics: v3               # the physics version: v3 (the WAM's held 500 Hz torque, RK4 at the 2 ms tick) | v2 (the same, Euler at 0.5 ms) | v1 (PD in the step) | v0 (the first model)
 # the measurement noise of the reported release (envs.contextual.ContextNoiseConfig, stds >= 0; 0:
 # the exact set-up); the set-up noise itself is the noise group's
 context_noise:

@@ -7,7 +7,7 @@ _target_: envs.JugglingEpisodicEnv
 time_limit: 10.0          # s: rollouts stop after 10 s of juggling ([thesis] 6.2)
 reward_threshold: 0.6     # m: a ball below this has dropped ([thesis])
 num_threads: null         # C threads per batch (null: every CPU this process may use)
-physics: v2               # the physics version: v2 (the WAM's held 500 Hz torque) | v1 (PD in the step) | v0 (the first model)
+physics: v3               # the physics version: v3 (the WAM's held 500 Hz torque, RK4 at the 2 ms tick) | v2 (the same, Euler at 0.5 ms) | v1 (PD in the step) | v0 (the first model)
 # env.model.<field> / env.task.<field>: any envs.config ModelConfig / TaskConfig field on top of
 # the version, e.g. env.model.ball.mass=0.057 (the schema lists them all; unset fields keep the version's)
 # env.model_noise: per-rollout model draws (envs/model_noise.py; README "Model uncertainty"): the

@@ -182,7 +182,7 @@ def build_server(cfg) -> WamServer:
     name = b.pop("name")
     # the physics version the twin simulates and the checker's model (the robot's own controller
     # has the same gains, limits and tick); `model` overrides its fields
-    physics = c.get("physics", "v2")
+    physics = c.get("physics", "v3")
     model_cfg, version_task = physics_configs(physics, model=c.get("model") or None)
     safety = safety_config(**(c.get("safety") or {}))
     checker = SafetyChecker(safety, model_cfg, PolicyConfig())
