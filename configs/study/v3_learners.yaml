@@ -1,0 +1,37 @@
+# Every learner of the suite on physics v3, at the thesis budget (25 rollouts x 20 updates = 500
+# rollouts, the mean policy evaluated after every update) and at five times it (25 x 100 = 2500,
+# evaluated every 5 updates), 20 seeds each, 10 s cut, from expert_init. PPO has the same
+# experience: 15 / 75 updates x 320 s, at most what 500 / 2500 rollouts of 10 s hold. creps_ctx is
+# contextual REPS on the contextual env (env=contextual: it sees ball 2's measured release before
+# each rollout); every other learner runs the plain task. PGPE's antithetic pairs need an even
+# population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
+# jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
+# under other keys (same config, same seeds, same results). Its report and the reliability of the
+# final policies, contextual against non-contextual:
+#   python -m benchmark.report study=v3_learners --allow-mixed-protocols --out results/studies/v3_learners/report
+#   python -m benchmark.analysis.reliability study=v3_learners --rollouts 100 --num-threads 1 \
+#       --out results/studies/v3_learners/reliability.json
+note: "physics v3: every learner at the thesis budget (25 x 20) and at 5x (25 x 100), 20 seeds"
+seeds: 0-19
+overrides: [env.physics=v3]
+learners:
+  ereps_500: {algo: ereps, label: "eREPS, 500 rollouts"}
+  ereps_lab_500: {algo: ereps, overrides: [algo.variant=lab], label: "eREPS (lab M-step), 500 rollouts"}
+  cmaes_500: {algo: cmaes, label: "CMA-ES, 500 rollouts"}
+  sepcmaes_500: {algo: sepcmaes, label: "sep-CMA-ES, 500 rollouts"}
+  lracmaes_500: {algo: lracmaes, label: "LRA-CMA-ES (cmaes), 500 rollouts"}
+  pgpe_500: {algo: pgpe, overrides: [algo.symmetric=false], label: "PGPE + ClipUp (EvoTorch), 500 rollouts"}
+  turbo_500: {algo: turbo, label: "TuRBO, 500 rollouts"}
+  random_500: {algo: random, label: "random search, 500 rollouts"}
+  ppo_500: {algo: ppo, overrides: [updates=15], label: "PPO, 4800 s"}
+  creps_ctx_500: {algo: creps, overrides: [env=contextual], label: "contextual REPS (contextual env), 500 rollouts"}
+  ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
+  ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
+  cmaes_2500: {algo: cmaes, overrides: [updates=100, eval_every=5], label: "CMA-ES, 2500 rollouts"}
+  sepcmaes_2500: {algo: sepcmaes, overrides: [updates=100, eval_every=5], label: "sep-CMA-ES, 2500 rollouts"}
+  lracmaes_2500: {algo: lracmaes, overrides: [updates=100, eval_every=5], label: "LRA-CMA-ES (cmaes), 2500 rollouts"}
+  pgpe_2500: {algo: pgpe, overrides: [algo.symmetric=false, updates=100, eval_every=5], label: "PGPE + ClipUp (EvoTorch), 2500 rollouts"}
+  turbo_2500: {algo: turbo, overrides: [updates=100, eval_every=5], label: "TuRBO, 2500 rollouts"}
+  random_2500: {algo: random, overrides: [updates=100, eval_every=5], label: "random search, 2500 rollouts"}
+  ppo_2500: {algo: ppo, overrides: [updates=75, eval_every=5], label: "PPO, 24000 s"}
+  creps_ctx_2500: {algo: creps, overrides: [env=contextual, updates=100, eval_every=5], label: "contextual REPS (contextual env), 2500 rollouts"}
