@@ -36,10 +36,15 @@ from envs.model import Perturbation
 #   uniform  factor uniform on [low, high]
 # A factor's support must lie in [0.5, 2] (a model parameter is uncertain, not unknown); the
 # contact time constant's must keep it >= 2 physics steps (MuJoCo would silently raise it).
-# controller.latency_ms is a command transport delay, uniform over the multiples of the physics
-# step in [low, high] ms within [0, 2] ms: the joint controller receives the set-point (q_ref,
-# qd_ref) that late, the reference schedule shifted by that many physics steps (before t = 0 the
-# start set-point, where the robot stands, is held); the measured state is not delayed.
+# controller.latency_ms is a command transport delay within [0, 2] ms: the joint controller
+# receives the set-point (q_ref, qd_ref) that late, the reference schedule shifted by whole physics
+# steps (before t = 0 the start set-point, where the robot stands, is held); the measured state is
+# not delayed. The controller reads the set-point only at a physics step, so a set-point arriving
+# between two steps takes effect at the next one: `low` and `high` become ceil(ms / step) steps,
+# and a draw is uniform over the whole steps between them (exactly the multiples of the step in
+# [low, high] where the ends are multiples). Under the torque hold only a tick's first step reads
+# the set-point, so any latency in (0, 2] ms delays it by one tick; on v3's 2 ms step the small
+# preset's 0-1 ms is 0 or 1 step.
 TRUNCATE = 2.0  # the normal factor's truncation, in standard deviations
 FACTOR_RANGE = (0.5, 2.0)  # where a factor's support must lie
 LATENCY_RANGE_MS = (0.0, 2.0)
@@ -197,7 +202,7 @@ def _dist(name: str, base: Dist, spec: Any) -> Dist:
     if kind not in KINDS:
         raise ModelNoiseError(f"model_noise.{name}.kind = {kind!r}: allowed one of {list(KINDS)}")
     if name == LATENCY and kind != "uniform":
-        raise ModelNoiseError(f"model_noise.{LATENCY} is uniform over multiples of the physics step: give "
+        raise ModelNoiseError(f"model_noise.{LATENCY} is uniform over whole physics steps: give "
                               f"low and high (ms) in [0, 2], not std")
     if kind == "normal":
         if "low" in spec or "high" in spec:
@@ -288,8 +293,8 @@ def resolve_model_noise(spec: Any) -> ModelNoiseConfig:
 
 
 def check_against_model(cfg: ModelNoiseConfig, model_cfg) -> None:
-    """The checks that need the model: the contact time constant stays >= 2 physics steps over
-    its support (MuJoCo would silently raise it), and the latency's ends are whole physics steps."""
+    """The check that needs the model: the contact time constant stays >= 2 physics steps over
+    its support (MuJoCo would silently raise it)."""
     dt = model_cfg.physics.timestep
     lo, _ = cfg["contact.timeconst"].support
     for name, sr in (("ball", model_cfg.ball.solref), ("funnel", model_cfg.funnel.solref),
@@ -299,12 +304,6 @@ def check_against_model(cfg: ModelNoiseConfig, model_cfg) -> None:
             raise ModelNoiseError(
                 f"model_noise.contact.timeconst reaches a factor {lo:g}, which takes the {name} contacts' time "
                 f"constant {sr[0]:g} s below 2 physics steps ({2 * dt:g} s): allowed a support >= {need:g}")
-    step_ms = dt * 1e3
-    for key in ("low", "high"):
-        v = getattr(cfg[LATENCY], key)
-        if abs(v / step_ms - round(v / step_ms)) > 1e-9:
-            raise ModelNoiseError(f"model_noise.{LATENCY}.{key} = {v:g} ms is not a multiple of the physics "
-                                  f"step {step_ms:g} ms: allowed multiples of {step_ms:g} in [0, 2] ms")
 
 
 # ----------------------------------------------------------------------------- draws
@@ -336,6 +335,12 @@ def model_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0,)))
 
 
+def latency_steps(ms: float, step_ms: float) -> int:
+    """The physics steps by which a set-point `ms` late reaches the controller: the first step at
+    or after its arrival (the margin absorbs the rounding of ms / step for exact multiples)."""
+    return math.ceil(ms / step_ms - 1e-9)
+
+
 def draw(cfg: ModelNoiseConfig, seed: int, model_cfg, task_cfg) -> ModelDraw:
     """The model of rollout `seed`: N_UNIFORMS uniforms in a fixed order, one per scalar (FIELDS
     order, a gain's joints in turn), each a factor on the nominal value."""
@@ -352,7 +357,7 @@ def draw(cfg: ModelNoiseConfig, seed: int, model_cfg, task_cfg) -> ModelDraw:
             factors[name] = f[0]
     step_ms = model_cfg.physics.timestep * 1e3
     lat = cfg[LATENCY]
-    lo, hi = round(lat.low / step_ms), round(lat.high / step_ms)
+    lo, hi = latency_steps(lat.low, step_ms), latency_steps(lat.high, step_ms)
     steps = min(lo + int(next(u) * (hi - lo + 1)), hi)
     values[LATENCY] = steps * step_ms
     return ModelDraw(values, factors, steps)

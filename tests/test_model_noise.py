@@ -337,8 +337,24 @@ def test_specs_the_model_cannot_represent_are_refused():
     mc0, _ = physics_configs("v0")  # 2 ms steps and 4 ms contacts, at MuJoCo's limit of 2 steps
     with pytest.raises(ValueError, match=r"model_noise\.contact\.timeconst"):
         Simulator(mc0, model_noise="small")
-    with pytest.raises(ValueError, match=r"model_noise\.controller\.latency_ms\.high = 1 ms is not a multiple"):
-        Simulator(mc0, model_noise={"controller.latency_ms": {"low": 0, "high": 1}})
+
+
+def test_a_latency_between_physics_steps_takes_effect_at_the_next_step():
+    """The controller reads the set-point at physics steps: on a 2 ms step (v0, v3) a latency of
+    up to 1 ms is 0 or 1 step (2 ms), uniformly; on 1 ms and 0.5 ms steps the multiples are exact."""
+    from envs.model_noise import latency_steps
+
+    assert [latency_steps(ms, 2.0) for ms in (0.0, 0.5, 1.0, 2.0)] == [0, 1, 1, 1]
+    assert [latency_steps(ms, 0.5) for ms in (0.0, 0.5, 1.0, 1.5, 2.0)] == [0, 1, 2, 3, 4]
+    assert latency_steps(1.0, physics_configs("v2")[0].physics.timestep * 1e3) == 2  # 0.0005 s x 1e3 rounds
+    tc = physics_configs("v3")[1]
+    for version, expect in (("v0", {0.0, 2.0}), ("v3", {0.0, 2.0}), ("v1", {0.0, 1.0}), ("v2", {0.0, 0.5, 1.0})):
+        mc = physics_configs(version)[0]
+        got = {draw(resolve_model_noise({"controller.latency_ms": {"low": 0, "high": 1}}), s, mc, tc)
+               ["controller.latency_ms"] for s in range(60)}
+        assert got == expect, (version, got)
+    sim = Simulator(physics_configs("v3")[0], model_noise="small", num_threads=1)  # the small preset on v3
+    sim.close()
 
 
 def test_the_command_line_refuses_a_bad_spec_in_one_line(tmp_path):
