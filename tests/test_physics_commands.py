@@ -101,7 +101,7 @@ def test_physics_fields_from_the_command_line(tmp_path):
     base = ["benchmark.train", "algo=ereps", "updates=1", "rollouts_per_update=4", "eval_rollouts=2",
             "env.time_limit=0.5", "env.num_threads=1", "progress=false"]
     _run([*base, "env.model.ball.mass=0.057", f"hydra.run.dir={tmp_path / 'a'}"])
-    assert json.loads((tmp_path / "a" / "summary.json").read_text())["physics"] == "v2+custom"
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["physics"] == "v3+custom"
     _run([*base, "env.physics=v0", f"hydra.run.dir={tmp_path / 'v0'}"])
     assert json.loads((tmp_path / "v0" / "summary.json").read_text())["physics"] == "v0"
     bad = _run([*base, "env.model.ball.mass=-0.05", f"hydra.run.dir={tmp_path / 'b'}"], ok=False)
