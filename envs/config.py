@@ -519,9 +519,12 @@ PHYSICS_VERSIONS: dict[str, dict[str, dict[str, Any]]] = {
     },
     # v2's model and controller, integrated by RK4 at the 2 ms control tick (one physics step per
     # tick): every RK4 stage sees the torque computed at the tick's start (envs.torque_hold counts
-    # the steps), and the arm's trajectory is 2.8e-8 rad from RK4 at 0.0625 ms over the first 50 ms
-    # where v2's Euler at 0.5 ms is 5.0e-4 rad off (results/physics_v3/step_trajectory_cmaes_seed5_v2.json),
-    # at v2's cost per simulated second
+    # the steps). The arm's trajectory is 2.8e-8 rad from RK4 at 0.0625 ms over the first 50 ms,
+    # where v2's Euler at 0.5 ms is 5.0e-4 rad off (results/physics_v3/step_trajectory_cmaes_seed5_v2.json);
+    # the outcome statistics of the named and of v3-learned policies at 2 ms agree with 1 ms, and
+    # 1 ms's with 0.5 ms's (convergence_v3_named.json, convergence_v3_learned.json there); the
+    # thesis observations (a)-(d) hold (calibration_v3.json); a simulated second costs 0.89 x v2's
+    # and 1.27 x v1's (cost.json)
     "v3": {
         "model": {
             "ball": {"mass": 0.05, "radius": 0.0375, "solref": (0.015, 1.0), "condim": 6,
