@@ -317,7 +317,8 @@ COMMITTED = {  # the committed reports: folder, README block, the study's learne
     "v1_thesis": ("results/studies/v1_thesis/report", "v1", None),
     "v1_2500": ("results/studies/v1_2500/report", "budget2500", None),
     "v1_fig6_1": ("results/studies/v1_fig6_1/report_n25", False, ["robust_n25", "lab_n25"]),
-    "v2_thesis": ("results/studies/v2_thesis/report", None, None),
+    "v2_thesis": ("results/studies/v2_thesis/report", "v2", None),
+    "v3_thesis": ("results/studies/v3_thesis/report", None, ["ereps", "cmaes", "sepcmaes", "turbo"]),
 }
 
 
@@ -339,7 +340,8 @@ def test_the_committed_reports_are_of_their_study_folders(name):
         assert (REPO / folder / f).is_file()
 
 
-README_TABLES = {"v2_thesis": "README.md", "v1_thesis": "results/README.md", "v1_2500": "results/README.md"}  # where each report's table is
+README_TABLES = {"v3_thesis": "README.md", "v2_thesis": "results/README.md", "v1_thesis": "results/README.md",
+                 "v1_2500": "results/README.md"}  # where each report's table is
 
 
 @pytest.mark.parametrize("name", sorted(README_TABLES))
