@@ -285,8 +285,9 @@ def test_a_store_made_unwritable_mid_rollout_keeps_the_rollout_and_never_execute
 
 def test_a_full_disk_mid_rollout_keeps_the_result_in_memory_and_a_restart_never_reexecutes_it(tmp_path):
     port, pub = free_port(), free_port()
-    # 96 KiB per file: events.jsonl fits, a 1 s rollout's result (about 170 KB) does not
-    proc = launch(tmp_path, port, pub, fsize=96 << 10)
+    # 24 KiB per file: events.jsonl fits, a 1 s rollout's result does not (its size follows the
+    # physics step: about 170 KB on v2's 0.5 ms step, under 96 KiB on v3's 2 ms step)
+    proc = launch(tmp_path, port, pub, fsize=24 << 10)
     addr = f"tcp://127.0.0.1:{port}"
     store = tmp_path / "store"
     try:
