@@ -60,7 +60,7 @@ def test_held_torque_is_the_pd_law_on_the_ticks_state_and_constant_within_the_ti
         data.qpos[ix.ball_qpos[0]:ix.ball_qpos[0] + 3] = (0.0, 2.0, 0.2)  # the balls out of reach
         data.qpos[ix.ball_qpos[1]:ix.ball_qpos[1] + 3] = (0.0, -2.0, 0.2)
         tick = int(rng.integers(0, 5000))
-        data.time = tick * sub * model.opt.timestep  # any tick of a rollout
+        data.plugin_state[model.plugin_stateadr] = tick * sub  # any tick of a rollout: its first step
         ref = np.concatenate([rng.uniform(lo, hi), rng.normal(0.0, 3.0, 4)])
         data.ctrl[:] = ref
         q, qd = data.qpos[ix.arm_qpos].copy(), data.qvel[ix.arm_qvel].copy()
