@@ -201,6 +201,9 @@ def test_kill_9_mid_rollout_the_twins_watchdog_stops_the_arm_and_a_restart_repor
         proc.wait()
         stop = wait_for(lambda: [r for r in trips(log) if r["event"] == "watchdog_stop"], 5, "the twin's stop")[0]
         assert stop["monotonic"] - t_kill <= 0.3 + 0.2, stop  # within the watchdog timeout (and a check's slack)
+        # the child checks every chunk (0.05 s of motion) and every 5 ms while it paces, from the
+        # rollout's first chunk on: it trips within a check's slack of the expiry
+        assert float(stop["reason"].split("no kick for ")[1].split(" s")[0]) <= 0.3 + 0.15, stop
         assert 0 < stop["sim_time"] < 6.0 and stop["reason"].startswith("watchdog: no kick")
         held = wait_for(lambda: [r for r in trips(log) if r["event"] == "twin_exit"], 5, "the twin to exit")[0]
         assert held["q"] == stop["q"] and held["sim_time"] == stop["sim_time"]  # it did not move after the stop

@@ -43,7 +43,9 @@ class SimBackend(LocalWatchdogBackend):
     (as a robot takes), used by the fault tests.
 
     The watchdog hooks: the loop checks a `StopSignal` (the abort request, stop(), the
-    watchdog) after every chunk and every 5 ms while it paces; a stop is recorded in `stops`
+    watchdog) after every chunk and every 5 ms while it paces, so a chunk (`chunk_seconds`,
+    0.05 s: 25 ticks of 2 ms) is the most motion between two checks, and the time one chunk
+    takes to compute is the most a check is late by; a stop is recorded in `stops`
     (and as a JSON line in `trip_log`, if set) with the arm's joints, and the arm holds until
     the next watchdog_arm(). In this process the watchdog cannot outlive the server: for that
     the twin runs in its own process (envs.hardware.backends.twin_process.TwinProcess).
@@ -58,7 +60,7 @@ class SimBackend(LocalWatchdogBackend):
     def __init__(self, model_cfg: ModelConfig | None = None, task_cfg: TaskConfig | None = None,
                  policy_cfg: PolicyConfig | None = None, realtime_factor: float = 0.0,
                  mocap_rate: float | None = None, initial_q=None, inject=None,
-                 chunk_seconds: float = 0.5, trip_log: str | None = None, watchdog: Watchdog | None = None,
+                 chunk_seconds: float = 0.05, trip_log: str | None = None, watchdog: Watchdog | None = None,
                  stop_reason=None, on_check=None):
         self.model_cfg = model_cfg or ModelConfig()
         self.task_cfg = task_cfg or TaskConfig()
@@ -76,6 +78,10 @@ class SimBackend(LocalWatchdogBackend):
         self._data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
         self._runner = ChunkRunner(self.model, self.chunk_steps)  # the simulator's chunk runner
+        # The first start state computes (and caches) where ball 1 settles in the funnel, a
+        # simulation of ~0.5 s wall time in which no watchdog check runs: done here, before the
+        # twin is ready, so that every rollout's first check comes within one chunk of its start.
+        initial_state(self.model, self._scratch, self.model_cfg, self.task_cfg, self.policy_cfg, None)
         q0 = self.policy_cfg.stroke_q0 if initial_q is None else initial_q
         self.q = np.asarray(q0, dtype=np.float64).copy()
         self.executions = 0  # rollouts run (the twin's arm moved)
