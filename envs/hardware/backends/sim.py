@@ -44,7 +44,7 @@ class SimBackend(LocalWatchdogBackend):
 
     The watchdog hooks: the loop checks a `StopSignal` (the abort request, stop(), the
     watchdog) after every chunk and every 5 ms while it paces, so a chunk (`chunk_seconds`,
-    0.05 s: 25 ticks of 2 ms) is the most motion between two checks, and the time one chunk
+    0.05 s) is the most motion between two checks, and the time one chunk
     takes to compute is the most a check is late by; a stop is recorded in `stops`
     (and as a JSON line in `trip_log`, if set) with the arm's joints, and the arm holds until
     the next watchdog_arm(). In this process the watchdog cannot outlive the server: for that
