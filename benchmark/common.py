@@ -313,8 +313,18 @@ def load_contextual(path: str | os.PathLike) -> "ContextualPolicy | None":
 
 def resolve_theta(policy: str | None, params: str | None, physics: str | None = None) -> tuple[np.ndarray, str]:
     """The vector to run and its name: a saved vector if `params` is set, else a named policy;
-    `hand_tuned` is the one of `physics` (default the newest), `hand_tuned@v0` names a version's."""
+    `hand_tuned` is the one of `physics` (default the newest), `hand_tuned@v0` names a version's.
+
+    A contextual policy (mu + K phi of the measured release, load_contextual) is refused: the
+    commands that take one theta would run its mu and drop K. benchmark.evaluate and
+    benchmark.analysis.reliability run it per rollout (and read it with load_contextual)."""
     if params:
+        if load_contextual(params) is not None:
+            from benchmark.cli import ConfigError
+
+            raise ConfigError(f"params = {str(params)!r} holds a contextual policy (mu + K phi of each rollout's "
+                              "measured release); this command runs one theta for every rollout and would drop K: "
+                              "run it with benchmark.evaluate or benchmark.analysis.reliability")
         return load_params(params), str(params)
     name, _, version = (policy or "").partition("@")
     if name not in POLICIES:

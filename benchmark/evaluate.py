@@ -29,8 +29,9 @@ from envs.policy import PolicyParameterError
 def evaluate(cfg: DictConfig) -> dict:
     check_command(cfg, EvaluateConfig)  # every key and range (EvaluateConfig.__post_init__)
     with as_config_error():
-        theta, name = resolve_theta(cfg.policy, cfg.params, cfg.physics)
-        contextual = load_contextual(cfg.params) if cfg.params else None
+        contextual = load_contextual(cfg.params) if cfg.params else None  # None: a vector or a named policy
+        theta, name = ((contextual.mean, str(cfg.params)) if contextual is not None
+                       else resolve_theta(cfg.policy, cfg.params, cfg.physics))
     noise, noise_name = noise_choice(cfg)
     kwargs = dict(population=1, noise=noise, time_limit=float(cfg.duration), num_threads=cfg.num_threads,
                   physics=cfg.physics, model=OmegaConf.to_container(cfg.model), task=OmegaConf.to_container(cfg.task),

@@ -191,6 +191,17 @@ def test_a_contextual_run_is_rerun_with_its_contextual_policy(tmp_path):
         assert ev["durations"] == d.tolist()[:3] and ev["thetas"] == thetas.tolist()[:3]
         assert ev["theta"] == summary["final_mean"] and ev["contextual_policy"]["context_noise"] == noise
     assert "contextual: each rollout runs mu + K phi" in p.stdout
+    # noise_attribution reruns the contextual policy's failed rollouts with it: unchanged, bit for bit
+    failed = [x for x in row["durations"] if x < 2.0 - 1e-9]
+    assert 0 < len(failed) and row["share_at_limit"] < 1  # else the check says nothing
+    attr = tmp_path / "attr.json"
+    p = _run("-m", "benchmark.analysis.noise_attribution", rel, "--min-share", "0", "--num-threads", "1", "--out", attr)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (key, c), = json.loads(attr.read_text())["counterfactuals"].items()
+    assert key.endswith("@contextual") and c["unchanged"]["durations"] == failed
+    # a command that runs one theta refuses the contextual policy rather than drop K
+    p = _run("-m", "benchmark.analysis.robustness", f"params={runs / 'creps_ctx' / 'seed4'}", f"out={tmp_path / 'r.json'}")
+    assert p.returncode == 2 and "holds a contextual policy" in p.stderr and not (tmp_path / "r.json").exists()
 
 
 def test_bad_input_names_the_field_and_a_changed_model_is_refused(tiny_study, tmp_path):

@@ -95,18 +95,27 @@ def counterfactuals(row: dict[str, Any], run: dict[str, Any], envs: dict[str, An
     from types import SimpleNamespace
 
     from benchmark.analysis.reliability import env_for
+    from benchmark.common import ContextualPolicy
 
     limit = float(row["time_limit"])
     seeds = [row["first_seed"] + j for j, d in enumerate(row["durations"]) if d < limit - 1e-9]
     theta = np.asarray(run["final_mean"], dtype=float)
+    # a contextual row's policy answers each rollout's measured release (mu + K phi), on the
+    # contextual env of its context noise: with a group off, the release it measures changes too
+    policy = ContextualPolicy.from_record(run, row["run_file"]) if row.get("policy") == "contextual" else None
     out: dict[str, Any] = {"run_file": row["run_file"], "learner": row["learner"], "seed": row["seed"],
                            "share_at_limit": row["share_at_limit"], "failed_seeds": seeds}
     for off in ("unchanged", *GROUPS):
         noise = dict(run["noise"])
         if off != "unchanged":
             noise[f"{off}_std"] = 0.0
-        env = env_for(SimpleNamespace(physics=run.get("physics"), noise=noise, time_limit=limit), envs, num_threads)
-        res = env.sim.rollout(np.repeat(theta[None], len(seeds), axis=0), seeds=seeds, duration=limit)
+        env = env_for(SimpleNamespace(physics=run.get("physics"), noise=noise, time_limit=limit), envs, num_threads,
+                      policy=policy)
+        if policy is None:
+            thetas = np.repeat(theta[None], len(seeds), axis=0)
+        else:
+            thetas = policy.thetas(env.contexts(seeds), env.action_spec_unbatched).numpy()
+        res = env.sim.rollout(thetas, seeds=seeds, duration=limit)
         d = np.asarray(res.metrics()["duration"], dtype=float)
         out[off] = {"durations": d.tolist(), "rescued": int((d >= limit - 1e-9).sum())}
     return out
@@ -175,12 +184,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "inputs": [str(p) for p in args.inputs], "min_share": args.min_share, "tail": TAIL,
         "draw_names": draw_names(),
         "policies": [{"run_file": r["run_file"], "learner": r["learner"], "seed": r["seed"],
-                      "share_at_limit": r["share_at_limit"]} for r in rows],
+                      "policy": r.get("policy", "mean"), "share_at_limit": r["share_at_limit"]} for r in rows],
         "statistics": statistics_of(rows), "counterfactuals": {}, "complete": False}
     envs: dict[str, Any] = {}  # benchmark.analysis.reliability.env_for's, built when first needed
     try:
         for r in rows:
-            key = f"{r['run_file']}@{r['first_seed']}"
+            key = f"{r['run_file']}@{r['first_seed']}" + ("@contextual" if r.get("policy") == "contextual" else "")
             if key not in old:
                 run = json.loads(Path(r["run_file"]).read_text())
                 old[key] = counterfactuals(r, run, envs, args.num_threads)
