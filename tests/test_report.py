@@ -318,7 +318,7 @@ COMMITTED = {  # the committed reports: folder, README block, the study's learne
     "v1_2500": ("results/studies/v1_2500/report", "budget2500", None),
     "v1_fig6_1": ("results/studies/v1_fig6_1/report_n25", False, ["robust_n25", "lab_n25"]),
     "v2_thesis": ("results/studies/v2_thesis/report", "v2", None),
-    "v3_thesis": ("results/studies/v3_thesis/report", None, ["ereps", "cmaes", "sepcmaes", "turbo"]),
+    "v3_thesis": ("results/studies/v3_thesis/report", None, None),
 }
 
 
