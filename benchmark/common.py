@@ -176,7 +176,8 @@ def checkpoint_mean(state: dict, p: Path) -> np.ndarray:
 def load_params(path: str | os.PathLike) -> np.ndarray:
     """A 21-vector from any file a user holds (PARAMS_FORMATS): a list / tensor (.json, .npy,
     .pt), a JSON dict with 'theta', 'mean' or 'final_mean' (summary.json, evaluate.json), a
-    benchmark.train checkpoint (its learner's mean), or a run directory. Errors: ConfigError."""
+    benchmark.train checkpoint (its learner's mean), or a run directory. Errors: ConfigError,
+    also for a contextual run's record (its mu alone is not its policy)."""
     p = Path(path)
     if p.is_dir():
         if (p / "summary.json").is_file():
@@ -193,6 +194,12 @@ def load_params(path: str | os.PathLike) -> np.ndarray:
         except ValueError as exc:
             raise _params_error(p, f"not valid JSON ({exc})") from exc
         if isinstance(data, dict):
+            if ContextualPolicy.from_record(data, f"params = {str(p)!r}") is not None:
+                from benchmark.cli import ConfigError
+
+                raise ConfigError(f"params = {str(p)!r} holds a contextual policy (mu + K phi of each rollout's "
+                                  "measured release); this command runs one theta for every rollout and would drop "
+                                  "K: run it with benchmark.evaluate or benchmark.analysis.reliability")
             for key in ("theta", "mean", "final_mean"):
                 if key in data and data[key] is not None:
                     data = data[key]
@@ -315,16 +322,10 @@ def resolve_theta(policy: str | None, params: str | None, physics: str | None = 
     """The vector to run and its name: a saved vector if `params` is set, else a named policy;
     `hand_tuned` is the one of `physics` (default the newest), `hand_tuned@v0` names a version's.
 
-    A contextual policy (mu + K phi of the measured release, load_contextual) is refused: the
+    A contextual policy (mu + K phi of the measured release) is refused by load_params: the
     commands that take one theta would run its mu and drop K. benchmark.evaluate and
     benchmark.analysis.reliability run it per rollout (and read it with load_contextual)."""
     if params:
-        if load_contextual(params) is not None:
-            from benchmark.cli import ConfigError
-
-            raise ConfigError(f"params = {str(params)!r} holds a contextual policy (mu + K phi of each rollout's "
-                              "measured release); this command runs one theta for every rollout and would drop K: "
-                              "run it with benchmark.evaluate or benchmark.analysis.reliability")
         return load_params(params), str(params)
     name, _, version = (policy or "").partition("@")
     if name not in POLICIES:
