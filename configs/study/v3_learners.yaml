@@ -6,7 +6,8 @@
 # each rollout); every other learner runs the plain task. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
 # jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
-# under other keys (same config, same seeds, same results). Its report and the reliability of the
+# under other keys (same config, same seeds, same results), and so is the KL-geometric eREPS
+# (configured on v1 in v1_remedies; its bound falls from 1 to 0.5 over the first 20 updates, and stays 0.5 after). Its report and the reliability of the
 # final policies, contextual against non-contextual:
 #   python -m benchmark.report study=v3_learners --allow-mixed-protocols --out results/studies/v3_learners/report
 #   python -m benchmark.analysis.reliability study=v3_learners --rollouts 100 --num-threads 1 \
@@ -17,6 +18,10 @@ overrides: [env.physics=v3]
 learners:
   ereps_500: {algo: ereps, label: "eREPS, 500 rollouts"}
   ereps_lab_500: {algo: ereps, overrides: [algo.variant=lab], label: "eREPS (lab M-step), 500 rollouts"}
+  ereps_kl_geometric_500:
+    algo: ereps
+    overrides: [algo.variant=robust, algo.epsilon_final=0.5, algo.epsilon_schedule=geometric]
+    label: "eREPS (KL bound 1 -> 0.5, geometric), 500 rollouts"
   cmaes_500: {algo: cmaes, label: "CMA-ES, 500 rollouts"}
   sepcmaes_500: {algo: sepcmaes, label: "sep-CMA-ES, 500 rollouts"}
   lracmaes_500: {algo: lracmaes, label: "LRA-CMA-ES (cmaes), 500 rollouts"}
@@ -27,6 +32,10 @@ learners:
   creps_ctx_500: {algo: creps, overrides: [env=contextual], label: "contextual REPS (contextual env), 500 rollouts"}
   ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
   ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
+  ereps_kl_geometric_2500:
+    algo: ereps
+    overrides: [algo.variant=robust, algo.epsilon_final=0.5, algo.epsilon_schedule=geometric, updates=100, eval_every=5]
+    label: "eREPS (KL bound 1 -> 0.5 geometric over 20 updates, then 0.5), 2500 rollouts"
   cmaes_2500: {algo: cmaes, overrides: [updates=100, eval_every=5], label: "CMA-ES, 2500 rollouts"}
   sepcmaes_2500: {algo: sepcmaes, overrides: [updates=100, eval_every=5], label: "sep-CMA-ES, 2500 rollouts"}
   lracmaes_2500: {algo: lracmaes, overrides: [updates=100, eval_every=5], label: "LRA-CMA-ES (cmaes), 2500 rollouts"}
