@@ -145,7 +145,7 @@ class RayLauncher:
 
 
 LAUNCHERS = {"local": LocalLauncher, "slurm": SlurmLauncher, "ray": RayLauncher}
-COMMAND_KEYS = ("study", "launcher", "seeds", "learners", "out", "runs", "dry_run")
+COMMAND_KEYS = ("study", "launcher", "seeds", "learners", "out", "runs", "dry_run", "reuse")
 
 
 def parse_seeds(text: Any, field_name: str = "seeds") -> list[int]:
@@ -244,9 +244,10 @@ def load(args: list[str]) -> tuple[str, StudyConfig, Any, dict[str, Any]]:
     if lname not in LAUNCHERS:
         raise ConfigError(f"launcher must be one of {sorted(LAUNCHERS)} (got {lname!r})")
     launcher = build(LAUNCHERS[lname], launcher, "launcher.")
-    rest = {k: data.get(k) for k in ("seeds", "learners", "out", "runs", "dry_run")}
-    if not isinstance(rest["dry_run"], bool):
-        raise ConfigError(f"dry_run must be true or false (got {rest['dry_run']!r})")
+    rest = {k: data.get(k) for k in ("seeds", "learners", "out", "runs", "dry_run", "reuse")}
+    for key in ("dry_run", "reuse"):
+        if not isinstance(rest[key], bool):
+            raise ConfigError(f"{key} must be true or false (got {rest[key]!r})")
     if rest["seeds"] is not None:
         rest["seeds"] = parse_seeds(rest["seeds"])
     if rest["learners"] is not None:
@@ -320,7 +321,8 @@ def plan(name: str, study: StudyConfig, seeds: Optional[list[int]], out: Path, r
     its definition is done and costs nothing; a run directory with the job's definition resumes from
     its checkpoint (benchmark.train's resume, which gives the rollouts an uninterrupted run gives).
     So the rerun of a killed study is its resume: it runs only what is missing and ends with the
-    study JSON of an uninterrupted run. A job that fails does not stop the others; the study names it,
+    study JSON of an uninterrupted run; and a job whose definition another study's per-run file
+    carries has that file's results, which the command copies (results_elsewhere, copy_result). A job that fails does not stop the others; the study names it,
     its log and its exit status at the end, exits with status 1, and a rerun retries it. A learner's
     own declared failure (algos.CovarianceCollapseError) is a result: its per-run file has `error`.
 
@@ -384,6 +386,37 @@ def status(job: Job) -> str:
             return "resumable"
         return "to run"  # started, killed before its first checkpoint
     return "stale" if res is not None or run_dir.exists() else "to run"
+
+
+def results_elsewhere(out: Path, jobs: list[Job]) -> dict[str, Path]:
+    """definition -> the per-run file of another study (a folder beside `out`) that carries it, for
+    the definitions of `jobs`. A job's definition is everything that decides its results, so a job
+    that another study ran (the same learner config, protocol, physics and seed under another key)
+    has that study's results; the first such file in path order is the one."""
+    want = {j.definition for j in jobs}
+    names = {Path(j.result).name for j in jobs}
+    found: dict[str, Path] = {}
+    if not want or not out.parent.is_dir():
+        return found
+    mine = out.resolve()
+    for f in sorted(out.parent.glob("*/*/seed*.json")):
+        if f.name not in names or f.parents[1].resolve() == mine:
+            continue
+        rec = _read_json(f)
+        d = rec.get("definition") if isinstance(rec, dict) else None
+        if d in want and d not in found:
+            found[d] = f
+    return found
+
+
+def copy_result(job: Job, src: Path) -> dict[str, Any]:
+    """Write job's per-run file from another study's file of the same definition: its results, with
+    this job's study, learner and overrides, and `copied_from` naming the run that made them."""
+    rec = json.loads(src.read_text())
+    rec["copied_from"] = rec.get("copied_from") or f"{src.parents[1].name}/{src.parent.name}/{src.name}"
+    rec.update(study=job.study, learner=job.learner, job_overrides=job.overrides)
+    write_run_file(Path(job.result), rec)
+    return rec
 
 
 # --- one job ------------------------------------------------------------------------------------
@@ -615,24 +648,28 @@ def _result_line(job: Job) -> str:
             f"first success at update {r['first_success_update']}, {r.get('wall_seconds') or 0:.1f} s wall")
 
 
-def dry_run(jobs: list[Job]) -> dict[str, int]:
+def dry_run(jobs: list[Job], elsewhere: dict[str, Path]) -> dict[str, int]:
     counts: dict[str, int] = {}
     for job in jobs:
         s = status(job)
+        src = elsewhere.get(job.definition) if s in ("to run", "stale") else None
+        if src is not None:
+            s = "copy"
         counts[s] = counts.get(s, 0) + 1
-        print(f"{s:10s} {job.label}  ({job.result})")
+        print(f"{s:10s} {job.label}  ({job.result}{f' <- {src}' if src else ''})")
     print("jobs: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(jobs)}")
     return counts
 
 
 HELP = """usage: python -m benchmark.study study=<name> [seeds=0-4] [learners=a,b] [out=DIR] [runs=DIR] [dry_run=true]
-       [launcher=local|slurm|ray] [launcher.<field>=<value> ...] ["hydra.searchpath=[file://DIR]"]
+       [reuse=false] [launcher=local|slurm|ray] [launcher.<field>=<value> ...] ["hydra.searchpath=[file://DIR]"]
 
 Runs a study (configs/study/<name>.yaml: learners x seeds x benchmark.train overrides) as
 independent jobs, each skipped when its per-run file carries its definition, resumed from its
 checkpoint when it was interrupted, and retried when it failed. Results: <out>/<learner>/seed<N>.json
 and <out>/study.json (out: results/studies/<name>); run directories and one log per job under
-runs (outputs/studies/<name>).
+runs (outputs/studies/<name>). A job that another study beside out has run (the same definition:
+learner config, protocol, physics, seed) is copied from its per-run file (reuse=false: run it here).
 
 launcher=local  workers=<n> (default: CPUs // study.threads)
 launcher=slurm  partition, account, time_min, cpus_per_task, mem_gb, array_parallelism, folder,
@@ -666,14 +703,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if not jobs:
         raise ConfigError(f"seeds = {opts['seeds']}, learners = {opts['learners']} select no job of study "
                           f"{name!r} (its seeds: {study.seeds}; its learners: {list(study.learners)})")
+    # a job that has not started here and whose definition another study beside out has run is
+    # copied from it (reuse=false: run it here)
+    fresh = [j for j in jobs if status(j) in ("to run", "stale")]
+    elsewhere = results_elsewhere(out, fresh) if opts["reuse"] else {}
     if opts["dry_run"]:
-        return {"jobs": len(jobs), "status": dry_run(jobs)}
+        return {"jobs": len(jobs), "status": dry_run(jobs, elsewhere)}
     from benchmark.cli import check_writable
 
     check_writable(out / "study.json", field="out")  # before any job: a result needs a place to land
     check_writable(runs / "study.log", field="runs")
     command = "python -m benchmark.study " + shlex.join(argv)
     study_path = out / "study.json"
+    for j in fresh:
+        if j.definition in elsewhere:
+            copy_result(j, elsewhere[j.definition])
+            print(f"{j.label}: copied from {elsewhere[j.definition]} (the same definition)")
     todo = [j for j in jobs if status(j) != "done"]
     outcome = launchers.launch(launcher, study.threads, jobs, todo, runs,
                                on_finish=lambda: write_study(study_path, study_json(name, study, all_jobs, command, t0),

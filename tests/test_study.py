@@ -91,6 +91,36 @@ def test_a_finished_study_is_skipped_without_simulating_and_dry_run_says_done(lo
     assert dry.stdout.count("done ") >= 4
 
 
+def test_a_job_another_study_ran_is_copied_not_rerun(local_run):
+    """A study beside the tiny one whose learner has the tiny study's random-search config under
+    another key: its jobs are copied from the tiny study's per-run files (no process starts), name
+    where they come from, and aggregate to the same results; reuse=false would run them."""
+    tmp, conf, _ = local_run
+    twin = TINY.replace("note: tiny", "note: twin").replace("  cmaes: {algo: cmaes, label: CMA-ES}\n", "") \
+        .replace("  random:", "  rs_again:")
+    write_study(conf, "twin", twin)
+    out, runs = tmp / "twin", tmp / "twin_runs"  # beside tmp / "out"
+    dry = cli(conf, f"out={out}", f"runs={runs}", "dry_run=true", name="twin")
+    assert dry.returncode == 0 and "jobs: 2 copy of 2" in dry.stdout and "<- " in dry.stdout, dry.stdout
+    off = cli(conf, f"out={out}", f"runs={runs}", "dry_run=true", "reuse=false", name="twin")
+    assert off.returncode == 0 and "jobs: 2 to run of 2" in off.stdout, off.stdout
+    proc = cli(conf, f"out={out}", f"runs={runs}", name="twin")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("copied from") == 2 and not list(runs.rglob("seed*.log"))  # no job started
+    for seed in (0, 1):
+        mine = json.loads((out / "rs_again" / f"seed{seed}.json").read_text())
+        theirs = json.loads((tmp / "out" / "random" / f"seed{seed}.json").read_text())
+        assert mine["copied_from"] == f"out/random/seed{seed}.json"
+        assert mine["study"] == "twin" and mine["learner"] == "rs_again"
+        assert mine["definition"] == theirs["definition"] and mine["final_mean"] == theirs["final_mean"]
+    a = json.loads((out / "study.json").read_text())["learners"]["rs_again"]
+    b = json.loads((tmp / "out" / "study.json").read_text())["learners"]["random"]
+    for key in ("seeds", "final_success_fraction", "final_mean_duration_per_seed", "rollouts_used_per_seed"):
+        assert a[key] == b[key], key
+    bad = cli(conf, f"out={out}", "reuse=maybe", name="twin")
+    assert bad.returncode == 2 and "reuse must be true or false" in bad.stderr, bad.stderr
+
+
 @pytest.mark.slow
 def test_ray_and_submitit_give_the_local_study_json(local_run):
     """The same jobs on a Ray instance the command starts here, and through submitit's
