@@ -39,9 +39,14 @@ class CrepsConfig:
     """Seed of this learner's own torch.Generator."""
     value_features: str = "linear"
     """The dual's baseline V(phi) = v^T psi: linear (psi = phi) | quadratic (psi = (phi, phi^2)), which
-    needs many more samples per update than its 2c features (module docstring)."""
+    needs many more samples per update than its 2c features | none (V = 0: eREPS's weights; module
+    docstring)."""
     ridge: float = 1.0
     """Weight of the old gain K in the mean-map regression, in units of the weighted sample; >= 0."""
+    mean_map: str = "joint"
+    """joint: (mu, K) by one weighted ridge regression of theta on (1, phi); mean_first: mu the
+    weighted mean of theta - K_old phi (eREPS's step), then K by the regression of what is left
+    (module docstring, step 3)."""
     shrinkage: float = 0.8
     """Sigma' = (1 - shrinkage) Sigma_fit + shrinkage Sigma_old (eREPS robust's default); in [0, 1)."""
     eig_floor: float = 1e-4
@@ -53,15 +58,18 @@ class CrepsConfig:
         check_float(self, "epsilon", gt=0.0, le=100.0)
         check_int(self, "popsize", min=2)
         check_int(self, "seed", min=0)
-        check_choice(self, "value_features", ("linear", "quadratic"))
+        check_choice(self, "value_features", ("linear", "quadratic", "none"))
         check_float(self, "ridge", ge=0.0, le=1e6)
+        check_choice(self, "mean_map", ("joint", "mean_first"))
         check_float(self, "shrinkage", ge=0.0, lt=1.0)
         check_float(self, "eig_floor", ge=0.0, le=1.0)
         check_float(self, "eta_min", gt=0.0, le=1.0)
 
 
 def value_features(phi: np.ndarray, kind: str) -> np.ndarray:
-    """psi [N, k]: phi, or phi and its squares."""
+    """psi [N, k]: phi, phi and its squares, or no feature (k = 0)."""
+    if kind == "none":
+        return np.zeros((phi.shape[0], 0))
     return phi if kind == "linear" else np.concatenate([phi, phi**2], axis=1)
 
 
@@ -102,9 +110,17 @@ def dual_weights(returns: np.ndarray, psi: np.ndarray, eta: float, v: np.ndarray
 
 
 def mean_map_fit(phi: torch.Tensor, theta: torch.Tensor, p: torch.Tensor, mu_old: torch.Tensor,
-                 gain_old: torch.Tensor, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mu [d], K [d, c]) of the weighted ridge regression (module docstring, step 3)."""
+                 gain_old: torch.Tensor, ridge: float, mode: str = "joint") -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu [d], K [d, c]) of the weighted ridge regression, or mean first (module docstring, step 3)."""
     n, c = phi.shape
+    if mode == "mean_first":
+        mu = p @ (theta - phi @ gain_old.T)
+        if c == 0:
+            return mu, gain_old.clone()
+        resid = theta - mu[None] - phi @ gain_old.T  # what K_old and the new mean leave
+        gram = phi.T @ (p[:, None] * phi) + ridge * torch.eye(c, dtype=DTYPE)
+        step = torch.linalg.lstsq(gram, phi.T @ (p[:, None] * resid), driver="gelsd").solution  # [c, d]
+        return mu, gain_old + step.T
     design = torch.cat([torch.ones(n, 1, dtype=DTYPE), phi], dim=1)  # [N, 1 + c]
     gram = design.T @ (p[:, None] * design)
     rhs = design.T @ (p[:, None] * theta)
@@ -129,13 +145,30 @@ class ContextualREPS(EpisodicLearner):
          the returns away, eta falls to eta_min and the weights degenerate (measured on synthetic
          juggling-like returns: feature mismatch up to 3, 120 ms per dual), where the linear one
          solves in about 4 ms with the constraints met to 1e-7; diagnostics()["feature_mismatch"]
-         shows it;
+         shows it. Even the linear baseline takes a rare good rollout's return partly for its
+         context's: with 7 features and 25 samples it fits much of one outlier, so that sample's
+         weight falls (synthetic: one return of 8 among 24 of 2 +- 0.2, standard-normal phi; the
+         outlier's weight 0.30 in the median of 200 draws against eREPS's 0.52). "none" (psi empty,
+         V = 0) keeps eREPS's weights exp(R / eta) and drops the context-matching constraint; the
+         weighted regression of step 3 is a conditional fit of theta on phi, which a weighting by the
+         context alone does not bias;
       2. weights p_i = exp((R_i - v^T psi_i) / eta) / sum_j (...): KL(p || uniform) <= epsilon, and the
          reweighted context features match the sampled ones, sum_i p_i psi_i = mean_i psi_i;
       3. mean map by weighted ridge regression of theta on (1, phi), the gain pulled toward the old one:
             (mu, K) = argmin sum_i p_i ||theta_i - mu - K phi_i||^2 + ridge ||K - K_old||_F^2
          (ridge is in units of the weighted sample: the feature block of sum_i p_i (1, phi_i)(1, phi_i)^T
-         is about the identity for standardised contexts, so ridge = 1 weighs K_old like the sample);
+         is about the identity for standardised contexts and well-spread weights, so ridge = 1 weighs
+         K_old like the sample). With the weight on a few samples, a small ridge lets K explain their
+         deviation by their contexts (|phi| ~ sqrt(c)) rather than move mu: in the draws above the
+         mean moves 0.27 of the outlier's deviation at ridge 1 against 0.48 at ridge 25 (no baseline;
+         eREPS's weighted mean 0.51). A ridge of about the population (ridge = N) makes K follow only
+         what the batches repeat, but also learns a K that matters from the first update on too slowly
+         (the linear-quadratic test problem: gain error 0.85-0.90 after 60 updates at ridge 40
+         against 0.3 % at ridge 1). mean_map = "mean_first" gives mu eREPS's step instead,
+         mu = sum_i p_i (theta_i - K_old phi_i), and fits K's change to what is left,
+            dK = argmin sum_i p_i ||theta_i - mu - K_old phi_i - dK phi_i||^2 + ridge ||dK||_F^2,
+         one block-coordinate sweep of the same objective (mu at K = K_old, then K at the new mu), which
+         puts a rare good sample's deviation into the mean first;
       4. covariance of the residuals r_i = theta_i - mu - K phi_i, Sigma_fit = sum_i p_i r_i r_i^T /
          (1 - sum_i p_i^2), with eREPS's robust remedies (algos.ereps): Sigma' = (1 - shrinkage)
          Sigma_fit + shrinkage Sigma_old, and eigenvalues in units of the initial std floored at
@@ -240,7 +273,7 @@ class ContextualREPS(EpisodicLearner):
         eta, v = solve_dual(rs, psi, cfg.epsilon, cfg.eta_min)
         p_np = dual_weights(rs, psi, eta, v)
         p = torch.as_tensor(p_np, dtype=DTYPE)
-        mu, gain = mean_map_fit(phi, params, p, self._mu, self._gain, cfg.ridge)
+        mu, gain = mean_map_fit(phi, params, p, self._mu, self._gain, cfg.ridge, cfg.mean_map)
         resid = params - mu[None] - phi @ gain.T
         cov_fit = (resid.T @ (p[:, None] * resid)) / max(1.0 - float((p * p).sum()), 1e-12)
         cov_old = self._chol @ self._chol.T

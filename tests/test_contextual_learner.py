@@ -56,7 +56,8 @@ def reference_update(phi, theta, returns, mu_old, gain_old, cov_old, cfg):
     augmented least-squares problem."""
     phi, theta, r = phi.numpy(), theta.numpy(), returns.numpy()
     rs = (r - r.mean()) / r.std()
-    psi = np.concatenate([phi, phi**2], axis=1) if cfg.value_features == "quadratic" else phi
+    psi = {"quadratic": np.concatenate([phi, phi**2], axis=1), "linear": phi,
+           "none": np.zeros((phi.shape[0], 0))}[cfg.value_features]
     psi_bar = psi.mean(axis=0)
 
     def g(x):
@@ -80,20 +81,28 @@ def reference_update(phi, theta, returns, mu_old, gain_old, cov_old, cfg):
     lam = math.sqrt(cfg.ridge)
     prior_rows = np.concatenate([np.zeros((c, 1)), lam * np.eye(c)], axis=1)
     prior_target = lam * gain_old.numpy().T
-    coef = np.linalg.lstsq(np.vstack([rows, prior_rows]), np.vstack([target, prior_target]), rcond=None)[0]
-    mu, gain = coef[0], coef[1:].T
+    if cfg.mean_map == "joint":
+        coef = np.linalg.lstsq(np.vstack([rows, prior_rows]), np.vstack([target, prior_target]), rcond=None)[0]
+        mu, gain = coef[0], coef[1:].T
+    else:  # mu at K_old, then K at that mu: the same augmented least squares with mu held
+        k_old = gain_old.numpy()
+        mu = p @ (theta - phi @ k_old.T)
+        rows = np.sqrt(p)[:, None] * phi
+        target = np.sqrt(p)[:, None] * (theta - mu)
+        gain = np.linalg.lstsq(np.vstack([rows, lam * np.eye(c)]), np.vstack([target, lam * k_old.T]), rcond=None)[0].T
     resid = theta - mu - phi @ gain.T
     cov_fit = (resid.T * p) @ resid / (1 - (p**2).sum())
     cov = (1 - cfg.shrinkage) * cov_fit + cfg.shrinkage * cov_old.numpy()
     return p, mu, gain, cov
 
 
-@pytest.mark.parametrize("features", ["linear", "quadratic"])
-def test_update_matches_the_reference_and_meets_the_duals_conditions(features):
+@pytest.mark.parametrize("features, mean_map", [("linear", "joint"), ("quadratic", "joint"), ("none", "joint"),
+                                                ("linear", "mean_first"), ("none", "mean_first")])
+def test_update_matches_the_reference_and_meets_the_duals_conditions(features, mean_map):
     d, c, n = 3, 2, 30
     _, _, reward, g = lq_problem(d, c, 0)
     learner = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=3, epsilon=0.7, ridge=0.5, eig_floor=0.0,
-                         value_features=features)
+                         value_features=features, mean_map=mean_map)
     for _ in range(2):  # a few updates first, so that K, mu and Sigma are not the initial ones
         phi = torch.randn(n, c, generator=g, dtype=torch.float64)
         theta = learner.ask_contexts(phi)
@@ -116,11 +125,11 @@ def test_update_matches_the_reference_and_meets_the_duals_conditions(features):
 # --- recovery of a known linear map --------------------------------------------------------------
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_recovers_a_known_linear_map(seed):
+@pytest.mark.parametrize("seed, variant", [(0, {}), (1, {}), (0, {"value_features": "none", "mean_map": "mean_first"})])
+def test_recovers_a_known_linear_map(seed, variant):
     d, c, n = 4, 2, 40
     a, b, reward, g = lq_problem(d, c, seed)
-    learner = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=seed)
+    learner = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=seed, **variant)
     plain = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=seed)  # no contexts: phi = 0
     for _ in range(60):
         phi = torch.randn(n, c, generator=g, dtype=torch.float64)
@@ -128,13 +137,44 @@ def test_recovers_a_known_linear_map(seed):
         learner.tell_contexts(phi, theta, reward(phi, theta))
         theta0 = plain.ask()
         plain.tell(theta0, reward(phi, theta0))  # the same contexts drive the returns, unseen
-    # measured over seeds 0-3: relative gain error 0.26 % - 0.35 %, mean error 0.002 - 0.008
+    # measured over seeds 0-3: relative gain error 0.26 % - 0.35 %, mean error 0.002 - 0.008 (no
+    # baseline, mean first: 0.19 % - 0.34 %, 0.002 - 0.009)
     assert float((learner.gain - a).norm() / a.norm()) < 0.02
     assert float((learner.mean - b).norm()) < 0.02
     test_phi = torch.randn(500, c, generator=g, dtype=torch.float64)
     regret = -reward(test_phi, learner.policy(test_phi)).mean()
     regret_plain = -reward(test_phi, plain.mean.expand(500, d)).mean()
     assert regret < 0.01 * regret_plain  # a fixed theta cannot answer the context
+
+
+def test_a_rare_good_rollout_moves_the_mean_as_ereps_does_only_without_baseline_and_mean_first():
+    """One return of 8 s among 24 of 2 +- 0.2 s, 7 standard-normal contexts, the good sample's theta
+    1 away from the others': the fraction of that deviation the mean takes in one update (median of
+    50 draws). eREPS's weighted mean takes about half; the linear baseline lowers the good sample's
+    weight and the joint fit gives part of its deviation to K, each to about 0.3; with neither the
+    mean takes eREPS's step (the algos.creps docstring's figures are these draws, 200 of them)."""
+    from algos.creps import dual_weights, mean_map_fit, solve_dual
+
+    rng = np.random.default_rng(1)
+    moved: dict[tuple[str, str], list[float]] = {}
+    for _ in range(50):
+        r = 2 + 0.2 * rng.standard_normal(25)
+        r[0] = 8.0
+        phi = rng.standard_normal((25, 7))
+        theta = 0.1 * rng.standard_normal((25, 3))
+        theta[0] += 1.0
+        rs = (r - r.mean()) / r.std()
+        for features in ("linear", "none"):
+            psi = phi if features == "linear" else np.zeros((25, 0))
+            eta, v = solve_dual(rs, psi, 1.0, 1e-8)
+            p = torch.as_tensor(dual_weights(rs, psi, eta, v))
+            for mode in ("joint", "mean_first"):
+                mu, _ = mean_map_fit(torch.as_tensor(phi), torch.as_tensor(theta), p, torch.zeros(3, dtype=torch.float64),
+                                     torch.zeros(3, 7, dtype=torch.float64), 1.0, mode)
+                moved.setdefault((features, mode), []).append(float(mu.mean()))
+    med = {k: float(np.median(v)) for k, v in moved.items()}
+    assert 0.45 < med[("none", "mean_first")] < 0.6, med
+    assert max(med[("linear", "joint")], med[("none", "joint")], med[("linear", "mean_first")]) < 0.36, med
 
 
 def test_context_checks_name_the_argument():
@@ -148,7 +188,7 @@ def test_context_checks_name_the_argument():
         learner.policy(torch.full((1, 2), math.nan))
     with pytest.raises(ValueError, match=r"contexts must have one row per params row \(4\), got 3"):
         learner.tell_contexts(torch.zeros(3, 2), torch.zeros(4, 3), torch.zeros(4))
-    with pytest.raises(algos.ConfigError, match=r"CrepsConfig.value_features must be one of \['linear', 'quadratic'\]"):
+    with pytest.raises(algos.ConfigError, match=r"CrepsConfig.value_features must be one of \['linear', 'quadratic', 'none'\]"):
         algos.make("creps", torch.zeros(3), 0.1, value_features="cubic")
     with pytest.raises(algos.ConfigError, match=r"CrepsConfig.ridge must be >= 0.0"):
         algos.make("creps", torch.zeros(3), 0.1, ridge=-1.0)

@@ -7,8 +7,9 @@ defaults:
   - _self_
 name: creps
 epsilon: 1.0              # KL bound over (context, theta), > 0
-value_features: linear    # the dual's baseline V(phi): linear | quadratic (needs many more samples than 2c)
+value_features: linear    # the dual's baseline V(phi): linear | quadratic (needs many more samples than 2c) | none (eREPS's weights)
 ridge: 1.0                # weight of the old gain K in the mean-map regression (units of the weighted sample), >= 0
+mean_map: joint           # joint: (mu, K) by one weighted ridge regression | mean_first: mu eREPS's step, then K from what is left
 shrinkage: 0.8            # Sigma' = (1 - b) Sigma_fit + b Sigma_old, in [0, 1)
 eig_floor: 1.0e-4         # eigenvalue floor of Sigma in units of the initial std squared, in [0, 1]
 eta_min: 1.0e-8           # lower bound of the dual's temperature (standardised returns), > 0

@@ -3,7 +3,10 @@
 # evaluated every 5 updates), 20 seeds each, 10 s cut, from expert_init. PPO has the same
 # experience: 15 / 75 updates x 320 s, at most what 500 / 2500 rollouts of 10 s hold. creps_ctx is
 # contextual REPS on the contextual env (env=contextual: it sees ball 2's measured release before
-# each rollout); every other learner runs the plain task. PGPE's antithetic pairs need an even
+# each rollout); every other learner runs the plain task. creps_ctx_mf is contextual REPS with
+# eREPS's weights (no context baseline) and the mean's step first (algos.creps, steps 1 and 3:
+# chosen on synthetic batches, where the default gives a rare good rollout's deviation to the
+# baseline and to K instead of the mean). PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
 # jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
 # under other keys (same config, same seeds, same results), and so is the KL-geometric eREPS
@@ -30,6 +33,10 @@ learners:
   random_500: {algo: random, label: "random search, 500 rollouts"}
   ppo_500: {algo: ppo, overrides: [updates=15], label: "PPO, 4800 s"}
   creps_ctx_500: {algo: creps, overrides: [env=contextual], label: "contextual REPS (contextual env), 500 rollouts"}
+  creps_ctx_mf_500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first]
+    label: "contextual REPS, no baseline, mean first (contextual env), 500 rollouts"
   ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
   ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
   ereps_kl_geometric_2500:
@@ -44,3 +51,7 @@ learners:
   random_2500: {algo: random, overrides: [updates=100, eval_every=5], label: "random search, 2500 rollouts"}
   ppo_2500: {algo: ppo, overrides: [updates=75, eval_every=5], label: "PPO, 24000 s"}
   creps_ctx_2500: {algo: creps, overrides: [env=contextual, updates=100, eval_every=5], label: "contextual REPS (contextual env), 2500 rollouts"}
+  creps_ctx_mf_2500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, updates=100, eval_every=5]
+    label: "contextual REPS, no baseline, mean first (contextual env), 2500 rollouts"
