@@ -47,8 +47,14 @@ def expected(path: str) -> dict:
         return dataclasses.asdict(NOISE_PRESETS[Path(path).stem])
     if path == "env/sim.yaml":
         return defaults_of(schemas.SimEnvConfig)
-    if path == "env/contextual.yaml":
-        return defaults_of(schemas.ContextualEnvConfig)
+    if path == "env/contextual.yaml":  # its context_noise comes from the env/context_noise group
+        return {k: v for k, v in defaults_of(schemas.ContextualEnvConfig).items() if k != "context_noise"}
+    if path == "env/context_noise/default.yaml":
+        return defaults_of(schemas.ContextNoiseNode)
+    if path == "env/context_noise/none.yaml":
+        from envs.contextual import resolve_context_noise
+
+        return dataclasses.asdict(resolve_context_noise("none"))
     if path.startswith("algo/"):
         name = values(path)["name"]
         module = values(path).get("module")
@@ -134,6 +140,25 @@ def test_the_thesis_defaults_and_the_yaml_agree():
     assert {k for k in values("env/sim.yaml") if not k.startswith("_")} <= set(params)
 
 
+def test_context_noise_presets_are_the_envs_default_and_none_and_fields_still_override():
+    """configs/env/context_noise/: default is ContextNoiseConfig's defaults, none is
+    resolve_context_noise('none'); env/context_noise=none composes to it, and a field set after the
+    preset wins."""
+    from envs.contextual import ContextNoiseConfig, resolve_context_noise
+
+    assert values("env/context_noise/default.yaml") == dataclasses.asdict(ContextNoiseConfig())
+    assert values("env/context_noise/none.yaml") == dataclasses.asdict(resolve_context_noise("none"))
+    with initialize_config_dir(config_dir=str(train.CONFIG_DIR), version_base="1.3"):
+        plain = compose("train", overrides=["env=contextual"])
+        exact = compose("train", overrides=["env=contextual", "env/context_noise=none"])
+        mixed = compose("train", overrides=["env=contextual", "env/context_noise=none",
+                                            "env.context_noise.release_vel_std=0.02"])
+    assert OmegaConf.to_container(plain.env.context_noise) == dataclasses.asdict(ContextNoiseConfig())
+    assert OmegaConf.to_container(exact.env.context_noise) == {"release_pos_std": 0.0, "release_vel_std": 0.0,
+                                                               "release_time_std": 0.0}
+    assert OmegaConf.to_container(mixed.env.context_noise)["release_vel_std"] == 0.02
+
+
 def test_the_contextual_env_schema_is_the_sim_schema_and_the_envs_context_noise():
     """env=contextual has every key of env=sim, and its context_noise node ContextNoiseConfig's fields
     and defaults; both YAMLs' keys are arguments of their env classes."""
@@ -151,8 +176,9 @@ def test_the_contextual_env_schema_is_the_sim_schema_and_the_envs_context_noise(
 
 def test_every_yaml_with_a_dataclass_names_its_schema():
     for path in ALL:
-        if path in OTHERS or path.startswith(("experiment/", "launcher/")):
-            continue  # launcher/: benchmark.study checks them against its dataclasses when it loads them
+        if path in OTHERS or path.startswith(("experiment/", "launcher/", "env/context_noise/")):
+            continue  # launcher/: benchmark.study checks them against its dataclasses when it loads them;
+            # env/context_noise/: merged into env=contextual's typed node (schemas.ContextNoiseNode)
         raw = OmegaConf.to_container(OmegaConf.load(CONFIGS / path))
         if raw.get("module"):  # a plug-in's learner is registered only when its module is imported
             continue
@@ -173,3 +199,7 @@ def test_a_typo_in_a_yaml_fails_when_hydra_composes_it(tmp_path):
         with pytest.raises(ConfigCompositionException, match="release_vel_std"):
             compose("train", overrides=["algo=ereps"])
         compose("train", overrides=["algo=ereps", "noise=none"])  # the other files still compose
+    (conf / "env" / "context_noise" / "none.yaml").write_text("release_vel_sd: 0.0\n")
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match="release_vel_sd"):
+            compose("train", overrides=["env=contextual", "env/context_noise=none"])
