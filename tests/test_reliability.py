@@ -182,6 +182,21 @@ def test_a_contextual_run_is_rerun_with_its_contextual_policy(tmp_path):
     p = _run("-m", "benchmark.analysis.reliability", f"study={out}", "--rollouts", "4", "--out", rel)
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(rel.read_text())["policies"] == [row]
+    # --also-mu: the run's mu alone (K = 0) on the plain task's rollouts of the same seeds, its own row
+    p = _run("-m", "benchmark.analysis.reliability", f"study={out}", "--rollouts", "4", "--num-threads", "1",
+             "--also-mu", "--out", rel)
+    assert p.returncode == 0, p.stderr[-3000:]
+    both = json.loads(rel.read_text())
+    assert both["policies"][0] == row and both["policies"][1]["policy"] == "mu"
+    assert set(both["learners"]) == {"creps_ctx", "creps_ctx (mu, K = 0)"}
+    from envs.episodic import JugglingEpisodicEnv
+    plain = JugglingEpisodicEnv(population=1, noise=summary["noise"], time_limit=2.0, num_threads=1,
+                                physics=summary["physics"])
+    try:
+        d_mu = plain.evaluate(np.asarray(summary["final_mean"]), rollouts=4, seed=first, duration=2.0)["duration"]
+    finally:
+        plain.close()
+    assert both["policies"][1]["durations"] == d_mu.tolist() and both["policies"][1]["first_seed"] == first
     # benchmark.evaluate: the run's summary.json (and the JSON it writes) is the contextual policy
     for params, name in ((runs / "creps_ctx" / "seed4" / "summary.json", "e1.json"), (tmp_path / "e1.json", "e2.json")):
         p = _run("-m", "benchmark.evaluate", f"params={params}", "rollouts=3", "duration=2", f"seed={first}",
@@ -197,8 +212,13 @@ def test_a_contextual_run_is_rerun_with_its_contextual_policy(tmp_path):
     attr = tmp_path / "attr.json"
     p = _run("-m", "benchmark.analysis.noise_attribution", rel, "--min-share", "0", "--num-threads", "1", "--out", attr)
     assert p.returncode == 0, p.stderr[-3000:]
-    (key, c), = json.loads(attr.read_text())["counterfactuals"].items()
-    assert key.endswith("@contextual") and c["unchanged"]["durations"] == failed
+    cf = json.loads(attr.read_text())["counterfactuals"]
+    c = cf[next(k for k in cf if k.endswith("@contextual"))]
+    assert c["unchanged"]["durations"] == failed
+    failed_mu = [x for x in d_mu.tolist() if x < 2.0 - 1e-9]
+    assert set(cf) <= {k for k in cf if k.endswith(("@contextual", "@mu"))}  # the mu row is its own policy
+    if failed_mu:
+        assert cf[next(k for k in cf if k.endswith("@mu"))]["unchanged"]["durations"] == failed_mu
     # a command that runs one theta refuses the contextual policy rather than drop K
     p = _run("-m", "benchmark.analysis.robustness", f"params={runs / 'creps_ctx' / 'seed4'}", f"out={tmp_path / 'r.json'}")
     assert p.returncode == 2 and "holds a contextual policy" in p.stderr and not (tmp_path / "r.json").exists()

@@ -189,7 +189,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     envs: dict[str, Any] = {}  # benchmark.analysis.reliability.env_for's, built when first needed
     try:
         for r in rows:
-            key = f"{r['run_file']}@{r['first_seed']}" + ("@contextual" if r.get("policy") == "contextual" else "")
+            # a mean policy's key is file@seed; a contextual run's rows add their policy (contextual, mu)
+            key = f"{r['run_file']}@{r['first_seed']}" + (f"@{r['policy']}" if r.get("policy", "mean") != "mean" else "")
             if key not in old:
                 run = json.loads(Path(r["run_file"]).read_text())
                 old[key] = counterfactuals(r, run, envs, args.num_threads)

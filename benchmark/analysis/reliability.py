@@ -8,7 +8,9 @@ limit in 95 % of rollouts passes it 60 % of the time. This measures the share it
 episodic run's final policy on `--rollouts` fresh noisy rollouts (benchmark.seeds.reliability_seed)
 at the run's physics (or `--physics`), set-up noise and time limit: its final mean, or a contextual
 run's mu + K phi at each rollout's measured release (its row says "policy": "contextual"; a row
-without it is a mean's). The share, its Wilson interval and p^k; per learner the policies at
+without it is a mean's); with --also-mu, a contextual run's mu alone too (K = 0, the plain task's
+rollouts on the same seeds: "policy": "mu", summarised as "<learner> (mu, K = 0)"), which says what
+the learned gain adds. The share, its Wilson interval and p^k; per learner the policies at
 >= 90 % / 99 %, the median share and the mean duration. Inputs as for benchmark.report
 (`--learners`, `--seeds`). Runs that change the model or task are refused, step-based runs
 skipped. Resumable: --out is rewritten after every policy; a row there (same run file, rollouts,
@@ -59,12 +61,13 @@ def row_key(run_file: str, rollouts: int, first_seed: int, physics: str, policy:
 
 
 def measure(run: Any, rollouts: int, env: Any, physics: str | None = None,
-            policy: "ContextualPolicy | None" = None) -> dict[str, Any]:
+            policy: "ContextualPolicy | None" = None, mu_of_contextual: bool = False) -> dict[str, Any]:
     """`rollouts` fresh rollouts of the run's final policy on `env` (the run's noise and time limit,
     and its physics unless `physics` names another: env_for): its final mean, or for a contextual
     run (`policy`, from _check_reconstructible) mu + K phi at each rollout's measured release (the
     contextual env's contexts, on env_for's contextual env); env.evaluate does not advance the env's
-    seed, so envs are shared."""
+    seed, so envs are shared. mu_of_contextual: the row is a contextual run's mu on the plain env
+    (policy None), marked "policy": "mu"."""
     s = run.summary
     first = reliability_seed(run.seed, 0)  # rollout j: first + j (reliability_seed(seed, j))
     if policy is None:
@@ -84,7 +87,8 @@ def measure(run: Any, rollouts: int, env: Any, physics: str | None = None,
     p = at / rollouts
     lo, hi = wilson_interval(at, rollouts)
     k = int(s.eval_rollouts)
-    kind = {} if policy is None else {"policy": "contextual", "context_noise": policy.context_noise}
+    kind = {"policy": "mu"} if mu_of_contextual else \
+        {} if policy is None else {"policy": "contextual", "context_noise": policy.context_noise}
     return {"learner": run.learner, "seed": run.seed, "run_file": run.path, **kind,
             "physics": physics or s.physics or "v0",
             "trained_physics": s.physics or "v0",
@@ -113,6 +117,11 @@ def env_for(s: Any, envs: dict[str, Any], num_threads: int | None, physics: str 
                       physics=physics)
         envs[key] = JugglingEpisodicEnv(**kwargs) if policy is None else policy.env(**kwargs)
     return envs[key]
+
+
+def group(row: dict[str, Any]) -> str:
+    """The summary a row belongs to: its learner, or "<learner> (mu, K = 0)" for a contextual run's mu."""
+    return f"{row['learner']} (mu, K = 0)" if row.get("policy") == "mu" else row["learner"]
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -161,6 +170,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="run every policy on this physics version (default: each run's own), e.g. the "
                          "policies learned on v1 on v2")
     ap.add_argument("--num-threads", type=int, default=None, help="simulation threads (default: every CPU)")
+    ap.add_argument("--also-mu", action="store_true",
+                    help="also run each contextual run's mu alone (K = 0) on the plain task, same seeds")
     ap.add_argument("--out", type=Path, required=True, help="the JSON (rewritten after every policy; resumable)")
     args = ap.parse_args(argv)
     if not 1 <= args.rollouts <= RELIABILITY_ROLLOUTS_MAX:
@@ -202,20 +213,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     try:
         for r in runs:
             policy = policies[r.path]
-            key = row_key(r.path, args.rollouts, reliability_seed(r.seed, 0), args.physics or r.summary.physics or "v0",
-                          "mean" if policy is None else "contextual")
-            row = old.get(key) or measure(r, args.rollouts,
-                                          env_for(r.summary, envs, args.num_threads, args.physics, policy),
-                                          args.physics, policy)
-            report["policies"].append(row)
-            write_json(args.out, report)  # a kill leaves the last complete file
-            print(f"{r.learner} seed {r.seed} on {row['physics']}: {row['at_limit']}/{row['rollouts']} at {row['time_limit']:g} s "
-                  f"(protocol: {row['protocol_final_success_fraction']})", flush=True)
+            kinds = ["mean"] if policy is None else ["contextual", "mu"] if args.also_mu else ["contextual"]
+            for kind in kinds:
+                key = row_key(r.path, args.rollouts, reliability_seed(r.seed, 0),
+                              args.physics or r.summary.physics or "v0", kind)
+                use = policy if kind == "contextual" else None
+                row = old.get(key) or measure(r, args.rollouts,
+                                              env_for(r.summary, envs, args.num_threads, args.physics, use),
+                                              args.physics, use, mu_of_contextual=kind == "mu")
+                report["policies"].append(row)
+                write_json(args.out, report)  # a kill leaves the last complete file
+                print(f"{group(row)} seed {r.seed} on {row['physics']}: {row['at_limit']}/{row['rollouts']} at "
+                      f"{row['time_limit']:g} s (protocol: {row['protocol_final_success_fraction']})", flush=True)
     finally:
         for env in envs.values():
             env.close()
-    report["learners"] = {name: summarise([p for p in report["policies"] if p["learner"] == name])
-                          for name in dict.fromkeys(p["learner"] for p in report["policies"])}
+    report["learners"] = {name: summarise([p for p in report["policies"] if group(p) == name])
+                          for name in dict.fromkeys(group(p) for p in report["policies"])}
     report["table"] = table(report["learners"])
     report["complete"] = True
     write_json(args.out, report)
