@@ -6,7 +6,9 @@
 # each rollout); every other learner runs the plain task. creps_ctx_mf is contextual REPS with
 # eREPS's weights (no context baseline) and the mean's step first (algos.creps, steps 1 and 3:
 # chosen on synthetic batches, where the default gives a rare good rollout's deviation to the
-# baseline and to K instead of the mean). PGPE's antithetic pairs need an even
+# baseline and to K instead of the mean). creps_ctx_mfr also pulls K toward its old value with the
+# weight of a whole batch (ridge 25 = popsize): chosen after creps_ctx_mf's seed 0, whose mu alone
+# juggled longer than its mu + K phi; it is first run on seeds 10-13, which no creps variant had run. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
 # jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
 # under other keys (same config, same seeds, same results), and so is the KL-geometric eREPS
@@ -37,6 +39,10 @@ learners:
     algo: creps
     overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first]
     label: "contextual REPS, no baseline, mean first (contextual env), 500 rollouts"
+  creps_ctx_mfr_500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25]
+    label: "contextual REPS, no baseline, mean first, ridge 25 (contextual env), 500 rollouts"
   ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
   ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
   ereps_kl_geometric_2500:
