@@ -114,10 +114,11 @@ def mean_map_fit(phi: torch.Tensor, theta: torch.Tensor, p: torch.Tensor, mu_old
     """(mu [d], K [d, c]) of the weighted ridge regression, or mean first (module docstring, step 3)."""
     n, c = phi.shape
     if mode == "mean_first":
-        mu = p @ (theta - phi @ gain_old.T)
+        corrected = theta - phi @ gain_old.T  # theta with K_old's part of the context taken out
+        mu = p @ corrected
         if c == 0:
             return mu, gain_old.clone()
-        resid = theta - mu[None] - phi @ gain_old.T  # what K_old and the new mean leave
+        resid = corrected - mu[None]  # what K_old and the new mean leave
         gram = phi.T @ (p[:, None] * phi) + ridge * torch.eye(c, dtype=DTYPE)
         step = torch.linalg.lstsq(gram, phi.T @ (p[:, None] * resid), driver="gelsd").solution  # [c, d]
         return mu, gain_old + step.T

@@ -322,8 +322,9 @@ def plan(name: str, study: StudyConfig, seeds: Optional[list[int]], out: Path, r
     its checkpoint (benchmark.train's resume, which gives the rollouts an uninterrupted run gives).
     So the rerun of a killed study is its resume: it runs only what is missing and ends with the
     study JSON of an uninterrupted run; and a job whose definition another study's per-run file
-    carries has that file's results, which the command copies (results_elsewhere, copy_result). A job that fails does not stop the others; the study names it,
-    its log and its exit status at the end, exits with status 1, and a rerun retries it. A learner's
+    carries has that file's results, which the command copies (results_elsewhere, copy_result).
+    A job that fails does not stop the others; the study names it, its log and its exit status at
+    the end, exits with status 1, and a rerun retries it. A learner's
     own declared failure (algos.CovarianceCollapseError) is a result: its per-run file has `error`.
 
     Launchers (configs/launcher/): local (parallel processes, CPUs // the study's threads at a time),
