@@ -128,7 +128,35 @@ def one_line(exc: BaseException) -> str:
             # OmegaConf's location lines ("full_key: x", "object_type=dict") repeat the field
             if line and not line.startswith(("full_key:", "object_type=", "reference_type=", "To append")):
                 lines.append(line)
-    return "; ".join(dict.fromkeys(lines)) or type(exc).__name__
+    line = "; ".join(dict.fromkeys(lines)) or type(exc).__name__
+    return _nested_group_hint(line)
+
+
+def _nested_group_hint(line: str) -> str:
+    """Hydra's "Could not override 'env/context_noise'. No match in the defaults list" for a group
+    that exists only inside some options of its parent group, with the options that hold it, so
+    that the line says what to select first (env=contextual)."""
+    import re
+
+    import yaml
+
+    m = re.search(r"Could not override '([\w]+)/([\w/]+)'\. No match in the defaults list", line)
+    if not m:
+        return line
+    parent, sub = m.groups()
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    holders = []
+    for path in sorted((configs / parent).glob("*.yaml")):
+        try:
+            defaults = (yaml.safe_load(path.read_text()) or {}).get("defaults") or []
+        except (OSError, yaml.YAMLError, AttributeError):
+            continue
+        if any(isinstance(d, dict) and sub in (str(k).split("@")[0].lstrip("/") for k in d) for d in defaults):
+            holders.append(f"{parent}={path.stem}")
+    if not holders:
+        return line
+    return (f"{parent}/{sub} is a group of {' or '.join(holders)} only; select it first "
+            f"({holders[0]} {parent}/{sub}=...): {line}")
 
 
 class CheckedExit(SystemExit):

@@ -78,6 +78,8 @@ CASES = {
                           "unknown key 'env.context_noise' (= 0.01); allowed: env._target_,", ["env.model_noise"]),
     "contextual_noise_preset": ("train", ["algo=creps", "env=contextual", "env/context_noise=nne"],
                                 "In 'env/contextual': Could not find 'env/context_noise/nne'", ["default, none"]),
+    "contextual_noise_on_sim": ("train", ["algo=creps", "env/context_noise=none"],
+                                "env/context_noise is a group of env=contextual only; select it first", []),
     "contextual_physics": ("train", ["env=contextual", "env.physics=v9"],
                            "env.physics must be one of ['v0', 'v1', 'v2', 'v3'] (got 'v9')", []),
     "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
