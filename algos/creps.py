@@ -16,15 +16,16 @@ Without contexts (`ask()` / `tell(params, returns)`) phi = 0: eREPS with a weigh
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, List, Optional
 
 import numpy as np
 import torch
 
 from algos.base import DTYPE, EpisodicLearner, gaussian_entropy
 from algos.registry import register
-from algos.validation import check_choice, check_float, check_int
+from algos.validation import ConfigError, check_choice, check_float, check_int
 
 
 @dataclass
@@ -53,6 +54,10 @@ class CrepsConfig:
     """Floor of Sigma's eigenvalues in units of the initial std squared; in [0, 1]."""
     eta_min: float = 1e-8
     """Lower bound of the dual's temperature (in standardised return units); > 0."""
+    context_columns: Optional[List[int]] = None
+    """The context columns the policy answers (distinct indices into the caller's [N, c] contexts;
+    None: all). The others are seen and ignored: their columns of K stay 0, and neither the
+    baseline nor the regression uses them. Fewer columns leave fewer gains to fit from a batch."""
 
     def __post_init__(self) -> None:
         check_float(self, "epsilon", gt=0.0, le=100.0)
@@ -64,6 +69,25 @@ class CrepsConfig:
         check_float(self, "shrinkage", ge=0.0, lt=1.0)
         check_float(self, "eig_floor", ge=0.0, le=1.0)
         check_float(self, "eta_min", gt=0.0, le=1.0)
+        check_columns(self, "context_columns")
+
+
+def check_columns(cfg: Any, name: str) -> None:
+    """Require None or a non-empty list of distinct ints >= 0; normalise to list[int]."""
+    value = getattr(cfg, name)
+    if value is None:
+        return
+    where = f"{type(cfg).__name__}.{name}"
+    if isinstance(value, (str, bytes)):
+        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})")
+    try:
+        items = list(value)
+    except TypeError:
+        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})") from None
+    if not items or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0 for v in items) \
+            or len(set(items)) != len(items):
+        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})")
+    setattr(cfg, name, [int(v) for v in items])
 
 
 def value_features(phi: np.ndarray, kind: str) -> np.ndarray:
@@ -240,6 +264,10 @@ class ContextualREPS(EpisodicLearner):
         if not torch.isfinite(phi).all():
             raise ValueError("contexts must be finite")
         if self.context_dim is None:
+            cols = self.config.context_columns
+            if cols is not None and max(cols) >= phi.shape[1]:
+                raise ConfigError(f"CrepsConfig.context_columns must index the contexts' {phi.shape[1]} columns, "
+                                  f"i.e. lie in [0, {phi.shape[1] - 1}] (got {cols})")
             self.context_dim = int(phi.shape[1])
             self._gain = torch.zeros(self.dim, self.context_dim, dtype=DTYPE)
         elif phi.shape[1] != self.context_dim:
@@ -269,12 +297,20 @@ class ContextualREPS(EpisodicLearner):
             self._diagnostics = {**base, "tie": 1.0, "entropy": gaussian_entropy(self._chol),
                                  "gain_norm": float(self._gain.norm())}
             return
-        psi = value_features(phi.numpy(), cfg.value_features)
+        cols = cfg.context_columns if cfg.context_columns is not None and phi.shape[1] else None
+        used = phi if cols is None else phi[:, cols]  # the columns the policy answers
+        psi = value_features(used.numpy(), cfg.value_features)
         rs = (r - r.mean()) / spread
         eta, v = solve_dual(rs, psi, cfg.epsilon, cfg.eta_min)
         p_np = dual_weights(rs, psi, eta, v)
         p = torch.as_tensor(p_np, dtype=DTYPE)
-        mu, gain = mean_map_fit(phi, params, p, self._mu, self._gain, cfg.ridge, cfg.mean_map)
+        gain_old = self._gain if cols is None else self._gain[:, cols]
+        mu, gain_used = mean_map_fit(used, params, p, self._mu, gain_old, cfg.ridge, cfg.mean_map)
+        if cols is None:
+            gain = gain_used
+        else:
+            gain = torch.zeros_like(self._gain)
+            gain[:, cols] = gain_used
         resid = params - mu[None] - phi @ gain.T
         cov_fit = (resid.T @ (p[:, None] * resid)) / max(1.0 - float((p * p).sum()), 1e-12)
         cov_old = self._chol @ self._chol.T

@@ -177,6 +177,66 @@ def test_a_rare_good_rollout_moves_the_mean_as_ereps_does_only_without_baseline_
     assert max(med[("linear", "joint")], med[("none", "joint")], med[("linear", "mean_first")]) < 0.36, med
 
 
+@pytest.mark.parametrize("variant", [{}, {"value_features": "none", "mean_map": "mean_first"}])
+def test_context_columns_answer_those_columns_as_a_learner_that_sees_only_them(variant):
+    """A learner told to answer columns [1, 3] of 5-column contexts updates exactly as one that is
+    given only those two columns, and the other columns of its K stay 0."""
+    d, n = 4, 20
+    g = torch.Generator().manual_seed(3)
+    cols = [1, 3]
+    some = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=5, context_columns=cols, **variant)
+    only = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=5, **variant)
+    target = torch.randn(d, 5, generator=g, dtype=torch.float64)
+    for _ in range(8):
+        phi = torch.randn(n, 5, generator=g, dtype=torch.float64)
+        theta_some = some.ask_contexts(phi)
+        theta_only = only.ask_contexts(phi[:, cols])
+        assert torch.allclose(theta_some, theta_only, rtol=0, atol=1e-12)
+        returns = -((theta_some - phi @ target.T) ** 2).sum(1)
+        some.tell_contexts(phi, theta_some, returns)
+        only.tell_contexts(phi[:, cols], theta_only, returns)
+    assert torch.allclose(some.mean, only.mean, rtol=0, atol=1e-10)
+    assert torch.allclose(some.gain[:, cols], only.gain, rtol=0, atol=1e-10)
+    assert float(only.gain.norm()) > 0.1  # it did learn gains
+    assert torch.equal(some.gain[:, [0, 2, 4]], torch.zeros(d, 3, dtype=torch.float64))
+    assert torch.allclose(some.covariance, only.covariance, rtol=0, atol=1e-10)
+
+
+def test_context_columns_recover_the_map_of_the_one_column_that_matters():
+    """The linear-quadratic problem with 7 context columns of which only column 4 moves the best
+    theta: answering column 4 alone recovers its map, the 6 others are ignored."""
+    d, c, n = 4, 7, 25
+    g = torch.Generator().manual_seed(0)
+    a = torch.zeros(d, c, dtype=torch.float64)
+    a[:, 4] = torch.randn(d, generator=g, dtype=torch.float64)
+    b = torch.randn(d, generator=g, dtype=torch.float64)
+
+    def reward(phi, theta):
+        e = theta - b - phi @ a.T
+        return -(e * e).sum(1)
+
+    learner = algos.make("creps", torch.zeros(d), 1.0, popsize=n, seed=0, context_columns=[4],
+                         value_features="none", mean_map="mean_first")
+    for _ in range(60):
+        phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+        theta = learner.ask_contexts(phi)
+        learner.tell_contexts(phi, theta, reward(phi, theta))
+    assert float((learner.gain - a).norm() / a.norm()) < 0.05
+    assert float((learner.mean - b).norm()) < 0.05
+
+
+@pytest.mark.parametrize("value", [[], [-1], [2, 2], [1.5], [True], "4", 3])
+def test_context_columns_refuse_what_is_not_a_set_of_columns(value):
+    with pytest.raises(algos.ConfigError, match=r"CrepsConfig.context_columns must be None or a non-empty list of distinct ints >= 0 \(got "):
+        algos.make("creps", torch.zeros(3), 0.1, context_columns=value)
+
+
+def test_context_columns_must_index_the_contexts():
+    learner = algos.make("creps", torch.zeros(3), 0.1, popsize=4, context_columns=[0, 7])
+    with pytest.raises(algos.ConfigError, match=r"context_columns must index the contexts' 7 columns, i.e. lie in \[0, 6\] \(got \[0, 7\]\)"):
+        learner.ask_contexts(torch.zeros(4, 7))
+
+
 def test_context_checks_name_the_argument():
     learner = algos.make("creps", torch.zeros(3), 0.1, popsize=4)
     learner.ask_contexts(torch.zeros(4, 2))
