@@ -47,6 +47,25 @@ def envs_sha256() -> str:
     return digest.hexdigest()
 
 
+REPO = Path(__file__).resolve().parents[1]
+
+
+def repo_relative(path: str | os.PathLike) -> str:
+    """`path` relative to the repository when it lies inside it (results/studies/...), else as
+    given: a path that results JSONs record is the same on every checkout."""
+    p = Path(path)
+    try:
+        return p.resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def repo_file(path: str | os.PathLike) -> Path:
+    """The file a recorded path names: as given when it exists from here, else inside the repository."""
+    p = Path(path)
+    return p if p.is_absolute() or p.exists() else REPO / p
+
+
 def code_version() -> dict:
     """The commit, uncommitted changes in envs/ algos/ benchmark/, and envs_sha256()."""
     import subprocess

@@ -329,3 +329,26 @@ def test_noise_attribution_reproduces_each_failure_and_reruns_it_with_each_group
     assert bad.returncode == 2 and "--min-share must lie in [0, 1)" in bad.stderr
     bad = _run("-m", "benchmark.analysis.noise_attribution", run, "--out", tmp_path / "x.json")
     assert bad.returncode == 2 and "not a benchmark.analysis.reliability JSON" in bad.stderr
+
+
+def test_committed_reliability_files_name_their_runs_by_repository_paths():
+    """Every run a committed reliability or noise-attribution JSON names is a path inside the
+    repository, relative to it (the same on every checkout), and that per-run file exists."""
+    files = sorted(REPO.glob("results/**/reliability*.json")) + sorted(REPO.glob("results/**/noise_attribution*.json"))
+    assert len(files) >= 4
+    for f in files:
+        data = json.loads(f.read_text())
+        named = [row["run_file"] for row in data.get("policies", [])]
+        assert named, f
+        for run_file in named:
+            assert not Path(run_file).is_absolute() and (REPO / run_file).is_file(), (f, run_file)
+
+
+def test_a_run_file_inside_the_repository_is_recorded_relative_to_it(tmp_path):
+    from benchmark.common import repo_file, repo_relative
+
+    inside = REPO / "results" / "studies" / "v3_thesis" / "ereps" / "seed0.json"
+    assert repo_relative(inside) == "results/studies/v3_thesis/ereps/seed0.json"
+    assert repo_file(repo_relative(inside)).resolve() == inside.resolve()
+    outside = tmp_path / "seed0.json"
+    assert repo_relative(outside) == str(outside)

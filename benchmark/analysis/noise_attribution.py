@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import machine, wilson_interval, write_json
+from benchmark.common import machine, repo_file, wilson_interval, write_json
 
 GROUPS = ("init_qpos", "release_pos", "release_vel", "release_time")
 TAIL = 1.5
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             # a mean policy's key is file@seed; a contextual run's rows add their policy (contextual, mu)
             key = f"{r['run_file']}@{r['first_seed']}" + (f"@{r['policy']}" if r.get("policy", "mean") != "mean" else "")
             if key not in old:
-                run = json.loads(Path(r["run_file"]).read_text())
+                run = json.loads(repo_file(r["run_file"]).read_text())
                 old[key] = counterfactuals(r, run, envs, args.num_threads)
             rep["counterfactuals"][key] = old[key]
             write_json(args.out, rep)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from benchmark.cli import ConfigError, argparse_command, check_writable
-from benchmark.common import ContextualPolicy, machine, wilson_interval, write_json
+from benchmark.common import ContextualPolicy, machine, repo_relative, wilson_interval, write_json
 from benchmark.seeds import RELIABILITY_ROLLOUTS_MAX, reliability_seed
 from benchmark.study import parse_seeds
 from envs.config import PHYSICS_VERSIONS
@@ -56,7 +56,7 @@ def _check_reconstructible(run: Any) -> "ContextualPolicy | None":
 def row_key(run_file: str, rollouts: int, first_seed: int, physics: str, policy: str = "mean") -> tuple:
     """The resume key of a row: (run file, rollouts, first seed, physics), and the policy kind when
     it is not the mean ("contextual"), so that a mean-policy row of a contextual run is not reused."""
-    key = (run_file, rollouts, first_seed, physics)
+    key = (repo_relative(run_file), rollouts, first_seed, physics)
     return key if policy == "mean" else (*key, policy)
 
 
@@ -89,7 +89,7 @@ def measure(run: Any, rollouts: int, env: Any, physics: str | None = None,
     k = int(s.eval_rollouts)
     kind = {"policy": "mu"} if mu_of_contextual else \
         {} if policy is None else {"policy": "contextual", "context_noise": policy.context_noise}
-    return {"learner": run.learner, "seed": run.seed, "run_file": run.path, **kind,
+    return {"learner": run.learner, "seed": run.seed, "run_file": repo_relative(run.path), **kind,
             "physics": physics or s.physics or "v0",
             "trained_physics": s.physics or "v0",
             "time_limit": float(s.time_limit), "rollouts": rollouts, "first_seed": first,
