@@ -8,7 +8,10 @@
 # chosen on synthetic batches, where the default gives a rare good rollout's deviation to the
 # baseline and to K instead of the mean). creps_ctx_mfr also pulls K toward its old value with the
 # weight of a whole batch (ridge 25 = popsize): chosen after creps_ctx_mf's seed 0, whose mu alone
-# juggled longer than its mu + K phi; it is first run on seeds 10-13, which no creps variant had run. PGPE's antithetic pairs need an even
+# juggled longer than its mu + K phi; it is first run on seeds 10-13, which no creps variant had run. creps_ctx_vel is
+# creps_ctx_mfr answering only ball 2's release velocity (context columns 3-5: 21 x 3 gains instead of
+# 21 x 7), the set-up noise group whose removal rescues 87 % of good eREPS policies' failed rollouts on
+# v3 (results/physics_v3/noise_attribution.json); it is first run on seeds 14-17, as is eREPS beside it. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
 # jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
 # under other keys (same config, same seeds, same results), and so is the KL-geometric eREPS
@@ -43,6 +46,10 @@ learners:
     algo: creps
     overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25]
     label: "contextual REPS, no baseline, mean first, ridge 25 (contextual env), 500 rollouts"
+  creps_ctx_vel_500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25, "algo.context_columns=[3,4,5]"]
+    label: "contextual REPS on ball 2's release velocity, no baseline, mean first, ridge 25 (contextual env), 500 rollouts"
   ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
   ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
   ereps_kl_geometric_2500:
