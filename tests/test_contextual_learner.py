@@ -368,3 +368,12 @@ def test_learner_cost_times_a_contextual_learner_with_contexts(tmp_path):
     assert len(rows["creps"]["ask_seconds"]) == len(rows["creps"]["tell_seconds"]) == 3
     assert all(t > 0 for t in rows["creps"]["tell_seconds"])
     assert result["learners"][0]["algo"] == "creps"
+
+
+def test_learner_cost_takes_a_config_with_a_list():
+    """--algos name:key=value,... splits at commas outside brackets, so a list value is one key."""
+    from benchmark.analysis.learner_cost import parse_spec
+
+    assert parse_spec("creps:value_features=none,context_columns=[3,4,5],ridge=25") == \
+        ("creps", {"value_features": "none", "context_columns": [3, 4, 5], "ridge": 25})
+    assert parse_spec("turbo:acquisition=ei") == ("turbo", {"acquisition": "ei"})

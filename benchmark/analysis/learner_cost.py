@@ -64,12 +64,15 @@ def synthetic_returns(params: torch.Tensor, x0: torch.Tensor, sigma0: torch.Tens
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:
-    """`name` or `name:key=value,key=value` (values parsed as YAML scalars): a learner and config."""
+    """`name` or `name:key=value,key=value` (values parsed as YAML, so a list is `key=[3,4,5]`): a
+    learner and config."""
+    import re
+
     import yaml
 
     name, _, rest = spec.partition(":")
     config = {}
-    for item in filter(None, rest.split(",")):
+    for item in filter(None, re.split(r",(?![^\[]*\])", rest)):  # commas outside brackets
         key, eq, value = item.partition("=")
         if not eq:
             raise SystemExit(f"--algos {spec!r}: expected name:key=value[,key=value] (got {item!r})")
