@@ -11,7 +11,9 @@
 # juggled longer than its mu + K phi; it is first run on seeds 10-13, which no creps variant had run. creps_ctx_vel is
 # creps_ctx_mfr answering only ball 2's release velocity (context columns 3-5: 21 x 3 gains instead of
 # 21 x 7), the set-up noise group whose removal rescues 87 % of good eREPS policies' failed rollouts on
-# v3 (results/physics_v3/noise_attribution.json); it is first run on seeds 14-17, as is eREPS beside it. PGPE's antithetic pairs need an even
+# v3 (results/physics_v3/noise_attribution.json); it is first run on seeds 14-17, as is eREPS beside it.
+# cmaes_pkg is the LRA-CMA-ES adapter with lr_adapt=false, the cmaes package's plain CMA-ES: beside
+# pycma's CMA-ES (cmaes) it separates what learning-rate adaptation does from what the adapter does. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
 # jobs of eREPS, CMA-ES, sep-CMA-ES, TuRBO, random search and PPO are the v3_thesis study's jobs
 # under other keys (same config, same seeds, same results), and so is the KL-geometric eREPS
@@ -33,6 +35,7 @@ learners:
   cmaes_500: {algo: cmaes, label: "CMA-ES, 500 rollouts"}
   sepcmaes_500: {algo: sepcmaes, label: "sep-CMA-ES, 500 rollouts"}
   lracmaes_500: {algo: lracmaes, label: "LRA-CMA-ES (cmaes), 500 rollouts"}
+  cmaes_pkg_500: {algo: lracmaes, overrides: [algo.lr_adapt=false], label: "CMA-ES (cmaes package, no learning-rate adaptation), 500 rollouts"}
   pgpe_500: {algo: pgpe, overrides: [algo.symmetric=false], label: "PGPE + ClipUp (EvoTorch), 500 rollouts"}
   turbo_500: {algo: turbo, label: "TuRBO, 500 rollouts"}
   random_500: {algo: random, label: "random search, 500 rollouts"}
