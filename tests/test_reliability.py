@@ -197,6 +197,13 @@ def test_a_contextual_run_is_rerun_with_its_contextual_policy(tmp_path):
     finally:
         plain.close()
     assert both["policies"][1]["durations"] == d_mu.tolist() and both["policies"][1]["first_seed"] == first
+    # contextual_vs_mu: the two policies' rollouts paired by seed, those at the limit with one only
+    limit = 2.0 - 1e-9
+    ctx_only = sum(x >= limit > y for x, y in zip(d.tolist(), d_mu.tolist()))
+    mu_only = sum(y >= limit > x for x, y in zip(d.tolist(), d_mu.tolist()))
+    pair = both["contextual_vs_mu"]["creps_ctx"]
+    assert (pair["seeds"], pair["rollouts"], pair["contextual_only"], pair["mu_only"]) == ([4], 4, ctx_only, mu_only)
+    assert "| creps_ctx | 1 | 4 |" in both["table"]
     # benchmark.evaluate: the run's summary.json (and the JSON it writes) is the contextual policy
     for params, name in ((runs / "creps_ctx" / "seed4" / "summary.json", "e1.json"), (tmp_path / "e1.json", "e2.json")):
         p = _run("-m", "benchmark.evaluate", f"params={params}", "rollouts=3", "duration=2", f"seed={first}",
@@ -352,3 +359,21 @@ def test_a_run_file_inside_the_repository_is_recorded_relative_to_it(tmp_path):
     assert repo_file(repo_relative(inside)).resolve() == inside.resolve()
     outside = tmp_path / "seed0.json"
     assert repo_relative(outside) == str(outside)
+
+
+def test_the_paired_comparison_counts_discordant_rollouts_and_tests_them_exactly():
+    """contextual_vs_mu on hand-made rows: 9 rollouts at the limit with mu + K phi only, 1 with mu
+    only, 2 with both, 1 with neither: McNemar's exact p = P(|X - 5| >= 4), X ~ B(10, 1/2) = 22/1024."""
+    from benchmark.analysis.reliability import contextual_vs_mu
+
+    ctx = [10.0] * 9 + [3.0] + [10.0, 10.0] + [2.0]
+    mu = [4.0] * 9 + [10.0] + [10.0, 10.0] + [1.0]
+    base = {"learner": "c", "seed": 0, "first_seed": 7, "rollouts": 13, "physics": "v3", "time_limit": 10.0}
+    rows = [{**base, "policy": "contextual", "durations": ctx}, {**base, "policy": "mu", "durations": mu},
+            {**base, "learner": "plain", "durations": ctx}]
+    pairs = contextual_vs_mu(rows)
+    assert set(pairs) == {"c"}
+    assert (pairs["c"]["contextual_only"], pairs["c"]["mu_only"], pairs["c"]["rollouts"]) == (9, 1, 13)
+    assert abs(pairs["c"]["p_value"] - 22 / 1024) < 1e-12
+    # a mu row of other rollouts is not this policy's pair
+    assert contextual_vs_mu([rows[0], {**rows[1], "first_seed": 8}]) == {}

@@ -10,8 +10,9 @@ at the run's physics (or `--physics`), set-up noise and time limit: its final me
 run's mu + K phi at each rollout's measured release (its row says "policy": "contextual"; a row
 without it is a mean's); with --also-mu, a contextual run's mu alone too (K = 0, the plain task's
 rollouts on the same seeds: "policy": "mu", summarised as "<learner> (mu, K = 0)"), which says what
-the learned gain adds. The share, its Wilson interval and p^k; per learner the policies at
->= 90 % / 99 %, the median share and the mean duration. Inputs as for benchmark.report
+the learned gain adds: `contextual_vs_mu` pairs the two policies' rollouts by seed and counts
+those at the limit with one only, with McNemar's exact p-value. The share, its Wilson interval
+and p^k; per learner the policies at >= 90 % / 99 %, the median share and the mean duration. Inputs as for benchmark.report
 (`--learners`, `--seeds`). Runs that change the model or task are refused, step-based runs
 skipped. Resumable: --out is rewritten after every policy; a row there (same run file, rollouts,
 seeds, physics, policy) is kept.
@@ -139,6 +140,40 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def contextual_vs_mu(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per contextual learner with --also-mu rows: the rollouts paired by seed (the same set-up, so
+    the same release), those at the limit with mu + K phi only and with mu only, and the exact
+    two-sided binomial p-value of that split (McNemar's exact test: with K adding nothing, each
+    discordant rollout goes either way with probability 1/2)."""
+    from scipy.stats import binomtest
+
+    out: dict[str, Any] = {}
+    mu = {(r["learner"], r["seed"], r["first_seed"], r["rollouts"], r["physics"]): r
+          for r in rows if r.get("policy") == "mu"}
+    for r in rows:
+        m = mu.get((r["learner"], r["seed"], r["first_seed"], r["rollouts"], r["physics"]))
+        if r.get("policy") != "contextual" or m is None:
+            continue
+        limit = float(r["time_limit"]) - 1e-9
+        c = out.setdefault(r["learner"], {"seeds": [], "rollouts": 0, "contextual_only": 0, "mu_only": 0})
+        c["seeds"].append(r["seed"])
+        for x, y in zip(r["durations"], m["durations"]):
+            c["rollouts"] += 1
+            c["contextual_only"] += int(x >= limit > y)
+            c["mu_only"] += int(y >= limit > x)
+    for c in out.values():
+        n = c["contextual_only"] + c["mu_only"]
+        c["p_value"] = float(binomtest(c["contextual_only"], n).pvalue) if n else 1.0
+    return out
+
+
+def paired_table(pairs: dict[str, dict[str, Any]]) -> str:
+    head = ("| contextual learner | seeds | paired rollouts | at the limit with mu + K phi only | with mu only | "
+            "exact p |\n|---|---|---|---|---|---|\n")
+    return head + "\n".join(f"| {name} | {len(c['seeds'])} | {c['rollouts']} | {c['contextual_only']} | "
+                            f"{c['mu_only']} | {c['p_value']:.2g} |" for name, c in pairs.items()) + "\n"
+
+
 def table(learners: dict[str, dict[str, Any]]) -> str:
     head = ("| learner | seeds | policies >= 90 % at the limit | >= 99 % | median share | protocol success "
             "(observed) | mean p^k (expected) | mean duration (s) |\n|---|---|---|---|---|---|---|---|\n")
@@ -231,6 +266,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report["learners"] = {name: summarise([p for p in report["policies"] if group(p) == name])
                           for name in dict.fromkeys(group(p) for p in report["policies"])}
     report["table"] = table(report["learners"])
+    pairs = contextual_vs_mu(report["policies"])
+    if pairs:  # what the learned gain adds, rollout by rollout
+        report["contextual_vs_mu"] = pairs
+        report["table"] += "\n" + paired_table(pairs)
     report["complete"] = True
     write_json(args.out, report)
     print(report["table"])
