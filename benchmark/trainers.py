@@ -107,6 +107,8 @@ class EpisodicTrainer(Trainer):
         self.box = self.env.action_spec_unbatched  # the parameter box the env enforces
         self.clipped_samples = 0
         self.contextual = hasattr(self.learner, "ask_contexts") and hasattr(self.env, "contexts")
+        if self.contextual:  # the learner takes the env's contexts (e.g. creps's context_columns) before any rollout
+            self.learner.policy(self._phi(np.asarray(self.env.context_nominal)[None]))
 
     def _phi(self, ctx: np.ndarray) -> torch.Tensor:
         """The standardised contexts phi [n, c] of measured contexts [n, c]."""

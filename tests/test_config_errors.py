@@ -80,6 +80,8 @@ CASES = {
                                 "In 'env/contextual': Could not find 'env/context_noise/nne'", ["default, none"]),
     "contextual_noise_on_sim": ("train", ["algo=creps", "env/context_noise=none"],
                                 "env/context_noise is a group of env=contextual only; select it first", []),
+    "creps_context_columns": ("train", ["algo=creps", "env=contextual", "algo.context_columns=[9]"],
+                              "CrepsConfig.context_columns must index the contexts' 7 columns, i.e. lie in [0, 6] (got [9])", []),
     "contextual_physics": ("train", ["env=contextual", "env.physics=v9"],
                            "env.physics must be one of ['v0', 'v1', 'v2', 'v3'] (got 'v9')", []),
     "evaluate_range": ("evaluate", ["rollouts=0"], "rollouts must be an int >= 1 (got 0)", []),
