@@ -20,7 +20,7 @@
 # (configured on v1 in v1_remedies; its bound falls from 1 to 0.5 over the first 20 updates, and stays 0.5 after). Its report and the reliability of the
 # final policies, contextual against non-contextual:
 #   python -m benchmark.report study=v3_learners --allow-mixed-protocols --out results/studies/v3_learners/report
-#   python -m benchmark.analysis.reliability study=v3_learners --rollouts 100 --num-threads 1 \
+#   python -m benchmark.analysis.reliability study=v3_learners --rollouts 100 --num-threads 1 --also-mu \
 #       --out results/studies/v3_learners/reliability.json
 note: "physics v3: every learner at the thesis budget (25 x 20) and at 5x (25 x 100), 20 seeds"
 seeds: 0-19
