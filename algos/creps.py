@@ -16,7 +16,6 @@ Without contexts (`ask()` / `tell(params, returns)`) phi = 0: eREPS with a weigh
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import Any, List, Optional
 
@@ -25,7 +24,7 @@ import torch
 
 from algos.base import DTYPE, EpisodicLearner, gaussian_entropy
 from algos.registry import register
-from algos.validation import ConfigError, check_choice, check_float, check_int
+from algos.validation import ConfigError, check_choice, check_float, check_index_list, check_int
 
 
 @dataclass
@@ -69,25 +68,8 @@ class CrepsConfig:
         check_float(self, "shrinkage", ge=0.0, lt=1.0)
         check_float(self, "eig_floor", ge=0.0, le=1.0)
         check_float(self, "eta_min", gt=0.0, le=1.0)
-        check_columns(self, "context_columns")
+        check_index_list(self, "context_columns")
 
-
-def check_columns(cfg: Any, name: str) -> None:
-    """Require None or a non-empty list of distinct ints >= 0; normalise to list[int]."""
-    value = getattr(cfg, name)
-    if value is None:
-        return
-    where = f"{type(cfg).__name__}.{name}"
-    if isinstance(value, (str, bytes)):
-        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})")
-    try:
-        items = list(value)
-    except TypeError:
-        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})") from None
-    if not items or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0 for v in items) \
-            or len(set(items)) != len(items):
-        raise ConfigError(f"{where} must be None or a non-empty list of distinct ints >= 0 (got {value!r})")
-    setattr(cfg, name, [int(v) for v in items])
 
 
 def value_features(phi: np.ndarray, kind: str) -> np.ndarray:

@@ -111,3 +111,21 @@ def check_float_list(cfg: Any, name: str, *, allow_none: bool = True) -> None:
                               f"(got element {v!r})")
         out.append(float(v))
     setattr(cfg, name, out)
+
+
+def check_index_list(cfg: Any, name: str) -> None:
+    """Require None or a non-empty list of distinct ints >= 0 (e.g. columns); normalise to list[int]."""
+    value = getattr(cfg, name)
+    if value is None:
+        return
+    message = f"{_where(cfg, name)} must be None or a non-empty list of distinct ints >= 0 (got {value!r})"
+    if isinstance(value, (str, bytes)):
+        raise ConfigError(message)
+    try:
+        items = list(value)
+    except TypeError:
+        raise ConfigError(message) from None
+    if not items or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0 for v in items) \
+            or len(set(items)) != len(items):
+        raise ConfigError(message)
+    setattr(cfg, name, [int(v) for v in items])

@@ -35,19 +35,19 @@ def machine() -> dict:
             "python": platform.python_version(), "mujoco": mujoco.__version__, "torch": torch.__version__}
 
 
+REPO = Path(__file__).resolve().parents[1]  # the repository (envs/, results/, ...)
+
+
 def envs_sha256() -> str:
     """sha256 of the simulation's code and data: envs/*.py and envs/*.json (envs/hardware, the
     real-robot adapter, does not enter a simulated run)."""
     import hashlib
 
-    root = Path(__file__).resolve().parents[1] / "envs"
+    root = REPO / "envs"
     digest = hashlib.sha256()
     for path in sorted(root.glob("*.py")) + sorted(root.glob("*.json")):
         digest.update(path.read_bytes())
     return digest.hexdigest()
-
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def repo_relative(path: str | os.PathLike) -> str:
@@ -70,7 +70,7 @@ def code_version() -> dict:
     """The commit, uncommitted changes in envs/ algos/ benchmark/, and envs_sha256()."""
     import subprocess
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = REPO
 
     def git(*args: str) -> str:
         try:
