@@ -12,6 +12,8 @@
 # creps_ctx_mfr answering only ball 2's release velocity (context columns 3-5: 21 x 3 gains instead of
 # 21 x 7), the set-up noise group whose removal rescues 87 % of good eREPS policies' failed rollouts on
 # v3 (results/physics_v3/noise_attribution.json); it is first run on seeds 14-17, as is eREPS beside it.
+# creps_ctx_vy answers only its lateral component (column 4: 21 gains), where the failure rate is 20 %
+# below -1.5 sd against 5 % within; it is first run on seeds 4-7, which no contextual variant had run.
 # cmaes_pkg is the LRA-CMA-ES adapter with lr_adapt=false, the cmaes package's plain CMA-ES: beside
 # pycma's CMA-ES (cmaes) it separates what learning-rate adaptation does from what the adapter does. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
@@ -53,6 +55,10 @@ learners:
     algo: creps
     overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25, "algo.context_columns=[3,4,5]"]
     label: "contextual REPS on ball 2's release velocity, no baseline, mean first, ridge 25 (contextual env), 500 rollouts"
+  creps_ctx_vy_500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25, "algo.context_columns=[4]"]
+    label: "contextual REPS on ball 2's lateral release velocity, no baseline, mean first, ridge 25 (contextual env), 500 rollouts"
   ereps_2500: {algo: ereps, overrides: [updates=100, eval_every=5], label: "eREPS, 2500 rollouts"}
   ereps_lab_2500: {algo: ereps, overrides: [algo.variant=lab, updates=100, eval_every=5], label: "eREPS (lab M-step), 2500 rollouts"}
   ereps_kl_geometric_2500:
