@@ -266,11 +266,45 @@ def _estimates(scores: np.ndarray, func, reps: int, seed: int) -> tuple[np.ndarr
     return np.asarray(point["x"], dtype=float), np.asarray(ci["x"], dtype=float)
 
 
+# The statistics the bootstrap evaluates once per resample (10000 times per learner or pair) are
+# numpy forms of rliable's: the same values, computed without scipy's per-call input handling,
+# which costs about 1 ms a call and makes the report's pairwise part grow as learners^2 x reps
+# (19 learners at 10000 resamples: about 45 min in scipy's wrappers). tests/test_report.py checks
+# each against rliable's function on random and tied scores.
+
+
+def trim_mean_25(a: np.ndarray) -> np.ndarray:
+    """scipy.stats.trim_mean(a, 0.25, axis=0) as scipy computes it (partition, slice, mean): the
+    same elements summed in the same order, so the same floats."""
+    n = a.shape[0]
+    low = int(0.25 * n)
+    high = n - low
+    return np.mean(np.partition(a, (low, high - 1), axis=0)[low:high], axis=0)
+
+
+def aggregate_iqm(scores: np.ndarray) -> np.ndarray:
+    """rliable.metrics.aggregate_iqm (trim_mean over all entries, axis=None) as a 1-element array."""
+    return np.array([trim_mean_25(np.ravel(scores))])
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """rliable.metrics.probability_of_improvement: P(X > Y) per task, ties counting half (the
+    Mann-Whitney U of X over n m, which is what scipy's mannwhitneyu returns for X), averaged over
+    tasks. Identical columns give 0.5 in both."""
+    x = np.asarray(scores_x, dtype=float)[:, None, :]
+    y = np.asarray(scores_y, dtype=float)[None, :, :]
+    u = (x > y).sum(axis=(0, 1)) + 0.5 * (x == y).sum(axis=(0, 1))
+    return float(np.mean(u / (x.shape[0] * y.shape[1])))
+
+
 def iqm_columns(scores: np.ndarray) -> np.ndarray:
     """rliable.metrics.aggregate_iqm of each column of scores [runs, 1, points] (vectorised)."""
-    from scipy.stats import trim_mean
+    return np.atleast_1d(trim_mean_25(scores.reshape(scores.shape[0] * scores.shape[1], -1)))
 
-    return np.atleast_1d(trim_mean(scores.reshape(scores.shape[0] * scores.shape[1], -1), 0.25, axis=0))
+
+def fraction_at_least(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """The performance profile: for each tau, the share of scores >= tau (within 1e-9)."""
+    return np.mean(np.ravel(scores)[:, None] >= taus[None, :] - 1e-9, axis=0)
 
 
 def _curve(runs: list[Run], axis: str, grid: Optional[np.ndarray]) -> Optional[tuple[np.ndarray, np.ndarray]]:
@@ -313,14 +347,14 @@ def sample_efficiency(learners: dict[str, list[Run]], axis: str, reps: int, seed
 
 def compute(learners: dict[str, list[Run]], reps: int, seed: int, meta: dict[str, Any]) -> dict[str, Any]:
     """Every number of the report; meta: the learners (benchmark.style.Learner) by id."""
-    from rliable import metrics
+    from rliable import metrics  # aggregate_mean is plain numpy; the other statistics: the numpy forms above
 
     per: dict[str, Any] = {}
     for learner, runs in learners.items():
         done = [r for r in runs if r.summary is not None]
         final = np.asarray([r.summary.final_mean_duration for r in done], dtype=float)
         success = np.asarray([r.summary is not None and bool(r.summary.final_success) for r in runs])  # failed: no
-        iqm, iqm_ci = _estimates(final[:, None], lambda s: np.array([metrics.aggregate_iqm(s)]), reps, seed)
+        iqm, iqm_ci = _estimates(final[:, None], aggregate_iqm, reps, seed)
         rate, rate_ci = _estimates(success.astype(float)[:, None], lambda s: np.array([metrics.aggregate_mean(s)]),
                                    reps, seed)
         k, n = int(success.sum()), len(runs)
@@ -360,14 +394,14 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int, meta: dict[str
     profile = {}
     for learner in order:
         final = np.asarray(per[learner]["final_mean_duration_per_seed"])[:, None]
-        pt, ci = _estimates(final, lambda s: np.array([np.mean(s >= t - 1e-9) for t in taus]), reps, seed)
+        pt, ci = _estimates(final, lambda s: fraction_at_least(s, taus), reps, seed)
         profile[learner] = {"fraction": pt.tolist(), "ci_low": ci[0].tolist(), "ci_high": ci[1].tolist()}
     poi = []
     for i, x in enumerate(order):
         for y in order[i + 1:]:
             fx = np.asarray(per[x]["final_mean_duration_per_seed"])[:, None]
             fy = np.asarray(per[y]["final_mean_duration_per_seed"])[:, None]
-            p, c = _bootstrap({"p": (fx, fy)}, metrics.probability_of_improvement, reps, seed)
+            p, c = _bootstrap({"p": (fx, fy)}, probability_of_improvement, reps, seed)
             poi.append({"x": x, "y": y, "p": float(np.asarray(p["p"]).ravel()[0]),
                         "ci_low": float(np.asarray(c["p"]).ravel()[0]), "ci_high": float(np.asarray(c["p"]).ravel()[1])})
     return {

@@ -17,6 +17,8 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
 from scipy.stats import trim_mean
 
 from benchmark import report, style
@@ -192,6 +194,31 @@ def test_the_bootstrap_is_seeded():
     b = report._estimates(x, iqm, 300, seed=0)
     c = report._estimates(x, iqm, 300, seed=1)
     assert (a[1] == b[1]).all() and not (a[1] == c[1]).all()
+
+
+# scores as the report's bootstrap hands them over: [seeds, 1] of final durations, rounded so that
+# ties (and identical samples) occur as they do between learners that all reach the limit
+def _scores(draw, n):
+    return np.round(np.asarray(draw(hs.lists(hs.floats(0, 10), min_size=n, max_size=n))), 1)[:, None]
+
+
+@settings(max_examples=200, deadline=None)
+@given(hs.data())
+def test_the_report_statistics_equal_rliables(data):
+    """The report's numpy forms of rliable's statistics return the same floats as rliable's
+    aggregate_iqm and probability_of_improvement (and scipy's trim_mean on curves), with ties,
+    identical samples and 1 to 20 seeds."""
+    from rliable import metrics
+
+    n, m = data.draw(hs.integers(1, 20)), data.draw(hs.integers(1, 20))
+    x = _scores(data.draw, n)
+    y = x.copy() if data.draw(hs.booleans()) and n == m else _scores(data.draw, m)
+    assert report.aggregate_iqm(x)[0] == metrics.aggregate_iqm(x)
+    assert report.probability_of_improvement(x, y) == metrics.probability_of_improvement(x, y)
+    curves = np.round(np.random.default_rng(n).uniform(0, 10, size=(n, 1, 7)), 1)
+    assert (report.iqm_columns(curves) == trim_mean(curves.reshape(n, 7), 0.25, axis=0)).all()
+    taus = np.linspace(0, 10, 11)
+    assert (report.fraction_at_least(x, taus) == np.array([np.mean(x >= t - 1e-9) for t in taus])).all()
 
 
 def test_wilson_interval():
