@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, List, Optional
+from typing import Any, ClassVar, List, Optional
 
 import numpy as np
 import torch
@@ -30,6 +30,12 @@ from algos.validation import ConfigError, check_choice, check_float, check_index
 @dataclass
 class CrepsConfig:
     """Config of contextual REPS (linear-Gaussian policy in standardised context features)."""
+
+    fingerprint_neutral: ClassVar[dict[str, Any]] = {"context_columns": None}
+    """Fields added after runs of this learner were committed, each with the value that runs the
+    code those runs ran: at that value the field is left out of a run's fingerprint
+    (benchmark.train.fingerprint), so the field's arrival leaves earlier runs' study definitions as
+    they were."""
 
     epsilon: float = 1.0
     """KL bound between the reweighted and the sampled distribution over (context, theta); > 0."""

@@ -371,7 +371,24 @@ def fingerprint(cfg: DictConfig) -> dict[str, Any]:
         c.pop("robustness")
     if c.get("algo", {}).get("module", "") is None:
         c["algo"].pop("module")  # the schema's empty plug-in slot
+    algo = c.get("algo")
+    if isinstance(algo, dict):  # a learner config's fields at their declared neutral value
+        for k, v in neutral_fields(algo.get("name")).items():
+            if k in algo and algo[k] == v:
+                algo.pop(k)
     return c
+
+
+def neutral_fields(name: Any) -> dict[str, Any]:
+    """The learner config's `fingerprint_neutral` (fields whose value there runs the code that ran
+    before the field existed; e.g. algos.creps.CrepsConfig); {} for a learner without them or a
+    name not registered (a plug-in before its import)."""
+    from algos.registry import config_class
+
+    try:
+        return dict(getattr(config_class(name), "fingerprint_neutral", {}) or {})
+    except (ValueError, TypeError):
+        return {}
 
 
 # --- the training loop: one for every learner ----------------------------------------------

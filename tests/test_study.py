@@ -274,6 +274,27 @@ def test_definitions_ignore_the_thread_count_and_follow_what_decides_results():
         assert study.definition_hash(study.train_definition(study.compose_train([*base, change]))) != d, change
 
 
+def test_a_learner_field_at_its_neutral_value_leaves_the_definition_as_before_the_field():
+    """CrepsConfig.context_columns at null (every column: the code that ran before the field) is
+    not in the fingerprint, so runs from before the field keep their definition; any other value
+    is, and changes it. A committed per-run file from before the field has the definition that
+    today's config gives (v2_learners' creps_ctx_500 seed 0, run before context_columns existed)."""
+    from benchmark import train
+
+    base = ["algo=creps", "seed=0", "progress=false", "env.physics=v2", "env=contextual"]
+    fp = train.fingerprint(train.resolve(study.compose_train(base))[0])
+    assert "context_columns" not in fp["algo"] and "ridge" in fp["algo"]
+    d = study.definition_hash(study.train_definition(study.compose_train(base)))
+    assert d == study.definition_hash(study.train_definition(study.compose_train([*base, "algo.context_columns=null"])))
+    assert d != study.definition_hash(study.train_definition(study.compose_train([*base, "algo.context_columns=[4]"])))
+    _, cfg, _, _ = study.load(["study=v2_learners"])
+    job, = [j for j in study.plan("v2_learners", cfg, [0], REPO / "results" / "studies" / "v2_learners",
+                                  Path("/tmp/runs")) if j.learner == "creps_ctx_500"]
+    committed = json.loads(Path(job.result).read_text())
+    assert committed["definition"] == job.definition
+    assert train.neutral_fields("ereps") == {} and train.neutral_fields("no-such-learner") == {}
+
+
 def test_plan_sets_the_seed_as_composing_it_would():
     """plan() composes each learner once and sets the seed in its definition: the same hash as
     composing the job's own overrides."""
