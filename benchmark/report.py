@@ -418,14 +418,25 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int, meta: dict[str
 # --- the figures ------------------------------------------------------------------------------
 
 
+WARN_LINES = 4  # lines of warnings above a figure; the rest are in the report's README.md
+
+
 def _warn_title(ax, warns: list[str]) -> None:
-    """The warnings, short (up to their details in parentheses), in red above the figure."""
+    """The warnings, short (up to their details in parentheses), in red above the figure, wrapped
+    to the width of what is drawn and cut at WARN_LINES lines (the README has them all), so that
+    many warnings do not widen the figure."""
     if warns:
+        import textwrap
+
         short = [w.split(" (")[0] for w in warns]
         fig = ax.figure
         box = fig.get_tightbbox(fig.canvas.get_renderer())  # inches: just above what is drawn
         w, h = fig.get_size_inches()
-        fig.text((box.x0 + box.x1) / 2 / w, (box.y1 + 0.08) / h, "WARNING: " + "; ".join(short), ha="center",
+        width = max(40, int((box.x1 - box.x0) * 72 / (9 * 0.55)))  # characters of 9 pt text in the box
+        lines = textwrap.wrap("WARNING: " + "; ".join(short), width)
+        if len(lines) > WARN_LINES:
+            lines = lines[:WARN_LINES - 1] + [f"... ({len(warns)} warnings in all: the report's README.md)"]
+        fig.text((box.x0 + box.x1) / 2 / w, (box.y1 + 0.08) / h, "\n".join(lines), ha="center",
                  va="bottom", color="red", fontsize=9)
 
 

@@ -118,6 +118,20 @@ def test_the_report_of_a_study_folder_through_the_command_line(tiny_study, tmp_p
     assert "interpolated linearly onto a common grid" in text
 
 
+def test_many_warnings_do_not_widen_the_figures(tiny_study, tmp_path):
+    """Thirty long warnings above a figure wrap to the width of what is drawn and stop after
+    WARN_LINES lines: each figure is as wide as without them."""
+    out = tmp_path / "report"
+    assert _run("-m", "benchmark.report", f"study={tiny_study}", "--out", out, *REPS).returncode == 0
+    rep = json.loads((out / "report.json").read_text())
+    warns = [f"learner number {i} has a long warning that goes on and on about its seeds (details)" for i in range(30)]
+    report.draw(rep, tmp_path / "warned", warns)
+    for name in report.FIGURES.values():
+        plain, warned = imageio.imread(out / name), imageio.imread(tmp_path / "warned" / name)
+        assert warned.shape[1] <= plain.shape[1] * 1.02, name
+        assert plain.shape[0] < warned.shape[0] < plain.shape[0] + 150 * report.WARN_LINES, name
+
+
 def test_labels_and_colours_come_from_the_study_config(tiny_study, tmp_path):
     """The table and figures name a learner by its study config's label, coloured by its place in
     the config, whichever learners are drawn; no name table lives in the report."""
