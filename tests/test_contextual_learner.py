@@ -377,3 +377,94 @@ def test_learner_cost_takes_a_config_with_a_list():
     assert parse_spec("creps:value_features=none,context_columns=[3,4,5],ridge=25") == \
         ("creps", {"value_features": "none", "context_columns": [3, 4, 5], "ridge": 25})
     assert parse_spec("turbo:acquisition=ei") == ("turbo", {"acquisition": "ei"})
+
+
+# --- the gain fitted to a window of batches (gain_window) -------------------------------------------
+
+
+def test_a_windowed_gain_is_the_pooled_ridge_regression_of_its_batches():
+    """gain_window = 3: after 5 updates, K is the ridge regression (toward the K before the update)
+    of theta - mu_b on phi over the last 3 batches, each sample weighted by its own batch's dual
+    weights, written out here as one augmented least-squares problem; a window of 1 is mean_first's
+    per-batch fit."""
+    from algos.creps import dual_weights, solve_dual
+
+    d, c, n, ridge = 3, 2, 10, 4.0
+    _, _, reward, g = lq_problem(d, c, 5)
+    learner = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=1, value_features="none",
+                         mean_map="mean_first", ridge=ridge, gain_window=3)
+    kept = []
+    for _ in range(5):
+        phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+        theta = learner.ask_contexts(phi)
+        r = reward(phi, theta)
+        gain_before = learner.gain
+        learner.tell_contexts(phi, theta, r)
+        rs = ((r - r.mean()) / r.std()).numpy()
+        psi = np.zeros((n, 0))
+        eta, v = solve_dual(rs, psi, 1.0, 1e-8)
+        kept.append((phi.numpy(), theta.numpy() - learner.mean.numpy()[None], dual_weights(rs, psi, eta, v)))
+    rows = [np.sqrt(p)[:, None] * ph for ph, _, p in kept[-3:]] + [math.sqrt(ridge) * np.eye(c)]
+    targets = [np.sqrt(p)[:, None] * t for _, t, p in kept[-3:]] + [math.sqrt(ridge) * gain_before.numpy().T]
+    want = np.linalg.lstsq(np.concatenate(rows), np.concatenate(targets), rcond=None)[0].T
+    assert np.allclose(learner.gain.numpy(), want, rtol=0, atol=1e-10)
+    assert len(learner._window) == 3
+
+    one = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=1, value_features="none", mean_map="mean_first",
+                     ridge=ridge)
+    wide = algos.make("creps", torch.zeros(d), 0.5, popsize=n, seed=1, value_features="none", mean_map="mean_first",
+                      ridge=ridge, gain_window=50)
+    phi = torch.randn(n, c, generator=g, dtype=torch.float64)
+    for lr in (one, wide):
+        th = lr.ask_contexts(phi)
+        lr.tell_contexts(phi, th, reward(phi, th))
+    assert torch.allclose(one.gain, wide.gain, rtol=0, atol=1e-12) and torch.equal(one.mean, wide.mean)
+
+
+def test_a_window_of_batches_learns_a_strongly_pulled_gain_faster():
+    """The linear-quadratic problem at ridge 25 (K_old weighs 25 batches' worth): fitted to one
+    batch, K has recovered little of the map after 60 updates; fitted to the last 20, far more."""
+    err = {}
+    for window in (1, 20):
+        a, _, reward, g = lq_problem(4, 3, 0)
+        learner = algos.make("creps", torch.zeros(4), 1.0, popsize=25, seed=0, value_features="none",
+                             mean_map="mean_first", ridge=25.0, gain_window=window)
+        for _ in range(60):
+            phi = torch.randn(25, 3, generator=g, dtype=torch.float64)
+            theta = learner.ask_contexts(phi)
+            learner.tell_contexts(phi, theta, reward(phi, theta))
+        err[window] = float((learner.gain - a).norm() / a.norm())
+    assert err[1] > 0.7 and err[20] < 0.35, err
+
+
+def test_a_windowed_learner_resumes_bit_for_bit():
+    d, c, n = 3, 2, 8
+    _, _, reward, g = lq_problem(d, c, 6)
+    kw = dict(popsize=n, seed=2, value_features="none", mean_map="mean_first", gain_window=3)
+    original = algos.make("creps", torch.zeros(d), 0.3, **kw)
+    phis = [torch.randn(n, c, generator=g, dtype=torch.float64) for _ in range(8)]
+    for phi in phis[:4]:
+        th = original.ask_contexts(phi)
+        original.tell_contexts(phi, th, reward(phi, th))
+    buffer = io.BytesIO()
+    torch.save(original.state_dict(), buffer)
+    buffer.seek(0)
+    restored = algos.make("creps", torch.zeros(d), 0.3, **kw)
+    restored.load_state_dict(torch.load(buffer, weights_only=True))
+    assert len(restored._window) == 3
+    for phi in phis[4:]:
+        a, b = original.ask_contexts(phi), restored.ask_contexts(phi)
+        assert torch.equal(a, b)
+        original.tell_contexts(phi, a, reward(phi, a))
+        restored.tell_contexts(phi, b, reward(phi, b))
+        assert torch.equal(original.gain, restored.gain) and torch.equal(original.covariance, restored.covariance)
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"gain_window": 0}, r"CrepsConfig.gain_window must be an int in \[1, 1000\]"),
+    ({"gain_window": 2.5}, r"CrepsConfig.gain_window must be an int \(got 2.5\)"),
+    ({"gain_window": 2}, r"CrepsConfig.gain_window > 1 needs mean_map = 'mean_first' \(got gain_window = 2, mean_map = 'joint'\)"),
+])
+def test_gain_window_refuses_what_it_cannot_do(kw, message):
+    with pytest.raises(algos.ConfigError, match=message):
+        algos.make("creps", torch.zeros(3), 0.1, **kw)

@@ -14,3 +14,4 @@ shrinkage: 0.8            # Sigma' = (1 - b) Sigma_fit + b Sigma_old, in [0, 1)
 eig_floor: 1.0e-4         # eigenvalue floor of Sigma in units of the initial std squared, in [0, 1]
 eta_min: 1.0e-8           # lower bound of the dual's temperature (standardised returns), > 0
 context_columns: null     # the context columns K answers (0-2 release x, y, z; 3-5 vx, vy, vz; 6 time: envs.contextual.CONTEXT_KEYS); null: all
+gain_window: 1            # batches (this and the ones before) K is fitted to, each weighing 1; > 1 needs mean_map: mean_first

@@ -14,6 +14,9 @@
 # v3 (results/physics_v3/noise_attribution.json); it is first run on seeds 14-17, as is eREPS beside it.
 # creps_ctx_vy answers only its lateral component (column 4: 21 gains), where the failure rate is 20 %
 # below -1.5 sd against 5 % within; it is first run on seeds 4-7, which no contextual variant had run.
+# creps_ctx_velw_2500 is creps_ctx_vel fitting K to its last 20 batches (algo.gain_window=20: 500
+# rollouts of evidence per fit instead of 25), at 2500 rollouts; chosen on the linear-quadratic test
+# problem (tests/test_contextual_learner.py) and first run on seeds 18-19.
 # cmaes_pkg is the LRA-CMA-ES adapter with lr_adapt=false, the cmaes package's plain CMA-ES: beside
 # pycma's CMA-ES (cmaes) it separates what learning-rate adaptation does from what the adapter does. PGPE's antithetic pairs need an even
 # population, so it samples 25 independent directions (algo.symmetric=false). The thesis-budget
@@ -72,6 +75,10 @@ learners:
   turbo_2500: {algo: turbo, overrides: [updates=100, eval_every=5], label: "TuRBO, 2500 rollouts"}
   random_2500: {algo: random, overrides: [updates=100, eval_every=5], label: "random search, 2500 rollouts"}
   ppo_2500: {algo: ppo, overrides: [updates=75, eval_every=5], label: "PPO, 24000 s"}
+  creps_ctx_velw_2500:
+    algo: creps
+    overrides: [env=contextual, algo.value_features=none, algo.mean_map=mean_first, algo.ridge=25, "algo.context_columns=[3,4,5]", algo.gain_window=20, updates=100, eval_every=5]
+    label: "contextual REPS on ball 2's release velocity, K fitted to the last 20 batches, ridge 25 (contextual env), 2500 rollouts"
   creps_ctx_2500: {algo: creps, overrides: [env=contextual, updates=100, eval_every=5], label: "contextual REPS (contextual env), 2500 rollouts"}
   creps_ctx_mf_2500:
     algo: creps
