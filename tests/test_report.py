@@ -360,19 +360,20 @@ COMMITTED = {  # the committed reports: folder, README block, the study's learne
     "v1_fig6_1": ("results/studies/v1_fig6_1/report_n25", False, ["robust_n25", "lab_n25"]),
     "v2_thesis": ("results/studies/v2_thesis/report", "v2", None),
     "v3_thesis": ("results/studies/v3_thesis/report", None, None),
+    "v3_learners": ("results/studies/v3_learners/report", None, None),
 }
 
 
 @pytest.mark.parametrize("name", sorted(COMMITTED))
 def test_the_committed_reports_are_of_their_study_folders(name):
-    """Each committed report was made from its study folder: every learner it names is the
-    study's, labelled as the config labels it, with the study's seeds and final durations; its
-    README.md renders from its report.json."""
+    """Each committed report was made from its study folder: it names every learner of the study
+    that has a run (of a study in progress, those), each labelled as the config labels it, with
+    the study's seeds and final durations; its README.md renders from its report.json."""
     folder, _, only = COMMITTED[name]
     rep = json.loads((REPO / folder / "report.json").read_text())
     data, runs = st.read_study(name)
     assert rep["inputs"] == [f"study={name}"] and f" --out {folder}" in rep["command"]
-    assert sorted(rep["learners"]) == sorted(only or data["learners"])
+    assert sorted(rep["learners"]) == sorted(only or [k for k, v in data["learners"].items() if v.get("seeds")])
     for k, a in rep["learners"].items():
         assert a["display"] == data["learners"][k]["label"] and a["seeds"] == data["learners"][k]["seeds"]
         assert a["final_mean_duration_per_seed"] == [r["final_mean_duration"] for _, r in runs[k]]
