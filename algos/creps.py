@@ -86,7 +86,6 @@ class CrepsConfig:
                               f"(got gain_window = {self.gain_window}, mean_map = {self.mean_map!r})")
 
 
-
 def value_features(phi: np.ndarray, kind: str) -> np.ndarray:
     """psi [N, k]: phi, phi and its squares, or no feature (k = 0)."""
     if kind == "none":

@@ -263,21 +263,25 @@ def test_equal_returns_keep_the_distribution():
     assert learner.diagnostics()["tie"] == 1.0 and learner.num_updates == 1
 
 
-def test_contextual_checkpoint_resumes_bit_for_bit():
+@pytest.mark.parametrize("kw, problem_seed, before, after, window", [
+    ({}, 4, 3, 3, 0),
+    ({"value_features": "none", "mean_map": "mean_first", "gain_window": 3}, 6, 4, 4, 3),  # the batches kept
+], ids=["default", "gain_window"])
+def test_contextual_checkpoint_resumes_bit_for_bit(kw, problem_seed, before, after, window):
     d, c, n = 3, 2, 8
-    _, _, reward, g = lq_problem(d, c, 4)
-    original = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2)
-    phis = [torch.randn(n, c, generator=g, dtype=torch.float64) for _ in range(6)]
-    for phi in phis[:3]:
+    _, _, reward, g = lq_problem(d, c, problem_seed)
+    original = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2, **kw)
+    phis = [torch.randn(n, c, generator=g, dtype=torch.float64) for _ in range(before + after)]
+    for phi in phis[:before]:
         th = original.ask_contexts(phi)
         original.tell_contexts(phi, th, reward(phi, th))
     buffer = io.BytesIO()
     torch.save(original.state_dict(), buffer)
     buffer.seek(0)
-    restored = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2)
+    restored = algos.make("creps", torch.zeros(d), 0.3, popsize=n, seed=2, **kw)
     restored.load_state_dict(torch.load(buffer, weights_only=True))
-    assert restored.context_dim == c
-    for phi in phis[3:]:
+    assert restored.context_dim == c and len(restored._window) == window
+    for phi in phis[before:]:
         a, b = original.ask_contexts(phi), restored.ask_contexts(phi)
         assert torch.equal(a, b)
         original.tell_contexts(phi, a, reward(phi, a))
@@ -435,29 +439,6 @@ def test_a_window_of_batches_learns_a_strongly_pulled_gain_faster():
             learner.tell_contexts(phi, theta, reward(phi, theta))
         err[window] = float((learner.gain - a).norm() / a.norm())
     assert err[1] > 0.7 and err[20] < 0.35, err
-
-
-def test_a_windowed_learner_resumes_bit_for_bit():
-    d, c, n = 3, 2, 8
-    _, _, reward, g = lq_problem(d, c, 6)
-    kw = dict(popsize=n, seed=2, value_features="none", mean_map="mean_first", gain_window=3)
-    original = algos.make("creps", torch.zeros(d), 0.3, **kw)
-    phis = [torch.randn(n, c, generator=g, dtype=torch.float64) for _ in range(8)]
-    for phi in phis[:4]:
-        th = original.ask_contexts(phi)
-        original.tell_contexts(phi, th, reward(phi, th))
-    buffer = io.BytesIO()
-    torch.save(original.state_dict(), buffer)
-    buffer.seek(0)
-    restored = algos.make("creps", torch.zeros(d), 0.3, **kw)
-    restored.load_state_dict(torch.load(buffer, weights_only=True))
-    assert len(restored._window) == 3
-    for phi in phis[4:]:
-        a, b = original.ask_contexts(phi), restored.ask_contexts(phi)
-        assert torch.equal(a, b)
-        original.tell_contexts(phi, a, reward(phi, a))
-        restored.tell_contexts(phi, b, reward(phi, b))
-        assert torch.equal(original.gain, restored.gain) and torch.equal(original.covariance, restored.covariance)
 
 
 @pytest.mark.parametrize("kw, message", [
