@@ -421,14 +421,38 @@ def compute(learners: dict[str, list[Run]], reps: int, seed: int, meta: dict[str
 WARN_LINES = 4  # lines of warnings above a figure; the rest are in the report's README.md
 
 
+def short_warning(w: str) -> str:
+    """A warning's headline for a figure: its text up to the first ": " outside parentheses,
+    without the parenthesised details that hold a path or a colon. A learner's label keeps its
+    own parentheses ("eREPS (lab M-step), 500 rollouts has 3 completed seeds")."""
+    depth, cut = 0, len(w)
+    for i, ch in enumerate(w):
+        depth += (ch == "(") - (ch == ")")
+        if depth == 0 and w.startswith(": ", i):
+            cut = i
+            break
+    head, out, depth, group = w[:cut], [], 0, ""
+    for ch in head:
+        if depth == 0 and ch != "(":
+            out.append(ch)
+            continue
+        depth += (ch == "(") - (ch == ")")
+        group += ch
+        if depth == 0:
+            if "/" not in group and ":" not in group:
+                out.append(group)
+            group = ""
+    return re.sub(r"\s+", " ", "".join(out) + group).strip()
+
+
 def _warn_title(ax, warns: list[str]) -> None:
-    """The warnings, short (up to their details in parentheses), in red above the figure, wrapped
+    """The warnings, short (`short_warning`), in red above the figure, wrapped
     to the width of what is drawn and cut at WARN_LINES lines (the README has them all), so that
     many warnings do not widen the figure."""
     if warns:
         import textwrap
 
-        short = [w.split(" (")[0] for w in warns]
+        short = [short_warning(w) for w in warns]
         fig = ax.figure
         box = fig.get_tightbbox(fig.canvas.get_renderer())  # inches: just above what is drawn
         w, h = fig.get_size_inches()

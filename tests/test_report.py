@@ -132,6 +132,25 @@ def test_many_warnings_do_not_widen_the_figures(tiny_study, tmp_path):
         assert plain.shape[0] < warned.shape[0] < plain.shape[0] + 150 * report.WARN_LINES, name
 
 
+@pytest.mark.parametrize("warning, headline", [
+    ("eREPS (lab M-step), 500 rollouts has 3 completed seeds: its IQM trims none of them (int(0.25 x 3) = 0 "
+     "from each end), so there the IQM is the plain mean", "eREPS (lab M-step), 500 rollouts has 3 completed seeds"),
+    ("the runs mix protocols (ereps_500 a/seed0.json vs ppo_500 b/seed0.json: updates: 20 vs 15)",
+     "the runs mix protocols"),
+    ("the study s (results/studies/s/study.json) is not complete (complete: false): its runs so far; not "
+     "started yet: a, b", "the study s is not complete"),
+    ("the runs mix physics versions (v0: a; v1: b): the learners did not solve the same task",
+     "the runs mix physics versions"),
+    ("the runs come from 2 CPU kinds (3 runs on AMD, 2 runs on Intel): the same physics definition rounded",
+     "the runs come from 2 CPU kinds (3 runs on AMD, 2 runs on Intel)"),
+    ("an unbalanced (warning", "an unbalanced (warning"),
+])
+def test_a_figure_shows_a_warnings_headline_with_the_learners_label_whole(warning, headline):
+    """Above a figure a warning is cut at its first ": " outside parentheses, and loses the
+    parenthesised details that hold a path or a colon; a label's own parentheses stay."""
+    assert report.short_warning(warning) == headline
+
+
 def test_labels_and_colours_come_from_the_study_config(tiny_study, tmp_path):
     """The table and figures name a learner by its study config's label, coloured by its place in
     the config, whichever learners are drawn; no name table lives in the report."""
