@@ -425,14 +425,10 @@ def short_warning(w: str) -> str:
     """A warning's headline for a figure: its text up to the first ": " outside parentheses,
     without the parenthesised details that hold a path or a colon. A learner's label keeps its
     own parentheses ("eREPS (lab M-step), 500 rollouts has 3 completed seeds")."""
-    depth, cut = 0, len(w)
+    out, group, depth = [], "", 0
     for i, ch in enumerate(w):
-        depth += (ch == "(") - (ch == ")")
         if depth == 0 and w.startswith(": ", i):
-            cut = i
             break
-    head, out, depth, group = w[:cut], [], 0, ""
-    for ch in head:
         if depth == 0 and ch != "(":
             out.append(ch)
             continue
